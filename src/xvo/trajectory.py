@@ -1,0 +1,196 @@
+"""Trajectory files: KITTI (12 numbers a line) and TUM (``t tx ty tz qx qy qz qw``).
+
+Readers validate as they parse and raise :class:`xvo.errors.InputError` naming the file
+and the line: wrong column count, text that is not a number, NaN/inf, a rotation that
+is not orthonormal, an empty file. Writers are atomic.
+
+>>> import numpy as np, tempfile, pathlib
+>>> p = pathlib.Path(tempfile.mkdtemp()) / "traj.txt"
+>>> write_kitti(p, np.eye(4)[None].repeat(3, 0))
+>>> read_kitti(p).shape
+(3, 4, 4)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from .errors import InputError
+from .fileio import atomic_path
+from .geometry import orthonormality_error, quaternion_to_rotation, rotation_to_quaternion
+
+ORTHONORMAL_TOL = 1e-3
+"""Largest |R^T R - I| accepted: files store 6-9 significant digits, errors near 1e-6."""
+
+Format = Literal["kitti", "tum"]
+
+
+@dataclass
+class Trajectory:
+    """Absolute camera-to-world poses (N, 4, 4), float64, with optional timestamps (N,)."""
+
+    poses: np.ndarray
+    timestamps: np.ndarray | None = None
+    path: str | None = None
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+
+def _numeric_lines(path: Path) -> tuple[list[int], list[list[str]]]:
+    """Line numbers (1-based) and whitespace-split fields of non-blank, non-comment lines."""
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise InputError("no such file", path) from None
+    except IsADirectoryError:
+        raise InputError("is a directory, expected a trajectory file", path) from None
+    except UnicodeDecodeError:
+        raise InputError("not a text file", path) from None
+    numbers, fields = [], []
+    for i, line in enumerate(text.splitlines(), 1):
+        stripped = line.strip()
+        if not stripped or stripped.startswith("#"):
+            continue
+        numbers.append(i)
+        fields.append(stripped.replace(",", " ").split())
+    if not fields:
+        raise InputError("empty file: no poses", path)
+    return numbers, fields
+
+
+def _parse_table(path: Path, ncols: int, what: str) -> tuple[np.ndarray, list[int]]:
+    """Parse into an (N, ncols) float64 table; every problem names its line."""
+    line_numbers, fields = _numeric_lines(path)
+    for ln, f in zip(line_numbers, fields):
+        if len(f) != ncols:
+            raise InputError(f"expected {ncols} numbers ({what}), found {len(f)}", path, ln)
+    try:
+        table = np.array(fields, dtype=np.float64)
+    except ValueError:
+        for ln, f in zip(line_numbers, fields):
+            for tok in f:
+                try:
+                    float(tok)
+                except ValueError:
+                    raise InputError(f"not a number: {tok!r}", path, ln) from None
+        raise
+    bad = ~np.isfinite(table).all(1)
+    if bad.any():
+        raise InputError("NaN or infinite value", path, line_numbers[int(np.argmax(bad))])
+    return table, line_numbers
+
+
+def _check_rotations(R: np.ndarray, path: Path, line_numbers: list[int]) -> None:
+    err = orthonormality_error(R)
+    det = np.linalg.det(R)
+    bad = (err > ORTHONORMAL_TOL) | (det <= 0)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise InputError(
+            f"rotation is not orthonormal (max |R^T R - I| = {err[i]:.3g}, det = {det[i]:.4f}; "
+            f"tolerance {ORTHONORMAL_TOL:g})",
+            path,
+            line_numbers[i],
+        )
+
+
+def read_kitti(path: str | Path) -> np.ndarray:
+    """Read a KITTI pose file -> (N, 4, 4) float64 camera-to-world poses."""
+    path = Path(path)
+    table, lines = _parse_table(path, 12, "a row-major 3x4 pose")
+    n = len(table)
+    T = np.zeros((n, 4, 4))
+    T[:, :3, :] = table.reshape(n, 3, 4)
+    T[:, 3, 3] = 1.0
+    _check_rotations(T[:, :3, :3], path, lines)
+    return T
+
+
+def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a TUM file -> timestamps (N,), poses (N, 4, 4) float64."""
+    path = Path(path)
+    table, lines = _parse_table(path, 8, "timestamp tx ty tz qx qy qz qw")
+    q = table[:, 4:8]
+    qn = np.linalg.norm(q, axis=1)
+    bad = np.abs(qn - 1.0) > 1e-2
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise InputError(f"quaternion is not unit length (|q| = {qn[i]:.4f})", path, lines[i])
+    n = len(table)
+    T = np.zeros((n, 4, 4))
+    T[:, :3, :3] = quaternion_to_rotation(q)
+    T[:, :3, 3] = table[:, 1:4]
+    T[:, 3, 3] = 1.0
+    return table[:, 0].copy(), T
+
+
+def detect_format(path: str | Path) -> Format:
+    """'kitti' or 'tum' from the column count of the first data line."""
+    path = Path(path)
+    lines, fields = _numeric_lines(path)
+    n = len(fields[0])
+    if n == 12:
+        return "kitti"
+    if n == 8:
+        return "tum"
+    raise InputError(
+        f"cannot tell the format: {n} numbers (KITTI has 12, TUM has 8)", path, lines[0]
+    )
+
+
+def read_trajectory(path: str | Path, fmt: Format | Literal["auto"] = "auto") -> Trajectory:
+    """Read a KITTI or TUM trajectory (``fmt='auto'`` detects it from the column count)."""
+    path = Path(path)
+    if fmt == "auto":
+        fmt = detect_format(path)
+    if fmt == "kitti":
+        return Trajectory(read_kitti(path), None, str(path))
+    if fmt == "tum":
+        t, T = read_tum(path)
+        return Trajectory(T, t, str(path))
+    raise InputError(f"unknown trajectory format {fmt!r} (expected kitti or tum)")
+
+
+def _check_poses(poses: np.ndarray) -> np.ndarray:
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] not in ((4, 4), (3, 4)):
+        raise ValueError(f"poses must be (N, 4, 4) or (N, 3, 4), got {poses.shape}")
+    return poses
+
+
+def write_kitti(path: str | Path, poses: np.ndarray) -> None:
+    """Write (N, 4, 4) or (N, 3, 4) poses as a KITTI file (atomically)."""
+    poses = _check_poses(poses)
+    with atomic_path(path) as tmp:
+        np.savetxt(tmp, poses[:, :3, :4].reshape(len(poses), 12), fmt="%.9e")
+
+
+def write_tum(path: str | Path, timestamps: np.ndarray, poses: np.ndarray) -> None:
+    """Write timestamps (N,) and poses (N, 4, 4) as a TUM file (atomically)."""
+    poses = _check_poses(poses)
+    timestamps = np.asarray(timestamps, dtype=np.float64)
+    if timestamps.shape != (len(poses),):
+        raise ValueError(f"need one timestamp per pose: {timestamps.shape} vs {len(poses)} poses")
+    q = rotation_to_quaternion(poses[:, :3, :3])
+    table = np.concatenate([timestamps[:, None], poses[:, :3, 3], q], 1)
+    with atomic_path(path) as tmp:
+        np.savetxt(tmp, table, fmt=["%.6f"] + ["%.9e"] * 7)
+
+
+def write_trajectory(
+    path: str | Path, poses: np.ndarray, fmt: Format = "kitti", timestamps: np.ndarray | None = None
+) -> None:
+    """Write in the given format; TUM without timestamps uses the frame index times 0.1 s."""
+    if fmt == "kitti":
+        write_kitti(path, poses)
+    elif fmt == "tum":
+        if timestamps is None:
+            timestamps = np.arange(len(poses)) * 0.1
+        write_tum(path, timestamps, poses)
+    else:
+        raise InputError(f"unknown trajectory format {fmt!r} (expected kitti or tum)")

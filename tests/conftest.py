@@ -1,0 +1,40 @@
+"""Shared fixtures. Real data lives in ../shared/data beside the repository (never copied in)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = Path(os.environ.get("XVO_SHARED_DATA", REPO.parent / "shared" / "data"))
+
+
+def _keep_tests_light() -> None:
+    # Two cores shared with xdist workers: one thread per worker avoids oversubscription.
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # pragma: no cover
+        pass
+
+
+_keep_tests_light()
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """Path of ../shared/data; tests using it skip with a clear reason where it is absent."""
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"real data not found at {SHARED_DATA} (set XVO_SHARED_DATA or place ../shared/data)")
+    return SHARED_DATA
+
+
+def shared_file(relative: str) -> Path:
+    """A file under ../shared/data, or skip naming the missing file."""
+    p = SHARED_DATA / relative
+    if not p.exists():
+        pytest.skip(f"real data file not found: {p}")
+    return p
