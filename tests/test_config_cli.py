@@ -1,0 +1,79 @@
+"""Typed YAML configuration with CLI overrides, and the command-line dispatcher."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from typing import Literal
+
+import pytest
+
+from xvo.cli import build_parser
+from xvo.config import apply_overrides, load_config
+from xvo.errors import InputError
+
+
+@dataclass
+class Inner:
+    width: int = 8
+    mode: Literal["a", "b"] = "a"
+
+
+@dataclass
+class Outer:
+    lr: float = 1e-3
+    name: str = "x"
+    tasks: list[str] = field(default_factory=list)
+    inner: Inner = field(default_factory=Inner)
+    seed: int | None = None
+
+
+def test_yaml_then_overrides(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("lr: 0.01\ninner:\n  width: 16\n")
+    cfg = load_config(Outer, p, ["inner.mode=b", "tasks=[audio, seg]", "seed=3"])
+    assert cfg == Outer(lr=0.01, tasks=["audio", "seg"], inner=Inner(16, "b"), seed=3)
+
+
+def test_int_is_accepted_for_float():
+    assert apply_overrides(Outer(), ["lr=1"]).lr == 1.0
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("nope=1", "unknown key 'nope'"),
+        ("inner.width=wide", "expected an integer"),
+        ("inner.mode=c", "is not one of"),
+        ("lr", "expected key=value"),
+        ("lr.x=1", "is not a section"),
+    ],
+)
+def test_bad_overrides_are_clear(override, message):
+    with pytest.raises(InputError, match=message):
+        apply_overrides(Outer(), [override])
+
+
+def test_bad_yaml_names_the_file(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("lr: [1\n")
+    with pytest.raises(InputError, match="c.yaml"):
+        load_config(Outer, p)
+    p.write_text("bogus: 1\n")
+    with pytest.raises(InputError, match=r"unknown key\(s\) \['bogus'\]"):
+        load_config(Outer, p)
+    with pytest.raises(InputError, match="no such config file"):
+        load_config(Outer, tmp_path / "missing.yaml")
+
+
+def test_cli_help_lists_commands_and_is_fast():
+    parser = build_parser()
+    assert parser.prog == "xvo"
+    out = subprocess.run([sys.executable, "-m", "xvo", "--help"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "COMMAND" in out.stdout
+
+
+def test_cli_without_command_exits_2():
+    out = subprocess.run([sys.executable, "-m", "xvo"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
