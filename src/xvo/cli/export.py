@@ -1,0 +1,50 @@
+"""``xvo export``: ONNX export of a checkpoint's teacher graph, verified with onnxruntime."""
+
+from __future__ import annotations
+
+import argparse
+
+EPILOG = """\
+The graph: input `pair` (N, 6, H, W) float32 RGB in [0, 1] at the model's input size (both frames
+on channels; N dynamic); outputs `translation` (N, 3) m, `euler` (N, 3) deg, `fisher` (N, 3, 3).
+Example:
+  xvo export --model runs/teacher/model.safetensors --out teacher.onnx
+"""
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("export", help="export a model's teacher graph to ONNX",
+                              description="Export the teacher graph (pose + matrix-Fisher A) of a checkpoint "
+                              "to ONNX and check it against PyTorch with onnxruntime.",
+                              epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", required=True, metavar="CKPT", help="checkpoint (.safetensors, its .json, or folder)")
+    p.add_argument("--out", required=True, metavar="FILE", help="output .onnx file")
+    p.add_argument("--opset", type=int, default=17, help="ONNX opset (>= 17, default 17)")
+    p.add_argument("--no-check", action="store_true", help="skip the onnxruntime parity check")
+    p.add_argument("--tolerance", type=float, default=1e-4, help="max abs difference allowed by the check")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import sys
+
+    from ..errors import XvoError
+    from ..model.checkpoint import load_model
+    from ..model.export import check_onnx, export_onnx
+
+    if args.opset < 17:
+        raise XvoError(f"--opset {args.opset}: need 17 or newer (grid_sample, layer norm)")
+    model = load_model(args.model).float()
+    path = export_onnx(model, args.out, opset=args.opset)
+    print(f"wrote {path}")
+    if not args.no_check:
+        try:
+            err = check_onnx(model, path)
+        except ImportError:
+            print("onnxruntime not installed: parity check skipped (pip install xvo[onnx])", file=sys.stderr)
+            return 0
+        print(f"onnxruntime vs PyTorch: max abs difference {err:.2e}")
+        if err > args.tolerance:
+            print(f"error: difference above --tolerance {args.tolerance}", file=sys.stderr)
+            return 1
+    return 0

@@ -1,0 +1,399 @@
+"""Unlabelled video -> the common layout (``xvo ingest``), with PyAV.
+
+One video becomes one sequence ``<out>/sequences/<name>/``:
+
+- ``image_2/000000.jpg ...``: frames subsampled *by timestamp* to ``fps`` (nearest frame to each
+  tick ``k / fps``, see :mod:`xvo.data.sampling`), rotated upright from the rotation metadata
+  (display matrix, or the legacy ``rotate`` tag), resized so the longer side is at most
+  ``max_side`` (never enlarged);
+- ``times.txt``: the kept frames' true timestamps in seconds, 0 = first video frame;
+- ``audio.wav``: the soundtrack on the same clock, stereo 44.1 kHz 16-bit (mono is duplicated,
+  more channels are down-mixed), trimmed or zero-padded to the video duration. A video without
+  an audio track gets *no* audio.wav and ``"audio": false`` in meta.json;
+- ``meta.json``: source, duration, rates, resolutions, rotation, audio, producer, version.
+
+A sequence is written in a scratch folder ``<out>/.ingest-tmp/`` and moved into place only when
+complete, so ``sequences/<name>/meta.json`` doubles as the completion marker: re-running skips
+finished videos, and a failed (corrupt, truncated) video leaves nothing behind.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import shutil
+import tempfile
+from collections.abc import Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from fractions import Fraction
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import __version__
+from ..errors import InputError
+from ..layout import AUDIO_RATE, SequencePaths, frame_name, read_meta, write_audio, write_image, write_meta, write_times
+from .sampling import TickSelector, as_fraction
+
+VIDEO_EXTS = (".mp4", ".mkv", ".mov", ".avi", ".webm", ".m4v", ".mpg", ".mpeg", ".ts", ".mts", ".flv", ".wmv", ".3gp")
+TMP_DIR = ".ingest-tmp"
+# A stream that ends this much before its declared duration is treated as truncated.
+TRUNCATION_TOLERANCE_S = 1.0
+TRUNCATION_TOLERANCE_FRAC = 0.05
+
+
+@dataclass
+class IngestOptions:
+    """What ``xvo ingest`` does to each video."""
+
+    fps: float = 10.0
+    max_side: int | None = 640  # None or 0: keep the source resolution
+    jpeg_quality: int = 95
+    audio: bool = True  # False: never write audio.wav (meta says audio: false)
+
+
+@dataclass
+class IngestResult:
+    """Outcome for one source: ``status`` is 'done', 'skipped' (already complete) or 'failed'."""
+
+    source: str
+    seq: str
+    status: str
+    frames: int = 0
+    duration: float = 0.0
+    error: str = ""
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- names and discovery
+
+
+def find_videos(inputs: Iterable[str | Path]) -> list[Path]:
+    """Video files named in ``inputs``; folders are searched recursively (by extension), sorted."""
+    found: list[Path] = []
+    for item in inputs:
+        p = Path(item)
+        if p.is_dir():
+            found += sorted(q for q in p.rglob("*") if q.is_file() and q.suffix.lower() in VIDEO_EXTS)
+        elif p.is_file():
+            found.append(p)
+        else:
+            raise InputError("no such video file or folder", p)
+    seen, unique = set(), []
+    for p in found:
+        key = p.resolve()
+        if key not in seen:
+            seen.add(key)
+            unique.append(p)
+    return unique
+
+
+def sanitize_name(stem: str) -> str:
+    """A sequence name from a file stem: runs of characters other than ``[A-Za-z0-9_.-]`` -> ``_``."""
+    name = re.sub(r"[^A-Za-z0-9_.-]+", "_", stem).strip("._")
+    return name or "video"
+
+
+def sequence_names(sources: Sequence[Path]) -> list[str]:
+    """Sequence name of each source: its sanitised file stem; stems shared by several sources get
+    ``-<6 hex of the absolute path's SHA-1>`` so names stay stable across resumed runs."""
+    stems = [sanitize_name(p.stem) for p in sources]
+    counts: dict[str, int] = {}
+    for s in stems:
+        counts[s] = counts.get(s, 0) + 1
+    return [s if counts[s] == 1 else f"{s}-{_path_hash(p)}" for s, p in zip(stems, sources, strict=True)]
+
+
+def _path_hash(p: Path) -> str:
+    return hashlib.sha1(str(p.resolve()).encode()).hexdigest()[:6]
+
+
+# --------------------------------------------------------------------------- decoding helpers
+
+
+def _rotation_ccw(stream: Any, frame: Any) -> int:
+    """Counter-clockwise degrees (0/90/180/270) that make the frame upright."""
+    rot = getattr(frame, "rotation", None)  # display matrix, PyAV >= 13
+    if rot is None or rot == 0:
+        tag = stream.metadata.get("rotate") if stream.metadata else None
+        if tag is not None:
+            try:
+                rot = -int(float(tag))  # the legacy tag is clockwise
+            except ValueError:
+                rot = 0
+    rot = int(round((rot or 0) / 90.0)) * 90 % 360
+    return rot
+
+
+def _output_size(w: int, h: int, max_side: int | None) -> tuple[int, int]:
+    if not max_side or max(w, h) <= max_side:
+        return w, h
+    s = max_side / max(w, h)
+    return max(1, int(round(w * s))), max(1, int(round(h * s)))
+
+
+def _frame_rgb(frame: Any, size: tuple[int, int], rot_ccw: int) -> np.ndarray:
+    w, h = size
+    if (w, h) != (frame.width, frame.height):
+        frame = frame.reformat(width=w, height=h, format="rgb24", interpolation="AREA")
+    rgb = frame.to_ndarray(format="rgb24")
+    if rot_ccw:
+        rgb = np.ascontiguousarray(np.rot90(rgb, rot_ccw // 90))
+    return rgb
+
+
+class _AudioCollector:
+    """Resamples decoded audio frames to 44.1 kHz and places them on the video clock."""
+
+    def __init__(self, stream: Any, origin: Fraction | None):
+        import av
+
+        self.stream = stream
+        channels = stream.codec_context.channels or len(getattr(stream.codec_context.layout, "channels", ())) or 2
+        self.mono = channels == 1
+        self.source_channels = int(channels)
+        self.resampler = av.AudioResampler(format="s16", layout="mono" if self.mono else "stereo", rate=AUDIO_RATE)
+        self.chunks: list[np.ndarray] = []
+        self.start: Fraction | None = None  # time of the first decoded audio sample
+        self.origin = origin
+
+    def add(self, frame: Any) -> None:
+        if self.start is None and frame.pts is not None and frame.time_base is not None:
+            self.start = frame.pts * frame.time_base
+        for out in self.resampler.resample(frame):
+            self._take(out)
+
+    def _take(self, out: Any) -> None:
+        a = out.to_ndarray()  # packed s16: (1, n * channels)
+        self.chunks.append(a.reshape(-1, 1 if self.mono else 2))
+
+    def finish(self, origin: Fraction, duration: Fraction) -> np.ndarray:
+        """(round(duration * 44100), 2) int16 samples; sample 0 is time ``origin``."""
+        for out in self.resampler.resample(None):
+            self._take(out)
+        a = np.concatenate(self.chunks) if self.chunks else np.zeros((0, 2), np.int16)
+        if a.shape[1] == 1:
+            a = np.repeat(a, 2, axis=1)
+        offset = int(round((self.start - origin) * AUDIO_RATE)) if self.start is not None else 0
+        n = int(round(duration * AUDIO_RATE))
+        out = np.zeros((n, 2), np.int16)
+        src0 = max(0, -offset)
+        dst0 = max(0, offset)
+        m = max(0, min(n - dst0, a.shape[0] - src0))
+        out[dst0 : dst0 + m] = a[src0 : src0 + m]
+        return out
+
+
+def _stream_duration(stream: Any, container: Any) -> Fraction | None:
+    if stream.duration is not None and stream.time_base is not None:
+        return stream.duration * stream.time_base
+    if container.duration is not None:
+        return Fraction(container.duration, 1_000_000)
+    return None
+
+
+# --------------------------------------------------------------------------- one video
+
+
+def ingest_video(source: str | Path, out_root: str | Path, seq: str | None = None,
+                 options: IngestOptions | None = None, overwrite: bool = False) -> IngestResult:
+    """Ingest one video into ``out_root/sequences/<seq>``; see the module docstring.
+
+    Raises :class:`InputError` (naming the file) for a video that cannot be opened, has no video
+    stream, has no decodable frame, fails to decode, or is truncated; nothing is left behind."""
+    options = options or IngestOptions()
+    source = Path(source)
+    out_root = Path(out_root)
+    seq = seq or sanitize_name(source.stem)
+    paths = SequencePaths(out_root, seq)
+    if paths.meta.is_file() and not overwrite:
+        meta = read_meta(paths.meta)
+        if meta.get("complete") and meta.get("source") == str(source.resolve()):
+            return IngestResult(str(source), seq, "skipped", int(meta.get("frames", 0)), float(meta.get("duration", 0.0)), meta=meta)
+        if meta.get("source") != str(source.resolve()):
+            raise InputError(f"sequence {seq} already exists from another source ({meta.get('source')}); "
+                             "rename the video or use another --out", paths.dir)
+    if not source.is_file():
+        raise InputError("no such video file", source)
+    tmp_parent = out_root / TMP_DIR
+    tmp_parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f"{seq}.", dir=tmp_parent))
+    try:
+        meta = _decode_into(source, SequencePaths(tmp, seq), options)
+        final = paths.dir
+        final.parent.mkdir(parents=True, exist_ok=True)
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp / "sequences" / seq, final)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+        try:
+            tmp_parent.rmdir()  # only succeeds when no other worker is using it
+        except OSError:
+            pass
+    return IngestResult(str(source), seq, "done", meta["frames"], meta["duration"], meta=meta)
+
+
+def _decode_into(source: Path, paths: SequencePaths, options: IngestOptions) -> dict[str, Any]:
+    import av
+
+    fps = as_fraction(options.fps)
+    if fps <= 0:
+        raise InputError(f"--fps must be positive, got {options.fps}")
+    try:
+        container = av.open(str(source), metadata_errors="ignore")
+    except (av.error.FFmpegError, UnicodeDecodeError) as e:
+        raise InputError(f"cannot open video ({_reason(e)})", source) from None
+    with container:
+        if not container.streams.video:
+            raise InputError("no video stream in the file", source)
+        vstream = container.streams.video[0]
+        vstream.thread_type = "AUTO"
+        astream = container.streams.audio[0] if (options.audio and container.streams.audio) else None
+        audio = _AudioCollector(astream, None) if astream is not None else None
+        selector = TickSelector(fps)
+        paths.image_dir.mkdir(parents=True, exist_ok=True)
+        times: list[Fraction] = []
+        prev: tuple[Any, Fraction] | None = None
+        origin: Fraction | None = None
+        last_t: Fraction | None = None
+        frame_dt: Fraction | None = None
+        src_size = out_size = None
+        rot = 0
+        n_decoded = 0
+
+        def write(frame: Any, t: Fraction) -> None:
+            write_image(paths.image_dir / frame_name(len(times), ".jpg"), _frame_rgb(frame, out_size, rot),
+                        jpeg_quality=options.jpeg_quality)
+            times.append(t)
+
+        streams = [vstream] + ([astream] if astream is not None else [])
+        try:
+            for packet in container.demux(*streams):
+                for frame in packet.decode():
+                    if packet.stream is astream:
+                        audio.add(frame)
+                        continue
+                    if frame.pts is None:
+                        continue
+                    t = frame.pts * frame.time_base
+                    if origin is None:
+                        origin = t
+                        src_size = (frame.width, frame.height)
+                        rot = _rotation_ccw(vstream, frame)
+                        w, h = _output_size(frame.width, frame.height, options.max_side)
+                        out_size = (w, h)
+                    n_decoded += 1
+                    if last_t is not None and t <= last_t:
+                        continue  # out-of-order or duplicate timestamp
+                    if frame.duration:
+                        frame_dt = frame.duration * frame.time_base
+                    elif last_t is not None:
+                        frame_dt = t - last_t
+                    last_t = t
+                    for key in selector.push(n_decoded, t):
+                        if key == n_decoded:
+                            write(frame, t - origin)
+                        else:
+                            write(prev[0], prev[1] - origin)
+                    prev = (frame, t)
+        except av.error.FFmpegError as e:
+            raise InputError(f"corrupt video: decoding failed after {n_decoded} frames ({_reason(e)})", source) from None
+        if origin is None or not times:
+            raise InputError("corrupt or empty video: no decodable frame", source)
+        if frame_dt is None or frame_dt <= 0:
+            rate = vstream.average_rate or vstream.guessed_rate
+            frame_dt = 1 / Fraction(rate) if rate else Fraction(0)
+        duration = last_t - origin + frame_dt
+        declared = _stream_duration(vstream, container)
+        if declared is not None and declared > 0:
+            missing = declared - duration
+            if missing > max(TRUNCATION_TOLERANCE_S, TRUNCATION_TOLERANCE_FRAC * float(declared)):
+                raise InputError(f"truncated video: decoded {float(duration):.2f} s of the declared "
+                                 f"{float(declared):.2f} s", source)
+        write_times(paths.times, np.array([float(t) for t in times]))
+        has_audio = audio is not None and audio.start is not None
+        if has_audio:
+            write_audio(paths.audio, audio.finish(origin, duration))
+        rate = vstream.average_rate or vstream.guessed_rate
+        ow, oh = out_size if rot in (0, 180) else out_size[::-1]
+        meta = {
+            "source": str(source.resolve()),
+            "producer": "xvo ingest",
+            "version": __version__,
+            "duration": round(float(duration), 6),
+            "frames": len(times),
+            "fps": float(fps),
+            "frame_selection": "nearest frame to each tick k/fps; true timestamps kept",
+            "source_fps": float(rate) if rate else None,
+            "source_frames": n_decoded,
+            "source_resolution": list(src_size),
+            "resolution": [ow, oh],
+            "rotation": rot,
+            "video_codec": vstream.codec_context.name,
+            "audio": bool(has_audio),
+            "audio_rate": AUDIO_RATE if has_audio else None,
+            "audio_channels": 2 if has_audio else None,
+            "audio_duration": round(float(duration), 6) if has_audio else None,
+            "source_audio_rate": int(astream.rate) if has_audio and astream.rate else None,
+            "source_audio_channels": audio.source_channels if has_audio else None,
+            "complete": True,
+        }
+        write_meta(paths.meta, meta)
+        return meta
+
+
+def _reason(e: BaseException) -> str:
+    msg = getattr(e, "strerror", None) or str(e)
+    return msg.split(": '")[0] if msg else type(e).__name__
+
+
+# --------------------------------------------------------------------------- many videos
+
+
+def _ingest_one(args: tuple[str, str, str, dict[str, Any], bool]) -> IngestResult:
+    source, out_root, seq, opts, overwrite = args
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)
+    except ImportError:  # pragma: no cover
+        pass
+    try:
+        return ingest_video(source, out_root, seq, IngestOptions(**opts), overwrite)
+    except InputError as e:
+        return IngestResult(source, seq, "failed", error=str(e))
+
+
+def ingest_many(inputs: Iterable[str | Path], out_root: str | Path, options: IngestOptions | None = None,
+                workers: int = 1, overwrite: bool = False, progress: bool = True) -> list[IngestResult]:
+    """Ingest every video in ``inputs`` (files or folders); resumable, parallel, with a progress bar.
+
+    A failed video does not stop the others: its result has ``status == 'failed'`` and the error."""
+    from tqdm import tqdm
+
+    options = options or IngestOptions()
+    sources = find_videos(inputs)
+    if not sources:
+        raise InputError("no video files found in the given inputs")
+    names = sequence_names(sources)
+    jobs = [(str(s), str(out_root), n, asdict(options), overwrite) for s, n in zip(sources, names, strict=True)]
+    results: list[IngestResult] = []
+    bar = tqdm(total=len(jobs), unit="video", disable=not progress, desc="ingest")
+    if workers <= 1 or len(jobs) == 1:
+        for job in jobs:
+            results.append(_ingest_one(job))
+            bar.update()
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = [pool.submit(_ingest_one, job) for job in jobs]
+            for fut in as_completed(futures):
+                results.append(fut.result())
+                bar.update()
+    bar.close()
+    order = {n: i for i, n in enumerate(names)}
+    results.sort(key=lambda r: order[r.seq])
+    return results

@@ -1,0 +1,152 @@
+"""Checkpoints: ``<name>.safetensors`` (weights) + ``<name>.json`` (model config, provenance).
+
+Nothing is ever downloaded: a missing file is a :class:`~xvo.errors.MissingFileError` saying
+how to get weights. A checkpoint that does not fit the model (other configuration, other
+tensors) is an :class:`~xvo.errors.InputError` listing the differences; there is no silent
+partial load.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .. import __version__
+from ..errors import InputError, MissingFileError
+from ..fileio import atomic_path, write_json_atomic
+from .config import ModelConfig, config_from_dict
+
+FORMAT = "xvo-checkpoint/1"
+HOW_TO_GET = ("train one with `xvo train` (the teacher needs only labelled data) or download the "
+              "released checkpoint and pass its path; xvo never downloads weights at run time")
+
+
+def checkpoint_paths(path: str | Path) -> tuple[Path, Path]:
+    """(weights, sidecar) for a ``.safetensors`` path, its ``.json``, a stem, or a folder with ``model.*``."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / "model.safetensors"
+    if p.suffix == ".json":
+        p = p.with_suffix(".safetensors")
+    elif p.suffix != ".safetensors":
+        p = p.with_name(p.name + ".safetensors")
+    return p, p.with_suffix(".json")
+
+
+def save_model(model: torch.nn.Module, path: str | Path, training: dict[str, Any] | None = None) -> Path:
+    """Write weights and sidecar atomically (sidecar last, so a complete pair marks a finished save)."""
+    from safetensors.torch import save_file
+
+    weights, sidecar = checkpoint_paths(path)
+    state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
+    meta = {
+        "format": FORMAT,
+        "config": dataclasses.asdict(model.config),
+        "provenance": {
+            "xvo_version": __version__,
+            "torch_version": torch.__version__,
+            "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            "parameters": sum(v.numel() for v in state.values()),
+        },
+        "training": training or {},
+    }
+    with atomic_path(weights) as tmp:
+        save_file(state, str(tmp), metadata={"format": FORMAT})
+    write_json_atomic(sidecar, meta)
+    return weights
+
+
+def read_sidecar(path: str | Path) -> dict[str, Any]:
+    weights, sidecar = checkpoint_paths(path)
+    for f in (weights, sidecar):
+        if not f.is_file():
+            raise MissingFileError(f"{f}: checkpoint file not found; {HOW_TO_GET}")
+    try:
+        meta = json.loads(sidecar.read_text())
+    except json.JSONDecodeError as e:
+        raise InputError(f"invalid JSON: {e.msg}", sidecar, e.lineno) from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT or "config" not in meta:
+        raise InputError(f"not an xvo checkpoint sidecar (expected format {FORMAT!r} and a 'config')", sidecar)
+    return meta
+
+
+def config_diff(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> list[str]:
+    """Dotted keys where two nested config dicts differ, e.g. ``['aux', 'input_size']``."""
+    out = []
+    for k in sorted(set(a) | set(b)):
+        va, vb = a.get(k), b.get(k)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += config_diff(va, vb, f"{prefix}{k}.")
+        elif _norm(va) != _norm(vb):
+            out.append(f"{prefix}{k}")
+    return out
+
+
+def _norm(v: Any) -> Any:
+    return [_norm(x) for x in v] if isinstance(v, (list, tuple)) else v
+
+
+def load_weights(model: torch.nn.Module, path: str | Path, map_location: str | torch.device = "cpu",
+                 allow_missing: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Load the weights at ``path`` into ``model`` (strict). Returns the sidecar.
+
+    ``allow_missing``: state-dict prefixes the checkpoint may lack (e.g. ``("decoders.",)`` to
+    start a student from a teacher); everything else must match in name and shape.
+    """
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    meta = read_sidecar(path)
+    weights, _ = checkpoint_paths(path)
+    try:
+        state = load_file(str(weights), device=str(map_location))
+    except (SafetensorError, OSError) as e:
+        raise InputError(f"cannot read safetensors weights: {e}", weights) from None
+    own = model.state_dict()
+    allowed = tuple(allow_missing)
+    missing = [k for k in own if k not in state and not (allowed and k.startswith(allowed))]
+    unexpected = [k for k in state if k not in own]
+    shapes = [f"{k} {tuple(state[k].shape)} vs {tuple(own[k].shape)}"
+              for k in own if k in state and state[k].shape != own[k].shape]
+    if missing or unexpected or shapes:
+        keys = config_diff(meta["config"], dataclasses.asdict(model.config)) if hasattr(model, "config") else []
+        parts = []
+        if keys:
+            parts.append(f"config keys that differ: {', '.join(keys)}")
+        for name, items in (("missing", missing), ("unexpected", unexpected), ("shape mismatch", shapes)):
+            if items:
+                more = f" (+{len(items) - 8} more)" if len(items) > 8 else ""
+                parts.append(f"{len(items)} {name}: {', '.join(items[:8])}{more}")
+        raise InputError("checkpoint does not fit this model: " + "; ".join(parts), weights)
+    model.load_state_dict(state, strict=not allow_missing)
+    return meta
+
+
+def load_model(path: str | Path, config: ModelConfig | None = None,
+               map_location: str | torch.device = "cpu") -> torch.nn.Module:
+    """Build the model of the checkpoint's configuration and load its weights.
+
+    ``config``: the configuration the caller expects; if the checkpoint's differs, an
+    :class:`InputError` lists the differing keys.
+    """
+    from .xvo import XVO
+
+    meta = read_sidecar(path)
+    weights, sidecar = checkpoint_paths(path)
+    stored = config_from_dict(meta["config"])
+    if config is not None:
+        keys = config_diff(dataclasses.asdict(stored), dataclasses.asdict(config))
+        if keys:
+            raise InputError(f"checkpoint configuration differs from the requested one in: {', '.join(keys)}", sidecar)
+    model = XVO(stored)
+    load_weights(model, weights, map_location=map_location)
+    model.checkpoint_info = meta  # provenance and training info for callers
+    return model.to(map_location).eval()
+
+
+__all__ = ["checkpoint_paths", "config_diff", "load_model", "load_weights", "read_sidecar", "save_model"]

@@ -1,0 +1,260 @@
+"""Typed configuration of the XVO network and its losses.
+
+Two presets: ``paper`` (the network of the paper, 384 x 640 input) and ``small`` (the same
+structure with narrow channels and 96 x 160 input; trains on a laptop CPU). Any preset can
+be adjusted with ``key=value`` overrides (see :func:`xvo.config.apply_overrides`).
+
+>>> cfg = model_config("small", aux=("audio", "seg"))
+>>> cfg.input_size, cfg.aux
+((96, 160), ['audio', 'seg'])
+>>> cfg.token_grid
+(8, 10)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from ..config import apply_overrides, from_dict, load_config
+from ..errors import InputError
+
+AUX_TASKS = ("audio", "seg", "flow", "depth")
+
+
+@dataclass
+class EncoderConfig:
+    """MaskFlownet-style two-stage flow encoder cut at 1/4 resolution."""
+
+    pyramid: list[int] = field(default_factory=lambda: [16, 32, 64, 96, 128, 196])
+    """Channels of the 6 pyramid levels (1/2 ... 1/64); three 3x3 convs per level."""
+    dense: list[int] = field(default_factory=lambda: [128, 128, 96, 64, 32])
+    """Growth of the DenseNet-style flow estimator at every level."""
+    context: list[int] = field(default_factory=lambda: [128, 128, 128, 96, 64, 32])
+    """Dilated context network refining the stage-1 flow at 1/4 (dilations 1,2,4,8,16,1)."""
+    upfeat: int = 16
+    """Channels of the up-sampled features passed from one level to the next."""
+    md1: int = 4
+    """Max displacement of the stage-1 correlation ((2 md + 1)^2 = 81 channels)."""
+    md2: int = 2
+    """Max displacement of the stage-2 correlations (25 channels each)."""
+
+
+@dataclass
+class TransformerConfig:
+    patch: tuple[int, int] = (12, 16)
+    """Patch size (rows, cols) on the encoder map."""
+    width: int = 256
+    depth: int = 4
+    heads: int = 4
+    mlp: int = 1024
+    dropout: float = 0.0
+
+
+@dataclass
+class HeadConfig:
+    hidden: int = 128
+    fisher_init_std: float = 0.01
+    """Std of the initial weights of the 9-number matrix-Fisher output (small A at start)."""
+
+
+@dataclass
+class DenseDecoderConfig:
+    """FCN of transposed convolutions shared by the seg / flow / depth decoders."""
+
+    channels: list[int] = field(
+        default_factory=lambda: [256, 256, 128, 128, 128, 64, 64, 64, 32, 32, 32]
+    )
+    """Output channels of each transposed conv (its length is the number of layers)."""
+    out_size: tuple[int, int] | None = None
+    """Output (rows, cols); ``None`` means the encoder grid, H/4 x W/4 of the input."""
+
+
+@dataclass
+class AudioDecoderConfig:
+    length: int = 4410
+    """L: samples per channel of the pair window (0.1 s at 44.1 kHz)."""
+    adapter: int = 128
+    """Channels of the lean token adapter (1x1 conv on the 80-token sequence)."""
+    unet: list[int] = field(default_factory=lambda: [128, 192, 256])
+    """U-Net channels at token length, /2 and /4 (self-attention at the bottom)."""
+    up: list[int] = field(default_factory=lambda: [128, 64, 64, 32, 32, 16])
+    """Channels of the x2 up-sampling stages from the token length to >= L."""
+    heads: int = 4
+
+
+@dataclass
+class LossConfig:
+    """Weights and conventions of L = L_vo + l_u L_unc + l_a L_audio + l_s L_seg + l_f L_flow + l_d L_depth."""
+
+    lambda_theta: float = 1.0
+    vo_reduction: Literal["mean", "sum"] = "mean"
+    """``mean`` averages the six squared errors (released code); ``sum`` is the paper's norm."""
+    lambda_u: float = 0.1
+    rho: float = 1.025
+    lambda_a: float = 0.01
+    lambda_s: float = 0.01
+    lambda_f: float = 0.01
+    lambda_d: float = 0.01
+    stft_n_fft: int = 512
+    stft_hop: int = 128
+    stft_weight: float = 1.0
+    """Weight of the STFT-magnitude term inside L_audio."""
+    dice_smooth: float = 1.0
+    """Additive smoothing of the Dice ratio (an empty label and an empty prediction give 0)."""
+
+
+@dataclass
+class ModelConfig:
+    name: str = "paper"
+    input_size: tuple[int, int] = (384, 640)
+    """Network input (rows, cols); frames of any size are resized to it."""
+    aux: list[str] = field(default_factory=list)
+    """Auxiliary tasks, any subset of ``audio``, ``seg``, ``flow``, ``depth`` (empty: teacher)."""
+    euler_unit: Literal["deg", "rad"] = "deg"
+    """Unit the network regresses Euler angles in (outputs are always reported in degrees)."""
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    transformer: TransformerConfig = field(default_factory=TransformerConfig)
+    head: HeadConfig = field(default_factory=HeadConfig)
+    dense: DenseDecoderConfig = field(default_factory=DenseDecoderConfig)
+    audio: AudioDecoderConfig = field(default_factory=AudioDecoderConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    @property
+    def encoder_size(self) -> tuple[int, int]:
+        """(rows, cols) of the encoder output map: the 1/4 level of the pyramid."""
+        h, w = self.input_size
+        for _ in range(2):
+            h, w = (h + 1) // 2, (w + 1) // 2
+        return h, w
+
+    @property
+    def token_grid(self) -> tuple[int, int]:
+        (h, w), (ph, pw) = self.encoder_size, self.transformer.patch
+        return h // ph, w // pw
+
+    @property
+    def dense_out_size(self) -> tuple[int, int]:
+        return tuple(self.dense.out_size) if self.dense.out_size is not None else self.encoder_size
+
+    def validate(self) -> None:
+        bad = [t for t in self.aux if t not in AUX_TASKS]
+        if bad:
+            raise InputError(f"model.aux: unknown task(s) {bad}; known: {list(AUX_TASKS)}")
+        if len(set(self.aux)) != len(self.aux):
+            raise InputError(f"model.aux: repeated task in {self.aux}")
+        self.aux = [t for t in AUX_TASKS if t in self.aux]  # canonical order
+        if len(self.encoder.pyramid) != 6:
+            raise InputError(f"model.encoder.pyramid: expected 6 levels, got {self.encoder.pyramid}")
+        h, w = self.encoder_size
+        ph, pw = self.transformer.patch
+        if h % ph or w % pw:
+            raise InputError(
+                f"model.transformer.patch: {ph}x{pw} does not tile the {h}x{w} encoder map "
+                f"of input {self.input_size[0]}x{self.input_size[1]}"
+            )
+        if self.transformer.width % self.transformer.heads:
+            raise InputError("model.transformer.width must be a multiple of heads")
+        gh, gw = self.token_grid
+        oh, ow = self.dense_out_size
+        if oh % gh or ow % gw:
+            raise InputError(
+                f"model.dense.out_size: {oh}x{ow} is not an integer multiple of the {gh}x{gw} token grid"
+            )
+        if self.audio.length < 1:
+            raise InputError("model.audio.length must be positive")
+
+    def with_aux(self, aux: list[str] | tuple[str, ...]) -> ModelConfig:
+        return dataclasses.replace(self, aux=list(aux))
+
+
+def _paper() -> ModelConfig:
+    return ModelConfig()
+
+
+def _small() -> ModelConfig:
+    return ModelConfig(
+        name="small",
+        input_size=(96, 160),
+        encoder=EncoderConfig(
+            pyramid=[8, 12, 16, 24, 32, 48],
+            dense=[32, 32, 24, 16, 8],
+            context=[32, 32, 32, 24, 16, 8],
+            upfeat=8,
+        ),
+        transformer=TransformerConfig(patch=(3, 4), width=64, depth=4, heads=4, mlp=256),
+        head=HeadConfig(hidden=64),
+        dense=DenseDecoderConfig(channels=[64, 32, 32, 16, 16, 16, 8, 8, 8, 8, 8]),
+        audio=AudioDecoderConfig(length=4410, adapter=32, unet=[32, 48, 64], up=[32, 16, 16, 8, 8, 8], heads=2),
+    )
+
+
+PRESETS = {"paper": _paper, "small": _small}
+
+
+def model_config(
+    name: str | Path = "paper",
+    aux: list[str] | tuple[str, ...] | None = None,
+    overrides: list[str] | None = None,
+) -> ModelConfig:
+    """A preset by name (``paper``, ``small``) or a YAML file, with ``aux`` and ``key=value`` overrides.
+
+    A YAML file may name a preset to start from with ``base: small``.
+    """
+    key = str(name)
+    if key in PRESETS:
+        cfg = PRESETS[key]()
+    elif key.endswith((".yaml", ".yml")):
+        import yaml
+
+        path = Path(key)
+        if not path.is_file():
+            raise InputError("no such model config file", path)
+        data = yaml.safe_load(path.read_text()) or {}
+        if not isinstance(data, dict):
+            raise InputError("expected a mapping at the top level", path)
+        base = data.pop("base", "paper")
+        if base not in PRESETS:
+            raise InputError(f"base: unknown preset {base!r}; known: {sorted(PRESETS)}", path)
+        merged = _merge(dataclasses.asdict(PRESETS[base]()), data)
+        cfg = from_dict(ModelConfig, merged, where=str(path))
+    else:
+        raise InputError(f"unknown model config {key!r}: use one of {sorted(PRESETS)} or a .yaml file")
+    if aux is not None:
+        cfg = cfg.with_aux(list(aux))
+    if overrides:
+        cfg = apply_overrides(cfg, overrides)
+    return cfg
+
+
+def _merge(base: dict, new: dict) -> dict:
+    out = dict(base)
+    for k, v in new.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def config_from_dict(data: dict) -> ModelConfig:
+    """Inverse of :func:`dataclasses.asdict` for :class:`ModelConfig` (checkpoints)."""
+    return from_dict(ModelConfig, data, where="model config")
+
+
+__all__ = [
+    "AUX_TASKS",
+    "AudioDecoderConfig",
+    "DenseDecoderConfig",
+    "EncoderConfig",
+    "HeadConfig",
+    "LossConfig",
+    "ModelConfig",
+    "PRESETS",
+    "TransformerConfig",
+    "config_from_dict",
+    "load_config",
+    "model_config",
+]

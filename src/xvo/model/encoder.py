@@ -1,0 +1,221 @@
+"""MaskFlownet-style two-stage flow encoder cut at 1/4 resolution (method.md section 2).
+
+Stage 1: a 6-level feature pyramid shared by both frames; coarse to fine (1/64 ... 1/4), the
+frame-2 features are warped by the up-sampled flow, modulated by the occlusion mask and a
+learned trade-off term (MaskFlownet's asymmetric occlusion-aware feature matching), matched
+against frame 1 with a local correlation (md 4, 81 channels), and a DenseNet-style estimator
+predicts a residual flow and a mask. A dilated context network refines the 1/4 flow.
+
+Stage 2: a second pyramid on [frame 1, 0] and [frame 2 warped by the stage-1 flow, mask];
+per level two correlations (md 2, 25 channels each): stage-2 features against warped stage-2
+features, and stage-1 features against stage-1 features warped by the total flow. It stops
+at 1/4, where it outputs the concatenation
+
+    [frame-1 level-2 features | corr (stage 2) | corr (stage 1) | up-sampled features |
+     up-sampled residual flow | stage-1 flow]
+
+(32 + 25 + 25 + 16 + 2 + 2 = 102 channels for ``paper``). MaskFlownet's deformable warping
+is replaced by bilinear grid sampling followed by a 3x3 conv (the same parameters and an
+exact equivalent when the flow is locally constant), so no custom CUDA kernel is needed.
+Flows are in pixels of their own pyramid level; every estimate is a residual on the
+up-sampled coarser one.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .config import EncoderConfig
+from .correlation import correlation, resize_flow, warp
+
+
+def conv(cin: int, cout: int, k: int = 3, stride: int = 1, dilation: int = 1, act: bool = True) -> nn.Module:
+    layer = nn.Conv2d(cin, cout, k, stride, padding=dilation * (k - 1) // 2, dilation=dilation)
+    return nn.Sequential(layer, nn.LeakyReLU(0.1)) if act else layer
+
+
+class Pyramid(nn.Module):
+    """Six levels (1/2 ... 1/64) of three 3x3 convs + LeakyReLU(0.1), the first with stride 2."""
+
+    def __init__(self, cin: int, channels: list[int]):
+        super().__init__()
+        levels, c = [], cin
+        for ch in channels:
+            levels.append(nn.Sequential(conv(c, ch, stride=2), conv(ch, ch), conv(ch, ch)))
+            c = ch
+        self.levels = nn.ModuleList(levels)
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """(B, cin, H, W) -> [level 1 (B, c1, H/2, W/2), ..., level 6 (B, c6, H/64, W/64)]."""
+        out = []
+        for level in self.levels:
+            x = level(x)
+            out.append(x)
+        return out
+
+
+class DenseEstimator(nn.Module):
+    """DenseNet-style block: every conv sees the concatenation of the input and all previous outputs."""
+
+    def __init__(self, cin: int, growth: list[int]):
+        super().__init__()
+        self.convs = nn.ModuleList()
+        c = cin
+        for g in growth:
+            self.convs.append(conv(c, g))
+            c += g
+        self.out_channels = c
+        self.flow = nn.Conv2d(c, 2, 3, padding=1)
+        self.mask = nn.Conv2d(c, 1, 3, padding=1)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(B, cin, h, w) -> features (B, out_channels, h, w), flow (B, 2, h, w), mask logits (B, 1, h, w)."""
+        for c in self.convs:
+            x = torch.cat((c(x), x), 1)
+        return x, self.flow(x), self.mask(x)
+
+
+class OcclusionWarp(nn.Module):
+    """warp(f2, flow) -> 3x3 conv, times sigmoid(mask), plus a trade-off term from the up-sampled features."""
+
+    def __init__(self, channels: int, upfeat: int):
+        super().__init__()
+        self.conv = nn.Conv2d(channels, channels, 3, padding=1)
+        self.tradeoff = nn.Conv2d(upfeat, channels, 3, padding=1)
+
+    def forward(self, f2: torch.Tensor, flow: torch.Tensor, mask: torch.Tensor, upfeat: torch.Tensor) -> torch.Tensor:
+        return self.conv(warp(f2, flow)) * torch.sigmoid(mask) + self.tradeoff(upfeat)
+
+
+class UpFeat(nn.Module):
+    """4x4 transposed conv, stride 2, cropped to the finer level's size (odd sizes allowed)."""
+
+    def __init__(self, cin: int, cout: int):
+        super().__init__()
+        self.deconv = nn.ConvTranspose2d(cin, cout, 4, 2, 1)
+        self.act = nn.LeakyReLU(0.1)
+
+    def forward(self, x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        return self.act(self.deconv(x))[..., : size[0], : size[1]]
+
+
+def _upsample(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+
+
+class Stage1(nn.Module):
+    """Coarse-to-fine flow from 1/64 to 1/4 with correlation md1, plus the context network."""
+
+    def __init__(self, cfg: EncoderConfig):
+        super().__init__()
+        ch, nd, uf = cfg.pyramid, (2 * cfg.md1 + 1) ** 2, cfg.upfeat
+        self.md = cfg.md1
+        self.pyramid = Pyramid(3, ch)
+        self.estimators = nn.ModuleList()  # index 0 = level 6 ... 4 = level 2
+        self.upfeats = nn.ModuleList()
+        self.warps = nn.ModuleList()
+        for i, level in enumerate(range(6, 1, -1)):
+            c = ch[level - 1]
+            od = nd if i == 0 else nd + c + uf + 2
+            est = DenseEstimator(od, cfg.dense)
+            self.estimators.append(est)
+            if level > 2:
+                self.upfeats.append(UpFeat(est.out_channels, uf))
+                self.warps.append(OcclusionWarp(ch[level - 2], uf))
+        dil = [1, 2, 4, 8, 16, 1]
+        layers, c = [], self.estimators[-1].out_channels
+        for k, g in enumerate(cfg.context):
+            layers.append(conv(c, g, dilation=dil[k % len(dil)]))
+            c = g
+        layers.append(nn.Conv2d(c, 2, 3, padding=1))
+        self.context = nn.Sequential(*layers)
+
+    def forward(self, im1: torch.Tensor, im2: torch.Tensor):
+        """Frames (B, 3, H, W) -> (pyramids of both frames, flow at 1/4 (B, 2, H/4, W/4), mask logits (B, 1, H/4, W/4))."""
+        p1, p2 = self.pyramid(im1), self.pyramid(im2)
+        flow = mask = x = None
+        for i, level in enumerate(range(6, 1, -1)):
+            c1, c2 = p1[level - 1], p2[level - 1]
+            size = tuple(c1.shape[-2:])
+            if i == 0:
+                x = correlation(c1, c2, self.md)
+                x, dflow, mask = self.estimators[i](x)
+                flow = dflow
+                continue
+            up = self.upfeats[i - 1](x, size)
+            flow_up, mask_up = resize_flow(flow, size), _upsample(mask, size)
+            warped = self.warps[i - 1](c2, flow_up, mask_up, up)
+            x = torch.cat((correlation(c1, warped, self.md), c1, up, flow_up), 1)
+            x, dflow, mask = self.estimators[i](x)
+            flow = flow_up + dflow
+        flow = flow + self.context(x)
+        return p1, p2, flow, mask
+
+
+class Stage2(nn.Module):
+    """Refinement on [frame 1, 0] vs [frame 2 warped by the stage-1 flow, mask], cut at 1/4."""
+
+    def __init__(self, cfg: EncoderConfig):
+        super().__init__()
+        ch, nd, uf = cfg.pyramid, (2 * cfg.md2 + 1) ** 2, cfg.upfeat
+        self.md = cfg.md2
+        self.pyramid = Pyramid(4, ch)
+        self.estimators = nn.ModuleList()  # levels 6 ... 3
+        self.upfeats = nn.ModuleList()
+        self.warps = nn.ModuleList()
+        for i, level in enumerate(range(6, 2, -1)):
+            c = ch[level - 1]
+            od = 2 * nd if i == 0 else 2 * nd + c + uf + 2
+            est = DenseEstimator(od, cfg.dense)
+            self.estimators.append(est)
+            self.upfeats.append(UpFeat(est.out_channels, uf))
+            self.warps.append(OcclusionWarp(ch[level - 2], uf))
+        self.out_channels = ch[1] + 2 * nd + uf + 4
+
+    def forward(self, im1, im2, p1, p2, flow1, mask1) -> torch.Tensor:
+        """Returns the (B, out_channels, H/4, W/4) encoder map."""
+        full = tuple(im1.shape[-2:])
+        m = torch.sigmoid(_upsample(mask1, full))
+        im2w = warp(im2, resize_flow(flow1, full))
+        q1 = self.pyramid(torch.cat((im1, torch.zeros_like(m)), 1))
+        q2 = self.pyramid(torch.cat((im2w, m), 1))
+        res = mask = x = up = None
+        for i, level in enumerate(range(6, 1, -1)):
+            y1, y2 = q1[level - 1], q2[level - 1]
+            size = tuple(y1.shape[-2:])
+            s1 = resize_flow(flow1, size)  # stage-1 flow in this level's pixels
+            if i == 0:
+                corr_y = correlation(y1, y2, self.md)
+                corr_s = correlation(p1[level - 1], warp(p2[level - 1], s1), self.md)
+                x, res, mask = self.estimators[i](torch.cat((corr_y, corr_s), 1))
+                continue
+            up = self.upfeats[i - 1](x, size)
+            res_up, mask_up = resize_flow(res, size), _upsample(mask, size)
+            corr_y = correlation(y1, self.warps[i - 1](y2, res_up, mask_up, up), self.md)
+            corr_s = correlation(p1[level - 1], warp(p2[level - 1], s1 + res_up), self.md)
+            x = torch.cat((y1, corr_y, corr_s, up, res_up), 1)
+            if level == 2:
+                return torch.cat((x, s1), 1)
+            x, dres, mask = self.estimators[i](x)
+            res = res_up + dres
+        raise AssertionError("unreachable")
+
+
+class FlowEncoder(nn.Module):
+    """(B, 6, H, W) frame pair in [0, 1] -> (B, 102, H/4, W/4) for ``paper``."""
+
+    def __init__(self, cfg: EncoderConfig):
+        super().__init__()
+        self.stage1 = Stage1(cfg)
+        self.stage2 = Stage2(cfg)
+        self.out_channels = self.stage2.out_channels
+
+    def forward(self, pair: torch.Tensor) -> torch.Tensor:
+        im1, im2 = pair[:, :3], pair[:, 3:]
+        p1, p2, flow, mask = self.stage1(im1, im2)
+        return self.stage2(im1, im2, p1, p2, flow, mask)
+
+
+__all__ = ["DenseEstimator", "FlowEncoder", "OcclusionWarp", "Pyramid", "Stage1", "Stage2", "conv"]

@@ -1,0 +1,61 @@
+"""ViT-style token encoder on the flow-encoder map: patch embedding, learned positions,
+pre-norm self-attention blocks, final LayerNorm, no class token."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .config import TransformerConfig
+
+
+class Attention(nn.Module):
+    def __init__(self, width: int, heads: int, dropout: float = 0.0):
+        super().__init__()
+        self.heads = heads
+        self.qkv = nn.Linear(width, 3 * width)
+        self.proj = nn.Linear(width, width)
+        self.dropout = dropout
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, N, D) -> (B, N, D)."""
+        b, n, d = x.shape
+        q, k, v = self.qkv(x).view(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        y = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
+        return self.proj(y.transpose(1, 2).reshape(b, n, d))
+
+
+class Block(nn.Module):
+    """Pre-norm transformer block: x + Attn(LN(x)), then x + MLP(LN(x)) with GELU."""
+
+    def __init__(self, width: int, heads: int, mlp: int, dropout: float = 0.0):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(width)
+        self.attn = Attention(width, heads, dropout)
+        self.norm2 = nn.LayerNorm(width)
+        self.mlp = nn.Sequential(nn.Linear(width, mlp), nn.GELU(), nn.Dropout(dropout), nn.Linear(mlp, width))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x + self.attn(self.norm1(x))
+        return x + self.mlp(self.norm2(x))
+
+
+class TokenEncoder(nn.Module):
+    """(B, C, h, w) encoder map -> (B, N, D) tokens, N = (h / ph) * (w / pw) in row-major order."""
+
+    def __init__(self, cfg: TransformerConfig, in_channels: int, grid: tuple[int, int]):
+        super().__init__()
+        self.grid = grid
+        self.embed = nn.Conv2d(in_channels, cfg.width, kernel_size=cfg.patch, stride=cfg.patch)
+        self.pos = nn.Parameter(torch.zeros(1, grid[0] * grid[1], cfg.width))
+        nn.init.trunc_normal_(self.pos, std=0.02)
+        self.blocks = nn.Sequential(*[Block(cfg.width, cfg.heads, cfg.mlp, cfg.dropout) for _ in range(cfg.depth)])
+        self.norm = nn.LayerNorm(cfg.width)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.embed(x).flatten(2).transpose(1, 2) + self.pos
+        return self.norm(self.blocks(x))
+
+
+__all__ = ["Attention", "Block", "TokenEncoder"]

@@ -1,0 +1,230 @@
+"""The XVO network: flow encoder -> tokens -> VO head (+ auxiliary decoders), and inference helpers.
+
+>>> import torch
+>>> from xvo.model import XVO, model_config
+>>> net = XVO(model_config("small", aux=["seg"])).eval()
+>>> out = net(torch.rand(2, 6, 96, 160))
+>>> out.translation.shape, out.euler.shape, out.fisher.shape, out.seg.shape
+(torch.Size([2, 3]), torch.Size([2, 3]), torch.Size([2, 3, 3]), torch.Size([2, 2, 24, 40]))
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from .config import ModelConfig
+from .decoders import AudioDecoder, DenseDecoder
+from .encoder import FlowEncoder
+from .heads import VOHead
+from .transformer import TokenEncoder
+
+
+@dataclass
+class XVOOutput:
+    """Network outputs, batch first. Auxiliary fields are ``None`` where the task is off."""
+
+    pose: torch.Tensor
+    """(B, 6) raw regression: translation (m), Euler angles in ``config.euler_unit``."""
+    fisher: torch.Tensor
+    """(B, 3, 3) matrix-Fisher parameter A of the rotation."""
+    euler_unit: str = "deg"
+    seg: torch.Tensor | None = None
+    """(B, 2, h, w) dynamic-object probability per input frame."""
+    flow: torch.Tensor | None = None
+    """(B, 2, h, w) forward flow in pixels of the decoder output grid."""
+    depth: torch.Tensor | None = None
+    """(B, 2, h, w) log depth (metres) per input frame."""
+    audio: torch.Tensor | None = None
+    """(B, 2, L) stereo waveform."""
+
+    @property
+    def translation(self) -> torch.Tensor:
+        """(B, 3) metres, camera frame of frame 1 (x right, y down, z forward)."""
+        return self.pose[:, :3]
+
+    @property
+    def euler(self) -> torch.Tensor:
+        """(B, 3) Euler angles (x, y, z) in degrees, R = Rz @ Ry @ Rx."""
+        e = self.pose[:, 3:]
+        return e if self.euler_unit == "deg" else e * (180.0 / math.pi)
+
+
+@dataclass
+class PairPrediction:
+    """One prediction (arrays, float64) or a batch of them (leading axis N) from :meth:`XVO.predict_pairs`."""
+
+    pose: np.ndarray
+    """(4, 4) / (N, 4, 4) relative pose T_rel = inv(T_1) @ T_2: frame 2 in frame-1 coordinates."""
+    translation: np.ndarray
+    """(3,) / (N, 3) metres."""
+    euler: np.ndarray
+    """(3,) / (N, 3) degrees (x, y, z), R = Rz @ Ry @ Rx."""
+    fisher: np.ndarray
+    """(3, 3) / (N, 3, 3) matrix-Fisher A."""
+    entropy: np.ndarray
+    """() / (N,) nats, relative to the uniform distribution on SO(3) (0 = no information)."""
+    spread: np.ndarray
+    """(3,) / (N, 3) per-axis angular spread in degrees."""
+    aux: dict[str, np.ndarray] = field(default_factory=dict)
+    """Auxiliary outputs (``seg``, ``flow``, ``depth``, ``audio``) when requested."""
+
+    def __getitem__(self, i: int) -> PairPrediction:
+        return PairPrediction(self.pose[i], self.translation[i], self.euler[i], self.fisher[i],
+                              self.entropy[i], self.spread[i], {k: v[i] for k, v in self.aux.items()})
+
+    def __len__(self) -> int:
+        return 1 if self.pose.ndim == 2 else len(self.pose)
+
+
+class XVO(nn.Module):
+    """Two-frame pose network of method.md section 2; ``config.aux`` adds the auxiliary decoders."""
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        config.validate()
+        self.config = config
+        grid = config.token_grid
+        self.encoder = FlowEncoder(config.encoder)
+        self.transformer = TokenEncoder(config.transformer, self.encoder.out_channels, grid)
+        width, n_tokens = config.transformer.width, grid[0] * grid[1]
+        self.head = VOHead(config.head, n_tokens * width)
+        self.decoders = nn.ModuleDict()
+        for task in config.aux:
+            if task == "audio":
+                self.decoders[task] = AudioDecoder(config.audio, width, n_tokens)
+            else:
+                self.decoders[task] = DenseDecoder(config.dense, width, grid, config.dense_out_size, 2,
+                                                   sigmoid=task == "seg")
+
+    def forward(self, pair: torch.Tensor, aux: bool = True) -> XVOOutput:
+        """(B, 6, H, W) RGB pair in [0, 1] (frame 1 then frame 2 on channels) at ``config.input_size``.
+
+        ``aux=False`` skips the auxiliary decoders (pose and uncertainty only).
+        """
+        h, w = self.config.input_size
+        if pair.dim() != 4 or pair.shape[1] != 6 or tuple(pair.shape[-2:]) != (h, w):
+            raise ValueError(f"XVO: expected input (B, 6, {h}, {w}), got {tuple(pair.shape)}")
+        tokens = self.transformer(self.encoder(pair))
+        pose, fisher = self.head(tokens)
+        out = XVOOutput(pose=pose, fisher=fisher, euler_unit=self.config.euler_unit)
+        if aux:
+            for task, dec in self.decoders.items():
+                setattr(out, task, dec(tokens))
+        return out
+
+    # ------------------------------------------------------------------ inference
+    def prepare(self, img1: Any, img2: Any) -> torch.Tensor:
+        """uint8 frames (H, W, 3) or (N, H, W, 3), any size -> (N, 6, h, w) float input.
+
+        Each whole frame is resized to ``config.input_size`` (no crop, the aspect ratio follows
+        the network: the model has no intrinsics to keep consistent): area averaging when
+        shrinking, bilinear when enlarging, with OpenCV.
+        """
+        a, b = _as_frames(img1), _as_frames(img2)
+        if a.shape != b.shape:
+            raise ValueError(f"predict: frames differ in shape: {a.shape} vs {b.shape}")
+        h, w = self.config.input_size
+        x = np.concatenate([_resize(a, h, w), _resize(b, h, w)], axis=-1)  # (N, h, w, 6)
+        p = next(self.parameters())
+        return torch.from_numpy(x).to(p.device).permute(0, 3, 1, 2).to(p.dtype).div_(255.0)
+
+    @torch.no_grad()
+    def predict_pairs(self, img1: Any, img2: Any, aux: bool = False, batch_size: int = 8) -> PairPrediction:
+        """Relative pose and uncertainty for N frame pairs (uint8 (N, H, W, 3) arrays or lists of frames)."""
+        from .. import fisher as mf
+        from ..geometry import euler_to_rotation, make_pose
+
+        was_training = self.training
+        self.eval()
+        try:
+            a, b = _as_frames(img1), _as_frames(img2)
+            parts: dict[str, list[np.ndarray]] = {}
+            for s in range(0, len(a), batch_size):
+                out = self(self.prepare(a[s : s + batch_size], b[s : s + batch_size]), aux=aux)
+                A = out.fisher.double()
+                items = {"pose6": torch.cat((out.translation, out.euler), 1).double(), "fisher": A,
+                         "entropy": mf.entropy(A), "spread": mf.axis_spread(A, degrees=True)}
+                if aux:
+                    items.update({t: getattr(out, t).float() for t in self.config.aux})
+                for k, v in items.items():
+                    parts.setdefault(k, []).append(v.cpu().numpy())
+        finally:
+            self.train(was_training)
+        cat = {k: np.concatenate(v) for k, v in parts.items()}
+        pose6 = cat.pop("pose6")
+        t, e = pose6[:, :3], pose6[:, 3:]
+        pose = make_pose(euler_to_rotation(e, degrees=True), t)
+        aux_out = {k: cat[k] for k in self.config.aux if k in cat}
+        return PairPrediction(pose, t, e, cat["fisher"], cat["entropy"], cat["spread"], aux_out)
+
+    def predict_pair(self, img1: np.ndarray, img2: np.ndarray, aux: bool = False) -> PairPrediction:
+        """Relative pose of frame 2 w.r.t. frame 1 for two uint8 (H, W, 3) RGB frames of any size."""
+        if np.asarray(img1).ndim != 3:
+            raise ValueError(f"predict_pair: expected one (H, W, 3) frame, got shape {np.asarray(img1).shape}")
+        return self.predict_pairs(img1, img2, aux=aux, batch_size=1)[0]
+
+    # ------------------------------------------------------------------ checkpoints
+    @classmethod
+    def from_pretrained(cls, path: str | Path, config: ModelConfig | None = None,
+                        map_location: str | torch.device = "cpu") -> XVO:
+        """Load a checkpoint written by :meth:`save` (``.safetensors`` + ``.json``, or their folder).
+
+        With ``config`` given, a checkpoint of another configuration is an error listing the
+        differing keys.
+        """
+        from .checkpoint import load_model
+
+        return load_model(path, config=config, map_location=map_location)
+
+    def save(self, path: str | Path, training: dict[str, Any] | None = None) -> Path:
+        """Write ``path`` (.safetensors) and its ``.json`` sidecar atomically; returns the weights path."""
+        from .checkpoint import save_model
+
+        return save_model(self, path, training=training)
+
+    def parameter_counts(self) -> dict[str, int]:
+        """Parameters per part: encoder, transformer, head, each decoder, teacher, total."""
+        def n(m: nn.Module) -> int:
+            return sum(p.numel() for p in m.parameters())
+
+        counts = {"encoder": n(self.encoder), "encoder.stage1": n(self.encoder.stage1),
+                  "encoder.stage2": n(self.encoder.stage2), "transformer": n(self.transformer), "head": n(self.head)}
+        counts["teacher"] = counts["encoder"] + counts["transformer"] + counts["head"]
+        for task, dec in self.decoders.items():
+            counts[f"decoder.{task}"] = n(dec)
+        counts["total"] = n(self)
+        return counts
+
+
+def _as_frames(x: Any) -> np.ndarray:
+    """uint8 (H, W, 3), (N, H, W, 3) or a list of (H, W, 3) -> (N, H, W, 3) uint8."""
+    if isinstance(x, (list, tuple)):
+        x = np.stack([np.asarray(f) for f in x])
+    x = np.asarray(x)
+    if x.ndim == 3:
+        x = x[None]
+    if x.ndim != 4 or x.shape[-1] != 3:
+        raise ValueError(f"predict: expected RGB frames (H, W, 3) or (N, H, W, 3), got shape {x.shape}")
+    if x.dtype != np.uint8:
+        raise ValueError(f"predict: expected uint8 frames, got {x.dtype}")
+    return x
+
+
+def _resize(frames: np.ndarray, h: int, w: int) -> np.ndarray:
+    import cv2
+
+    n, fh, fw, _ = frames.shape
+    if (fh, fw) == (h, w):
+        return frames
+    interp = cv2.INTER_AREA if fh * fw > h * w else cv2.INTER_LINEAR
+    return np.stack([cv2.resize(f, (w, h), interpolation=interp) for f in frames])
+
+
+__all__ = ["PairPrediction", "XVO", "XVOOutput"]

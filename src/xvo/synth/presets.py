@@ -1,0 +1,155 @@
+"""Domain presets after the paper's datasets, and the per-sequence draw of their random settings.
+
+A :class:`Preset` fixes the camera (resolution, focal length, rate, mounting), the traffic and
+the distributions of time of day and weather; :func:`draw_settings` turns a preset, a resolution
+scale and a random generator into the concrete :class:`SceneSettings` of one sequence.
+
+>>> p = get_preset("kitti")
+>>> s = draw_settings(p, 0.25, np.random.default_rng(0))
+>>> (s.width, s.height), round(float(s.K[0, 0]), 1)
+((310, 94), 179.7)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from ..errors import InputError
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A camera domain. Angles in degrees, lengths in metres, speeds in m/s."""
+
+    name: str
+    width: int
+    height: int
+    focal: float | None  # None: drawn from hfov_range
+    cx: float | None = None  # principal point at full resolution (None: image centre)
+    cy: float | None = None
+    fps: float = 10.0
+    hfov_range: tuple[float, float] | None = None
+    camera_height: tuple[float, float] = (1.65, 1.65)
+    pitch_deg: tuple[float, float] = (0.0, 0.0)  # positive looks down
+    roll_deg: tuple[float, float] = (0.0, 0.0)
+    yaw_deg: tuple[float, float] = (0.0, 0.0)  # mounting yaw relative to the driving direction
+    speed_range: tuple[float, float] = (6.0, 14.0)  # cruise speeds of procedural paths
+    vehicles_per_100m: float = 1.5  # moving traffic (both directions)
+    parked_per_100m: float = 3.0
+    pedestrians_per_100m: float = 1.0
+    building_height: tuple[float, float] = (6.0, 18.0)
+    times_of_day: dict[str, float] = field(default_factory=lambda: {"day": 1.0})
+    weathers: dict[str, float] = field(default_factory=lambda: {"clear": 1.0})
+
+
+PRESETS: dict[str, Preset] = {
+    "kitti": Preset(
+        "kitti", 1241, 376, 718.856, 607.1928, 185.2157, fps=10.0,
+        camera_height=(1.65, 1.65), speed_range=(6.0, 13.0), vehicles_per_100m=1.0,
+        parked_per_100m=4.0, pedestrians_per_100m=0.6, building_height=(6.0, 15.0),
+        times_of_day={"day": 1.0}, weathers={"clear": 0.8, "overcast": 0.2},
+    ),
+    "nuscenes": Preset(
+        "nuscenes", 1600, 900, 1266.4, 816.27, 491.51, fps=12.0,
+        camera_height=(1.51, 1.51), pitch_deg=(0.5, 0.5), speed_range=(3.0, 11.0),
+        vehicles_per_100m=4.0, parked_per_100m=5.0, pedestrians_per_100m=3.0,
+        building_height=(8.0, 40.0), times_of_day={"day": 0.65, "dusk": 0.1, "night": 0.25},
+        weathers={"clear": 0.6, "overcast": 0.2, "rain": 0.2},
+    ),
+    "argoverse2": Preset(
+        "argoverse2", 2048, 1550, 1700.0, 1024.0, 775.0, fps=10.0,
+        camera_height=(1.55, 1.55), pitch_deg=(1.0, 1.0), speed_range=(4.0, 14.0),
+        vehicles_per_100m=2.5, parked_per_100m=4.0, pedestrians_per_100m=1.5,
+        building_height=(6.0, 30.0), times_of_day={"day": 0.85, "dusk": 0.15},
+        weathers={"clear": 0.7, "overcast": 0.3},
+    ),
+    "youtube": Preset(
+        "youtube", 1280, 720, None, fps=10.0, hfov_range=(50.0, 110.0),
+        camera_height=(1.1, 2.2), pitch_deg=(-4.0, 8.0), roll_deg=(-2.5, 2.5), yaw_deg=(-4.0, 4.0),
+        speed_range=(3.0, 20.0), vehicles_per_100m=2.5, parked_per_100m=3.0,
+        pedestrians_per_100m=1.5, building_height=(4.0, 35.0),
+        times_of_day={"day": 0.6, "dusk": 0.2, "night": 0.2},
+        weathers={"clear": 0.5, "overcast": 0.2, "rain": 0.15, "fog": 0.15},
+    ),
+}
+
+
+def get_preset(name: str) -> Preset:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise InputError(f"unknown preset {name!r} (choose from {', '.join(PRESETS)})") from None
+
+
+@dataclass
+class SceneSettings:
+    """Concrete settings of one sequence (everything random already drawn)."""
+
+    preset: str
+    width: int
+    height: int
+    K: np.ndarray  # (3, 3) at the output resolution
+    fps: float
+    camera_height: float
+    pitch_deg: float
+    roll_deg: float
+    yaw_deg: float
+    speed_range: tuple[float, float]
+    vehicles_per_100m: float
+    parked_per_100m: float
+    pedestrians_per_100m: float
+    building_height: tuple[float, float]
+    time_of_day: str
+    weather: str
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["K"] = np.asarray(self.K).tolist()
+        return d
+
+
+def _choice(rng: np.random.Generator, table: dict[str, float]) -> str:
+    keys = list(table)
+    p = np.array([table[k] for k in keys], dtype=np.float64)
+    return keys[int(rng.choice(len(keys), p=p / p.sum()))]
+
+
+def draw_settings(
+    preset: Preset, scale: float, rng: np.random.Generator, *, time_of_day: str | None = None,
+    weather: str | None = None,
+) -> SceneSettings:
+    """Draw one sequence's settings; ``scale`` resizes the image and the intrinsics."""
+    if not (0.01 <= scale <= 4.0):
+        raise InputError(f"scale must be in [0.01, 4], got {scale}")
+    w = max(8, int(round(preset.width * scale)))
+    h = max(8, int(round(preset.height * scale)))
+    sx, sy = w / preset.width, h / preset.height
+    if preset.focal is None:
+        hfov = math.radians(rng.uniform(*preset.hfov_range))
+        f = 0.5 * w / math.tan(0.5 * hfov)
+        cx = (w - 1) / 2 + rng.uniform(-0.02, 0.02) * w
+        cy = (h - 1) / 2 + rng.uniform(-0.02, 0.02) * h
+    else:
+        f = preset.focal * sx
+        # Pixel centres: u_scaled = s * (u + 0.5) - 0.5.
+        cx = (preset.cx if preset.cx is not None else (preset.width - 1) / 2 + 0.5) * sx - 0.5 + 0.5 * sx
+        cy = (preset.cy if preset.cy is not None else (preset.height - 1) / 2 + 0.5) * sy - 0.5 + 0.5 * sy
+    K = np.array([[f, 0.0, cx], [0.0, f * (sy / sx if preset.focal else 1.0), cy], [0.0, 0.0, 1.0]])
+    u = lambda r: float(rng.uniform(*r))  # noqa: E731
+    tod = time_of_day or _choice(rng, preset.times_of_day)
+    wea = weather or _choice(rng, preset.weathers)
+    for v, names, what in ((tod, ("day", "dusk", "night"), "time of day"),
+                           (wea, ("clear", "overcast", "rain", "fog"), "weather")):
+        if v not in names:
+            raise InputError(f"unknown {what} {v!r} (choose from {', '.join(names)})")
+    return SceneSettings(
+        preset=preset.name, width=w, height=h, K=K, fps=preset.fps,
+        camera_height=u(preset.camera_height), pitch_deg=u(preset.pitch_deg),
+        roll_deg=u(preset.roll_deg), yaw_deg=u(preset.yaw_deg), speed_range=preset.speed_range,
+        vehicles_per_100m=preset.vehicles_per_100m, parked_per_100m=preset.parked_per_100m,
+        pedestrians_per_100m=preset.pedestrians_per_100m, building_height=preset.building_height,
+        time_of_day=tod, weather=wea,
+    )

@@ -1,0 +1,737 @@
+"""Analytic ray casting of the road world with exact ground truth, vectorised in torch.
+
+Per frame: every pixel's ray (camera direction with z = 1, so the ray parameter *is* the
+depth) is cast against the ground height field and against the primitives whose screen
+bounding box covers it. The boxes of all visible primitives are expanded into one flat list of
+(primitive, pixel) pairs, intersected in one batch per primitive kind and reduced with a
+scatter-min into the depth buffer, so the cost does not grow with a Python loop over objects.
+
+Ground truth comes from the hit itself: depth is the camera z of the hit point; forward flow
+projects the hit point (moved with its group's rigid motion for a moving object) into the next
+camera; the mask holds the class of moving objects. Colours are procedural functions of the hit
+point in world (static) or object (moving) coordinates and are lit without view-dependent terms
+(except haze and, at night, headlights), so warping one frame by the flow reproduces the other.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .paths import CARRIAGEWAY, PARKING, SIDEWALK, CameraPath
+from .presets import SceneSettings
+from .world import (
+    BOX, CYLINDER, M_BUS, M_CAR, M_FACADE, M_FOLIAGE, M_GLASS, M_LAMP, M_POLE, M_SHIRT, M_SKIN,
+    M_TROUSERS, M_TRUNK, M_TYRE, SPHERE, World,
+)
+
+NEAR = 0.05
+FAR = 250.0  # depth and flow are labelled up to here (KITTI depth PNG tops out at 256 m)
+GROUND_FAR = 3000.0  # the ground is drawn (unlabelled) up to here
+INF = float("inf")
+
+
+@dataclass
+class Look:
+    """Illumination and atmosphere of a sequence (linear RGB)."""
+
+    sun_dir: np.ndarray  # (3,) towards the sun, G frame
+    sun: np.ndarray
+    ambient: np.ndarray
+    sky_zenith: np.ndarray
+    sky_horizon: np.ndarray
+    fog: np.ndarray
+    visibility: float  # metres (haze / fog)
+    exposure: float
+    night: bool
+    wet: bool
+    headlights: bool
+    clouds: float
+
+    @classmethod
+    def draw(cls, st: SceneSettings, rng: np.random.Generator) -> Look:
+        tod, wea = st.time_of_day, st.weather
+        az = rng.uniform(0, 2 * math.pi)
+        elev = {"day": rng.uniform(25, 65), "dusk": rng.uniform(3, 10), "night": 40.0}[tod]
+        e, a = math.radians(elev), az
+        sun_dir = np.array([math.cos(e) * math.sin(a), -math.sin(e), math.cos(e) * math.cos(a)])
+        if tod == "day":
+            sun, amb = np.array([1.0, 0.96, 0.88]) * 2.6, np.array([0.36, 0.42, 0.52])
+            zen, hor = np.array([0.12, 0.25, 0.60]), np.array([0.55, 0.65, 0.80])
+            exposure = 1.0
+        elif tod == "dusk":
+            sun, amb = np.array([1.0, 0.55, 0.28]) * 1.6, np.array([0.22, 0.20, 0.26])
+            zen, hor = np.array([0.10, 0.12, 0.30]), np.array([0.95, 0.50, 0.25])
+            exposure = 1.6
+        else:
+            sun, amb = np.array([0.5, 0.55, 0.7]) * 0.02, np.array([0.012, 0.014, 0.022])
+            zen, hor = np.array([0.004, 0.006, 0.015]), np.array([0.03, 0.028, 0.03])
+            exposure = 3.5
+        clouds = rng.uniform(0.0, 0.5)
+        vis = {"clear": rng.uniform(1500, 4000), "overcast": rng.uniform(800, 1500),
+               "rain": rng.uniform(300, 700), "fog": rng.uniform(40, 120)}[wea]
+        if wea in ("overcast", "rain", "fog"):
+            grey = np.full(3, {"overcast": 0.5, "rain": 0.35, "fog": 0.55}[wea]) * (0.06 if tod == "night" else 1.0)
+            sun = sun * {"overcast": 0.25, "rain": 0.12, "fog": 0.15}[wea]
+            amb = 0.5 * amb + 0.9 * grey
+            zen, hor = grey * 0.9, grey * 1.05
+            clouds = 1.0
+        fog = hor.copy()
+        return cls(sun_dir, sun, amb, zen, hor, fog, float(vis), exposure, tod == "night",
+                   wea == "rain", tod == "night", float(clouds))
+
+
+@dataclass
+class Frame:
+    """One rendered frame (torch tensors on the renderer's device)."""
+
+    linear: torch.Tensor  # (H, W, 3) linear RGB radiance before the sensor
+    depth: torch.Tensor  # (H, W) metres, 0 = invalid (sky, beyond FAR)
+    flow: torch.Tensor | None  # (H, W, 2) forward flow to the next frame, pixels
+    flow_valid: torch.Tensor | None  # (H, W) bool
+    mask: torch.Tensor  # (H, W) uint8 class ids of moving objects
+    prim: torch.Tensor  # (H, W) int64 primitive index, -1 ground, -2 sky
+    moving: torch.Tensor  # (H, W) bool, the pixel shows a moving object
+
+
+def _noise_texture(seed: int = 12345, n: int = 256) -> torch.Tensor:
+    g = np.random.default_rng(seed)
+    return torch.from_numpy(g.random((n, n)).astype(np.float32))
+
+
+class Renderer:
+    """Renders frames of one sequence. ``device`` may be 'cpu' or 'cuda'."""
+
+    def __init__(self, world: World, path: CameraPath, st: SceneSettings, look: Look,
+                 device: str | torch.device = "cpu"):
+        self.world, self.path, self.st, self.look = world, path, st, look
+        self.dev = torch.device(device)
+        self.W, self.H = st.width, st.height
+        K = np.asarray(st.K, dtype=np.float64)
+        self.K = K
+        f32 = dict(dtype=torch.float32, device=self.dev)
+        u = torch.arange(self.W, **f32)
+        v = torch.arange(self.H, **f32)
+        self.xn = (u - K[0, 2]) / K[0, 0]  # (W,)
+        self.yn = (v - K[1, 2]) / K[1, 1]  # (H,)
+        vv, uu = torch.meshgrid(v, u, indexing="ij")
+        self.uu, self.vv = uu.reshape(-1), vv.reshape(-1)
+        self.dc = torch.stack([self.xn.expand(self.H, -1).reshape(-1),
+                               self.yn[:, None].expand(-1, self.W).reshape(-1),
+                               torch.ones(self.H * self.W, **f32)], 1)  # (P, 3)
+        self.tex = _noise_texture().to(self.dev)
+        w = world
+        self.radius = w.prim_radius()
+        self.static = w.prim_group == 0
+        self.static_T = w.prim_T[self.static]  # group 0 has the identity pose
+        self.static_idx = np.nonzero(self.static)[0]
+        self.dyn_idx = np.nonzero(~self.static)[0]
+        # OBB half extents used for screen bounds.
+        h = w.prim_half.copy()
+        cyl, sph = w.prim_type == CYLINDER, w.prim_type == SPHERE
+        h[cyl] = np.stack([h[cyl, 0], h[cyl, 1], h[cyl, 0]], 1)
+        h[sph] = h[sph, :1].repeat(3, 1)
+        self.obb_half = h
+        g = w.ground
+        self.g_elev = torch.from_numpy(g.elev).to(self.dev)
+        self.g_s = torch.from_numpy(g.s).to(self.dev)
+        self.g_lat = torch.from_numpy(g.lat).to(self.dev)
+        self.crossings = torch.tensor(np.asarray(w.crossings, dtype=np.float32), device=self.dev)
+        self.lamps = w.lamps
+        frustum = np.array([[K[0, 0], 0, K[0, 2] + 1], [-K[0, 0], 0, self.W - K[0, 2]],
+                            [0, K[1, 1], K[1, 2] + 1], [0, -K[1, 1], self.H - K[1, 2]]])
+        self.frustum = frustum / np.linalg.norm(frustum, axis=1, keepdims=True)
+        self.prim_group_t = torch.from_numpy(w.prim_group).to(self.dev)
+        self.moving_t = torch.from_numpy(w.group_moving).to(self.dev)
+        self.class_t = torch.from_numpy(w.group_class).to(self.dev)
+        self.prim_mat_t = torch.from_numpy(w.prim_mat).to(self.dev)
+        self.prim_color_t = torch.from_numpy(w.prim_color.astype(np.float32)).to(self.dev)
+        self.prim_seed_t = torch.from_numpy(w.prim_seed).to(self.dev)
+        self.prim_half_t = torch.from_numpy(w.prim_half.astype(np.float32)).to(self.dev)
+        self.prim_type_t = torch.from_numpy(w.prim_type).to(self.dev)
+
+    # ------------------------------------------------------------------ geometry
+
+    def prim_poses(self, i: int) -> np.ndarray:
+        """Primitive-to-G poses (K, 4, 4) at frame ``i``."""
+        w = self.world
+        T = np.empty((w.num_prims, 4, 4))
+        T[self.static_idx] = self.static_T
+        if len(self.dyn_idx):
+            T[self.dyn_idx] = w.group_poses[w.prim_group[self.dyn_idx], i] @ w.prim_T[self.dyn_idx]
+        return T
+
+    def _cull(self, Tp: np.ndarray, Tc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Indices of primitives in the view and their integer screen boxes (k, 4): u0, u1, v0, v1."""
+        R, o = Tc[:3, :3], Tc[:3, 3]
+        c = (Tp[:, :3, 3] - o) @ R  # centres in the camera frame
+        r = self.radius
+        keep = (c[:, 2] + r > NEAR) & (np.linalg.norm(c, axis=1) - r < FAR)
+        keep &= ((c @ self.frustum.T) > -r[:, None]).all(1)
+        idx = np.nonzero(keep)[0]
+        if not len(idx):
+            return idx, np.zeros((0, 4), dtype=np.int64)
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+        Rl = R.T @ Tp[idx, :3, :3]  # primitive axes in the camera frame (k, 3, 3)
+        local = signs[None, :, :] * self.obb_half[idx, None, :]  # (k, 8, 3)
+        corners = c[idx, None, :] + np.einsum("kij,knj->kni", Rl, local)
+        # Clip the 12 edges at the near plane so boxes reaching behind the camera bound correctly.
+        a_i, b_i = _EDGES[:, 0], _EDGES[:, 1]
+        za, zb = corners[:, a_i, 2], corners[:, b_i, 2]
+        cross = (za - NEAR) * (zb - NEAR) < 0
+        tt = np.where(cross, (NEAR - za) / np.where(cross, zb - za, 1.0), 0.0)
+        clipped = corners[:, a_i] + tt[..., None] * (corners[:, b_i] - corners[:, a_i])
+        pts = np.concatenate([corners, clipped], 1)
+        ok = np.concatenate([corners[..., 2] >= NEAR, cross], 1)
+        z = np.where(ok, pts[..., 2], 1.0)
+        K = self.K
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uu = np.where(ok, K[0, 0] * pts[..., 0] / z + K[0, 2], np.nan)
+            vv = np.where(ok, K[1, 1] * pts[..., 1] / z + K[1, 2], np.nan)
+        any_ok = ok.any(1)
+        idx, uu, vv = idx[any_ok], uu[any_ok], vv[any_ok]
+        box = np.stack([np.floor(np.nanmin(uu, 1)), np.ceil(np.nanmax(uu, 1)),
+                        np.floor(np.nanmin(vv, 1)), np.ceil(np.nanmax(vv, 1))], 1)
+        box[:, :2] = np.clip(box[:, :2], 0, self.W - 1)
+        box[:, 2:] = np.clip(box[:, 2:], 0, self.H - 1)
+        box = box.astype(np.int64)
+        good = (box[:, 1] >= box[:, 0]) & (box[:, 3] >= box[:, 2])
+        return idx[good], box[good]
+
+    def _ground(self, o: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+        """Ray parameter (P,) of the ground hit (inf: none). o (3,) absolute, d (P, 3) in G."""
+        g = self.world.ground
+        dy = d[:, 1]
+        if g.flat is not None:
+            t = (g.flat - o[1]) / dy
+            return torch.where((dy > 1e-7) & (t > NEAR), t, torch.full_like(t, INF)).clamp(max=INF)
+        # Height field: march on a geometric ladder of ray parameters, then refine the bracket.
+        ts = torch.logspace(math.log10(0.3), math.log10(GROUND_FAR), 40, device=self.dev)
+        below_prev = None
+        lo = torch.zeros_like(dy)
+        hi = torch.full_like(dy, INF)
+        for k in range(len(ts)):
+            tk = ts[k]
+            p = o + tk * d
+            f = p[:, 1] - self._lookup(self.g_elev, p[:, 0], p[:, 2])
+            below = f >= 0
+            if below_prev is None:
+                below_prev = below.clone()
+                lo = torch.where(~below, tk.expand_as(dy), lo)
+                hi = torch.where(below, tk.expand_as(dy), hi)  # already below at the start
+                first = below
+                continue
+            new = below & ~first & torch.isinf(hi)
+            hi = torch.where(new, tk.expand_as(dy), hi)
+            lo = torch.where(~below & torch.isinf(hi), tk.expand_as(dy), lo)
+        found = torch.isfinite(hi) & ~first
+        a, b = lo.clone(), torch.where(found, hi, lo)
+        for _ in range(12):
+            m = 0.5 * (a + b)
+            p = o + m[:, None] * d
+            below = (p[:, 1] - self._lookup(self.g_elev, p[:, 0], p[:, 2])) >= 0
+            b = torch.where(below, m, b)
+            a = torch.where(below, a, m)
+        t = 0.5 * (a + b)
+        return torch.where(found & (t > NEAR), t, torch.full_like(t, INF))
+
+    def _lookup(self, grid: torch.Tensor, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        g = self.world.ground
+        nz, nx = grid.shape
+        fx = ((x - g.x0) / g.cell).clamp(0, nx - 1.001)
+        fz = ((z - g.z0) / g.cell).clamp(0, nz - 1.001)
+        ix, iz = fx.floor().long(), fz.floor().long()
+        ax, az = fx - ix, fz - iz
+        flat = grid.reshape(-1)
+        i00 = iz * nx + ix
+        v00, v01 = flat[i00], flat[i00 + 1]
+        v10, v11 = flat[i00 + nx], flat[i00 + nx + 1]
+        return (v00 * (1 - ax) + v01 * ax) * (1 - az) + (v10 * (1 - ax) + v11 * ax) * az
+
+    def cast(self, i: int) -> dict[str, torch.Tensor]:
+        """Cast all rays of frame ``i``: depth buffer t (P,), primitive id (P,) and the per-primitive
+        frames of the visible primitives."""
+        Tc = self.path.poses_g[i]
+        Tp = self.prim_poses(i)
+        idx, box = self._cull(Tp, Tc)
+        R = Tc[:3, :3]
+        o = Tc[:3, 3]
+        f32 = dict(dtype=torch.float32, device=self.dev)
+        Rt = torch.tensor(R, **f32)
+        d = self.dc @ Rt.T  # (P, 3) ray directions in G (camera z = 1)
+        o_t = torch.tensor(o, **f32)
+        t_buf = self._ground(o_t, d)
+        P = self.H * self.W
+        pid = torch.full((P,), -1, dtype=torch.int64, device=self.dev)
+        pid[torch.isinf(t_buf)] = -2
+        # Candidate primitives, sorted by kind: local ray origin and camera->local rotation.
+        order = np.argsort(self.world.prim_type[idx], kind="stable")
+        idx, box = idx[order], box[order]
+        A = np.einsum("kji,jl->kil", Tp[idx, :3, :3], R)  # R_p^T R_c  (k, 3, 3)
+        ol = np.einsum("kji,kj->ki", Tp[idx, :3, :3], o[None] - Tp[idx, :3, 3])  # (k, 3)
+        A_t, ol_t = torch.tensor(A, **f32), torch.tensor(ol, **f32)
+        if len(idx):
+            bt = torch.from_numpy(box).to(self.dev)
+            widths = bt[:, 1] - bt[:, 0] + 1
+            areas = widths * (bt[:, 3] - bt[:, 2] + 1)
+            k_of = torch.repeat_interleave(torch.arange(len(idx), device=self.dev), areas)
+            start = torch.cumsum(areas, 0) - areas
+            local = torch.arange(int(areas.sum()), device=self.dev) - start[k_of]
+            w_k = widths[k_of]
+            pu = bt[k_of, 0] + local % w_k
+            pv = bt[k_of, 2] + torch.div(local, w_k, rounding_mode="floor")
+            pix = pv * self.W + pu
+            xn, yn = self.xn[pu], self.yn[pv]
+            Ak = A_t[k_of]
+            dl = Ak[:, :, 0] * xn[:, None] + Ak[:, :, 1] * yn[:, None] + Ak[:, :, 2]
+            olk = ol_t[k_of]
+            kinds = self.world.prim_type[idx]
+            half = self.prim_half_t[torch.from_numpy(idx).to(self.dev)][k_of]
+            t_el = torch.full_like(xn, INF)
+            for kind, fn in ((BOX, _hit_box), (CYLINDER, _hit_cylinder), (SPHERE, _hit_sphere)):
+                ks = np.nonzero(kinds == kind)[0]
+                if not len(ks):
+                    continue
+                lo_e, hi_e = int(start[ks[0]]), int(start[ks[-1]] + areas[ks[-1]])
+                sl = slice(lo_e, hi_e)
+                t_el[sl] = fn(olk[sl], dl[sl], half[sl])
+            hitm = torch.isfinite(t_el)
+            pix, t_el, k_of = pix[hitm], t_el[hitm], k_of[hitm]
+            t_buf = t_buf.scatter_reduce(0, pix, t_el, reduce="amin", include_self=True)
+            win = t_el <= t_buf[pix]
+            big = torch.iinfo(torch.int64).max
+            cand = torch.full((P,), big, dtype=torch.int64, device=self.dev)
+            cand = cand.scatter_reduce(0, pix[win], k_of[win], reduce="amin", include_self=True)
+            hit = cand != big
+            idx_t = torch.from_numpy(idx).to(self.dev)
+            pid = torch.where(hit, idx_t[cand.clamp(max=len(idx) - 1)], pid)
+        return dict(t=t_buf, pid=pid, d=d, o=o_t, idx=idx, A=A_t, ol=ol_t, Tp=Tp)
+
+    # ------------------------------------------------------------------ frame
+
+    def render(self, i: int, flow: bool = True) -> Frame:
+        """Render frame ``i`` with depth, mask and (for all but the last frame) flow to ``i + 1``."""
+        c = self.cast(i)
+        t, pid, d, o = c["t"], c["pid"], c["d"], c["o"]
+        H, W = self.H, self.W
+        is_prim = pid >= 0
+        is_ground = pid == -1
+        pid_c = pid.clamp(min=0)
+        group = torch.where(is_prim, self.prim_group_t[pid_c], torch.zeros_like(pid))
+        moving = is_prim & self.moving_t[group]
+        labelled = (is_prim | is_ground) & (t <= FAR)
+        depth = torch.where(labelled, t, torch.zeros_like(t))
+        mask = torch.where(moving, self.class_t[group], torch.zeros_like(group)).to(torch.uint8)
+        linear = self._shade(i, c, is_prim, is_ground)
+        fl = fv = None
+        if flow and i + 1 < len(self.path.poses_g):
+            fl, fv = self._flow(i, t, d, o, group, moving, labelled)
+            fl, fv = fl.reshape(H, W, 2), fv.reshape(H, W)
+        return Frame(linear.reshape(H, W, 3), depth.reshape(H, W), fl, fv, mask.reshape(H, W),
+                     torch.where(is_prim | is_ground, pid, torch.full_like(pid, -2)).reshape(H, W),
+                     moving.reshape(H, W))
+
+    def _flow(self, i, t, d, o, group, moving, labelled):
+        f32 = dict(dtype=torch.float32, device=self.dev)
+        T1 = self.path.poses_g[i + 1]
+        X = o + t.clamp(max=FAR)[:, None] * d  # hit points in G (P, 3)
+        # Moving groups: X' = M X with M = T_g(i+1) inv(T_g(i)), one matrix per group.
+        gp = self.world.group_poses
+        M = gp[:, i + 1] @ np.linalg.inv(gp[:, i])
+        # Work relative to the next camera centre to keep float32 precise.
+        o1 = T1[:3, 3]
+        Mr = torch.tensor(M[:, :3, :3], **f32)
+        Mt = torch.tensor(M[:, :3, 3] - o1, **f32)
+        X_rel_static = X - torch.tensor(o1, **f32)
+        Xm = torch.einsum("pij,pj->pi", Mr[group], X) + Mt[group]
+        Xn = torch.where(moving[:, None], Xm, X_rel_static)
+        R1 = torch.tensor(T1[:3, :3], **f32)
+        Xc = Xn @ R1  # next-camera frame
+        K = self.K
+        z = Xc[:, 2]
+        ok = labelled & (z > NEAR)
+        zs = torch.where(ok, z, torch.ones_like(z))
+        u1 = K[0, 0] * Xc[:, 0] / zs + K[0, 2]
+        v1 = K[1, 1] * Xc[:, 1] / zs + K[1, 2]
+        fl = torch.stack([u1 - self.uu, v1 - self.vv], 1)
+        fl = torch.where(ok[:, None], fl, torch.zeros_like(fl))
+        return fl, ok
+
+    # ------------------------------------------------------------------ appearance
+
+    def _tex(self, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """Smooth value noise in [0, 1] at texel coordinates (u, v) (256-periodic)."""
+        iu, iv = torch.floor(u), torch.floor(v)
+        fu, fv = u - iu, v - iv
+        fu = fu * fu * (3 - 2 * fu)
+        fv = fv * fv * (3 - 2 * fv)
+        iu, iv = iu.long() & 255, iv.long() & 255
+        iu1, iv1 = (iu + 1) & 255, (iv + 1) & 255
+        flat = self.tex.reshape(-1)
+        a = flat[iv * 256 + iu]
+        b = flat[iv * 256 + iu1]
+        c = flat[iv1 * 256 + iu]
+        d = flat[iv1 * 256 + iu1]
+        return (a + (b - a) * fu) + ((c + (d - c) * fu) - (a + (b - a) * fu)) * fv
+
+    def _fbm(self, x, y, fp, scales, seed=0.0):
+        """Sum of noise octaves at wavelengths ``scales`` (metres), faded out where an octave's
+        wavelength is below ~3 pixel footprints (analytic anti-aliasing). Mean 0, roughly [-1, 1]."""
+        out = torch.zeros_like(x)
+        amp_sum = 0.0
+        for k, lam in enumerate(scales):
+            fade = ((lam / fp) / 3.0 - 1.0).clamp(0, 1)
+            off = 37.17 * (k + 1) + seed
+            n = self._tex(x / lam + off, y / lam + 1.618 * off)
+            a = 1.0 / (k + 1)
+            out = out + a * fade * (2 * n - 1)
+            amp_sum += a
+        return out / amp_sum
+
+    def _shade(self, i: int, c: dict, is_prim: torch.Tensor, is_ground: torch.Tensor) -> torch.Tensor:
+        L = self.look
+        t, d, o = c["t"], c["d"], c["o"]
+        P = t.shape[0]
+        f32 = dict(dtype=torch.float32, device=self.dev)
+        dn = d / d.norm(dim=1, keepdim=True)
+        fx = float(self.K[0, 0])
+        albedo = torch.zeros(P, 3, **f32)
+        emit = torch.zeros(P, 3, **f32)
+        normal = torch.zeros(P, 3, **f32)
+        normal[:, 1] = -1.0
+        tt = torch.where(torch.isfinite(t), t, torch.zeros_like(t))
+        X = o + tt[:, None] * d
+
+        gi = torch.nonzero(is_ground).squeeze(1)
+        if len(gi):
+            alb = self._ground_albedo(X[gi], tt[gi], dn[gi], fx)
+            albedo[gi] = alb
+        pi = torch.nonzero(is_prim).squeeze(1)
+        if len(pi):
+            a, e, n = self._prim_albedo(c, pi, tt[pi], dn[pi], fx)
+            albedo[pi], emit[pi], normal[pi] = a, e, n
+
+        sun_dir = torch.tensor(L.sun_dir, **f32)
+        ndl = (normal @ sun_dir).clamp(min=0)
+        up = (-normal[:, 1]).clamp(-1, 1)
+        light = torch.tensor(L.ambient, **f32) * (0.6 + 0.4 * up)[:, None] + torch.tensor(L.sun, **f32) * ndl[:, None]
+        hit = is_prim | is_ground
+        if L.night:
+            light = light + self._night_lights(i, X, normal, hit)
+        col = albedo * light + emit
+        # Sky and haze.
+        sky = self._sky(dn)
+        dist = tt * d.norm(dim=1)
+        fog = 1 - torch.exp(-dist / L.visibility)
+        fogc = torch.tensor(L.fog, **f32) * (1.0 if not L.night else 1.0)
+        col = col * (1 - fog[:, None]) + fogc * fog[:, None]
+        col = torch.where(hit[:, None], col, sky)
+        return col * L.exposure
+
+    def _sky(self, dn: torch.Tensor) -> torch.Tensor:
+        L = self.look
+        f32 = dict(dtype=torch.float32, device=self.dev)
+        e = (-dn[:, 1]).clamp(min=0)
+        k = (1 - torch.exp(-e * 4.0))[:, None]
+        col = torch.tensor(L.sky_horizon, **f32) * (1 - k) + torch.tensor(L.sky_zenith, **f32) * k
+        cosang = dn @ torch.tensor(L.sun_dir, **f32)
+        if not L.night:
+            glow = torch.exp((cosang - 1) * 60.0) * 3.0 + torch.exp((cosang - 1) * 6.0) * 0.3
+            col = col + glow[:, None] * torch.tensor(L.sun, **f32) * (1 - 0.8 * min(L.clouds, 1.0))
+        if L.clouds > 0:
+            ee = e.clamp(min=0.02)
+            cx, cz = dn[:, 0] / ee * 40.0, dn[:, 2] / ee * 40.0
+            n = self._tex(cx / 25.0, cz / 25.0) * 0.6 + self._tex(cx / 9.0 + 50, cz / 9.0) * 0.4
+            cover = ((n - (1 - L.clouds)) * 3).clamp(0, 1) * (e > 0.02).float()
+            cloud_col = torch.tensor(L.sky_horizon, **f32) * 1.1 + (0.0 if L.night else 0.15)
+            col = col * (1 - cover[:, None]) + cloud_col * cover[:, None]
+        return col
+
+    def _night_lights(self, i, X, normal, hit):
+        f32 = dict(dtype=torch.float32, device=self.dev)
+        Tc = self.path.poses_g[i]
+        out = torch.zeros_like(X)
+        # Ego headlights: two lamps ahead-below the camera, a forward cone.
+        fwd = Tc[:3, 2] * np.array([1.0, 0.0, 1.0])
+        fwd = torch.tensor(fwd / max(np.linalg.norm(fwd), 1e-9), **f32)
+        lamp = torch.tensor(Tc[:3, 3] + np.array([0.0, 0.9, 0.0]) + 1.2 * Tc[:3, 2], **f32)
+        lv = X - lamp
+        dist2 = (lv * lv).sum(1)
+        ln = lv / dist2.sqrt().clamp(min=1e-3)[:, None]
+        cone = torch.exp(((ln @ fwd) - 1.0) / 0.015)
+        ndl = (-(normal * ln).sum(1)).clamp(min=0)
+        out += (60.0 * cone * ndl / (dist2 + 2.0))[:, None] * torch.tensor([1.0, 0.95, 0.85], **f32)
+        if len(self.lamps):
+            dd = np.linalg.norm(self.lamps - Tc[:3, 3], axis=1)
+            near = self.lamps[np.argsort(dd)[:10]]
+            for q in near:
+                lv = torch.tensor(q, **f32) - X
+                dist2 = (lv * lv).sum(1)
+                ndl = ((normal * lv).sum(1) / dist2.sqrt().clamp(min=1e-3)).clamp(min=0)
+                out += (25.0 * ndl / (dist2 + 1.0))[:, None] * torch.tensor([1.0, 0.75, 0.45], **f32)
+        return out * hit[:, None]
+
+    def _ground_albedo(self, X, t, dn, fx):
+        f32 = dict(dtype=torch.float32, device=self.dev)
+        x, z = X[:, 0], X[:, 2]
+        s = self._lookup(self.g_s, x, z)
+        lat = self._lookup(self.g_lat, x, z)
+        al = lat.abs()
+        # Pixel footprint on the ground (m): grows with distance and at grazing angles.
+        # (t / fx is the footprint across the ray; the ground is seen at 1 / |cos| more.)
+        fp = ((t / fx) / dn[:, 1].abs().clamp(min=0.05)).clamp(min=1e-3)
+        n1 = self._fbm(x, z, fp, (4.0, 1.1, 0.35, 0.09))
+        asphalt = (0.085 + 0.035 * n1)[:, None] * torch.tensor([1.0, 1.0, 1.04], **f32)
+        # Tyre tracks (slightly darker and smoother) in every lane.
+        lane_pos = (lat.abs() - 1.75) % 3.5
+        track = _band(lane_pos, 0.85, 0.35, fp) + _band(lane_pos, 2.65, 0.35, fp)
+        asphalt = asphalt * (1 - 0.12 * track)[:, None]
+        if self.look.wet:
+            asphalt = asphalt * 0.6
+        # Markings.
+        dash = _band((s % 9.0), 1.5, 1.5, fp)  # 3 m dashes every 9 m
+        white = (_band(al, 0.15, 0.06, fp)  # double centre line
+                 + _band(al, 3.5, 0.065, fp) * dash
+                 + _band(al, CARRIAGEWAY - 0.1, 0.08, fp)).clamp(0, 1)
+        # Intersections: the cross street, zebra crossings and stop lines.
+        if len(self.crossings):
+            dsc = s[:, None] - self.crossings[None, :]
+            ds = dsc.gather(1, dsc.abs().argmin(1, keepdim=True)).squeeze(1)
+            box = (ds.abs() < CARRIAGEWAY).float()
+            zebra_zone = _band(ds.abs(), CARRIAGEWAY + 3.5, 1.5, fp) * (al < CARRIAGEWAY).float()
+            stripes = _band(lat % 1.0, 0.5, 0.25, fp)
+            stop = _band(ds, -(CARRIAGEWAY + 6.0), 0.2, fp) * ((lat > 0.2) & (lat < CARRIAGEWAY)).float()
+            white = (white * (1 - box) + zebra_zone * stripes + stop).clamp(0, 1)
+            cross_street = box > 0
+        else:
+            cross_street = torch.zeros_like(al, dtype=torch.bool)
+        marking = torch.tensor([0.62, 0.62, 0.60], **f32) * (0.85 + 0.15 * n1[:, None])
+        road = asphalt * (1 - white[:, None]) + marking * white[:, None]
+        # Kerb, sidewalk paving, verge.
+        kerb = torch.tensor([0.30, 0.29, 0.27], **f32) * (0.9 + 0.1 * n1[:, None])
+        pu, pv = (s % 0.6), (lat % 0.6)
+        joints = ((1 - _band(pu, 0.3, 0.28, fp)) + (1 - _band(pv, 0.3, 0.28, fp))).clamp(0, 1)
+        n2 = self._fbm(x + 100, z, fp, (2.0, 0.5, 0.15), 11.0)
+        paving = torch.tensor([0.24, 0.22, 0.20], **f32) * (0.9 + 0.15 * n2[:, None]) * (1 - 0.35 * joints[:, None])
+        n3 = self._fbm(x, z + 50, fp, (6.0, 1.5, 0.4), 23.0)
+        verge = torch.stack([0.07 + 0.03 * n3, 0.10 + 0.04 * n3, 0.04 + 0.015 * n3], 1)
+        w_kerb = _band(al, PARKING + 0.15, 0.15, fp)[:, None]
+        w_side = ((al > PARKING) & (al <= SIDEWALK)).float()[:, None] * (1 - w_kerb)
+        w_road = (al <= PARKING).float()[:, None] * (1 - w_kerb)
+        w_verge = (al > SIDEWALK).float()[:, None] * (1 - w_kerb)
+        if self.look.wet:
+            paving, kerb = paving * 0.7, kerb * 0.7
+        col = road * w_road + kerb * w_kerb + paving * w_side + verge * w_verge
+        col = torch.where(cross_street[:, None] & (al > PARKING - 0.3)[:, None], asphalt, col)
+        return col
+
+    def _prim_albedo(self, c, pi, t, dn, fx):
+        """Albedo, emission and world normal (each (n, 3)) of primitive pixels ``pi``."""
+        f32 = dict(dtype=torch.float32, device=self.dev)
+        idx = c["idx"]
+        pid = c["pid"][pi]
+        # Local hit point: q = R_p^T (o - c_p) + t R_p^T d.
+        # Map primitive ids to their row among the candidates with a lookup table.
+        lut = torch.full((self.world.num_prims,), -1, dtype=torch.int64, device=self.dev)
+        lut[torch.from_numpy(idx).to(self.dev)] = torch.arange(len(idx), device=self.dev)
+        loc = lut[pid]
+        A, ol = c["A"][loc], c["ol"][loc]
+        xn = self.xn[self.uu[pi].long()]
+        yn = self.yn[self.vv[pi].long()]
+        dl = A[:, :, 0] * xn[:, None] + A[:, :, 1] * yn[:, None] + A[:, :, 2]
+        q = ol + t[:, None] * dl
+        half = self.prim_half_t[pid]
+        kind = self.prim_type_t[pid]
+        mat = self.prim_mat_t[pid]
+        color = self.prim_color_t[pid]
+        seed = (self.prim_seed_t[pid] % 997).float()
+        # Local normals.
+        nl = torch.zeros_like(q)
+        rel = q.abs() / half.clamp(min=1e-6)
+        axis = rel.argmax(1)
+        box = kind == BOX
+        nl_box = torch.zeros_like(q).scatter(1, axis[:, None], torch.sign(q.gather(1, axis[:, None])))
+        nl = torch.where(box[:, None], nl_box, nl)
+        cyl = kind == CYLINDER
+        cap = (q[:, 1].abs() >= half[:, 1] - 1e-4)
+        radial = torch.stack([q[:, 0], torch.zeros_like(q[:, 0]), q[:, 2]], 1)
+        radial = radial / radial.norm(dim=1, keepdim=True).clamp(min=1e-6)
+        capn = torch.stack([torch.zeros_like(q[:, 0]), torch.sign(q[:, 1]), torch.zeros_like(q[:, 0])], 1)
+        nl = torch.where((cyl & cap)[:, None], capn, torch.where(cyl[:, None], radial, nl))
+        sph = kind == SPHERE
+        nl = torch.where(sph[:, None], q / q.norm(dim=1, keepdim=True).clamp(min=1e-6), nl)
+        Tp = c["Tp"]
+        Rp = torch.tensor(Tp[idx, :3, :3], **f32)[loc]
+        normal = torch.einsum("nij,nj->ni", Rp, nl)
+        ndv = (normal * dn).sum(1).abs().clamp(min=0.1)
+        fp = (t / fx / ndv).clamp(min=1e-3)
+
+        alb = color.clone()
+        emit = torch.zeros_like(color)
+        night = self.look.night
+        # Face coordinates of boxes: a (horizontal along the face), h (height above the bottom).
+        side_x = axis == 0
+        a = torch.where(side_x, q[:, 2] + half[:, 2], q[:, 0] + half[:, 0])
+        h = half[:, 1] - q[:, 1]
+        top = box & (axis == 1) & (q[:, 1] < 0)
+
+        m = mat == M_FACADE
+        if m.any():
+            j = torch.nonzero(m).squeeze(1)
+            aj, hj, fj, cj, sj = a[j], h[j], fp[j], color[j], seed[j]
+            spacing = 2.2 + (sj % 7) * 0.2
+            floor_h = 3.0 + (sj % 3) * 0.25
+            ground_h = 4.0
+            cu = (aj % spacing) / spacing
+            cv = ((hj - ground_h) % floor_h) / floor_h
+            win_w = 0.25 + (sj % 5) * 0.03
+            fpu, fpv = fj / spacing, fj / floor_h
+            win = _band(cu, 0.5, win_w, fpu) * _band(cv, 0.55, 0.27, fpv) * (hj > ground_h).float()
+            shop = _band((aj % 7.0) / 7.0, 0.5, 0.38, fj / 7.0) * _band(hj, 1.9, 1.3, fj)
+            cell = torch.floor(aj / spacing) * 7.13 + torch.floor((hj - ground_h) / floor_h) * 3.71 + sj
+            rnd = self._tex(cell, cell * 0.37 + 11.0)
+            wall_n = self._fbm(aj, hj, fj, (3.0, 0.8, 0.2), sj)
+            cornice = _band(cv, 0.02, 0.03, fpv) * (hj > ground_h).float()
+            wall = cj * (0.9 + 0.2 * wall_n[:, None]) * (1 - 0.3 * cornice[:, None])
+            glass = torch.tensor([0.035, 0.045, 0.06], **f32) + 0.04 * rnd[:, None]
+            wsum = (win + shop).clamp(0, 1)[:, None]
+            col = wall * (1 - wsum) + glass * wsum
+            roof = torch.tensor([0.16, 0.16, 0.17], **f32) * (0.8 + 0.4 * wall_n[:, None])
+            col = torch.where(top[j][:, None], roof, col)
+            alb[j] = col
+            if night or self.look.sun[0] < 2.0:
+                lit = ((rnd > (0.55 if night else 0.85)).float() * wsum.squeeze(1))[:, None]
+                warm = torch.tensor([1.0, 0.7, 0.35], **f32) * (0.4 + 0.8 * rnd[:, None])
+                emit[j] = lit * warm * (1.0 if night else 0.3) * (~top[j]).float()[:, None]
+        for mm in (M_CAR, M_BUS):
+            m = mat == mm
+            if not m.any():
+                continue
+            j = torch.nonzero(m).squeeze(1)
+            qj, hj_, ax, fj, cj = q[j], half[j], axis[j], fp[j], color[j]
+            hh = hj_[:, 1] - qj[:, 1]  # height above the body's bottom
+            col = cj * (0.92 + 0.08 * self._fbm(qj[:, 0] + qj[:, 1], qj[:, 2], fj, (0.5,))[:, None])
+            bumper = (hh < 0.18).float()[:, None]
+            col = col * (1 - bumper) + 0.03 * bumper
+            front = (ax == 2) & (qj[:, 2] > 0)
+            rear = (ax == 2) & (qj[:, 2] < 0)
+            ex = hj_[:, 0] - qj[:, 0].abs()  # distance from the side edge
+            lamp = _band(ex, 0.3, 0.18, fj) * _band(hh, 2 * hj_[:, 1] - 0.15, 0.09, fj)
+            plate = _band(qj[:, 0], 0.0, 0.26, fj) * _band(hh, 0.3, 0.06, fj)
+            col = torch.where(front[:, None], col * (1 - lamp[:, None]) + 0.8 * lamp[:, None], col)
+            red = torch.tensor([0.5, 0.02, 0.01], **f32)
+            col = torch.where(rear[:, None], col * (1 - lamp[:, None]) + red * lamp[:, None], col)
+            col = torch.where((front | rear)[:, None], col * (1 - plate[:, None]) + 0.7 * plate[:, None], col)
+            if mm == M_BUS:
+                band_w = _band(hh, 2.0, 0.55, fj) * (1 - _band(qj[:, 2] % 1.3, 0.0, 0.06, fj))
+                col = col * (1 - band_w[:, None]) + 0.04 * band_w[:, None]
+            else:
+                door = _band(qj[:, 2], 0.05, 0.012, fj) * (ax == 0).float()
+                col = col * (1 - 0.6 * door[:, None])
+            alb[j] = col
+            e = torch.zeros_like(col)
+            e = torch.where(front[:, None], lamp[:, None] * torch.tensor([1.0, 0.95, 0.8], **f32) * (6.0 if night else 0.3), e)
+            e = torch.where(rear[:, None], lamp[:, None] * torch.tensor([1.0, 0.05, 0.02], **f32) * (2.0 if night else 0.15), e)
+            emit[j] = e
+        m = mat == M_GLASS
+        if m.any():
+            j = torch.nonzero(m).squeeze(1)
+            qj, hj_, ax, fj, cj = q[j], half[j], axis[j], fp[j], color[j]
+            glass = torch.tensor([0.03, 0.035, 0.045], **f32).expand(len(j), 3)
+            pillar = torch.zeros_like(qj[:, 0])
+            side = ax == 0
+            pillar = torch.where(side, (1 - _band(qj[:, 2], 0, hj_[:, 2] - 0.14, fj)) + _band(qj[:, 2], -0.1, 0.06, fj), pillar)
+            fb = ax == 2
+            pillar = torch.where(fb, 1 - _band(qj[:, 0], 0, hj_[:, 0] - 0.09, fj), pillar)
+            pillar = torch.where(box[j] & (ax == 1), torch.ones_like(pillar), pillar).clamp(0, 1)
+            alb[j] = glass * (1 - pillar[:, None]) + cj * pillar[:, None]
+        m = mat == M_TYRE
+        if m.any():
+            j = torch.nonzero(m).squeeze(1)
+            qj, hj_ = q[j], half[j]
+            rr = torch.sqrt(qj[:, 0] ** 2 + qj[:, 2] ** 2) / hj_[:, 0]
+            capj = cap[j]
+            rim = (_band(rr, 0.0, 0.55, fp[j]) * capj.float())[:, None]
+            alb[j] = 0.025 * (1 - rim) + 0.3 * rim
+        m = (mat == M_SHIRT) | (mat == M_TROUSERS) | (mat == M_TRUNK) | (mat == M_POLE)
+        if m.any():
+            j = torch.nonzero(m).squeeze(1)
+            qj = q[j]
+            n = self._fbm(qj[:, 0] * 2 + qj[:, 2] * 2, qj[:, 1], fp[j], (0.4, 0.1), seed[j])
+            strength = torch.where(mat[j] == M_TRUNK, 0.4, 0.12)
+            alb[j] = color[j] * (1 + strength * n)[:, None]
+        m = mat == M_SKIN
+        if m.any():
+            j = torch.nonzero(m).squeeze(1)
+            qj, hj_ = q[j], half[j]
+            hair = (qj[:, 1] < -0.25 * hj_[:, 0]).float()[:, None]
+            hair_col = torch.tensor([0.05, 0.03, 0.02], **f32) * (1 + (seed[j] % 5)[:, None] * 0.6)
+            alb[j] = color[j] * (1 - hair) + hair_col * hair
+        m = mat == M_LAMP
+        if m.any():
+            j = torch.nonzero(m).squeeze(1)
+            under = (axis[j] == 1) & (q[j, 1] > 0)
+            alb[j] = torch.where(under[:, None], torch.full_like(color[j], 0.8), torch.full_like(color[j], 0.25))
+            if night or self.look.sun[0] < 2.0:
+                emit[j] = under.float()[:, None] * torch.tensor([1.0, 0.8, 0.5], **f32) * 8.0
+        m = mat == M_FOLIAGE
+        if m.any():
+            j = torch.nonzero(m).squeeze(1)
+            qj, fj = q[j], fp[j]
+            n = self._fbm(qj[:, 0] + 0.7 * qj[:, 2], qj[:, 1] - 0.3 * qj[:, 2], fj, (1.2, 0.45, 0.15), seed[j])
+            n2 = self._fbm(qj[:, 2] - 0.5 * qj[:, 0], qj[:, 1] * 1.3, fj, (0.7, 0.25), seed[j] + 5)
+            alb[j] = color[j] * (0.75 + 0.45 * n + 0.3 * n2)[:, None].clamp(min=0.2)
+        return alb.clamp(min=0), emit, normal
+
+
+_EDGES = np.array([[0, 1], [2, 3], [4, 5], [6, 7], [0, 2], [1, 3], [4, 6], [5, 7],
+                   [0, 4], [1, 5], [2, 6], [3, 7]])
+
+
+def _band(x: torch.Tensor, centre, half_width, fp) -> torch.Tensor:
+    """Anti-aliased indicator of |x - centre| < half_width for a pixel footprint ``fp``."""
+    return ((half_width - (x - centre).abs()) / fp + 0.5).clamp(0, 1)
+
+
+def _hit_box(o: torch.Tensor, d: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+    """Ray parameter of the entry into boxes |x| <= h (slab test); inf on a miss. (n, 3) each."""
+    inv = 1.0 / torch.where(d.abs() < 1e-12, torch.full_like(d, 1e-12), d)
+    t1 = (-h - o) * inv
+    t2 = (h - o) * inv
+    tmin = torch.minimum(t1, t2).amax(1)
+    tmax = torch.maximum(t1, t2).amin(1)
+    ok = (tmax >= tmin) & (tmin > NEAR)
+    return torch.where(ok, tmin, torch.full_like(tmin, INF))
+
+
+def _hit_cylinder(o: torch.Tensor, d: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+    """Closed cylinders along local y (radius h[:, 0], half height h[:, 1])."""
+    r, hh = h[:, 0], h[:, 1]
+    a = d[:, 0] ** 2 + d[:, 2] ** 2
+    b = 2 * (o[:, 0] * d[:, 0] + o[:, 2] * d[:, 2])
+    cc = o[:, 0] ** 2 + o[:, 2] ** 2 - r * r
+    disc = b * b - 4 * a * cc
+    sq = disc.clamp(min=0).sqrt()
+    t_side = (-b - sq) / (2 * a).clamp(min=1e-12)
+    y = o[:, 1] + t_side * d[:, 1]
+    side_ok = (disc >= 0) & (a > 1e-12) & (y.abs() <= hh) & (t_side > NEAR)
+    t_side = torch.where(side_ok, t_side, torch.full_like(t_side, INF))
+    dy = torch.where(d[:, 1].abs() < 1e-12, torch.full_like(d[:, 1], 1e-12), d[:, 1])
+    t_cap = torch.minimum((-hh - o[:, 1]) / dy, (hh - o[:, 1]) / dy)
+    px, pz = o[:, 0] + t_cap * d[:, 0], o[:, 2] + t_cap * d[:, 2]
+    cap_ok = (px * px + pz * pz <= r * r) & (t_cap > NEAR)
+    t_cap = torch.where(cap_ok, t_cap, torch.full_like(t_cap, INF))
+    return torch.minimum(t_side, t_cap)
+
+
+def _hit_sphere(o: torch.Tensor, d: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+    r = h[:, 0]
+    a = (d * d).sum(1)
+    b = 2 * (o * d).sum(1)
+    cc = (o * o).sum(1) - r * r
+    disc = b * b - 4 * a * cc
+    t = (-b - disc.clamp(min=0).sqrt()) / (2 * a)
+    return torch.where((disc >= 0) & (t > NEAR), t, torch.full_like(t, INF))

@@ -1,0 +1,189 @@
+"""xvo ingest: timestamp subsampling, audio, rotation, VFR, bad files, resume, CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from xvo.cli import main
+from xvo.data.ingest import IngestOptions, ingest_many, ingest_video, sequence_names
+from xvo.data.sampling import TickSelector, select_nearest
+from xvo.errors import InputError
+from xvo.layout import read_audio, read_image, read_sequence
+
+
+def test_acceptance_dashcam_clip(tmp_path, dashcam):
+    """The real dashcam clip at 10 fps: 89 +- 1 frames, 8.84 s stereo 44.1 kHz audio, meta says so."""
+    src = dashcam
+    assert main(["ingest", str(src), "--out", str(tmp_path), "--fps", "10", "--quiet"]) == 0
+    info = read_sequence(tmp_path, "solidWhiteRight")
+    assert abs(info.num_frames - 89) <= 1
+    audio, rate = read_audio(info.paths.audio)
+    assert rate == 44100 and audio.shape[1] == 2
+    assert audio.shape[0] / rate == pytest.approx(8.84, abs=1e-3)
+    meta = json.loads(info.paths.meta.read_text())
+    assert meta["frames"] == info.num_frames and meta["audio"] is True
+    assert meta["duration"] == pytest.approx(8.84, abs=1e-3) and meta["audio_duration"] == pytest.approx(8.84, abs=1e-3)
+    assert meta["audio_rate"] == 44100 and meta["audio_channels"] == 2
+    assert meta["source_resolution"] == [960, 540] and meta["resolution"] == [640, 360]
+    assert read_image(info.frame_path(0)).shape == (360, 640, 3)
+    # ticks every 0.1 s, nearest frame: times stay within half a source frame of their tick
+    ticks = np.arange(info.num_frames) / 10
+    assert np.abs(info.times - ticks).max() <= 0.02 + 1e-9
+
+
+@pytest.mark.parametrize("times,rate,expected", [
+    ([0.0, 0.1, 0.2, 0.3], 10, [0, 1, 2, 3]),  # same rate keeps everything
+    ([0.0, 0.033, 0.067, 0.1, 0.133, 0.167, 0.2], 10, [0, 3, 6]),
+    ([0.0, 0.2, 0.4], 10, [0, 1, 2]),  # slower source: no duplicates
+    ([5.0, 5.04, 5.09, 5.2], 10, [0, 2, 3]),  # origin is the first frame
+    ([0.0, 0.04, 0.04, 0.12], 10, [0, 3]),  # repeated timestamp ignored
+])
+def test_select_nearest(times, rate, expected):
+    assert select_nearest(times, rate) == expected
+
+
+def test_tick_selector_rejects_bad_rate():
+    with pytest.raises(ValueError):
+        TickSelector(0)
+
+
+@pytest.mark.parametrize("channels", [1, 2])
+def test_audio_mono_duplicated_stereo_kept(tmp_path, make_video, channels):
+    src = make_video(tmp_path / "clip.mp4", n=20, fps=20, audio_channels=channels)
+    r = ingest_video(src, tmp_path / "out", options=IngestOptions(fps=10))
+    assert r.status == "done" and r.frames == 10
+    audio, rate = read_audio(tmp_path / "out/sequences/clip/audio.wav")
+    assert rate == 44100 and audio.shape == (round(r.duration * 44100), 2)
+    if channels == 1:
+        np.testing.assert_array_equal(audio[:, 0], audio[:, 1])
+    # a 440 Hz tone survives the resampling (amplitude ~0.5 in the middle of the clip)
+    mid = audio[audio.shape[0] // 4 : 3 * audio.shape[0] // 4, 0]
+    assert 0.4 < np.abs(mid).max() < 0.6
+    spec = np.abs(np.fft.rfft(mid))
+    assert np.fft.rfftfreq(mid.size, 1 / rate)[spec.argmax()] == pytest.approx(440, abs=5)
+
+
+def test_no_audio_track_means_no_audio_file(tmp_path, make_video):
+    src = make_video(tmp_path / "silent.mp4", n=10, fps=10)
+    ingest_video(src, tmp_path / "out")
+    info = read_sequence(tmp_path / "out", "silent")
+    assert not info.has_audio and not info.paths.audio.exists()
+    assert info.meta["audio"] is False and info.meta["audio_rate"] is None
+
+
+def test_variable_frame_rate_uses_timestamps(tmp_path, make_video):
+    times = [0.0, 0.03, 0.05, 0.2, 0.21, 0.33, 0.5, 0.52]
+    src = make_video(tmp_path / "vfr.mkv", times=times)
+    ingest_video(src, tmp_path / "out")
+    info = read_sequence(tmp_path / "out", "vfr")
+    np.testing.assert_allclose(info.times, [0.0, 0.05, 0.2, 0.33, 0.5], atol=1e-6)
+    # frame content follows the chosen source frames (grey level 10 * source index + 20)
+    levels = [int(np.median(read_image(info.frame_path(i))[:, 10:])) for i in range(info.num_frames)]
+    assert levels == pytest.approx([20, 40, 50, 70, 80], abs=4)
+
+
+@pytest.mark.parametrize("rotation,shape", [(90, (64, 48)), (-90, (64, 48)), (180, (48, 64)), (0, (48, 64))])
+def test_rotation_metadata_applied(tmp_path, make_video, rotation, shape):
+    src = make_video(tmp_path / "rot.mp4", n=5, fps=10, size=(64, 48), rotation=rotation)
+    r = ingest_video(src, tmp_path / "out")
+    img = read_image(tmp_path / "out/sequences/rot/image_2/000000.jpg")
+    assert img.shape[:2] == shape
+    assert r.meta["rotation"] == rotation % 360
+    assert r.meta["resolution"] == [shape[1], shape[0]]
+    # the white bar on the left edge of the coded picture ends up where the rotation puts it
+    bar = {0: img[:, :3], 90: img[-3:, :], 180: img[:, -3:], 270: img[:3, :]}[rotation % 360]
+    assert bar.mean() > 200
+
+
+def test_max_side_resizes_never_enlarges(tmp_path, make_video):
+    src = make_video(tmp_path / "big.mp4", n=3, fps=10, size=(160, 90))
+    r = ingest_video(src, tmp_path / "a", options=IngestOptions(max_side=80))
+    assert r.meta["resolution"] == [80, 45]
+    r = ingest_video(src, tmp_path / "b", options=IngestOptions(max_side=1000))
+    assert r.meta["resolution"] == [160, 90]
+
+
+def test_corrupt_video_clear_error_nothing_left(tmp_path):
+    bad = tmp_path / "garbage.mp4"
+    bad.write_bytes(b"\x00not a video at all" * 100)
+    with pytest.raises(InputError, match=r"garbage\.mp4: cannot open video"):
+        ingest_video(bad, tmp_path / "out")
+    assert not (tmp_path / "out/sequences/garbage").exists()
+    assert not (tmp_path / "out/.ingest-tmp").exists()
+
+
+def test_truncated_video_clear_error_nothing_left(tmp_path, make_video):
+    src = make_video(tmp_path / "full.mkv", n=100, fps=25, size=(64, 48))
+    data = src.read_bytes()
+    cut = tmp_path / "cut.mkv"
+    cut.write_bytes(data[: len(data) // 3])  # Matroska declares its duration up front
+    with pytest.raises(InputError, match=r"cut\.mkv: (truncated|corrupt)"):
+        ingest_video(cut, tmp_path / "out")
+    assert not (tmp_path / "out/sequences/cut").exists()
+    assert not (tmp_path / "out/.ingest-tmp").exists()
+
+
+def test_truncated_real_clip(tmp_path, dashcam):
+    src = dashcam
+    cut = tmp_path / "cut.mp4"
+    cut.write_bytes(src.read_bytes()[:300_000])
+    with pytest.raises(InputError, match=r"truncated video: decoded [0-9.]+ s of the declared 8.84 s"):
+        ingest_video(cut, tmp_path / "out")
+    assert not (tmp_path / "out/sequences").exists() or not any((tmp_path / "out/sequences").iterdir())
+
+
+def test_many_resumable_parallel_and_failures_isolated(tmp_path, make_video, capsys):
+    vids = tmp_path / "videos"
+    (vids / "a").mkdir(parents=True)
+    (vids / "b").mkdir()
+    make_video(vids / "a" / "drive.mp4", n=10, fps=10)
+    make_video(vids / "b" / "drive.mp4", n=12, fps=10)  # same stem: disambiguated names
+    make_video(vids / "other clip.mkv", n=8, fps=10)
+    (vids / "broken.mp4").write_bytes(b"junk")
+    (vids / "notes.txt").write_text("not a video")
+    out = tmp_path / "out"
+    rc = main(["ingest", str(vids), "--out", str(out), "--workers", "2", "--quiet"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "broken.mp4: cannot open video" in err and "Traceback" not in err
+    seqs = sorted(p.name for p in (out / "sequences").iterdir())
+    assert len(seqs) == 3 and "other_clip" in seqs
+    assert sum(s.startswith("drive-") for s in seqs) == 2
+    stamp = {s: (out / "sequences" / s / "meta.json").stat().st_mtime_ns for s in seqs}
+    results = ingest_many([vids / "a", vids / "b", vids / "other clip.mkv"], out, progress=False)
+    assert [r.status for r in results] == ["skipped"] * 3
+    assert stamp == {s: (out / "sequences" / s / "meta.json").stat().st_mtime_ns for s in seqs}
+
+
+def test_resume_after_interrupted_run_discards_partial(tmp_path, make_video):
+    src = make_video(tmp_path / "v.mp4", n=10, fps=10)
+    out = tmp_path / "out"
+    # a killed run leaves a scratch folder and possibly an incomplete sequence without meta.json
+    (out / ".ingest-tmp" / "v.abc").mkdir(parents=True)
+    (out / "sequences" / "v" / "image_2").mkdir(parents=True)
+    r = ingest_video(src, out)
+    assert r.status == "done" and read_sequence(out, "v").num_frames == 10
+
+
+def test_name_clash_with_other_source_is_an_error(tmp_path, make_video):
+    (tmp_path / "x").mkdir()
+    (tmp_path / "y").mkdir()
+    a = make_video(tmp_path / "x" / "v.mp4", n=5, fps=10)
+    b = make_video(tmp_path / "y" / "v.mp4", n=5, fps=10)
+    ingest_video(a, tmp_path / "out")
+    with pytest.raises(InputError, match="already exists from another source"):
+        ingest_video(b, tmp_path / "out")
+
+
+def test_sequence_names_sanitised_and_unique(tmp_path):
+    names = sequence_names([tmp_path / "a b#c.mp4", tmp_path / "x/dup.mp4", tmp_path / "y/dup.mp4"])
+    assert names[0] == "a_b_c"
+    assert names[1] != names[2] and all(n.startswith("dup-") for n in names[1:])
+
+
+def test_cli_missing_input(tmp_path, capsys):
+    assert main(["ingest", str(tmp_path / "nope.mp4"), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert "nope.mp4: no such video file or folder" in capsys.readouterr().err
