@@ -2,13 +2,10 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
-
-REPO = Path(__file__).resolve().parents[1]
-SHARED_DATA = Path(os.environ.get("XVO_SHARED_DATA", REPO.parent / "shared" / "data"))
+from realdata import SHARED_DATA, shared_file  # noqa: F401  (re-exported for old imports)
 
 
 def _keep_tests_light() -> None:
@@ -30,11 +27,3 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"real data not found at {SHARED_DATA} (set XVO_SHARED_DATA or place ../shared/data)")
     return SHARED_DATA
-
-
-def shared_file(relative: str) -> Path:
-    """A file under ../shared/data, or skip naming the missing file."""
-    p = SHARED_DATA / relative
-    if not p.exists():
-        pytest.skip(f"real data file not found: {p}")
-    return p

@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 from xvo import fisher as mf
 from xvo.geometry import project_to_so3
 
-from conftest import shared_file
+from realdata import shared_file
 
 DTYPES = [torch.float32, torch.float64]
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from conftest import shared_file
+from realdata import shared_file
 from xvo.errors import InputError
 from xvo.geometry import make_pose
 from xvo.trajectory import detect_format, read_kitti, read_trajectory, read_tum, write_kitti, write_trajectory, write_tum

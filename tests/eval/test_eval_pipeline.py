@@ -77,6 +77,16 @@ def test_vectorised_metrics_match_the_reference_loop_on_synthetic_paths(bench, t
                 assert ours["sequences"][s][key] == pytest.approx(value, rel=1e-9, abs=1e-12), (s, key)
 
 
+@pytest.mark.parametrize("mode, t_rel, se", [("none", 25.0, 0.2), ("scale", 0.0, 0.0), ("step-scale", 0.0, 0.0)])
+def test_straight_line_scaled_by_1_25_through_evaluate(traj, mode, t_rel, se):
+    gt = traj.straight_line(1001)
+    pred = gt.copy()
+    pred[:, :3, 3] *= 1.25
+    m = evaluate({"line": gt}, {"line": pred}, align=mode)["mean"]
+    assert m["t_rel"] == pytest.approx(t_rel, abs=0.3 if t_rel else 1e-9)
+    assert m["scale_error"] == pytest.approx(se, abs=1e-3 if se else 1e-9)
+
+
 # ----------------------------------------------------------------------------- protocols
 
 

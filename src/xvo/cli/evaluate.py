@@ -21,7 +21,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "evaluate",
         help="evaluate predicted trajectories against ground truth (t_rel, r_rel, ATE, RPE, se)",
-        description="Evaluate predicted trajectories against ground truth: KITTI t_rel / r_rel, "
+        description="Evaluate predicted trajectories against ground truth: KITTI t_rel / r_rel,\n"
         "ATE, RPE and scale error, printed as a table; metrics.json / metrics.csv with --out.",
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,

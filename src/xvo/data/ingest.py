@@ -20,6 +20,7 @@ finished videos, and a failed (corrupt, truncated) video leaves nothing behind.
 from __future__ import annotations
 
 import hashlib
+import multiprocessing
 import os
 import re
 import shutil
@@ -388,7 +389,8 @@ def ingest_many(inputs: Iterable[str | Path], out_root: str | Path, options: Ing
             results.append(_ingest_one(job))
             bar.update()
     else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        # spawn, not fork: a forked child of a process that ran FFmpeg/OpenMP threads can deadlock
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             futures = [pool.submit(_ingest_one, job) for job in jobs]
             for fut in as_completed(futures):
                 results.append(fut.result())

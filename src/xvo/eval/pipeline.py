@@ -139,7 +139,7 @@ def _select(gt: _Side, pred: _Side, seqs: Sequence[str] | None) -> list[tuple[st
             extra.sort(key=_natural_key)
             raise InputError(
                 f"{pred.where} has {', '.join(e + '.txt' for e in extra)} without ground truth in "
-                f"{gt.where}; select the sequences to evaluate with --seqs"
+                f"{gt.where}; select the sequences to evaluate with --seqs (seqs=[...] in Python)"
             )
         seqs = sorted(pred.items, key=_natural_key)
     for side in (gt, pred):

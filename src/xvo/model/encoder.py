@@ -23,12 +23,33 @@ up-sampled coarser one.
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 from .config import EncoderConfig
 from .correlation import correlation, resize_flow, warp
+
+
+def init_msra(module: nn.Module, slope: float = 0.1) -> None:
+    """He (MSRA) init for every conv in ``module``, biases zero.
+
+    PyTorch's default conv init shrinks the signal by ~sqrt(3) per layer: through the 18-conv
+    pyramid the encoder output hardly depends on the input and nothing can be learned.
+    """
+    gain = math.sqrt(2.0 / (1.0 + slope**2))
+    for m in module.modules():
+        if isinstance(m, (nn.Conv1d, nn.Conv2d, nn.ConvTranspose2d)):
+            k = math.prod(m.kernel_size)
+            if isinstance(m, nn.ConvTranspose2d):  # each output sees in * k / stride^2 inputs
+                fan_in = m.in_channels * k / math.prod(m.stride)
+            else:
+                fan_in = m.in_channels // m.groups * k
+            nn.init.normal_(m.weight, std=gain / math.sqrt(fan_in))
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
 
 
 def conv(cin: int, cout: int, k: int = 3, stride: int = 1, dilation: int = 1, act: bool = True) -> nn.Module:
@@ -69,6 +90,9 @@ class DenseEstimator(nn.Module):
         self.out_channels = c
         self.flow = nn.Conv2d(c, 2, 3, padding=1)
         self.mask = nn.Conv2d(c, 1, 3, padding=1)
+        init_msra(self)
+        for head in (self.flow, self.mask):  # start from ~zero flow and an open (0.5) mask
+            head.weight.data.mul_(0.1)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(B, cin, h, w) -> features (B, out_channels, h, w), flow (B, 2, h, w), mask logits (B, 1, h, w)."""
@@ -84,6 +108,7 @@ class OcclusionWarp(nn.Module):
         super().__init__()
         self.conv = nn.Conv2d(channels, channels, 3, padding=1)
         self.tradeoff = nn.Conv2d(upfeat, channels, 3, padding=1)
+        init_msra(self, slope=1.0)  # linear layers
 
     def forward(self, f2: torch.Tensor, flow: torch.Tensor, mask: torch.Tensor, upfeat: torch.Tensor) -> torch.Tensor:
         return self.conv(warp(f2, flow)) * torch.sigmoid(mask) + self.tradeoff(upfeat)
@@ -96,6 +121,7 @@ class UpFeat(nn.Module):
         super().__init__()
         self.deconv = nn.ConvTranspose2d(cin, cout, 4, 2, 1)
         self.act = nn.LeakyReLU(0.1)
+        init_msra(self)
 
     def forward(self, x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
         return self.act(self.deconv(x))[..., : size[0], : size[1]]
@@ -113,6 +139,7 @@ class Stage1(nn.Module):
         ch, nd, uf = cfg.pyramid, (2 * cfg.md1 + 1) ** 2, cfg.upfeat
         self.md = cfg.md1
         self.pyramid = Pyramid(3, ch)
+        init_msra(self.pyramid)
         self.estimators = nn.ModuleList()  # index 0 = level 6 ... 4 = level 2
         self.upfeats = nn.ModuleList()
         self.warps = nn.ModuleList()
@@ -131,6 +158,8 @@ class Stage1(nn.Module):
             c = g
         layers.append(nn.Conv2d(c, 2, 3, padding=1))
         self.context = nn.Sequential(*layers)
+        init_msra(self.context)
+        layers[-1].weight.data.mul_(0.1)
 
     def forward(self, im1: torch.Tensor, im2: torch.Tensor):
         """Frames (B, 3, H, W) -> (pyramids of both frames, flow at 1/4 (B, 2, H/4, W/4), mask logits (B, 1, H/4, W/4))."""
@@ -162,6 +191,7 @@ class Stage2(nn.Module):
         ch, nd, uf = cfg.pyramid, (2 * cfg.md2 + 1) ** 2, cfg.upfeat
         self.md = cfg.md2
         self.pyramid = Pyramid(4, ch)
+        init_msra(self.pyramid)
         self.estimators = nn.ModuleList()  # levels 6 ... 3
         self.upfeats = nn.ModuleList()
         self.warps = nn.ModuleList()
@@ -218,4 +248,4 @@ class FlowEncoder(nn.Module):
         return self.stage2(im1, im2, p1, p2, flow, mask)
 
 
-__all__ = ["DenseEstimator", "FlowEncoder", "OcclusionWarp", "Pyramid", "Stage1", "Stage2", "conv"]
+__all__ = ["DenseEstimator", "FlowEncoder", "OcclusionWarp", "Pyramid", "Stage1", "Stage2", "conv", "init_msra"]

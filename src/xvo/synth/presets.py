@@ -7,7 +7,7 @@ scale and a random generator into the concrete :class:`SceneSettings` of one seq
 >>> p = get_preset("kitti")
 >>> s = draw_settings(p, 0.25, np.random.default_rng(0))
 >>> (s.width, s.height), round(float(s.K[0, 0]), 1)
-((310, 94), 179.7)
+((310, 94), 179.6)
 """
 
 from __future__ import annotations

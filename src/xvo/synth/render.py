@@ -98,8 +98,12 @@ class Frame:
 
 
 def _noise_texture(seed: int = 12345, n: int = 256) -> torch.Tensor:
+    """A periodic random texture (1, 1, n + 1, n + 1): the last row and column repeat the first,
+    so bilinear sampling with align_corners wraps seamlessly."""
     g = np.random.default_rng(seed)
-    return torch.from_numpy(g.random((n, n)).astype(np.float32))
+    a = g.random((n, n)).astype(np.float32)
+    a = np.pad(a, ((0, 1), (0, 1)), mode="wrap")
+    return torch.from_numpy(a)[None, None]
 
 
 class Renderer:
@@ -285,11 +289,11 @@ class Renderer:
             pv = bt[k_of, 2] + torch.div(local, w_k, rounding_mode="floor")
             pix = pv * self.W + pu
             xn, yn = self.xn[pu], self.yn[pv]
-            Ak = A_t[k_of]
-            dl = Ak[:, :, 0] * xn[:, None] + Ak[:, :, 1] * yn[:, None] + Ak[:, :, 2]
-            olk = ol_t[k_of]
+            Ak = torch.repeat_interleave(A_t, areas, 0)
+            dl = torch.addcmul(torch.addcmul(Ak[:, :, 2], Ak[:, :, 0], xn[:, None]), Ak[:, :, 1], yn[:, None])
+            olk = torch.repeat_interleave(ol_t, areas, 0)
             kinds = self.world.prim_type[idx]
-            half = self.prim_half_t[torch.from_numpy(idx).to(self.dev)][k_of]
+            half = torch.repeat_interleave(self.prim_half_t[torch.from_numpy(idx).to(self.dev)], areas, 0)
             t_el = torch.full_like(xn, INF)
             for kind, fn in ((BOX, _hit_box), (CYLINDER, _hit_cylinder), (SPHERE, _hit_sphere)):
                 ks = np.nonzero(kinds == kind)[0]
@@ -363,19 +367,12 @@ class Renderer:
     # ------------------------------------------------------------------ appearance
 
     def _tex(self, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        """Smooth value noise in [0, 1] at texel coordinates (u, v) (256-periodic)."""
-        iu, iv = torch.floor(u), torch.floor(v)
-        fu, fv = u - iu, v - iv
-        fu = fu * fu * (3 - 2 * fu)
-        fv = fv * fv * (3 - 2 * fv)
-        iu, iv = iu.long() & 255, iv.long() & 255
-        iu1, iv1 = (iu + 1) & 255, (iv + 1) & 255
-        flat = self.tex.reshape(-1)
-        a = flat[iv * 256 + iu]
-        b = flat[iv * 256 + iu1]
-        c = flat[iv1 * 256 + iu]
-        d = flat[iv1 * 256 + iu1]
-        return (a + (b - a) * fu) + ((c + (d - c) * fu) - (a + (b - a) * fu)) * fv
+        """Bilinear value noise in [0, 1] at texel coordinates (u, v) (256-periodic)."""
+        g = torch.stack([torch.remainder(u, 256.0), torch.remainder(v, 256.0)], -1)
+        g = g * (2.0 / 256.0) - 1.0
+        out = torch.nn.functional.grid_sample(self.tex, g.view(1, 1, -1, 2), mode="bilinear",
+                                              padding_mode="border", align_corners=True)
+        return out.view(-1)
 
     def _fbm(self, x, y, fp, scales, seed=0.0):
         """Sum of noise octaves at wavelengths ``scales`` (metres), faded out where an octave's
@@ -423,12 +420,12 @@ class Renderer:
             light = light + self._night_lights(i, X, normal, hit)
         col = albedo * light + emit
         # Sky and haze.
-        sky = self._sky(dn)
         dist = tt * d.norm(dim=1)
         fog = 1 - torch.exp(-dist / L.visibility)
-        fogc = torch.tensor(L.fog, **f32) * (1.0 if not L.night else 1.0)
-        col = col * (1 - fog[:, None]) + fogc * fog[:, None]
-        col = torch.where(hit[:, None], col, sky)
+        col = col * (1 - fog[:, None]) + torch.tensor(L.fog, **f32) * fog[:, None]
+        si = torch.nonzero(~hit).squeeze(1)
+        if len(si):
+            col[si] = self._sky(dn[si])
         return col * L.exposure
 
     def _sky(self, dn: torch.Tensor) -> torch.Tensor:
