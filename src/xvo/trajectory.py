@@ -13,6 +13,8 @@ is not orthonormal, an empty file. Writers are atomic.
 
 from __future__ import annotations
 
+import io
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -41,16 +43,19 @@ class Trajectory:
         return len(self.poses)
 
 
-def _numeric_lines(path: Path) -> tuple[list[int], list[list[str]]]:
-    """Line numbers (1-based) and whitespace-split fields of non-blank, non-comment lines."""
+def _read_text(path: Path) -> str:
     try:
-        text = path.read_text()
+        return path.read_text()
     except FileNotFoundError:
         raise InputError("no such file", path) from None
     except IsADirectoryError:
         raise InputError("is a directory, expected a trajectory file", path) from None
     except UnicodeDecodeError:
         raise InputError("not a text file", path) from None
+
+
+def _numeric_lines(text: str, path: Path) -> tuple[list[int], list[list[str]]]:
+    """Line numbers (1-based) and whitespace-split fields of non-blank, non-comment lines."""
     numbers, fields = [], []
     for i, line in enumerate(text.splitlines(), 1):
         stripped = line.strip()
@@ -63,14 +68,52 @@ def _numeric_lines(path: Path) -> tuple[list[int], list[list[str]]]:
     return numbers, fields
 
 
-def _parse_table(path: Path, ncols: int, what: str) -> tuple[np.ndarray, list[int]]:
-    """Parse into an (N, ncols) float64 table; every problem names its line."""
-    line_numbers, fields = _numeric_lines(path)
+def _data_line_numbers(text: str) -> list[int]:
+    return [i for i, line in enumerate(text.splitlines(), 1) if line.strip() and not line.strip().startswith("#")]
+
+
+def _parse_table(path: Path, ncols: int, what: str) -> tuple[np.ndarray, "_LazyLines"]:
+    """Parse into an (N, ncols) float64 table; every problem names its line.
+
+    The common case (a well-formed file) goes through NumPy's C parser; only a file
+    that fails it is parsed line by line, to say which line is wrong."""
+    text = _read_text(path)
+    table = None
+    if "," not in text:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # loadtxt warns on empty input
+                table = np.loadtxt(io.StringIO(text), ndmin=2, comments="#", dtype=np.float64)
+        except ValueError:
+            table = None
+    if table is None or table.shape[0] == 0 or table.shape[1] != ncols:
+        table = _parse_table_slowly(text, path, ncols, what)
+    bad = ~np.isfinite(table).all(1)
+    if bad.any():
+        raise InputError("NaN or infinite value", path, _data_line_numbers(text)[int(np.argmax(bad))])
+    return table, _LazyLines(text)
+
+
+class _LazyLines:
+    """Line numbers of the data lines, computed only when an error needs one."""
+
+    def __init__(self, text: str):
+        self._text = text
+        self._lines: list[int] | None = None
+
+    def __getitem__(self, i: int) -> int:
+        if self._lines is None:
+            self._lines = _data_line_numbers(self._text)
+        return self._lines[i]
+
+
+def _parse_table_slowly(text: str, path: Path, ncols: int, what: str) -> np.ndarray:
+    line_numbers, fields = _numeric_lines(text, path)
     for ln, f in zip(line_numbers, fields):
         if len(f) != ncols:
             raise InputError(f"expected {ncols} numbers ({what}), found {len(f)}", path, ln)
     try:
-        table = np.array(fields, dtype=np.float64)
+        return np.array(fields, dtype=np.float64)
     except ValueError:
         for ln, f in zip(line_numbers, fields):
             for tok in f:
@@ -79,13 +122,9 @@ def _parse_table(path: Path, ncols: int, what: str) -> tuple[np.ndarray, list[in
                 except ValueError:
                     raise InputError(f"not a number: {tok!r}", path, ln) from None
         raise
-    bad = ~np.isfinite(table).all(1)
-    if bad.any():
-        raise InputError("NaN or infinite value", path, line_numbers[int(np.argmax(bad))])
-    return table, line_numbers
 
 
-def _check_rotations(R: np.ndarray, path: Path, line_numbers: list[int]) -> None:
+def _check_rotations(R: np.ndarray, path: Path, line_numbers: "_LazyLines") -> None:
     err = orthonormality_error(R)
     det = np.linalg.det(R)
     bad = (err > ORTHONORMAL_TOL) | (det <= 0)
@@ -132,7 +171,7 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 def detect_format(path: str | Path) -> Format:
     """'kitti' or 'tum' from the column count of the first data line."""
     path = Path(path)
-    lines, fields = _numeric_lines(path)
+    lines, fields = _numeric_lines(_read_text(path), path)
     n = len(fields[0])
     if n == 12:
         return "kitti"
