@@ -102,6 +102,39 @@ def test_matches_independent_quadrature(s):
     assert abs(float(out["entropy"]) - ref_h) < 1e-10
 
 
+def _mp_reference(s, dps: int = 20) -> tuple[float, list[float], float]:
+    """The same three representations at `dps` digits with mpmath (for large s, where scipy's
+    adaptive quadrature gives up)."""
+    mp = pytest.importorskip("mpmath")
+    with mp.workdps(dps):
+        s = [mp.mpf(v) for v in s]
+        m = max(1, math.ceil(math.log(8 * max(float(s[0] + s[1]), 1.0), 4)))
+        edges = ([mp.mpf(0)] + [mp.mpf(4) ** -p for p in range(m, 0, -1)] + [mp.mpf(1)]
+                 + [2 - mp.mpf(4) ** -p for p in range(1, m + 1)] + [mp.mpf(2)])
+        zt = []
+        for k in range(3):
+            i, j = sorted((q for q in range(3) if q != k), key=lambda q: -s[q])
+            a, b, lam = s[i] - s[j], s[i] + s[j], s[j] + s[k]
+
+            def g(t, a=a, b=b, lam=lam):
+                return (mp.besseli(0, a * t / 2) * mp.exp(-a * t / 2) * mp.besseli(0, b * (2 - t) / 2)
+                        * mp.exp(-b * (2 - t) / 2) * mp.exp(-lam * t))
+
+            zt.append((mp.quad(g, edges) / 2, mp.quad(lambda t, g=g: t * g(t), edges) / 2))
+        log_z = mp.log(zt[0][0])
+        return (float(sum(s) + log_z), [float(1 - t / z) for z, t in zt],
+                float(log_z + sum(s[k] * zt[k][1] / zt[k][0] for k in range(3))))
+
+
+@pytest.mark.parametrize("s", [[1e4, 1e4, 1e4], [4674.7, 4658.9, -4651.1], [1e4, 1.0, 0.0]])
+def test_matches_mpmath_for_large_s(s):
+    ref_lc, ref_g, ref_h = _mp_reference(s)
+    out = mf._evaluate(torch.tensor([s], dtype=torch.float64))
+    assert abs(float(out["log_c"]) - ref_lc) < 1e-13 * abs(ref_lc)
+    assert np.abs(out["grad"][0].numpy() - np.array(ref_g)).max() < 1e-12
+    assert abs(float(out["entropy"]) - ref_h) < 1e-10
+
+
 def test_small_s_series():
     # c = 1 + (s1^2 + s2^2 + s3^2)/6 + s1 s2 s3 / 6 + O(s^4)
     s = torch.tensor([[1e-3, 7e-4, -2e-4], [2e-3, 2e-3, 2e-3], [1e-4, 0.0, 0.0]], dtype=torch.float64)
@@ -143,8 +176,8 @@ def test_float32_no_overflow_up_to_1e4():
     assert (h.double() - ref["entropy"]).abs().max() < 1e-4
 
 
-def test_regression_float32_nodes_near_two_not_rounded():
-    # Lambda = s1 + s3 = 0: the mass sits at t -> 2, where 2 - t must not be rounded from t in float32.
+def test_float32_matches_float64_where_lambda_vanishes():
+    # Lambda = s1 + s3 ~ 0 (s1 = s2 = -s3): no decay in t, the whole of [0, 2] carries mass.
     s = [[3e3, 3e3, -3e3], [800.0, 800.0, -799.0]]
     a = mf._evaluate(torch.tensor(s, dtype=torch.float32))
     b = mf._evaluate(torch.tensor(s, dtype=torch.float64))

@@ -76,10 +76,12 @@ TAU_U = -5.668
 RHO = 1.025
 """Over-regularisation of log c in the loss (method.md section 3; caps the concentration)."""
 
-# Gauss-Legendre points per panel: ~1e-8 absolute error in log c for float32, ~1e-15 for float64.
-_POINTS = {torch.float32: 8, torch.float64: 16}
-_RATIO = 4.0  # geometric panel ratio toward both ends of [0, 2]
+# (geometric panel ratio, Gauss-Legendre points per panel): quadrature error in log c below
+# 1e-7 (float32) and 1e-15 relative (float64) over 0 <= s <= 1e4.
+_SCHEME = {torch.float32: (4.0, 8), torch.float64: (4.0, 16)}
 _MAX_LEVELS = 60
+_EXP_CAP = {torch.float32: 60.0, torch.float64: 600.0}
+_MAX_CANDIDATES = 1 << 21  # sampler memory bound per rejection round
 
 # q(x) = 1 - I1(x)/I0(x) ~ sum_k c_k x^-k (exact rationals from the Hankel expansions);
 # used for x >= x0, where it is accurate to ~5e-9 (float32, 8 terms) / ~3e-16 (float64, 12 terms)
@@ -94,33 +96,31 @@ _NODE_CACHE: dict[tuple, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
 # ----------------------------------------------------------------------------- quadrature
 
 
-def _levels(smax: float) -> int:
-    """Number m of geometric levels per end: 4^m >= 8 (s1 + s2), at least 1."""
+def _levels(smax: float, ratio: float) -> int:
+    """Number m of geometric levels: ratio^m >= 8 (s1 + s2), at least 1."""
     if not math.isfinite(smax):
         raise ValueError(f"matrix-Fisher: singular values must be finite, got max(s1 + s2) = {smax}")
     if smax <= 1 / 32:
         return 1
-    return min(_MAX_LEVELS, max(1, math.ceil(math.log(8.0 * smax) / math.log(_RATIO) - 1e-12)))
+    return min(_MAX_LEVELS, max(1, math.ceil(math.log(8.0 * smax) / math.log(ratio) - 1e-12)))
 
 
 def _nodes(m: int, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Fixed node set on [0, 2]: t (N,), 2 - t (N,) (exact, not rounded from t), weights (N,).
+    """Fixed node set on [0, 2]: t (T,), 2 - t (T,) (exact, not rounded from t), weights (T,).
 
-    Panels: 0, 4^-m, ..., 1/4, 1, 2 - 1/4, ..., 2 - 4^-m, 2, each with the Gauss-Legendre rule.
+    Panels 0, r^-m, ..., 1/r, 1, 2, each with the Gauss-Legendre rule (r, points from _SCHEME).
     Built in float64 and cached per (m, dtype, device)."""
     key = (m, dtype, device)
     hit = _NODE_CACHE.get(key)
     if hit is not None:
         return hit
-    x, w = np.polynomial.legendre.leggauss(_POINTS[dtype])
-    edges = np.array([0.0] + [_RATIO ** -p for p in range(m, 0, -1)] + [1.0])
+    ratio, points = _SCHEME[dtype]
+    x, w = np.polynomial.legendre.leggauss(points)
+    edges = np.array([0.0] + [ratio**-p for p in range(m, 0, -1)] + [1.0, 2.0])
     lo, hi = edges[:-1, None], edges[1:, None]
-    half_t = ((hi - lo) / 2 * x + (hi + lo) / 2).ravel()  # nodes on [0, 1]
-    half_w = ((hi - lo) / 2 * w).ravel()
-    # mirror: [1, 2] nodes are 2 - (nodes on [0, 1]); their complements 2 - t are the [0, 1] nodes
-    t = np.concatenate([half_t, 2.0 - half_t[::-1]])
-    tc = np.concatenate([2.0 - half_t, half_t[::-1]])
-    wt = np.concatenate([half_w, half_w[::-1]])
+    t = ((hi - lo) / 2 * x + (hi + lo) / 2).ravel()
+    tc = ((hi - lo) / 2 * -x + (2.0 - (hi + lo) / 2)).ravel()  # 2 - t without rounding t first
+    wt = ((hi - lo) / 2 * w).ravel()
     out = tuple(torch.as_tensor(v, dtype=dtype, device=device) for v in (t, tc, wt))
     _NODE_CACHE[key] = out
     return out
@@ -129,12 +129,17 @@ def _nodes(m: int, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tens
 def _one_minus_bessel_ratio(x: torch.Tensor, i0e_x: torch.Tensor) -> torch.Tensor:
     """q(x) = 1 - I1(x)/I0(x) for x >= 0, same shape, accurate to a few ulp relative."""
     x0, terms = _Q_SWITCH[x.dtype]
-    direct = 1.0 - torch.special.i1e(x) / i0e_x
-    y = 1.0 / torch.clamp(x, min=x0)
+    small = x < x0
+    any_small, all_small = bool(small.any()), bool(small.all())  # skip a branch nobody needs
+    direct = 1.0 - torch.special.i1e(x) / i0e_x if any_small else None
+    if all_small:
+        return direct
+    y = torch.clamp(x, min=x0).reciprocal_()
     series = torch.full_like(y, _Q_SERIES[terms - 1])
     for c in reversed(_Q_SERIES[: terms - 1]):
-        series = torch.addcmul(torch.full((), c, dtype=y.dtype, device=y.device), series, y)
-    return torch.where(x < x0, direct, series * y)
+        series.mul_(y).add_(c)
+    series.mul_(y)
+    return series if direct is None else torch.where(small, direct, series)
 
 
 def _canonical(s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -167,13 +172,16 @@ def _evaluate(s: torch.Tensor, need_moments: bool = True) -> dict[str, torch.Ten
     lam = torch.clamp(s1 + s3, min=0.0)  # >= 0 exactly for proper s; clamp rounding
     a = torch.clamp(s2 - s3, min=0.0)
     b = torch.clamp(s2 + s3, min=0.0)
-    m = _levels(float((s1 + s2).max()))
+    m = _levels(float((s1 + s2).max()), _SCHEME[s.dtype][0])
     t, tc, w = _nodes(m, s.dtype, s.device)
     alpha = (0.5 * a)[:, None] * t  # (N, T)
     beta = (0.5 * b)[:, None] * tc
     i0a = torch.special.i0e(alpha)
     i0b = torch.special.i0e(beta)
-    g = i0a * i0b * torch.exp(-lam[:, None] * t)
+    # the clamp keeps g and its products normal numbers (denormals slow every op tenfold);
+    # it changes Z by < exp(-cap) relative to its tail, far below the rounding of Z
+    cap = _EXP_CAP[s.dtype]
+    g = i0a * i0b * torch.exp(torch.clamp(lam[:, None] * t, max=cap).neg_())
     m0 = g @ w
     log_z = torch.log(0.5 * m0)
     out["log_c"] = s1 + s2 + s3 + log_z
@@ -273,6 +281,9 @@ def proper_svd(A: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tenso
     which stays finite where singular values coincide (A = 0, A = 20 I): only s enters
     the graph, as the loss needs."""
     _check_matrix(A, "proper_svd")
+    if A.dtype in (torch.float16, torch.bfloat16):  # no half-precision SVD kernels
+        U, s, V = proper_svd(A.float())
+        return U.to(A.dtype), s.to(A.dtype), V.to(A.dtype)
     with torch.no_grad():
         U, _, Vh = torch.linalg.svd(A)
         V = Vh.transpose(-1, -2)
@@ -370,7 +381,7 @@ def _bingham_b(lam: torch.Tensor, iters: int = 80) -> torch.Tensor:
 def _sample_bingham(lam: torch.Tensor, n: int, generator: torch.Generator | None) -> torch.Tensor:
     """n unit 4-vectors per row with density prop. to exp(-sum_i lam_i x_i^2), (N, 4) lam >= 0
     -> (N, n, 4). Rejection from the angular central Gaussian envelope of Kent, Ganeiber and
-    Mardia (2018), acceptance >= ~50 % at any concentration; rows are drawn together."""
+    Mardia (2013), acceptance >= 44 % at any concentration; rows are drawn together."""
     q = 4.0
     rows = lam.shape[0]
     b = _bingham_b(lam)
@@ -380,7 +391,9 @@ def _sample_bingham(lam: torch.Tensor, n: int, generator: torch.Generator | None
     filled = torch.zeros(rows, dtype=torch.long, device=lam.device)
     row_idx = torch.arange(rows, device=lam.device)[:, None]
     while bool((filled < n).any()):
-        k = int((n - filled).max()) * 2 + 16  # about twice what is missing: one or two rounds
+        # acceptance is >= 44 % (measured over 0 <= s <= 1e4): ask for 2.3x what is missing,
+        # capped so that one round holds at most ~2M candidates whatever B and n are
+        k = min(math.ceil(2.3 * int((n - filled).max())) + 16, max(64, _MAX_CANDIDATES // rows))
         z = torch.randn(rows, k, 4, dtype=lam.dtype, device=lam.device, generator=generator)
         y = z / torch.sqrt(omega)[:, None, :]
         x = y / torch.linalg.vector_norm(y, dim=-1, keepdim=True)

@@ -74,3 +74,50 @@ def dashcam(shared_data: Path) -> Path:
     if not p.is_file():
         pytest.skip(f"real data file not found: {p}")
     return p
+
+
+def build_sequence(root: Path, seq: str = "00", n: int = 5, size: tuple[int, int] = (40, 64), fps: float = 10.0,
+                   poses: bool = True, audio: bool = True, mask: bool = False, depth: bool = False,
+                   flow: bool = False, seed: int = 0) -> np.ndarray:
+    """A hand-made sequence in the common layout: textured frames, forward motion with a yaw
+    turn, a 1 kHz audio ramp, and optional dense labels. Returns the absolute poses (n, 4, 4)."""
+    from xvo import layout
+    from xvo.geometry import euler_to_rotation, make_pose
+
+    rng = np.random.default_rng(seed)
+    H, W = size
+    sp = layout.SequencePaths(Path(root), seq)
+    for i in range(n):
+        img = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
+        layout.write_image(sp.image_dir / layout.frame_name(i), img)
+        if mask:
+            m = np.zeros((H, W), np.uint8)
+            m[: H // 2, : W // 3] = 1
+            m[H // 2 :, -W // 4 :] = 2
+            layout.write_mask(sp.mask_dir / layout.frame_name(i), m)
+        if depth:
+            d = np.tile(np.linspace(2.0, 50.0, W), (H, 1)) + i
+            d[0, 0] = 0
+            layout.write_depth(sp.depth_dir / layout.frame_name(i), d)
+        if flow and i < n - 1:
+            yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+            f = np.stack([0.1 * xx - 2.0, 0.05 * yy + 1.0], -1)
+            v = np.ones((H, W), bool)
+            v[:, :2] = False
+            layout.write_flow(sp.flow_dir / layout.frame_name(i), f, v)
+    times = np.arange(n) / fps
+    layout.write_times(sp.times, times)
+    angles = np.stack([np.zeros(n), np.linspace(0, 20, n), np.linspace(0, 4, n)], 1)
+    T = make_pose(euler_to_rotation(angles, degrees=True), np.stack([0.3 * np.arange(n), np.zeros(n), np.arange(n) * 1.5], 1))
+    if poses:
+        layout.write_poses(root, seq, T)
+    if audio:
+        t = np.arange(int(round((times[-1] + 1 / fps) * layout.AUDIO_RATE))) / layout.AUDIO_RATE
+        left = 0.5 * np.sin(2 * np.pi * 1000 * t) * (t / t[-1])
+        layout.write_audio(sp.audio, np.stack([left, 0.25 * np.ones_like(t)], 1))
+    return T
+
+
+@pytest.fixture
+def make_sequence():
+    return build_sequence

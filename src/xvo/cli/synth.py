@@ -28,6 +28,8 @@ def register(subparsers) -> None:
     p.add_argument("--exact", action="store_true", help="also write float32 .npy depth and flow")
     p.add_argument("--time-of-day", choices=("day", "dusk", "night"), default=None)
     p.add_argument("--weather", choices=("clear", "overcast", "rain", "fog"), default=None)
+    p.add_argument("--workers", type=int, default=1,
+                   help="sequences rendered in parallel processes (default 1; up to the CPU cores)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -40,6 +42,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--frames is required without --trajectory")
     if args.sequences is not None and args.sequences < 1:
         raise InputError(f"--sequences must be at least 1, got {args.sequences}")
+    if args.workers < 1:
+        raise InputError(f"--workers must be at least 1, got {args.workers}")
     if args.device.startswith("cuda"):
         import torch
 
@@ -47,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"--device {args.device}: no CUDA device available")
     names = generate(
         args.preset, args.sequences, args.frames, args.scale, args.seed, args.out, args.trajectory,
-        show_progress=not args.quiet, device=args.device, sensor=not args.no_sensor,
+        show_progress=not args.quiet, workers=args.workers, device=args.device, sensor=not args.no_sensor,
         exact=args.exact, audio=not args.no_audio, time_of_day=args.time_of_day, weather=args.weather,
     )
     print(f"{len(names)} sequence(s) in {args.out}: {', '.join(names)}")

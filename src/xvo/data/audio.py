@@ -42,7 +42,7 @@ def fit_length(x: np.ndarray, length: int) -> np.ndarray:
         from scipy.signal import resample_poly
 
         fr = Fraction(length, n).limit_denominator(64)
-        x = resample_poly(x, fr.numerator, fr.denominator, axis=0).astype(np.float32)
+        x = resample_poly(x, fr.numerator, fr.denominator, axis=0, padtype="line").astype(np.float32)
         n = x.shape[0]
         if n == length:
             return x

@@ -36,7 +36,16 @@ import numpy as np
 
 from .. import __version__
 from ..errors import InputError
-from ..layout import AUDIO_RATE, SequencePaths, frame_name, read_meta, write_audio, write_image, write_meta, write_times
+from ..layout import (
+    AUDIO_RATE,
+    SequencePaths,
+    frame_name,
+    read_meta,
+    write_audio,
+    write_image,
+    write_meta,
+    write_times,
+)
 from .sampling import TickSelector, as_fraction
 
 VIDEO_EXTS = (".mp4", ".mkv", ".mov", ".avi", ".webm", ".m4v", ".mpg", ".mpeg", ".ts", ".mts", ".flv", ".wmv", ".3gp")

@@ -21,6 +21,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .config import AudioDecoderConfig, DenseDecoderConfig
+from .encoder import init_msra
 
 
 def _prime_factors(n: int) -> list[int]:
@@ -58,12 +59,14 @@ class DenseDecoder(nn.Module):
         super().__init__()
         self.grid, self.out_size, self.sigmoid = grid, tuple(out_size), sigmoid
         layers, c = [], width
-        for ch, (sh, sw) in zip(cfg.channels, upsampling_schedule(grid, out_size, len(cfg.channels))):
+        for ch, (sh, sw) in zip(cfg.channels, upsampling_schedule(grid, out_size, len(cfg.channels)), strict=True):
             # kernel s + 2, padding 1: exactly s-fold up-sampling (s = 1 keeps the size).
             layers += [nn.ConvTranspose2d(c, ch, (sh + 2, sw + 2), (sh, sw), padding=1), nn.LeakyReLU(0.1)]
             c = ch
         layers.append(nn.Conv2d(c, out_channels, 3, padding=1))
         self.net = nn.Sequential(*layers)
+        init_msra(self.net)
+        layers[-1].weight.data.mul_(0.1)  # start near 0 (0.5 after the sigmoid)
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         b, n, d = tokens.shape

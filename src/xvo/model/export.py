@@ -8,6 +8,7 @@ batch axis is dynamic) and returns ``translation`` (N, 3) metres, ``euler`` (N, 
 
 from __future__ import annotations
 
+import inspect
 import warnings
 from pathlib import Path
 
@@ -32,6 +33,11 @@ class TeacherGraph(nn.Module):
         return out.translation, out.euler, out.fisher
 
 
+def _legacy_exporter() -> dict:
+    # torch >= 2.5 has a `dynamo` switch (and may default to it later); 2.4 only has the tracer.
+    return {"dynamo": False} if "dynamo" in inspect.signature(torch.onnx.export).parameters else {}
+
+
 def export_onnx(model: nn.Module, path: str | Path, opset: int = 17, batch: int = 1) -> Path:
     """Write the teacher graph of ``model`` to ``path`` (atomically); returns the path."""
     path = Path(path)
@@ -43,7 +49,7 @@ def export_onnx(model: nn.Module, path: str | Path, opset: int = 17, batch: int 
         torch.onnx.export(
             graph, (example,), str(tmp), opset_version=opset, input_names=["pair"],
             output_names=list(OUTPUTS), dynamic_axes={"pair": {0: "batch"}, **{o: {0: "batch"} for o in OUTPUTS}},
-            dynamo=False,
+            **_legacy_exporter(),
         )
     return path
 
@@ -58,7 +64,7 @@ def check_onnx(model: nn.Module, path: str | Path, batch: int = 2, seed: int = 0
         ref = [t.numpy() for t in TeacherGraph(model).eval()(x)]
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     got = sess.run(list(OUTPUTS), {"pair": x.numpy()})
-    return float(max(np.abs(a - b).max() for a, b in zip(ref, got)))
+    return float(max(np.abs(a - b).max() for a, b in zip(ref, got, strict=True)))
 
 
 __all__ = ["TeacherGraph", "check_onnx", "export_onnx"]

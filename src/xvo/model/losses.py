@@ -95,6 +95,9 @@ def xvo_loss(out: XVOOutput, batch: dict, cfg: LossConfig) -> dict[str, torch.Te
     if "translation" in batch and "euler" in batch:
         t = torch.as_tensor(batch["translation"], device=pose.device).to(pose.dtype)
         e = torch.as_tensor(batch["euler"], device=pose.device).to(pose.dtype)
+        if t.shape != pose[:, :3].shape or e.shape != pose[:, 3:].shape:
+            raise ValueError(f"pose labels: expected translation and euler of shape {tuple(pose[:, :3].shape)}, "
+                             f"got {tuple(t.shape)} and {tuple(e.shape)}")
         pv = _valid(batch, "pose_valid", pose[:, 0])
         # Invalid rows may hold anything (NaN included): zero them so no NaN reaches the gradient.
         t = torch.where(pv[:, None] > 0, t, torch.zeros_like(t))

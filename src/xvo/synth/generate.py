@@ -215,6 +215,8 @@ def generate_sequence(preset: str, frames: int | None, scale: float = 0.25, seed
         for d in (sp.image_dir, sp.depth_dir, sp.mask_dir, sp.flow_dir):
             d.mkdir(parents=True, exist_ok=True)
         with ThreadPoolExecutor(max_workers=2) as pool:
+            # Audio depends only on the path and the world: synthesise it while frames render.
+            audio_job = pool.submit(scene_audio, scene) if audio else None
             pending = []
             for i in range(n):
                 fr = scene.renderer.render(i)
@@ -230,9 +232,9 @@ def generate_sequence(preset: str, frames: int | None, scale: float = 0.25, seed
                     progress(1)
             for f in pending:
                 f.result()
+            if audio_job is not None:
+                write_audio(sp.audio, audio_job.result())
     st = scene.settings
-    if audio:
-        write_audio(sp.audio, scene_audio(scene))
     write_times(sp.times, scene.path.times)
     write_calib(sp.calib, st.K)
     _write_poses(sp.poses, scene.path.poses)
@@ -287,8 +289,11 @@ def plan(sequences: int | None, trajectory: str | Path | None) -> list[tuple[str
 
 def generate(preset: str, sequences: int | None, frames: int | None, scale: float, seed: int,
              out: str | Path, trajectory: str | Path | None = None, *, show_progress: bool = True,
-             **kwargs) -> list[str]:
-    """Generate a dataset of sequences under ``out`` (resumable); returns the sequence names."""
+             workers: int = 1, **kwargs) -> list[str]:
+    """Generate a dataset of sequences under ``out`` (resumable); returns the sequence names.
+
+    ``workers > 1`` renders that many sequences at once in separate processes; ``kwargs`` go
+    to :func:`generate_sequence` (device, sensor, exact, audio, time_of_day, weather)."""
     get_preset(preset)  # fail early on a bad name
     if trajectory is None and (frames is None or frames < 2):
         raise InputError(f"--frames must be at least 2, got {frames}")
@@ -308,6 +313,7 @@ def generate(preset: str, sequences: int | None, frames: int | None, scale: floa
 
     out = Path(out)
     bar = tqdm(total=int(sum(lengths)), unit="frame", desc=f"xvo synth {preset}", disable=not show_progress)
+    todo = []
     try:
         for k, ((name, traj), n) in enumerate(zip(jobs, lengths)):
             s = sequence_seed(seed, k)
@@ -315,8 +321,40 @@ def generate(preset: str, sequences: int | None, frames: int | None, scale: floa
                         kwargs.get("audio", True), kwargs.get("time_of_day"), kwargs.get("weather"))
             if is_complete(out, name, p):
                 bar.update(n)
-                continue
-            generate_sequence(preset, frames, scale, s, out, name, traj, progress=bar.update, **kwargs)
+            else:
+                todo.append((preset, frames, scale, s, out, name, traj))
+        if workers <= 1 or len(todo) <= 1:
+            for job in todo:
+                generate_sequence(*job, progress=bar.update, **kwargs)
+        else:
+            _run_parallel(todo, workers, bar, kwargs)
     finally:
         bar.close()
     return [name for name, _ in jobs]
+
+
+def _worker(job: tuple, kwargs: dict, queue) -> str:
+    generate_sequence(*job, progress=queue.put, **kwargs)
+    return job[5]
+
+
+def _run_parallel(todo: list[tuple], workers: int, bar, kwargs: dict) -> None:
+    """Sequences in ``workers`` processes (one torch thread each); progress through a queue."""
+    import multiprocessing as mp
+    import queue as queue_mod
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    ctx = mp.get_context("spawn")
+    with ctx.Manager() as manager:
+        q = manager.Queue()
+        with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx) as ex:
+            futures = {ex.submit(_worker, job, kwargs, q) for job in todo}
+            while futures:
+                done, futures = wait(futures, timeout=0.2, return_when=FIRST_COMPLETED)
+                while True:
+                    try:
+                        bar.update(q.get_nowait())
+                    except queue_mod.Empty:
+                        break
+                for f in done:
+                    f.result()  # re-raise a worker's error

@@ -126,9 +126,12 @@ def _mount_rotation(st: SceneSettings) -> np.ndarray:
 
 
 def _camera_poses(road: Road, s: np.ndarray, lat: np.ndarray, st: SceneSettings) -> np.ndarray:
-    dlat = np.gradient(lat, s) if len(s) > 1 and np.ptp(s) > 0 else np.zeros_like(s)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        dlat = np.nan_to_num(dlat, nan=0.0, posinf=0.0, neginf=0.0)
+    # Heading change of a lane change: d(lateral)/d(arclength); zero while standing.
+    if len(s) > 1:
+        ds, dl = np.gradient(s), np.gradient(lat)
+        dlat = np.where(ds > 1e-6, dl / np.where(ds > 1e-6, ds, 1.0), 0.0)
+    else:
+        dlat = np.zeros_like(s)
     T = road.pose_at(s, lat, 1, np.arctan(np.clip(dlat, -0.3, 0.3)))
     T[:, :3, 3] += -st.camera_height * T[:, :3, 1]  # up from the ground along the body's down axis
     T[:, :3, :3] = T[:, :3, :3] @ _mount_rotation(st)

@@ -281,20 +281,25 @@ class Renderer:
             bt = torch.from_numpy(box).to(self.dev)
             widths = bt[:, 1] - bt[:, 0] + 1
             areas = widths * (bt[:, 3] - bt[:, 2] + 1)
-            k_of = torch.repeat_interleave(torch.arange(len(idx), device=self.dev), areas)
             start = torch.cumsum(areas, 0) - areas
-            local = torch.arange(int(areas.sum()), device=self.dev) - start[k_of]
-            w_k = widths[k_of]
-            pu = bt[k_of, 0] + local % w_k
-            pv = bt[k_of, 2] + torch.div(local, w_k, rounding_mode="floor")
+            # One (primitive, pixel) pair per pixel of every screen box, as flat arrays.
+            ints = torch.repeat_interleave(torch.stack([bt[:, 0], bt[:, 2], widths, start,
+                                                        torch.arange(len(idx), device=self.dev)], 1), areas, 0)
+            k_of = ints[:, 4]
+            local = torch.arange(ints.shape[0], device=self.dev) - ints[:, 3]
+            row = torch.div(local, ints[:, 2], rounding_mode="floor")
+            pu = ints[:, 0] + (local - row * ints[:, 2])
+            pv = ints[:, 1] + row
             pix = pv * self.W + pu
-            xn, yn = self.xn[pu], self.yn[pv]
-            Ak = torch.repeat_interleave(A_t, areas, 0)
+            xn, yn = self.xn.index_select(0, pu), self.yn.index_select(0, pv)
+            idx_t = torch.from_numpy(idx).to(self.dev)
+            params = torch.cat([A_t.reshape(-1, 9), ol_t, self.prim_half_t.index_select(0, idx_t)], 1)
+            pk = torch.repeat_interleave(params, areas, 0)
+            Ak = pk[:, :9].reshape(-1, 3, 3)
             dl = torch.addcmul(torch.addcmul(Ak[:, :, 2], Ak[:, :, 0], xn[:, None]), Ak[:, :, 1], yn[:, None])
-            olk = torch.repeat_interleave(ol_t, areas, 0)
+            olk, half = pk[:, 9:12], pk[:, 12:15]
             kinds = self.world.prim_type[idx]
-            half = torch.repeat_interleave(self.prim_half_t[torch.from_numpy(idx).to(self.dev)], areas, 0)
-            t_el = torch.full_like(xn, INF)
+            t_el = torch.empty_like(xn)
             for kind, fn in ((BOX, _hit_box), (CYLINDER, _hit_cylinder), (SPHERE, _hit_sphere)):
                 ks = np.nonzero(kinds == kind)[0]
                 if not len(ks):
@@ -302,16 +307,14 @@ class Renderer:
                 lo_e, hi_e = int(start[ks[0]]), int(start[ks[-1]] + areas[ks[-1]])
                 sl = slice(lo_e, hi_e)
                 t_el[sl] = fn(olk[sl], dl[sl], half[sl])
-            hitm = torch.isfinite(t_el)
-            pix, t_el, k_of = pix[hitm], t_el[hitm], k_of[hitm]
             t_buf = t_buf.scatter_reduce(0, pix, t_el, reduce="amin", include_self=True)
-            win = t_el <= t_buf[pix]
+            # The nearest hit wins; ties go to the lowest candidate (deterministic).
             big = torch.iinfo(torch.int64).max
+            win = (t_el <= t_buf.index_select(0, pix)) & torch.isfinite(t_el)
             cand = torch.full((P,), big, dtype=torch.int64, device=self.dev)
-            cand = cand.scatter_reduce(0, pix[win], k_of[win], reduce="amin", include_self=True)
+            cand = cand.scatter_reduce(0, pix, torch.where(win, k_of, big), reduce="amin", include_self=True)
             hit = cand != big
-            idx_t = torch.from_numpy(idx).to(self.dev)
-            pid = torch.where(hit, idx_t[cand.clamp(max=len(idx) - 1)], pid)
+            pid = torch.where(hit, idx_t.index_select(0, cand.clamp(max=len(idx) - 1)), pid)
         return dict(t=t_buf, pid=pid, d=d, o=o_t, idx=idx, A=A_t, ol=ol_t, Tp=Tp)
 
     # ------------------------------------------------------------------ frame
@@ -324,11 +327,11 @@ class Renderer:
         is_prim = pid >= 0
         is_ground = pid == -1
         pid_c = pid.clamp(min=0)
-        group = torch.where(is_prim, self.prim_group_t[pid_c], torch.zeros_like(pid))
-        moving = is_prim & self.moving_t[group]
+        group = torch.where(is_prim, self.prim_group_t.index_select(0, pid_c), torch.zeros_like(pid))
+        moving = is_prim & self.moving_t.index_select(0, group)
         labelled = (is_prim | is_ground) & (t <= FAR)
         depth = torch.where(labelled, t, torch.zeros_like(t))
-        mask = torch.where(moving, self.class_t[group], torch.zeros_like(group)).to(torch.uint8)
+        mask = torch.where(moving, self.class_t.index_select(0, group), torch.zeros_like(group)).to(torch.uint8)
         linear = self._shade(i, c, is_prim, is_ground)
         fl = fv = None
         if flow and i + 1 < len(self.path.poses_g):
@@ -349,9 +352,12 @@ class Renderer:
         o1 = T1[:3, 3]
         Mr = torch.tensor(M[:, :3, :3], **f32)
         Mt = torch.tensor(M[:, :3, 3] - o1, **f32)
-        X_rel_static = X - torch.tensor(o1, **f32)
-        Xm = torch.einsum("pij,pj->pi", Mr[group], X) + Mt[group]
-        Xn = torch.where(moving[:, None], Xm, X_rel_static)
+        Xn = X - torch.tensor(o1, **f32)
+        mv = torch.nonzero(moving).squeeze(1)
+        if len(mv):
+            g = group.index_select(0, mv)
+            Xm = torch.einsum("pij,pj->pi", Mr.index_select(0, g), X.index_select(0, mv)) + Mt.index_select(0, g)
+            Xn.index_copy_(0, mv, Xm)
         R1 = torch.tensor(T1[:3, :3], **f32)
         Xc = Xn @ R1  # next-camera frame
         K = self.K
@@ -404,12 +410,14 @@ class Renderer:
 
         gi = torch.nonzero(is_ground).squeeze(1)
         if len(gi):
-            alb = self._ground_albedo(X[gi], tt[gi], dn[gi], fx)
-            albedo[gi] = alb
+            alb = self._ground_albedo(X.index_select(0, gi), tt.index_select(0, gi), dn.index_select(0, gi), fx)
+            albedo.index_copy_(0, gi, alb)
         pi = torch.nonzero(is_prim).squeeze(1)
         if len(pi):
-            a, e, n = self._prim_albedo(c, pi, tt[pi], dn[pi], fx)
-            albedo[pi], emit[pi], normal[pi] = a, e, n
+            a, e, n = self._prim_albedo(c, pi, tt.index_select(0, pi), dn.index_select(0, pi), fx)
+            albedo.index_copy_(0, pi, a)
+            emit.index_copy_(0, pi, e)
+            normal.index_copy_(0, pi, n)
 
         sun_dir = torch.tensor(L.sun_dir, **f32)
         ndl = (normal @ sun_dir).clamp(min=0)
@@ -425,7 +433,7 @@ class Renderer:
         col = col * (1 - fog[:, None]) + torch.tensor(L.fog, **f32) * fog[:, None]
         si = torch.nonzero(~hit).squeeze(1)
         if len(si):
-            col[si] = self._sky(dn[si])
+            col.index_copy_(0, si, self._sky(dn.index_select(0, si)))
         return col * L.exposure
 
     def _sky(self, dn: torch.Tensor) -> torch.Tensor:
@@ -462,13 +470,14 @@ class Renderer:
         ndl = (-(normal * ln).sum(1)).clamp(min=0)
         out += (60.0 * cone * ndl / (dist2 + 2.0))[:, None] * torch.tensor([1.0, 0.95, 0.85], **f32)
         if len(self.lamps):
+            # Street lamps: the six nearest, all at once (P, L).
             dd = np.linalg.norm(self.lamps - Tc[:3, 3], axis=1)
-            near = self.lamps[np.argsort(dd)[:10]]
-            for q in near:
-                lv = torch.tensor(q, **f32) - X
-                dist2 = (lv * lv).sum(1)
-                ndl = ((normal * lv).sum(1) / dist2.sqrt().clamp(min=1e-3)).clamp(min=0)
-                out += (25.0 * ndl / (dist2 + 1.0))[:, None] * torch.tensor([1.0, 0.75, 0.45], **f32)
+            near = torch.tensor(self.lamps[np.argsort(dd)[:6]], **f32)
+            lv = near[None, :, :] - X[:, None, :]
+            dist2 = (lv * lv).sum(2)
+            ndl = ((normal[:, None, :] * lv).sum(2) * torch.rsqrt(dist2.clamp(min=1e-6))).clamp(min=0)
+            e = (25.0 * ndl / (dist2 + 1.0)).sum(1)
+            out += e[:, None] * torch.tensor([1.0, 0.75, 0.45], **f32)
         return out * hit[:, None]
 
     def _ground_albedo(self, X, t, dn, fx):
@@ -480,7 +489,7 @@ class Renderer:
         # Pixel footprint on the ground (m): grows with distance and at grazing angles.
         # (t / fx is the footprint across the ray; the ground is seen at 1 / |cos| more.)
         fp = ((t / fx) / dn[:, 1].abs().clamp(min=0.05)).clamp(min=1e-3)
-        n1 = self._fbm(x, z, fp, (4.0, 1.1, 0.35, 0.09))
+        n1 = self._fbm(x, z, fp, (3.0, 0.7, 0.15))
         asphalt = (0.085 + 0.035 * n1)[:, None] * torch.tensor([1.0, 1.0, 1.04], **f32)
         # Tyre tracks (slightly darker and smoother) in every lane.
         lane_pos = (lat.abs() - 1.75) % 3.5
@@ -506,45 +515,47 @@ class Renderer:
         else:
             cross_street = torch.zeros_like(al, dtype=torch.bool)
         marking = torch.tensor([0.62, 0.62, 0.60], **f32) * (0.85 + 0.15 * n1[:, None])
-        road = asphalt * (1 - white[:, None]) + marking * white[:, None]
-        # Kerb, sidewalk paving, verge.
-        kerb = torch.tensor([0.30, 0.29, 0.27], **f32) * (0.9 + 0.1 * n1[:, None])
-        pu, pv = (s % 0.6), (lat % 0.6)
-        joints = ((1 - _band(pu, 0.3, 0.28, fp)) + (1 - _band(pv, 0.3, 0.28, fp))).clamp(0, 1)
-        n2 = self._fbm(x + 100, z, fp, (2.0, 0.5, 0.15), 11.0)
-        paving = torch.tensor([0.24, 0.22, 0.20], **f32) * (0.9 + 0.15 * n2[:, None]) * (1 - 0.35 * joints[:, None])
-        n3 = self._fbm(x, z + 50, fp, (6.0, 1.5, 0.4), 23.0)
-        verge = torch.stack([0.07 + 0.03 * n3, 0.10 + 0.04 * n3, 0.04 + 0.015 * n3], 1)
-        w_kerb = _band(al, PARKING + 0.15, 0.15, fp)[:, None]
-        w_side = ((al > PARKING) & (al <= SIDEWALK)).float()[:, None] * (1 - w_kerb)
-        w_road = (al <= PARKING).float()[:, None] * (1 - w_kerb)
-        w_verge = (al > SIDEWALK).float()[:, None] * (1 - w_kerb)
-        if self.look.wet:
-            paving, kerb = paving * 0.7, kerb * 0.7
-        col = road * w_road + kerb * w_kerb + paving * w_side + verge * w_verge
-        col = torch.where(cross_street[:, None] & (al > PARKING - 0.3)[:, None], asphalt, col)
+        col = asphalt * (1 - white[:, None]) + marking * white[:, None]
+        # Kerb, sidewalk paving and verge: only where the ground is off the carriageway.
+        off = torch.nonzero((al > PARKING - 0.3) & ~cross_street).squeeze(1)
+        if len(off):
+            alo, fpo, n1o = al.index_select(0, off), fp.index_select(0, off), n1.index_select(0, off)
+            kerb = torch.tensor([0.30, 0.29, 0.27], **f32) * (0.9 + 0.1 * n1o[:, None])
+            pu, pv = s.index_select(0, off) % 0.6, lat.index_select(0, off) % 0.6
+            joints = ((1 - _band(pu, 0.3, 0.28, fpo)) + (1 - _band(pv, 0.3, 0.28, fpo))).clamp(0, 1)
+            n2 = self._fbm(x.index_select(0, off) + 100, z.index_select(0, off), fpo, (6.0, 0.5), 11.0)
+            paving = torch.tensor([0.24, 0.22, 0.20], **f32) * (0.9 + 0.15 * n1o[:, None]) * (1 - 0.35 * joints[:, None])
+            verge = torch.stack([0.07 + 0.03 * n2, 0.10 + 0.04 * n2, 0.04 + 0.015 * n2], 1)
+            if self.look.wet:
+                paving, kerb = paving * 0.7, kerb * 0.7
+            w_kerb = _band(alo, PARKING + 0.15, 0.15, fpo)[:, None]
+            w_side = ((alo > PARKING) & (alo <= SIDEWALK)).float()[:, None] * (1 - w_kerb)
+            w_road = (alo <= PARKING).float()[:, None] * (1 - w_kerb)
+            w_verge = (alo > SIDEWALK).float()[:, None] * (1 - w_kerb)
+            mixed = col.index_select(0, off) * w_road + kerb * w_kerb + paving * w_side + verge * w_verge
+            col.index_copy_(0, off, mixed)
         return col
 
     def _prim_albedo(self, c, pi, t, dn, fx):
         """Albedo, emission and world normal (each (n, 3)) of primitive pixels ``pi``."""
         f32 = dict(dtype=torch.float32, device=self.dev)
         idx = c["idx"]
-        pid = c["pid"][pi]
+        pid = c["pid"].index_select(0, pi)
         # Local hit point: q = R_p^T (o - c_p) + t R_p^T d.
         # Map primitive ids to their row among the candidates with a lookup table.
         lut = torch.full((self.world.num_prims,), -1, dtype=torch.int64, device=self.dev)
         lut[torch.from_numpy(idx).to(self.dev)] = torch.arange(len(idx), device=self.dev)
-        loc = lut[pid]
-        A, ol = c["A"][loc], c["ol"][loc]
-        xn = self.xn[self.uu[pi].long()]
-        yn = self.yn[self.vv[pi].long()]
+        loc = lut.index_select(0, pid)
+        A, ol = c["A"].index_select(0, loc), c["ol"].index_select(0, loc)
+        xn = self.dc[:, 0].index_select(0, pi)
+        yn = self.dc[:, 1].index_select(0, pi)
         dl = A[:, :, 0] * xn[:, None] + A[:, :, 1] * yn[:, None] + A[:, :, 2]
         q = ol + t[:, None] * dl
-        half = self.prim_half_t[pid]
-        kind = self.prim_type_t[pid]
-        mat = self.prim_mat_t[pid]
-        color = self.prim_color_t[pid]
-        seed = (self.prim_seed_t[pid] % 997).float()
+        half = self.prim_half_t.index_select(0, pid)
+        kind = self.prim_type_t.index_select(0, pid)
+        mat = self.prim_mat_t.index_select(0, pid)
+        color = self.prim_color_t.index_select(0, pid)
+        seed = (self.prim_seed_t.index_select(0, pid) % 997).float()
         # Local normals.
         nl = torch.zeros_like(q)
         rel = q.abs() / half.clamp(min=1e-6)
@@ -561,7 +572,7 @@ class Renderer:
         sph = kind == SPHERE
         nl = torch.where(sph[:, None], q / q.norm(dim=1, keepdim=True).clamp(min=1e-6), nl)
         Tp = c["Tp"]
-        Rp = torch.tensor(Tp[idx, :3, :3], **f32)[loc]
+        Rp = torch.tensor(Tp[idx, :3, :3], **f32).index_select(0, loc)
         normal = torch.einsum("nij,nj->ni", Rp, nl)
         ndv = (normal * dn).sum(1).abs().clamp(min=0.1)
         fp = (t / fx / ndv).clamp(min=1e-3)
@@ -578,7 +589,7 @@ class Renderer:
         m = mat == M_FACADE
         if m.any():
             j = torch.nonzero(m).squeeze(1)
-            aj, hj, fj, cj, sj = a[j], h[j], fp[j], color[j], seed[j]
+            aj, hj, fj, cj, sj = a.index_select(0, j), h.index_select(0, j), fp.index_select(0, j), color.index_select(0, j), seed.index_select(0, j)
             spacing = 2.2 + (sj % 7) * 0.2
             floor_h = 3.0 + (sj % 3) * 0.25
             ground_h = 4.0
@@ -597,18 +608,18 @@ class Renderer:
             wsum = (win + shop).clamp(0, 1)[:, None]
             col = wall * (1 - wsum) + glass * wsum
             roof = torch.tensor([0.16, 0.16, 0.17], **f32) * (0.8 + 0.4 * wall_n[:, None])
-            col = torch.where(top[j][:, None], roof, col)
-            alb[j] = col
+            col = torch.where(top.index_select(0, j)[:, None], roof, col)
+            alb.index_copy_(0, j, col)
             if night or self.look.sun[0] < 2.0:
                 lit = ((rnd > (0.55 if night else 0.85)).float() * wsum.squeeze(1))[:, None]
                 warm = torch.tensor([1.0, 0.7, 0.35], **f32) * (0.4 + 0.8 * rnd[:, None])
-                emit[j] = lit * warm * (1.0 if night else 0.3) * (~top[j]).float()[:, None]
+                emit.index_copy_(0, j, lit * warm * (1.0 if night else 0.3) * (~top.index_select(0, j)).float()[:, None])
         for mm in (M_CAR, M_BUS):
             m = mat == mm
             if not m.any():
                 continue
             j = torch.nonzero(m).squeeze(1)
-            qj, hj_, ax, fj, cj = q[j], half[j], axis[j], fp[j], color[j]
+            qj, hj_, ax, fj, cj = q.index_select(0, j), half.index_select(0, j), axis.index_select(0, j), fp.index_select(0, j), color.index_select(0, j)
             hh = hj_[:, 1] - qj[:, 1]  # height above the body's bottom
             col = cj * (0.92 + 0.08 * self._fbm(qj[:, 0] + qj[:, 1], qj[:, 2], fj, (0.5,))[:, None])
             bumper = (hh < 0.18).float()[:, None]
@@ -628,59 +639,59 @@ class Renderer:
             else:
                 door = _band(qj[:, 2], 0.05, 0.012, fj) * (ax == 0).float()
                 col = col * (1 - 0.6 * door[:, None])
-            alb[j] = col
+            alb.index_copy_(0, j, col)
             e = torch.zeros_like(col)
             e = torch.where(front[:, None], lamp[:, None] * torch.tensor([1.0, 0.95, 0.8], **f32) * (6.0 if night else 0.3), e)
             e = torch.where(rear[:, None], lamp[:, None] * torch.tensor([1.0, 0.05, 0.02], **f32) * (2.0 if night else 0.15), e)
-            emit[j] = e
+            emit.index_copy_(0, j, e)
         m = mat == M_GLASS
         if m.any():
             j = torch.nonzero(m).squeeze(1)
-            qj, hj_, ax, fj, cj = q[j], half[j], axis[j], fp[j], color[j]
+            qj, hj_, ax, fj, cj = q.index_select(0, j), half.index_select(0, j), axis.index_select(0, j), fp.index_select(0, j), color.index_select(0, j)
             glass = torch.tensor([0.03, 0.035, 0.045], **f32).expand(len(j), 3)
             pillar = torch.zeros_like(qj[:, 0])
             side = ax == 0
             pillar = torch.where(side, (1 - _band(qj[:, 2], 0, hj_[:, 2] - 0.14, fj)) + _band(qj[:, 2], -0.1, 0.06, fj), pillar)
             fb = ax == 2
             pillar = torch.where(fb, 1 - _band(qj[:, 0], 0, hj_[:, 0] - 0.09, fj), pillar)
-            pillar = torch.where(box[j] & (ax == 1), torch.ones_like(pillar), pillar).clamp(0, 1)
-            alb[j] = glass * (1 - pillar[:, None]) + cj * pillar[:, None]
+            pillar = torch.where(box.index_select(0, j) & (ax == 1), torch.ones_like(pillar), pillar).clamp(0, 1)
+            alb.index_copy_(0, j, glass * (1 - pillar[:, None]) + cj * pillar[:, None])
         m = mat == M_TYRE
         if m.any():
             j = torch.nonzero(m).squeeze(1)
-            qj, hj_ = q[j], half[j]
+            qj, hj_ = q.index_select(0, j), half.index_select(0, j)
             rr = torch.sqrt(qj[:, 0] ** 2 + qj[:, 2] ** 2) / hj_[:, 0]
-            capj = cap[j]
-            rim = (_band(rr, 0.0, 0.55, fp[j]) * capj.float())[:, None]
-            alb[j] = 0.025 * (1 - rim) + 0.3 * rim
+            capj = cap.index_select(0, j)
+            rim = (_band(rr, 0.0, 0.55, fp.index_select(0, j)) * capj.float())[:, None]
+            alb.index_copy_(0, j, (0.025 * (1 - rim) + 0.3 * rim).expand(-1, 3).contiguous())
         m = (mat == M_SHIRT) | (mat == M_TROUSERS) | (mat == M_TRUNK) | (mat == M_POLE)
         if m.any():
             j = torch.nonzero(m).squeeze(1)
-            qj = q[j]
-            n = self._fbm(qj[:, 0] * 2 + qj[:, 2] * 2, qj[:, 1], fp[j], (0.4, 0.1), seed[j])
-            strength = torch.where(mat[j] == M_TRUNK, 0.4, 0.12)
-            alb[j] = color[j] * (1 + strength * n)[:, None]
+            qj = q.index_select(0, j)
+            n = self._fbm(qj[:, 0] * 2 + qj[:, 2] * 2, qj[:, 1], fp.index_select(0, j), (0.4, 0.1), seed.index_select(0, j))
+            strength = torch.where(mat.index_select(0, j) == M_TRUNK, 0.4, 0.12)
+            alb.index_copy_(0, j, color.index_select(0, j) * (1 + strength * n)[:, None])
         m = mat == M_SKIN
         if m.any():
             j = torch.nonzero(m).squeeze(1)
-            qj, hj_ = q[j], half[j]
+            qj, hj_ = q.index_select(0, j), half.index_select(0, j)
             hair = (qj[:, 1] < -0.25 * hj_[:, 0]).float()[:, None]
-            hair_col = torch.tensor([0.05, 0.03, 0.02], **f32) * (1 + (seed[j] % 5)[:, None] * 0.6)
-            alb[j] = color[j] * (1 - hair) + hair_col * hair
+            hair_col = torch.tensor([0.05, 0.03, 0.02], **f32) * (1 + (seed.index_select(0, j) % 5)[:, None] * 0.6)
+            alb.index_copy_(0, j, color.index_select(0, j) * (1 - hair) + hair_col * hair)
         m = mat == M_LAMP
         if m.any():
             j = torch.nonzero(m).squeeze(1)
-            under = (axis[j] == 1) & (q[j, 1] > 0)
-            alb[j] = torch.where(under[:, None], torch.full_like(color[j], 0.8), torch.full_like(color[j], 0.25))
+            under = (axis.index_select(0, j) == 1) & (q[:, 1].index_select(0, j) > 0)
+            alb.index_copy_(0, j, torch.where(under[:, None], torch.full_like(color.index_select(0, j), 0.8), torch.full_like(color.index_select(0, j), 0.25)))
             if night or self.look.sun[0] < 2.0:
-                emit[j] = under.float()[:, None] * torch.tensor([1.0, 0.8, 0.5], **f32) * 8.0
+                emit.index_copy_(0, j, under.float()[:, None] * torch.tensor([1.0, 0.8, 0.5], **f32) * 8.0)
         m = mat == M_FOLIAGE
         if m.any():
             j = torch.nonzero(m).squeeze(1)
-            qj, fj = q[j], fp[j]
-            n = self._fbm(qj[:, 0] + 0.7 * qj[:, 2], qj[:, 1] - 0.3 * qj[:, 2], fj, (1.2, 0.45, 0.15), seed[j])
-            n2 = self._fbm(qj[:, 2] - 0.5 * qj[:, 0], qj[:, 1] * 1.3, fj, (0.7, 0.25), seed[j] + 5)
-            alb[j] = color[j] * (0.75 + 0.45 * n + 0.3 * n2)[:, None].clamp(min=0.2)
+            qj, fj = q.index_select(0, j), fp.index_select(0, j)
+            n = self._fbm(qj[:, 0] + 0.7 * qj[:, 2], qj[:, 1] - 0.3 * qj[:, 2], fj, (1.2, 0.45, 0.15), seed.index_select(0, j))
+            n2 = self._fbm(qj[:, 2] - 0.5 * qj[:, 0], qj[:, 1] * 1.3, fj, (0.7, 0.25), seed.index_select(0, j) + 5)
+            alb.index_copy_(0, j, color.index_select(0, j) * (0.75 + 0.45 * n + 0.3 * n2)[:, None].clamp(min=0.2))
         return alb.clamp(min=0), emit, normal
 
 

@@ -293,7 +293,7 @@ def build_world(path: CameraPath, st, rng: np.random.Generator, crossings: np.nd
                 continue
             lat = side * (PARKING - 1.05)
             T = road.pose_at(np.array(s), np.array(lat), heading=side, yaw=rng.normal(0, 0.02))
-            if not _clear_of_road(tree, road, _footprint(T, 0.95, half_len), CARRIAGEWAY + 0.05):
+            if not _clear_of_road(tree, road, _footprint(T, 0.95, half_len), CARRIAGEWAY - 0.2):
                 continue
             for kind, Tl, half, mat, color in parts:
                 b.add(0, kind, T @ Tl, half, mat, color, seed())

@@ -1,0 +1,101 @@
+"""Pseudo-label files: ``<root>/pseudo/<seq>/labels.npz`` (written by pseudo-labelling).
+
+One NumPy archive per sequence with P pairs:
+
+==========  ========  =====================================================================
+key         shape     meaning
+==========  ========  =====================================================================
+pairs       (P, 2)    int64 frame indices (i, j) of the pair (j > i)
+pose        (P, 6)    float, the teacher's relative pose inv(T_i) T_j as
+                      (tx, ty, tz) metres and Euler (x, y, z) degrees, R = Rz Ry Rx
+                      (:func:`xvo.geometry.pose_to_vector`)
+fisher      (P, 9)    float, matrix-Fisher parameter A, row-major
+entropy     (P,)      float, entropy of the rotation distribution (nats, relative to uniform)
+keep        (P,)      optional bool, the filter's decision (absent: all kept)
+==========  ========  =====================================================================
+
+Written atomically; readers validate keys, shapes and finiteness and name the file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..fileio import atomic_path
+from ..layout import SequencePaths
+
+PSEUDO_FILE = "labels.npz"
+_SHAPES = {"pairs": 2, "pose": 6, "fisher": 9}
+
+
+@dataclass
+class PseudoLabels:
+    """The pseudo-labels of one sequence (shapes as in the module docstring)."""
+
+    pairs: np.ndarray
+    pose: np.ndarray
+    fisher: np.ndarray
+    entropy: np.ndarray
+    keep: np.ndarray
+
+    def lookup(self) -> dict[tuple[int, int], int]:
+        """(i, j) -> row, for the kept rows."""
+        return {(int(i), int(j)): r for r, (i, j) in enumerate(self.pairs) if self.keep[r]}
+
+
+def pseudo_path(root: str | Path, seq: str) -> Path:
+    return SequencePaths(Path(root), seq).pseudo_dir / PSEUDO_FILE
+
+
+def write_pseudo_labels(root: str | Path, seq: str, pairs: np.ndarray, pose: np.ndarray, fisher: np.ndarray,
+                        entropy: np.ndarray, keep: np.ndarray | None = None) -> Path:
+    """Write ``pseudo/<seq>/labels.npz`` atomically; returns its path."""
+    arrays = {
+        "pairs": np.asarray(pairs, np.int64).reshape(-1, 2),
+        "pose": np.asarray(pose, np.float64).reshape(-1, 6),
+        "fisher": np.asarray(fisher, np.float64).reshape(-1, 9),
+        "entropy": np.asarray(entropy, np.float64).reshape(-1),
+    }
+    if keep is not None:
+        arrays["keep"] = np.asarray(keep, bool).reshape(-1)
+    n = {len(a) for a in arrays.values()}
+    if len(n) != 1:
+        raise ValueError(f"pseudo-label arrays differ in length: { {k: len(a) for k, a in arrays.items()} }")
+    path = pseudo_path(root, seq)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+    return path
+
+
+def read_pseudo_labels(path: str | Path) -> PseudoLabels:
+    """Read and validate a ``labels.npz``; raises :class:`InputError` naming the file."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as e:
+        raise InputError(f"unreadable pseudo-label archive ({e})", path) from None
+    missing = [k for k in ("pairs", "pose", "fisher", "entropy") if k not in data]
+    if missing:
+        raise InputError(f"pseudo-label archive lacks {missing} (expected keys pairs, pose, fisher, entropy[, keep])", path)
+    P = data["pairs"].shape[0] if data["pairs"].ndim == 2 else -1
+    for key, width in _SHAPES.items():
+        if data[key].shape != (P, width):
+            raise InputError(f"'{key}' must have shape (P, {width}), got {data[key].shape}", path)
+    if data["entropy"].shape != (P,):
+        raise InputError(f"'entropy' must have shape ({P},), got {data['entropy'].shape}", path)
+    keep = data.get("keep", np.ones(P, bool)).astype(bool)
+    if keep.shape != (P,):
+        raise InputError(f"'keep' must have shape ({P},), got {keep.shape}", path)
+    for key in ("pose", "fisher", "entropy"):
+        if not np.isfinite(data[key]).all():
+            raise InputError(f"'{key}' holds NaN or infinite values", path)
+    pairs = data["pairs"].astype(np.int64)
+    if (pairs[:, 1] <= pairs[:, 0]).any() or (pairs < 0).any():
+        raise InputError("'pairs' must hold frame indices (i, j) with 0 <= i < j", path)
+    return PseudoLabels(pairs, data["pose"].astype(np.float64), data["fisher"].astype(np.float64),
+                        data["entropy"].astype(np.float64), keep)

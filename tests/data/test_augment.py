@@ -1,0 +1,212 @@
+"""Augmentation: the same crop on both frames and every dense label, label geometry kept right."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from xvo.data import (
+    AugmentConfig,
+    SequenceDataset,
+    Window,
+    sample_window,
+    warp_flow,
+    warp_image,
+    warp_nearest,
+)
+
+
+def photometric_residual(img1: np.ndarray, img2: np.ndarray, flow: np.ndarray, valid: np.ndarray) -> float:
+    """Mean |img1(p) - img2(p + flow(p))| over valid pixels whose target lies inside img2."""
+    import cv2
+
+    H, W = valid.shape
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+    mx, my = xx + flow[..., 0], yy + flow[..., 1]
+    warped = cv2.remap(img2.astype(np.float32), mx, my, cv2.INTER_LINEAR)
+    inside = valid & (mx >= 0) & (mx <= W - 1) & (my >= 0) & (my <= H - 1)
+    assert inside.sum() > 0.3 * H * W
+    return float(np.abs(warped - img1.astype(np.float32)).mean(-1)[inside].mean())
+
+
+def _plane_texture(X: np.ndarray) -> np.ndarray:
+    """Band-limited RGB texture on a plane (wavelengths >= ~1 m, i.e. >= ~12 px here)."""
+    u, v = X[..., 0], X[..., 1]
+    chans = [0.5 + 0.2 * np.sin(2.0 * u + 0.7 * v + p) + 0.15 * np.sin(5.0 * v - 3.0 * u + 2 * p) + 0.1 * np.sin(6.0 * u + p)
+             for p in (0.0, 1.0, 2.0)]
+    return np.clip(np.stack(chans, -1), 0, 1)
+
+
+def write_plane_scene(root, H: int = 90, W: int = 160) -> None:
+    """Two views of a textured tilted plane z = 8 + 0.05 x + 0.4 y (camera 1 coordinates), the
+    second camera moved 0.6 m forward, 0.2 m right and turned 3 degrees; exact forward flow."""
+    from xvo import layout
+    from xvo.geometry import euler_to_rotation, make_pose
+
+    K = np.array([[100.0, 0, W / 2], [0, 100.0, H / 2], [0, 0, 1]])
+    a, b, z0 = 0.05, 0.4, 8.0
+    R = euler_to_rotation(np.array([0.0, 3.0, 0.5]), degrees=True)
+    t = np.array([0.2, 0.0, 0.6])
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    rays = np.stack([xx, yy, np.ones_like(xx)], -1) @ np.linalg.inv(K).T
+
+    def hit(origin, dirs):  # (origin + s d).z = z0 + a x + b y
+        s = (z0 + a * origin[0] + b * origin[1] - origin[2]) / (dirs[..., 2] - a * dirs[..., 0] - b * dirs[..., 1])
+        return origin + s[..., None] * dirs
+
+    X1 = hit(np.zeros(3), rays)
+    X2 = hit(t, rays @ R.T)
+    img1, img2 = (np.round(_plane_texture(X) * 255).astype(np.uint8) for X in (X1, X2))
+    P2 = (X1 - t) @ R  # R^T (X - t), row vectors
+    p2 = P2 @ K.T
+    p2 = p2[..., :2] / p2[..., 2:]
+    flow = p2 - np.stack([xx, yy], -1)
+    sp = layout.SequencePaths(root, "plane")
+    layout.write_image(sp.image_dir / "000000.png", img1)
+    layout.write_image(sp.image_dir / "000001.png", img2)
+    layout.write_times(sp.times, [0.0, 0.1])
+    layout.write_flow(sp.flow_dir / "000000.png", flow)
+    d = X1[..., 2]
+    for i in range(2):
+        layout.write_depth(sp.depth_dir / layout.frame_name(i), d)
+        m = np.zeros((H, W), np.uint8)
+        m[10:30, 20:50] = 1
+        layout.write_mask(sp.mask_dir / layout.frame_name(i), m)
+    layout.write_poses(root, "plane", np.stack([np.eye(4), make_pose(R, t)]))
+
+
+@pytest.fixture(scope="module", params=["handmade", "synth"])
+def scene_root(request, tmp_path_factory):
+    """A pair with exact ground-truth flow: the hand-made plane, and the synthetic world."""
+    root = tmp_path_factory.mktemp(request.param)
+    if request.param == "handmade":
+        write_plane_scene(root)
+        return root
+    gen = pytest.importorskip("xvo.synth.generate")
+    if not hasattr(gen, "generate_sequence"):
+        pytest.skip("xvo.synth.generate_sequence not available")
+    try:
+        gen.generate_sequence("kitti", 2, scale=0.2, seed=1, out_root=root, seq_name="00", sensor=False, audio=False)
+    except Exception as e:  # the synthetic world is developed separately; its own tests cover it
+        pytest.skip(f"xvo.synth could not generate a scene ({type(e).__name__}: {e})")
+    return root
+
+
+def _np(it, key):
+    return it[key].numpy().transpose(1, 2, 0)
+
+
+@pytest.mark.parametrize("flip", [False, True])
+@pytest.mark.parametrize("k", [0.7, 0.85])
+def test_ground_truth_flow_still_warps_after_crop_resize(scene_root, flip, k):
+    """Warping frame 2 by the augmented flow reproduces frame 1 as well as
+    before augmentation; the same crop with unscaled (wrong) flow does clearly worse."""
+    base = SequenceDataset(scene_root, size=None, audio_len=0, labels=("flow", "mask", "depth"))
+    it0 = base[0]
+    H, W = it0["img1"].shape[1:]
+    ref = photometric_residual(_np(it0, "img1"), _np(it0, "img2"), _np(it0, "flow"), it0["flow_mask"].numpy())
+    no_flow = photometric_residual(_np(it0, "img1"), _np(it0, "img2"), 0 * _np(it0, "flow"), it0["flow_mask"].numpy())
+    assert ref < 0.5 * no_flow  # the check has power on this scene
+
+    size = (int(H * 1.25), int(W * 1.4))  # another scale and aspect ratio, as to 384 x 640
+    win = Window(top=(1 - k) * 0.3, left=(1 - k) * 0.8, height=k, width=k, flip=flip)
+    ds = SequenceDataset(scene_root, size=size, audio_len=0, labels=("flow", "mask", "depth"))
+    it = ds._build(ds.seqs[0], 0, 1, win)
+    img1, img2, flow, valid = _np(it, "img1"), _np(it, "img2"), _np(it, "flow"), it["flow_mask"].numpy()
+    aug = photometric_residual(img1, img2, flow, valid)
+    assert aug < 1.3 * ref + 0.01
+    # the pose label is unchanged by crop and resize (and mirrored by the flip)
+    sign = np.array([-1, 1, 1]) if flip else 1
+    np.testing.assert_allclose(it["translation"].numpy(), it0["translation"].numpy() * sign, atol=1e-6)
+    # negative controls: flow not rescaled, or not mirrored, breaks the warp
+    _, _, ch, cw = win.pixels(H, W)
+    wrong = flow / np.array([size[1] / cw, size[0] / ch], np.float32)
+    if flip:
+        wrong = wrong * np.array([-1, 1], np.float32)
+    assert photometric_residual(img1, img2, wrong, valid) > 1.5 * aug
+    # masks and depth: same window, nearest values only (no blended class ids or depths)
+    orig_mask = it0["mask"].numpy()
+    assert set(np.unique(it["mask"].numpy())) <= set(np.unique(orig_mask))
+    d = it["depth"].numpy()[it["depth_mask"].numpy()]
+    assert np.isin(d, it0["depth"].numpy()).all()
+
+
+def test_dense_labels_follow_the_image_pixels():
+    """Coordinate maps through crop + resize: every label lands where the image pixel lands."""
+    H, W = 60, 90
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    win = Window(top=0.1, left=0.2, height=0.75, width=0.75)
+    size = (48, 64)
+    y0, x0, ch, cw = win.pixels(H, W)
+    coords = warp_nearest(np.stack([yy, xx], -1), win, size)
+    oy, ox = np.mgrid[0 : size[0], 0 : size[1]].astype(np.float64)
+    # pixel-centre alignment: source of output p is (p + 0.5) * crop / out - 0.5, nearest pixel
+    np.testing.assert_allclose(coords[..., 0], y0 + (oy + 0.5) * ch / size[0] - 0.5, atol=0.5 + 1e-9)
+    np.testing.assert_allclose(coords[..., 1], x0 + (ox + 0.5) * cw / size[1] - 0.5, atol=0.5 + 1e-9)
+    # a smooth image (a ramp) resized with the same window agrees with the nearest coordinates
+    ramp = np.dstack([xx] * 3).astype(np.float32)
+    img = warp_image(ramp, win, size)
+    np.testing.assert_allclose(img[..., 0], x0 + (ox + 0.5) * cw / size[1] - 0.5, atol=1e-3)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_flow_vectors_scaled_to_output_pixels(dtype):
+    """An affine flow u = a x + b, v = c y + d keeps its meaning in output-grid pixels."""
+    H, W = 40, 80
+    yy, xx = np.mgrid[0:H, 0:W].astype(dtype)
+    flow = np.stack([0.05 * xx + 3.0, -0.1 * yy + 1.0], -1)
+    valid = np.ones((H, W), bool)
+    valid[20, 40] = False
+    win = Window(top=0.2, left=0.1, height=0.8, width=0.8)
+    size = (32, 100)  # shrink vertically, enlarge horizontally
+    f, v = warp_flow(flow, valid, win, size)
+    y0, x0, ch, cw = win.pixels(H, W)
+    sx, sy = size[1] / cw, size[0] / ch
+    src = warp_nearest(np.stack([yy, xx], -1), win, size)
+    np.testing.assert_allclose(f[..., 0], np.where(v, (0.05 * src[..., 1] + 3.0) * sx, 0), rtol=1e-5)
+    np.testing.assert_allclose(f[..., 1], np.where(v, (-0.1 * src[..., 0] + 1.0) * sy, 0), rtol=1e-5)
+    assert f.dtype == np.float32 and v.dtype == bool
+    assert (~v).sum() >= 1 and not f[~v].any()
+
+
+def test_sample_window_statistics():
+    rng = np.random.default_rng(0)
+    cfg = AugmentConfig(crop_prob=0.7, flip_prob=0.5)
+    wins = [sample_window(rng, cfg) for _ in range(4000)]
+    cropped = [w for w in wins if w.height < 1]
+    assert 0.67 < len(cropped) / len(wins) < 0.73
+    ks = np.array([w.height for w in cropped])
+    assert ks.min() >= 0.7 and ks.max() <= 1.0 and all(w.height == w.width for w in cropped)
+    assert all(w.top + w.height <= 1 + 1e-12 and w.left + w.width <= 1 + 1e-12 for w in cropped)
+    assert 0.47 < np.mean([w.flip for w in wins]) < 0.53
+    assert sample_window(rng, None) == Window()
+
+
+@pytest.mark.parametrize("kwargs", [dict(crop_prob=1.5), dict(crop_min=0.0), dict(crop_min=0.9, crop_max=0.8)])
+def test_bad_config(kwargs):
+    with pytest.raises(ValueError):
+        AugmentConfig(**kwargs)
+
+
+def test_both_frames_share_the_window(tmp_path, make_sequence):
+    """Frame 2 is frame 1 shifted by 3 px: after any augmentation, still a pure 3 px * scale shift."""
+    from xvo import layout
+
+    H, W = 40, 64
+    rng = np.random.default_rng(1)
+    big = rng.integers(0, 256, (H, W + 3, 3), dtype=np.uint8)
+    sp = layout.SequencePaths(tmp_path, "s")
+    layout.write_image(sp.image_dir / "000000.png", np.ascontiguousarray(big[:, 3:]))
+    layout.write_image(sp.image_dir / "000001.png", np.ascontiguousarray(big[:, :-3]))
+    layout.write_times(sp.times, [0.0, 0.1])
+    flow = np.zeros((H, W, 2))
+    flow[..., 0] = 3.0
+    layout.write_flow(sp.flow_dir / "000000.png", flow)
+    ds = SequenceDataset(tmp_path, size=(40, 64), audio_len=0, labels=("flow",), augment=AugmentConfig(crop_prob=1, flip_prob=0.5))
+    for idx in range(6):
+        it = ds[(0, idx)]
+        u = it["flow"][0][it["flow_mask"]]
+        assert torch.allclose(u, u[0]) and abs(abs(u[0].item()) - 3.0) < 1.3
+        res = photometric_residual(_np(it, "img1") * 255, _np(it, "img2") * 255, _np(it, "flow"), it["flow_mask"].numpy())
+        assert res < 40  # random texture: a wrong window would give ~85

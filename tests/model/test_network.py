@@ -1,0 +1,143 @@
+import itertools
+import math
+
+import pytest
+import torch
+
+from xvo.errors import InputError
+from xvo.model import AUX_TASKS, XVO, model_config
+from xvo.model.decoders import upsampling_schedule
+
+SUBSETS = [list(c) for r in range(len(AUX_TASKS) + 1) for c in itertools.combinations(AUX_TASKS, r)]
+
+
+@pytest.mark.parametrize("aux", SUBSETS, ids=lambda a: "+".join(a) or "teacher")
+def test_small_forward_backward_every_task_subset(aux):
+    torch.manual_seed(0)
+    net = XVO(model_config("small", aux=aux))
+    x = torch.rand(2, 6, 96, 160)
+    out = net(x)
+    assert out.translation.shape == (2, 3) and out.euler.shape == (2, 3) and out.fisher.shape == (2, 3, 3)
+    for task in AUX_TASKS:
+        assert (getattr(out, task) is not None) == (task in aux)
+    if "audio" in aux:
+        assert out.audio.shape == (2, 2, 4410)
+    for task in ("seg", "flow", "depth"):
+        if task in aux:
+            assert getattr(out, task).shape == (2, 2, 24, 40)
+    if "seg" in aux:
+        assert 0 <= out.seg.min().item() and out.seg.max().item() <= 1
+    loss = out.pose.square().mean() + out.fisher.square().mean()
+    loss = loss + sum(getattr(out, t).square().mean() for t in aux)
+    loss.backward()
+    missing = [n for n, p in net.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()]
+    assert not missing, f"parameters without a finite gradient: {missing[:5]}"
+
+
+def test_aux_false_skips_decoders(small_student):
+    with torch.no_grad():
+        out = small_student(torch.rand(1, 6, 96, 160), aux=False)
+    assert out.seg is None and out.audio is None
+
+
+def test_paper_shapes_and_parameter_counts():
+    """2x3x384x640 -> encoder 102x96x160 -> 80x256 tokens; teacher 31.5 M +- 10 %."""
+    from xvo.model.summary import model_summary
+
+    s = model_summary(model_config("paper", aux=list(AUX_TASKS)))
+    shapes = dict((k, v) for k, v in s["shapes"])
+    assert shapes["encoder (output)"] == [1, 102, 96, 160]
+    assert shapes["transformer (tokens)"] == [1, 80, 256]
+    assert shapes["head.pose / head.fisher"] == [[1, 6], [1, 3, 3]]
+    assert shapes["decoder.audio"] == [1, 2, 4410]
+    for t in ("seg", "flow", "depth"):
+        assert shapes[f"decoder.{t}"] == [1, 2, 96, 160]
+    n = s["parameters"]
+    assert abs(n["teacher"] - 31.5e6) <= 0.1 * 31.5e6, n
+    assert abs(n["transformer"] - 8.2e6) < 0.1e6 and abs(n["head"] - 2.6e6) < 0.1e6
+    assert n["total"] < 80e6
+
+
+def test_input_shape_error_names_expected(small_teacher):
+    with pytest.raises(ValueError, match=r"\(B, 6, 96, 160\)"):
+        small_teacher(torch.rand(1, 6, 64, 64))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_dtype_follows_model(dtype):
+    net = XVO(model_config("small")).to(dtype).eval()
+    with torch.no_grad():
+        out = net(torch.rand(1, 6, 96, 160, dtype=dtype))
+    assert out.pose.dtype == dtype and out.fisher.dtype == dtype
+
+
+def test_euler_unit_rad_reports_degrees():
+    net = XVO(model_config("small", overrides=["euler_unit=rad"])).eval()
+    with torch.no_grad():
+        out = net(torch.rand(1, 6, 96, 160))
+    torch.testing.assert_close(out.euler, out.pose[:, 3:] * 180 / math.pi)
+
+
+def test_batch_independence(small_teacher):
+    x = torch.rand(3, 6, 96, 160)
+    with torch.no_grad():
+        full = small_teacher(x).pose
+        one = small_teacher(x[1:2]).pose
+    torch.testing.assert_close(full[1:2], one, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "override, match",
+    [
+        (["input_size=[100,160]"], "does not tile"),
+        (["aux=[audio, speech]"], "unknown task"),
+        (["aux=[seg, seg]"], "repeated"),
+        (["dense.out_size=[50,40]"], "integer multiple"),
+        (["transformer.heads=3"], "multiple of heads"),
+    ],
+)
+def test_config_errors(override, match):
+    with pytest.raises(InputError, match=match):
+        model_config("small", overrides=override)
+
+
+def test_config_yaml_with_base(tmp_path):
+    p = tmp_path / "m.yaml"
+    p.write_text("base: small\naux: [depth, audio]\ntransformer:\n  depth: 2\n")
+    cfg = model_config(p)
+    assert cfg.name == "small" and cfg.aux == ["audio", "depth"] and cfg.transformer.depth == 2
+    p.write_text("base: small\ntransformer:\n  deepth: 2\n")
+    with pytest.raises(InputError, match="deepth"):
+        model_config(p)
+    with pytest.raises(InputError, match="unknown model config"):
+        model_config("huge")
+
+
+def test_dense_decoder_custom_out_size():
+    net = XVO(model_config("small", aux=["flow"], overrides=["dense.out_size=[48,80]"])).eval()
+    with torch.no_grad():
+        assert net(torch.rand(1, 6, 96, 160)).flow.shape == (1, 2, 48, 80)
+
+
+@pytest.mark.parametrize("grid, out", [((8, 10), (96, 160)), ((4, 5), (24, 40)), ((8, 10), (8, 10)), ((3, 3), (63, 18))])
+def test_upsampling_schedule_reaches_size(grid, out):
+    strides = upsampling_schedule(grid, out, 11)
+    assert len(strides) == 11
+    assert math.prod(s[0] for s in strides) * grid[0] == out[0]
+    assert math.prod(s[1] for s in strides) * grid[1] == out[1]
+
+
+def test_audio_decoder_is_deterministic(small_student):
+    x = torch.rand(1, 6, 96, 160)
+    with torch.no_grad():
+        a, b = small_student(x).audio, small_student(x).audio
+    assert torch.equal(a, b)
+
+
+def test_shipped_model_configs_load():
+    from pathlib import Path
+
+    files = sorted((Path(__file__).resolve().parents[2] / "configs" / "model").glob("*.yaml"))
+    assert files
+    for f in files:
+        model_config(f)

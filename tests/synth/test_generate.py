@@ -1,0 +1,98 @@
+"""Writing sequences: layout, determinism, resume, the CLI and its errors."""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+import pytest
+
+from xvo.cli import main
+from xvo.errors import InputError
+from xvo.layout import read_audio, read_calib, read_meta, read_sequence
+from xvo.synth import generate, generate_sequence, is_complete
+
+
+def _digest(folder) -> str:
+    h = hashlib.sha256()
+    for p in sorted(folder.rglob("*")):
+        if p.is_file():
+            h.update(p.name.encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def test_sequence_in_the_common_layout(tmp_path):
+    generate_sequence("nuscenes", 4, 0.05, 3, tmp_path, "07")
+    info = read_sequence(tmp_path, "07", require_poses=True)
+    assert info.num_frames == 4 and info.has_mask and info.has_depth and info.has_flow and info.has_audio
+    assert len(list(info.paths.flow_dir.glob("*.png"))) == 3
+    np.testing.assert_allclose(info.times, np.arange(4) / 12.0, atol=1e-6)
+    meta = read_meta(info.paths.meta)
+    assert meta["producer"] == "xvo synth" and meta["preset"] == "nuscenes" and meta["seed"] == 3
+    assert meta["complete"] is True and meta["version"]
+    np.testing.assert_allclose(read_calib(info.paths.calib), np.array(meta["K"]), rtol=1e-10)
+    audio, rate = read_audio(info.paths.audio)
+    assert rate == 44100 and abs(len(audio) - 4 / 12.0 * 44100) <= 1
+
+
+def test_deterministic_per_seed(tmp_path):
+    for k in ("a", "b"):
+        generate_sequence("youtube", 3, 0.05, 11, tmp_path / k, "00")
+    generate_sequence("youtube", 3, 0.05, 12, tmp_path / "c", "00")
+    a, b, c = (_digest(tmp_path / k) for k in "abc")
+    assert a == b
+    assert a != c
+
+
+def test_resume_skips_complete_and_redoes_interrupted(tmp_path):
+    names = generate("kitti", 2, 3, 0.05, 0, tmp_path, show_progress=False, audio=False)
+    assert names == ["00", "01"]
+    seq0 = tmp_path / "sequences" / "00"
+    stamp = (seq0 / "meta.json").stat().st_mtime_ns
+    before = _digest(tmp_path / "sequences" / "01")
+    # Interrupt sequence 01: no completion marker, a half-written frame.
+    (tmp_path / "sequences" / "01" / "meta.json").unlink()
+    (tmp_path / "sequences" / "01" / "image_2" / "000002.png").write_bytes(b"broken")
+    assert not is_complete(tmp_path, "01")
+    generate("kitti", 2, 3, 0.05, 0, tmp_path, show_progress=False, audio=False)
+    assert (seq0 / "meta.json").stat().st_mtime_ns == stamp  # skipped
+    assert _digest(tmp_path / "sequences" / "01") == before  # redone identically
+    with pytest.raises(InputError, match="other settings"):
+        generate("kitti", 2, 4, 0.05, 0, tmp_path, show_progress=False, audio=False)
+
+
+def test_cli_end_to_end(tmp_path, capsys):
+    rc = main(["synth", "--preset", "kitti", "--sequences", "1", "--frames", "3", "--scale", "0.05",
+               "--seed", "2", "--out", str(tmp_path), "--quiet", "--no-sensor"])
+    assert rc == 0
+    assert "00" in capsys.readouterr().out
+    assert read_sequence(tmp_path, "00").num_frames == 3
+
+
+def test_cli_trajectory_folder(tmp_path):
+    d = tmp_path / "traj"
+    d.mkdir()
+    T = np.tile(np.eye(4)[:3].reshape(1, 12), (3, 1))
+    T[:, 11] = [0.0, 1.0, 2.0]
+    for name in ("a", "b"):
+        np.savetxt(d / f"{name}.txt", T)
+    rc = main(["synth", "--preset", "argoverse2", "--scale", "0.02", "--out", str(tmp_path / "o"),
+               "--trajectory", str(d), "--quiet", "--no-audio"])
+    assert rc == 0
+    assert sorted(p.name for p in (tmp_path / "o" / "sequences").iterdir()) == ["a", "b"]
+
+
+@pytest.mark.parametrize("argv,msg", [
+    (["--preset", "carla", "--frames", "3"], "unknown preset"),
+    (["--preset", "kitti", "--frames", "1"], "at least 2"),
+    (["--preset", "kitti"], "--frames is required"),
+    (["--preset", "kitti", "--frames", "3", "--scale", "0"], "scale"),
+    (["--preset", "kitti", "--frames", "3", "--sequences", "0"], "at least 1"),
+    (["--preset", "kitti", "--trajectory", "/nonexistent/x.txt"], "no such trajectory"),
+])
+def test_cli_bad_arguments_exit_2_with_one_line(tmp_path, capsys, argv, msg):
+    rc = main(["synth", *argv, "--out", str(tmp_path), "--quiet"])
+    assert rc == 2
+    err = capsys.readouterr().err.strip()
+    assert msg in err and "\n" not in err and "Traceback" not in err

@@ -1,0 +1,159 @@
+"""Ground truth of the renderer: flow vs depth reprojection, mask, photometric consistency."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from xvo.geometry import invert_pose
+from xvo.layout import read_calib, read_depth, read_flow, read_image, read_mask
+from xvo.synth.sensor import to_uint8, tone
+
+from .conftest import reproject_static
+
+
+def _rel(poses: np.ndarray, i: int) -> np.ndarray:
+    return invert_pose(poses[i]) @ poses[i + 1]
+
+
+@pytest.mark.parametrize("i", [0, 1, 2])
+def test_flow_equals_depth_reprojection_on_static_pixels(busy_scene, busy_frames, i):
+    fr = busy_frames[i]
+    depth = fr.depth.double().numpy()
+    flow = fr.flow.double().numpy()
+    static = (fr.mask.numpy() == 0) & (depth > 0) & fr.flow_valid.numpy()
+    assert static.mean() > 0.3
+    rep, _ = reproject_static(depth, busy_scene.settings.K, _rel(busy_scene.path.poses, i))
+    err = np.abs(rep - flow)[static].max()
+    assert err < 0.05, f"max |flow - reprojection| on static pixels {err:.4f} px"
+    assert np.abs(flow[static]).max() > 1.0  # the camera moves: the test is not vacuous
+
+
+def test_mask_covers_exactly_the_moving_objects(busy_scene, busy_frames):
+    for i, fr in enumerate(busy_frames[:3]):
+        mask = fr.mask.numpy()
+        assert set(np.unique(mask)) <= {0, 1, 2}
+        moving = fr.moving.numpy()
+        np.testing.assert_array_equal(mask > 0, moving)
+        pid = fr.prim.numpy()
+        w = busy_scene.world
+        on_prim = pid >= 0
+        groups = np.where(on_prim, w.prim_group[np.clip(pid, 0, None)], 0)
+        expect = np.where(on_prim & w.group_moving[groups], w.group_class[groups], 0)
+        np.testing.assert_array_equal(mask, expect)
+        # Every masked pixel really moves: its flow differs from the static reprojection.
+        rep, _ = reproject_static(fr.depth.double().numpy(), busy_scene.settings.K, _rel(busy_scene.path.poses, i))
+        sel = moving & fr.flow_valid.numpy()
+        assert sel.sum() > 50
+        gap = np.linalg.norm(rep - fr.flow.double().numpy(), axis=-1)[sel]
+        assert (gap > 0.05).mean() > 0.95
+    # Parked cars are vehicles but do not move: not in the mask.
+    from xvo.synth.world import M_CAR
+
+    w = busy_scene.world
+    parked = (w.prim_mat == M_CAR) & (w.prim_group == 0)
+    assert parked.any()
+    seen = [np.isin(fr.prim.numpy(), np.nonzero(parked)[0]) for fr in busy_frames]
+    assert any(s.any() for s in seen) and not any((fr.mask.numpy()[s] > 0).any() for fr, s in zip(busy_frames, seen))
+
+
+def _warp(img: np.ndarray, flow: np.ndarray) -> np.ndarray:
+    """Backward warp: out(x) = img(x + flow(x)) (bilinear)."""
+    import cv2
+
+    h, w = flow.shape[:2]
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    return cv2.remap(img, u + flow[..., 0].astype(np.float32), v + flow[..., 1].astype(np.float32),
+                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def photometric_error(scene, frames, i: int) -> tuple[float, float, int]:
+    """Mean |I_t - warp(I_t+1, flow)| on static, unoccluded pixels (0-255), the same without
+    the flow, and the pixel count."""
+    a = to_uint8(tone(frames[i].linear)).astype(np.float32)
+    b = to_uint8(tone(frames[i + 1].linear)).astype(np.float32)
+    fr, nx = frames[i], frames[i + 1]
+    flow = fr.flow.numpy()
+    h, w = flow.shape[:2]
+    depth = fr.depth.double().numpy()
+    _, z_next = reproject_static(depth, scene.settings.K, _rel(scene.path.poses, i))
+    d_next = _warp(nx.depth.numpy().astype(np.float32), flow)
+    v, u = np.mgrid[0:h, 0:w]
+    inside = (u + flow[..., 0] > 1) & (u + flow[..., 0] < w - 2) & (v + flow[..., 1] > 1) & (v + flow[..., 1] < h - 2)
+    unocc = np.abs(d_next - z_next) < 0.02 * z_next
+    static = (fr.mask.numpy() == 0) & (depth > 0) & fr.flow_valid.numpy() & inside & unocc
+    # Skip the outline of objects, where bilinear sampling mixes two surfaces.
+    import cv2
+
+    edges = cv2.dilate((np.abs(cv2.Laplacian(depth.astype(np.float32), cv2.CV_32F)) > 0.05 * depth).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    static &= ~edges
+    warped = _warp(b, flow)
+    err = np.abs(warped - a).mean(-1)[static].mean()
+    base = np.abs(b - a).mean(-1)[static].mean()
+    return float(err), float(base), int(static.sum())
+
+
+def test_warping_next_frame_by_flow_reproduces_frame(busy_scene, busy_frames):
+    for i in range(3):
+        err, base, n = photometric_error(busy_scene, busy_frames, i)
+        assert n > 2000
+        assert err < 4.0, f"photometric error {err:.2f} / 255"
+        assert err < 0.35 * base, (err, base)
+
+
+def test_written_png_labels_reproject(tmp_path):
+    from xvo.synth import generate_sequence
+
+    generate_sequence("kitti", 3, 0.1, 5, tmp_path, "00", sensor=False, time_of_day="day", weather="clear")
+    seq = tmp_path / "sequences" / "00"
+    K = read_calib(seq / "calib.txt")
+    from xvo.trajectory import read_kitti
+
+    poses = read_kitti(tmp_path / "poses" / "00.txt")
+    for i in range(2):
+        depth, dv = read_depth(seq / "depth" / f"{i:06d}.png")
+        flow, fv = read_flow(seq / "flow" / f"{i:06d}.png")
+        mask = read_mask(seq / "mask" / f"{i:06d}.png")
+        img = read_image(seq / "image_2" / f"{i:06d}.png")
+        assert img.shape[:2] == depth.shape == mask.shape == flow.shape[:2] == (38, 124)
+        rep, _ = reproject_static(depth.astype(np.float64), K, _rel(poses, i))
+        sel = dv & fv & (mask == 0) & (depth < 60)
+        err = np.abs(rep - flow)[sel]
+        # Quantisation: depth 1/256 m, flow 1/64 px.
+        assert err.max() < 0.1 and np.median(err) < 0.02, (err.max(), np.median(err))
+
+
+def test_exact_npy_match_pngs(tmp_path):
+    from xvo.synth import generate_sequence
+
+    generate_sequence("kitti", 2, 0.05, 2, tmp_path, "00", exact=True, audio=False)
+    seq = tmp_path / "sequences" / "00"
+    d_png, valid = read_depth(seq / "depth" / "000000.png")
+    d = np.load(seq / "depth" / "000000.npy")
+    assert d.dtype == np.float32
+    np.testing.assert_array_equal(d > 0, valid)
+    assert np.abs(d - d_png)[valid].max() <= 0.5 / 256 + 1e-6
+    f_png, fv = read_flow(seq / "flow" / "000000.png")
+    f = np.load(seq / "flow" / "000000.npy")
+    np.testing.assert_array_equal(np.isfinite(f).all(-1), fv)
+    assert np.abs(f - f_png)[fv].max() <= 0.5 / 64 + 1e-6
+    assert not (seq / "flow" / "000001.png").exists()  # N - 1 flows
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_primitive_intersections_against_closed_form(dtype):
+    from xvo.synth.render import _hit_box, _hit_cylinder, _hit_sphere
+
+    o = torch.tensor([[0.0, 0.0, -5.0], [3.0, 0.0, -5.0], [0.0, 0.0, 0.0]], dtype=dtype)
+    d = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0]], dtype=dtype)
+    h = torch.tensor([[1.0, 2.0, 1.0]] * 3, dtype=dtype)
+    tb = _hit_box(o, d, h)
+    assert tb[0] == pytest.approx(4.0) and torch.isinf(tb[1]) and torch.isinf(tb[2])  # inside: no hit
+    tc = _hit_cylinder(o, d, h)
+    assert tc[0] == pytest.approx(4.0) and torch.isinf(tc[1])
+    # A ray down the axis hits the cap.
+    tcap = _hit_cylinder(torch.tensor([[0.0, -5.0, 0.0]], dtype=dtype), torch.tensor([[0.0, 1.0, 0.0]], dtype=dtype), h[:1])
+    assert tcap[0] == pytest.approx(3.0)
+    ts = _hit_sphere(o, d, h)
+    assert ts[0] == pytest.approx(4.0) and torch.isinf(ts[1])
