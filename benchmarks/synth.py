@@ -60,7 +60,6 @@ def _stage_split(preset: str, scale: float, seed: int, frames: int) -> dict:
 def _accuracy(preset: str, scale: float, seeds: list[int], pairs: int = 4) -> dict:
     from synth.conftest import reproject_static
     from synth.test_ground_truth import _rel, photometric_error
-
     from xvo.synth import build_scene
 
     flow_err, photo, base = [], [], []
@@ -115,8 +114,8 @@ def main() -> None:
         print(json.dumps({preset: r}, indent=1), flush=True)
     results["load_average_end"] = os.getloadavg()[0]
     print(f"load average: start {results['load_average_start']:.2f}, end {results['load_average_end']:.2f}")
-    print("\n| preset | size | frames/s (1 process) | frames/s (%d workers) | render / sensor / write ms | "
-          "flow vs reprojection max px | photometric error (no-flow baseline) |" % args.workers)
+    print(f"\n| preset | size | frames/s (1 process) | frames/s ({args.workers} workers) | render / sensor / write ms | "
+          "flow vs reprojection max px | photometric error (no-flow baseline) |")
     print("|---|---|---|---|---|---|---|")
     for preset, r in results["presets"].items():
         ms = " ; ".join(f"{x['render_ms']:.0f} / {x['sensor_ms']:.0f} / {x['write_ms']:.0f} ({x['time_of_day']}, {x['weather']})"

@@ -12,10 +12,9 @@ import torch
 from scipy import integrate, optimize, special
 from scipy.spatial.transform import Rotation
 
+from realdata import shared_file
 from xvo import fisher as mf
 from xvo.geometry import project_to_so3
-
-from realdata import shared_file
 
 DTYPES = [torch.float32, torch.float64]
 
@@ -205,10 +204,10 @@ def test_symmetry_permutations_and_sign_pairs():
     for perm in itertools.permutations(range(3)):
         for flip in ([1, 1, 1], [-1, -1, 1], [-1, 1, -1], [1, -1, -1]):
             v = base[list(perm)] * np.array(flip)
-            s = torch.tensor([v], dtype=torch.float64, requires_grad=True)
+            s = torch.tensor(v[None], dtype=torch.float64, requires_grad=True)
             lc = mf.log_normalizer(s)
             lc.sum().backward()
-            assert float(lc) == pytest.approx(float(lc0), abs=1e-12)
+            assert float(lc.detach()) == pytest.approx(float(lc0), abs=1e-12)
             # chain rule: d/dv_p = g0[perm p] * flip_p (the sign pattern maps v back to base)
             np.testing.assert_allclose(s.grad[0].numpy(), g0[list(perm)] * np.array(flip), atol=1e-12)
 

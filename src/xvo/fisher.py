@@ -13,10 +13,14 @@ one-dimensional integral of the spec (index k = 1) reads
     log c = s1 + s2 + s3 + log Z,    Z = 1/2 int_0^2 g(t) dt,
     g(t)  = i0e(a t / 2) * i0e(b (2 - t) / 2) * exp(-Lambda t),      0 < g <= 1,
 
-so nothing overflows in float32 or float64 (the exp(sum s) factor is analytic). The
-integral uses a fixed Gauss-Legendre node set on panels that shrink geometrically
-(ratio 4) toward both ends of [0, 2], with 4^m >= 8 (s1 + s2) (m from the batch maximum;
-node sets are cached per (m, dtype, device)); 8 points per panel in float32, 16 in float64.
+so nothing overflows in float32 or float64 (the exp(sum s) factor is analytic). Since
+b <= Lambda, the Bessel factor's feature at t -> 2 (width 1/b) always carries a weight
+<= exp(-2 Lambda): only the end t = 0 needs refinement. The integral uses a fixed
+Gauss-Legendre node set on the panels 0, 4^-m, ..., 1/4, 1, 2 with 4^m >= 8 (s1 + s2)
+(m from the batch maximum; node sets cached per (m, dtype, device)), 8 points per panel in
+float32 and 16 in float64: about 56 nodes for s <= 50, 88 for s <= 1e4 in float32. Measured
+error (against 30-digit references, 0 <= s <= 1e4): ~1e-16 relative in log c and ~1e-14
+absolute in entropy and gradient in float64; float32 is limited by its own rounding.
 
 All three derivatives come from the same integrand (differentiating under the integral,
 with d/dx log i0e(x) = I1(x)/I0(x) - 1 =: -q(x)):

@@ -136,7 +136,7 @@ def read_image(path: str | Path) -> np.ndarray:
     """Read an image file -> RGB uint8 (H, W, 3). Grey images are replicated to 3 channels."""
     cv2 = _cv2()
     img = _imread(Path(path), cv2.IMREAD_COLOR)
-    return np.ascontiguousarray(img[:, :, ::-1])
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)  # several times faster than a strided NumPy copy
 
 
 def write_depth(path: str | Path, depth_m: np.ndarray) -> None:

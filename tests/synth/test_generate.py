@@ -96,3 +96,9 @@ def test_cli_bad_arguments_exit_2_with_one_line(tmp_path, capsys, argv, msg):
     assert rc == 2
     err = capsys.readouterr().err.strip()
     assert msg in err and "\n" not in err and "Traceback" not in err
+
+
+def test_parallel_workers_write_the_same_dataset(tmp_path):
+    generate("kitti", 2, 2, 0.03, 4, tmp_path / "one", show_progress=False, audio=False)
+    generate("kitti", 2, 2, 0.03, 4, tmp_path / "two", show_progress=False, audio=False, workers=2)
+    assert _digest(tmp_path / "one") == _digest(tmp_path / "two")

@@ -55,7 +55,7 @@ def test_mask_covers_exactly_the_moving_objects(busy_scene, busy_frames):
     parked = (w.prim_mat == M_CAR) & (w.prim_group == 0)
     assert parked.any()
     seen = [np.isin(fr.prim.numpy(), np.nonzero(parked)[0]) for fr in busy_frames]
-    assert any(s.any() for s in seen) and not any((fr.mask.numpy()[s] > 0).any() for fr, s in zip(busy_frames, seen))
+    assert any(s.any() for s in seen) and not any((fr.mask.numpy()[s] > 0).any() for fr, s in zip(busy_frames, seen, strict=True))
 
 
 def _warp(img: np.ndarray, flow: np.ndarray) -> np.ndarray:
@@ -157,3 +157,23 @@ def test_primitive_intersections_against_closed_form(dtype):
     assert tcap[0] == pytest.approx(3.0)
     ts = _hit_sphere(o, d, h)
     assert ts[0] == pytest.approx(4.0) and torch.isinf(ts[1])
+
+
+def test_height_field_ground_of_a_climbing_trajectory():
+    """Regression: a real trajectory that climbs uses the height-field ground; labels stay exact."""
+    from realdata import shared_file
+    from xvo.synth import build_scene
+    from xvo.trajectory import read_kitti
+
+    poses = read_kitti(shared_file("trajectories/kitti/00.txt"))[2000:2006]
+    sc = build_scene("kitti", None, 0.1, seed=1, trajectory=poses, sensor=False, time_of_day="day", weather="clear")
+    assert sc.world.ground.flat is None
+    frames = [sc.renderer.render(i) for i in range(3)]
+    for i in range(2):
+        fr = frames[i]
+        depth = fr.depth.double().numpy()
+        static = (fr.mask.numpy() == 0) & (depth > 0) & fr.flow_valid.numpy()
+        rep, _ = reproject_static(depth, sc.settings.K, _rel(poses, i))
+        assert np.abs(rep - fr.flow.double().numpy())[static].max() < 0.05
+        err, base, n = photometric_error(sc, frames, i)
+        assert n > 500 and err < 4.0 and err < 0.35 * base, (err, base)

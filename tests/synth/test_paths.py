@@ -87,7 +87,7 @@ def test_road_follows_a_real_trajectory(rel):
 
     b = (w.prim_mat == M_FACADE) & (w.prim_type == BOX)
     cams = p.poses_g[:, :3, 3]
-    for T, h in zip(w.prim_T[b], w.prim_half[b]):
+    for T, h in zip(w.prim_T[b], w.prim_half[b], strict=True):
         local = (cams - T[:3, 3]) @ T[:3, :3]
         assert not (np.abs(local) < h).all(1).any()
 

@@ -5,7 +5,7 @@ uniform) is cut from the frames and resized to the input size, which simulates o
 intrinsics. The *same* window, given as fractions of the frame, is applied to every dense label
 at that label's own resolution, keeping the label geometry right:
 
-- images: area interpolation when shrinking, bilinear when enlarging (cv2, pixel-centre aligned);
+- images: bilinear (area averaging when shrinking more than 2x), cv2, pixel-centre aligned;
 - flow: sampled at the nearest source pixel, u scaled by ``out_w / crop_w``, v by
   ``out_h / crop_h`` (pixels of the output grid), its valid map sampled the same way;
 - masks and depth: nearest source pixel (depth in metres is unchanged by a crop or a resize).
@@ -101,11 +101,14 @@ def warp_image(img: np.ndarray, win: Window, size: tuple[int, int]) -> np.ndarra
     crop = img[y0 : y0 + ch, x0 : x0 + cw]
     h, w = size
     if (ch, cw) != (h, w):
-        interp = cv2.INTER_AREA if (h < ch and w < cw) else cv2.INTER_LINEAR
+        # area averaging only pays off (against aliasing) beyond 2x shrinking; it is ~3x slower
+        interp = cv2.INTER_AREA if (2 * h < ch and 2 * w < cw) else cv2.INTER_LINEAR
         crop = cv2.resize(crop, (w, h), interpolation=interp)
         if crop.ndim == 2 and img.ndim == 3:
             crop = crop[:, :, None]
-    return np.ascontiguousarray(crop[:, ::-1] if win.flip else crop)
+    if win.flip:
+        return cv2.flip(crop, 1).reshape(crop.shape) if crop.dtype == np.uint8 else np.ascontiguousarray(crop[:, ::-1])
+    return np.ascontiguousarray(crop)
 
 
 def warp_flow(flow: np.ndarray, valid: np.ndarray, win: Window, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:

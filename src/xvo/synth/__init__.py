@@ -12,7 +12,13 @@ returns a :class:`~xvo.synth.render.Frame` (linear image, depth, flow, mask as t
 """
 
 from .generate import (
-    Scene, build_scene, generate, generate_sequence, is_complete, load_trajectory, scene_audio,
+    Scene,
+    build_scene,
+    generate,
+    generate_sequence,
+    is_complete,
+    load_trajectory,
+    scene_audio,
     sequence_seed,
 )
 from .presets import PRESETS, Preset, get_preset

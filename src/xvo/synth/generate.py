@@ -33,8 +33,17 @@ from .. import __version__
 from ..errors import InputError
 from ..fileio import atomic_path
 from ..layout import (
-    SequencePaths, frame_name, read_meta, write_audio, write_calib, write_depth, write_flow,
-    write_image, write_mask, write_meta, write_times,
+    SequencePaths,
+    frame_name,
+    read_meta,
+    write_audio,
+    write_calib,
+    write_depth,
+    write_flow,
+    write_image,
+    write_mask,
+    write_meta,
+    write_times,
 )
 from .audio import Source, synthesize
 from .paths import CameraPath, path_from_poses, procedural_path
@@ -300,22 +309,14 @@ def generate(preset: str, sequences: int | None, frames: int | None, scale: floa
     if not (0.01 <= scale <= 4.0):
         raise InputError(f"--scale must be in [0.01, 4], got {scale}")
     jobs = plan(sequences, trajectory)
-    params = {}
-    lengths = []
-    for name, traj in jobs:
-        if traj is not None:
-            n_poses = len(load_trajectory(traj, frames))
-            lengths.append(n_poses)
-        else:
-            lengths.append(frames)
-        params[name] = traj
+    lengths = [len(load_trajectory(traj, frames)) if traj is not None else frames for _, traj in jobs]
     from tqdm import tqdm
 
     out = Path(out)
     bar = tqdm(total=int(sum(lengths)), unit="frame", desc=f"xvo synth {preset}", disable=not show_progress)
     todo = []
     try:
-        for k, ((name, traj), n) in enumerate(zip(jobs, lengths)):
+        for k, ((name, traj), n) in enumerate(zip(jobs, lengths, strict=True)):
             s = sequence_seed(seed, k)
             p = _params(preset, frames, scale, s, traj, kwargs.get("sensor", True), kwargs.get("exact", False),
                         kwargs.get("audio", True), kwargs.get("time_of_day"), kwargs.get("weather"))

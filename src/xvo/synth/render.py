@@ -24,8 +24,22 @@ import torch
 from .paths import CARRIAGEWAY, PARKING, SIDEWALK, CameraPath
 from .presets import SceneSettings
 from .world import (
-    BOX, CYLINDER, M_BUS, M_CAR, M_FACADE, M_FOLIAGE, M_GLASS, M_LAMP, M_POLE, M_SHIRT, M_SKIN,
-    M_TROUSERS, M_TRUNK, M_TYRE, SPHERE, World,
+    BOX,
+    CYLINDER,
+    M_BUS,
+    M_CAR,
+    M_FACADE,
+    M_FOLIAGE,
+    M_GLASS,
+    M_LAMP,
+    M_POLE,
+    M_SHIRT,
+    M_SKIN,
+    M_TROUSERS,
+    M_TRUNK,
+    M_TYRE,
+    SPHERE,
+    World,
 )
 
 NEAR = 0.05
@@ -48,7 +62,7 @@ class Look:
     exposure: float
     night: bool
     wet: bool
-    headlights: bool
+    lights: float  # street lamps, lit windows and vehicle lights: 0 day, 0.3 dusk, 1 night
     clouds: float
 
     @classmethod
@@ -80,8 +94,9 @@ class Look:
             zen, hor = grey * 0.9, grey * 1.05
             clouds = 1.0
         fog = hor.copy()
+        lights = {"day": 0.0, "dusk": 0.3, "night": 1.0}[tod]
         return cls(sun_dir, sun, amb, zen, hor, fog, float(vis), exposure, tod == "night",
-                   wea == "rain", tod == "night", float(clouds))
+                   wea == "rain", lights, float(clouds))
 
 
 @dataclass
@@ -212,35 +227,49 @@ class Renderer:
         if g.flat is not None:
             t = (g.flat - o[1]) / dy
             return torch.where((dy > 1e-7) & (t > NEAR), t, torch.full_like(t, INF)).clamp(max=INF)
-        # Height field: march on a geometric ladder of ray parameters, then refine the bracket.
-        ts = torch.logspace(math.log10(0.3), math.log10(GROUND_FAR), 40, device=self.dev)
-        below_prev = None
-        lo = torch.zeros_like(dy)
-        hi = torch.full_like(dy, INF)
-        for k in range(len(ts)):
-            tk = ts[k]
-            p = o + tk * d
-            f = p[:, 1] - self._lookup(self.g_elev, p[:, 0], p[:, 2])
-            below = f >= 0
-            if below_prev is None:
-                below_prev = below.clone()
-                lo = torch.where(~below, tk.expand_as(dy), lo)
-                hi = torch.where(below, tk.expand_as(dy), hi)  # already below at the start
-                first = below
-                continue
-            new = below & ~first & torch.isinf(hi)
-            hi = torch.where(new, tk.expand_as(dy), hi)
-            lo = torch.where(~below & torch.isinf(hi), tk.expand_as(dy), lo)
-        found = torch.isfinite(hi) & ~first
-        a, b = lo.clone(), torch.where(found, hi, lo)
-        for _ in range(12):
+        # Height field: march on a geometric ladder of ray parameters (only rays that are not
+        # clearly skyward), then refine the first bracket by bisection and regula falsi.
+        out = torch.full_like(dy, INF)
+        cand = torch.nonzero(dy > -0.08).squeeze(1)
+        if not len(cand):
+            return out
+        dc = d.index_select(0, cand)
+        n = len(cand)
+
+        def f(tv: torch.Tensor) -> torch.Tensor:  # > 0: below the ground (y is down)
+            p = o + tv[:, None] * dc
+            return p[:, 1] - self._lookup(self.g_elev, p[:, 0], p[:, 2])
+
+        ts = torch.logspace(math.log10(0.3), math.log10(GROUND_FAR), 28, device=self.dev)
+        lo = torch.zeros(n, device=self.dev)
+        hi = torch.full((n,), INF, device=self.dev)
+        f_lo = f(ts[0].expand(n))
+        first_below = f_lo >= 0
+        lo = ts[0].expand(n).clone()
+        for k in range(1, len(ts)):
+            fk = f(ts[k].expand(n))
+            new = (fk >= 0) & torch.isinf(hi)
+            hi = torch.where(new, ts[k].expand(n), hi)
+            still = torch.isinf(hi)
+            lo = torch.where(still, ts[k].expand(n), lo)
+        found = torch.isfinite(hi) & ~first_below
+        a, b = lo, torch.where(found, hi, lo)
+        for _ in range(7):
             m = 0.5 * (a + b)
-            p = o + m[:, None] * d
-            below = (p[:, 1] - self._lookup(self.g_elev, p[:, 0], p[:, 2])) >= 0
+            below = f(m) >= 0
             b = torch.where(below, m, b)
             a = torch.where(below, a, m)
-        t = 0.5 * (a + b)
-        return torch.where(found & (t > NEAR), t, torch.full_like(t, INF))
+        fa, fb = f(a), f(b)
+        for _ in range(2):  # regula falsi: converges fast on the now-small, smooth bracket
+            m = a - fa * (b - a) / torch.where((fb - fa).abs() > 1e-12, fb - fa, torch.ones_like(fa))
+            m = torch.minimum(torch.maximum(m, a), b)
+            fm = f(m)
+            below = fm >= 0
+            b, fb = torch.where(below, m, b), torch.where(below, fm, fb)
+            a, fa = torch.where(below, a, m), torch.where(below, fa, fm)
+        tt = torch.where(fb.abs() < fa.abs(), b, a)
+        out.index_copy_(0, cand, torch.where(found & (tt > NEAR), tt, torch.full_like(tt, INF)))
+        return out
 
     def _lookup(self, grid: torch.Tensor, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         g = self.world.ground
@@ -610,7 +639,7 @@ class Renderer:
             roof = torch.tensor([0.16, 0.16, 0.17], **f32) * (0.8 + 0.4 * wall_n[:, None])
             col = torch.where(top.index_select(0, j)[:, None], roof, col)
             alb.index_copy_(0, j, col)
-            if night or self.look.sun[0] < 2.0:
+            if self.look.lights > 0:
                 lit = ((rnd > (0.55 if night else 0.85)).float() * wsum.squeeze(1))[:, None]
                 warm = torch.tensor([1.0, 0.7, 0.35], **f32) * (0.4 + 0.8 * rnd[:, None])
                 emit.index_copy_(0, j, lit * warm * (1.0 if night else 0.3) * (~top.index_select(0, j)).float()[:, None])
@@ -683,8 +712,8 @@ class Renderer:
             j = torch.nonzero(m).squeeze(1)
             under = (axis.index_select(0, j) == 1) & (q[:, 1].index_select(0, j) > 0)
             alb.index_copy_(0, j, torch.where(under[:, None], torch.full_like(color.index_select(0, j), 0.8), torch.full_like(color.index_select(0, j), 0.25)))
-            if night or self.look.sun[0] < 2.0:
-                emit.index_copy_(0, j, under.float()[:, None] * torch.tensor([1.0, 0.8, 0.5], **f32) * 8.0)
+            if self.look.lights > 0:
+                emit.index_copy_(0, j, under.float()[:, None] * torch.tensor([1.0, 0.8, 0.5], **f32) * 8.0 * self.look.lights)
         m = mat == M_FOLIAGE
         if m.any():
             j = torch.nonzero(m).squeeze(1)

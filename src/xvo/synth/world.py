@@ -312,9 +312,7 @@ def build_world(path: CameraPath, st, rng: np.random.Generator, crossings: np.nd
             parts = vehicle_parts(rng)
             half_len = parts[0][2][2]
             s_obj = s0 + heading * v_lane * t
-            if heading > 0 and _lane_collides(s_obj, np.full(n, lane_lat), path, half_len, 1.0):
-                continue
-            if heading < 0 and _lane_collides(s_obj, np.full(n, lane_lat), path, half_len, 1.0):
+            if _lane_collides(s_obj, np.full(n, lane_lat), path, half_len, 1.0):
                 continue
             near = np.abs(s_obj - path.s_cam).min() < 150.0
             if not near:
@@ -346,7 +344,7 @@ def build_world(path: CameraPath, st, rng: np.random.Generator, crossings: np.nd
         poses = road.pose_at(s_obj, lat, heading)
         if not _clear_of_road(tree, road, poses[:, :3, 3], PARKING + 0.4):
             continue
-        _add_walker(b, rng, poses, v, seed)
+        _add_walker(b, rng, poses, t, v, seed)
     for sc in crossings:
         for _ in range(rng.poisson(1.0 + 0.3 * st.pedestrians_per_100m)):
             sz = sc + rng.choice([-1, 1]) * (CARRIAGEWAY + 3.5) + rng.uniform(-1, 1)
@@ -357,7 +355,7 @@ def build_world(path: CameraPath, st, rng: np.random.Generator, crossings: np.nd
             if _lane_collides(s_obj, lat, path, 0.5, 0.5):
                 continue
             poses = road.pose_at(s_obj, lat, 1, yaw=direction * math.pi / 2)
-            _add_walker(b, rng, poses, v, seed)
+            _add_walker(b, rng, poses, t, v, seed)
 
     K = len(b.prims)
     G = len(b.groups_class)
@@ -384,10 +382,11 @@ def build_world(path: CameraPath, st, rng: np.random.Generator, crossings: np.nd
     )
 
 
-def _add_walker(b: _Builder, rng: np.random.Generator, poses: np.ndarray, v: float, seed) -> None:
+def _add_walker(b: _Builder, rng: np.random.Generator, poses: np.ndarray, times: np.ndarray, v: float,
+                seed) -> None:
     # A slight vertical bob at the step rate (part of the group's rigid motion, so flow stays exact).
     n = len(poses)
-    bob = 0.025 * np.sin(2 * np.pi * 1.8 * np.arange(n) / 10.0 + rng.uniform(0, 6.3))
+    bob = 0.025 * np.sin(2 * np.pi * 1.8 * times + rng.uniform(0, 6.3))
     poses = poses.copy()
     poses[:, :3, 3] += bob[:, None] * poses[:, :3, 1]
     g = b.group(CLASS_PEDESTRIAN, poses, np.full(n, v))

@@ -1,0 +1,30 @@
+"""``xvo train``: train a teacher or a student from a YAML experiment config."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train",
+        help="train a teacher or student model",
+        description="Train per a YAML experiment (configs/*.yaml). Rerunning resumes from <out>/last. "
+        "Multi-GPU: torchrun --nproc-per-node N -m xvo train --config C.",
+    )
+    p.add_argument("--config", help="experiment YAML (see configs/)")
+    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides, e.g. optim.lr=5e-4 epochs=3")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..config import load_config
+    from ..train.config import TrainConfig
+    from ..train.trainer import train
+
+    cfg = load_config(TrainConfig, args.config, args.overrides)
+    result = train(cfg, progress=not args.no_progress)
+    print(f"trained {result.steps} steps ({result.epochs} epochs); loss {result.first_loss:.4f} -> "
+          f"{result.last_loss:.4f}; model: {result.model_path}")
+    return 0

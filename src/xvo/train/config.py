@@ -1,0 +1,95 @@
+"""Typed training configuration (one YAML per experiment under ``configs/``).
+
+>>> cfg = TrainConfig(data=[SplitConfig(root="data/kitti", seqs=["00", "02"])])
+>>> cfg.optim.name, cfg.batch_size, cfg.model
+('sgd', 6, 'small')
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from ..errors import InputError
+
+
+@dataclass
+class SplitConfig:
+    """Sequences of one dataset root in the common layout."""
+
+    root: str = ""
+    seqs: list[str] | None = None
+    """Sequence names (default: every sequence under ``root/sequences``)."""
+    stride: int = 1
+    """Frame gap of a pair."""
+    pseudo: bool = True
+    """Use kept pseudo-labels of ``root/pseudo/`` where the sequence has no ground truth."""
+
+
+@dataclass
+class AugmentSettings:
+    """method.md section 4: with probability ``crop_prob`` crop k H x k W, k ~ U(crop_min, crop_max)."""
+
+    crop_prob: float = 0.7
+    crop_min: float = 0.7
+    crop_max: float = 1.0
+    flip_prob: float = 0.0
+    """Horizontal flip with the mirrored label (off in the paper; helps in-domain)."""
+
+
+@dataclass
+class OptimConfig:
+    name: Literal["sgd", "adamw"] = "sgd"
+    lr: float = 1e-3
+    momentum: float = 0.9
+    nesterov: bool = True
+    weight_decay: float = 0.0
+    lr_decay: float = 0.99
+    """Multiplicative learning-rate decay per epoch (the paper: 0.99)."""
+    warmup_steps: int = 0
+    grad_clip: float = 10.0
+    """Clip the global gradient norm (0: off)."""
+
+
+@dataclass
+class TrainConfig:
+    name: str = "xvo"
+    out: str = ""
+    """Run folder (default ``runs/<name>``): checkpoints, logs, resolved config."""
+    model: str = "small"
+    """Model preset (``paper``, ``small``) or a model YAML file."""
+    aux: list[str] = field(default_factory=list)
+    """Auxiliary tasks of the student (``audio``, ``seg``, ``flow``, ``depth``); empty: teacher."""
+    model_overrides: list[str] = field(default_factory=list)
+    init: str | None = None
+    """Checkpoint to start from (e.g. the teacher for a student); decoders it lacks start fresh."""
+    data: list[SplitConfig] = field(default_factory=list)
+    val: list[SplitConfig] = field(default_factory=list)
+    augment: AugmentSettings = field(default_factory=AugmentSettings)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    epochs: int = 15
+    max_steps: int | None = None
+    """Stop after this many optimiser steps in all (for quick runs)."""
+    batch_size: int = 6
+    """Per process; with torchrun the global batch is batch_size x world size."""
+    workers: int = 2
+    seed: int = 0
+    device: str = "auto"
+    amp: Literal["none", "bf16", "fp16"] = "none"
+    log_every: int = 20
+    ckpt_every: int = 500
+    """Also checkpoint every this many steps (0: only at epoch ends), so a killed run loses little."""
+    val_every: int = 1
+    """Validate every this many epochs (when ``val`` is set)."""
+    resume: bool = True
+    """Continue from ``out/last`` when it exists."""
+
+    def __post_init__(self) -> None:
+        if self.batch_size < 1:
+            raise InputError(f"batch_size must be >= 1, got {self.batch_size}")
+        if self.epochs < 1:
+            raise InputError(f"epochs must be >= 1, got {self.epochs}")
+
+    @property
+    def run_dir(self) -> str:
+        return self.out or f"runs/{self.name}"

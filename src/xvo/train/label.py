@@ -1,0 +1,99 @@
+"""Pseudo-labelling (method.md section 4, steps 2-3): run the teacher on unlabelled video, keep the
+confident pairs.
+
+Every pair (i, i+1) of every sequence gets the teacher's [R|t], its matrix-Fisher parameter
+A and the entropy H of that distribution, written to ``<root>/pseudo/<seq>/labels.npz``
+(:mod:`xvo.data.pseudo`). The filter marks which rows the student may use:
+
+- ``entropy``: keep H < tau (the paper's tau_u = -5.668 nats, meaningful for rho = 1.025 and
+  an accurate log-normaliser, see matrix-fisher.md section 3);
+- ``fraction``: keep the most confident q of all pairs of the pool (a threshold that does not
+  depend on rho or on how far the teacher trained).
+
+A sequence already labelled by the same teacher is skipped, so an interrupted run resumes;
+``<root>/pseudo/summary.json`` records the rule, the threshold and what was kept.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from ..errors import InputError
+from ..fileio import write_json_atomic
+
+
+@dataclass
+class LabelSummary:
+    sequences: int
+    pairs: int
+    kept: int
+    threshold: float
+    rule: str
+
+    @property
+    def kept_fraction(self) -> float:
+        return self.kept / self.pairs if self.pairs else 0.0
+
+
+def pseudo_label(model, root: str | Path, seqs: list[str] | None = None, rule: Literal["entropy", "fraction"] = "entropy",
+                 tau: float | None = None, fraction: float = 0.3, batch_size: int = 8, teacher_id: str = "",
+                 progress: bool = True) -> LabelSummary:
+    """Label every pair of ``root``'s sequences with ``model`` and apply the filter."""
+    from tqdm import tqdm
+
+    from ..data.pseudo import pseudo_path, read_pseudo_labels, write_pseudo_labels
+    from ..fisher import TAU_U
+    from ..geometry import pose_to_vector
+    from ..infer import predict_sequence
+    from ..layout import list_sequences
+
+    root = Path(root)
+    if rule not in ("entropy", "fraction"):
+        raise InputError(f"unknown filter rule {rule!r} (entropy or fraction)")
+    if rule == "fraction" and not 0.0 < fraction <= 1.0:
+        raise InputError(f"keep fraction must lie in (0, 1], got {fraction}")
+    tau = TAU_U if tau is None else float(tau)
+    names = seqs or list_sequences(root)
+    marker = root / "pseudo" / "teacher.json"
+    done_by = json.loads(marker.read_text()).get("teacher") if marker.is_file() else None
+    if done_by is not None and done_by != teacher_id:
+        raise InputError(f"pseudo-labels of another teacher ({done_by}) are there; remove {root / 'pseudo'} first", marker)
+    write_json_atomic(marker, {"teacher": teacher_id})
+
+    entropies: dict[str, np.ndarray] = {}
+    for seq in tqdm(names, unit="seq", desc="pseudo-label", disable=not progress):
+        path = pseudo_path(root, seq)
+        if path.is_file():
+            entropies[seq] = read_pseudo_labels(path).entropy
+            continue
+        pred = predict_sequence(model, root, seq, batch_size=batch_size)
+        n = len(pred.relative)
+        pairs = np.stack([np.arange(n), np.arange(1, n + 1)], 1)
+        pose = pose_to_vector(pred.relative, degrees=True)
+        write_pseudo_labels(root, seq, pairs, pose, pred.fisher.reshape(n, 9), pred.entropy,
+                            keep=pred.entropy < tau)
+        entropies[seq] = pred.entropy
+
+    every = np.concatenate(list(entropies.values())) if entropies else np.zeros(0)
+    if every.size == 0:
+        raise InputError("no frame pairs to label", root)
+    threshold = tau if rule == "entropy" else float(np.quantile(every, fraction, method="lower"))
+    kept = 0
+    for seq, h in entropies.items():
+        keep = h < tau if rule == "entropy" else h <= threshold
+        kept += int(keep.sum())
+        labels = read_pseudo_labels(pseudo_path(root, seq))
+        if not np.array_equal(labels.keep, keep):
+            write_pseudo_labels(root, seq, labels.pairs, labels.pose, labels.fisher, labels.entropy, keep=keep)
+    summary = LabelSummary(len(entropies), int(every.size), kept, threshold, rule)
+    write_json_atomic(root / "pseudo" / "summary.json", {
+        "teacher": teacher_id, "rule": rule, "threshold": threshold, "sequences": summary.sequences,
+        "pairs": summary.pairs, "kept": kept, "kept_fraction": summary.kept_fraction,
+        "entropy_quantiles": {str(q): float(np.quantile(every, q)) for q in (0.05, 0.25, 0.5, 0.75, 0.95)},
+    })
+    return summary
