@@ -33,10 +33,11 @@ def make_clip(path: Path, seconds: float, fps: int = 30, size=(1920, 1080)) -> N
     with av.open(str(path), "w") as c:
         vs = c.add_stream("libx264", rate=fps)
         vs.width, vs.height, vs.pix_fmt = w, h, "yuv420p"
-        vs.options = {"preset": "veryfast", "crf": "23"}
+        vs.bit_rate = 8_000_000  # a typical 1080p dashcam bit rate
+        vs.options = {"preset": "veryfast"}
         a = c.add_stream("aac", rate=48000, layout="stereo")
         # sensor-like noise (a few cycled patterns) keeps the bit rate near a real dashcam's
-        noise = [rng.integers(-6, 7, (h, w, 3), dtype=np.int16) for _ in range(5)]
+        noise = [rng.integers(-10, 11, (h, w, 3), dtype=np.int16) for _ in range(5)]
         for i in range(n):
             x0 = (8 * i) % (tex.shape[1] - w)
             img = np.clip(tex[:h, x0 : x0 + w].astype(np.int16) + noise[i % 5], 0, 255).astype(np.uint8)

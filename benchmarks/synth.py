@@ -97,12 +97,14 @@ def main() -> None:
         r: dict = {"runs": []}
         for seed in args.seeds:
             with tempfile.TemporaryDirectory() as d:
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 generate_sequence(preset, args.frames, args.scale, seed, d, "00")
-                dt = time.perf_counter() - t0
+                dt, dc = time.perf_counter() - t0, time.process_time() - c0
             split = _stage_split(preset, args.scale, seed, min(args.frames, 30))
-            r["runs"].append({"seed": seed, "fps": args.frames / dt, **split})
+            # CPU seconds (all threads of this process) per frame: less sensitive to other jobs.
+            r["runs"].append({"seed": seed, "fps": args.frames / dt, "fps_cpu": args.frames / dc, **split})
         r["fps_mean"] = float(np.mean([x["fps"] for x in r["runs"]]))
+        r["fps_cpu_mean"] = float(np.mean([x["fps_cpu"] for x in r["runs"]]))
         if args.workers > 1:
             with tempfile.TemporaryDirectory() as d:
                 t0 = time.perf_counter()
@@ -114,14 +116,14 @@ def main() -> None:
         print(json.dumps({preset: r}, indent=1), flush=True)
     results["load_average_end"] = os.getloadavg()[0]
     print(f"load average: start {results['load_average_start']:.2f}, end {results['load_average_end']:.2f}")
-    print(f"\n| preset | size | frames/s (1 process) | frames/s ({args.workers} workers) | render / sensor / write ms | "
-          "flow vs reprojection max px | photometric error (no-flow baseline) |")
-    print("|---|---|---|---|---|---|---|")
+    print(f"\n| preset | size | frames/s (1 process) | frames per CPU-second | frames/s ({args.workers} workers) | "
+          "render / sensor / write ms | flow vs reprojection max px | photometric error (no-flow baseline) |")
+    print("|---|---|---|---|---|---|---|---|")
     for preset, r in results["presets"].items():
         ms = " ; ".join(f"{x['render_ms']:.0f} / {x['sensor_ms']:.0f} / {x['write_ms']:.0f} ({x['time_of_day']}, {x['weather']})"
                         for x in r["runs"])
         w, h = r["runs"][0]["size"]
-        print(f"| {preset} | {w}x{h} | {r['fps_mean']:.1f} | {r.get('fps_workers', float('nan')):.1f} | {ms} | "
+        print(f"| {preset} | {w}x{h} | {r['fps_mean']:.1f} | {r['fps_cpu_mean']:.1f} | {r.get('fps_workers', float('nan')):.1f} | {ms} | "
               f"{r['flow_reprojection_max_px']:.1e} | {r['photometric_mean']:.2f} ({r['photometric_no_flow']:.2f}) |")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))

@@ -187,3 +187,30 @@ def test_sequence_names_sanitised_and_unique(tmp_path):
 def test_cli_missing_input(tmp_path, capsys):
     assert main(["ingest", str(tmp_path / "nope.mp4"), "--out", str(tmp_path / "o"), "--quiet"]) == 2
     assert "nope.mp4: no such video file or folder" in capsys.readouterr().err
+
+
+def test_audio_only_file_is_clear(tmp_path):
+    from fractions import Fraction
+
+    import av
+
+    path = tmp_path / "song.m4a"
+    with av.open(str(path), "w", format="mp4") as c:
+        a = c.add_stream("aac", rate=44100, layout="stereo")
+        for s0 in range(0, 44100, 1024):
+            f = av.AudioFrame.from_ndarray(np.zeros((2, 1024), np.float32), format="fltp", layout="stereo")
+            f.sample_rate, f.pts, f.time_base = 44100, s0, Fraction(1, 44100)
+            for p in a.encode(f):
+                c.mux(p)
+        for p in a.encode():
+            c.mux(p)
+    with pytest.raises(InputError, match=r"song\.m4a: no video stream"):
+        ingest_video(path, tmp_path / "out")
+
+
+def test_cli_max_side_zero_keeps_size_and_no_audio_flag(tmp_path, make_video):
+    src = make_video(tmp_path / "c.mp4", n=6, fps=10, size=(96, 64), audio_channels=2)
+    assert main(["ingest", str(src), "--out", str(tmp_path / "o"), "--max-side", "0", "--no-audio", "--quiet"]) == 0
+    info = read_sequence(tmp_path / "o", "c")
+    assert info.meta["resolution"] == [96, 64] and not info.has_audio and info.meta["audio"] is False
+    assert main(["ingest", str(src), "--out", str(tmp_path / "o"), "--fps", "0"]) == 2

@@ -162,7 +162,8 @@ class _AudioCollector:
         import av
 
         self.stream = stream
-        channels = stream.codec_context.channels or len(getattr(stream.codec_context.layout, "channels", ())) or 2
+        cc = stream.codec_context
+        channels = getattr(cc, "channels", None) or len(getattr(cc.layout, "channels", ())) or 2
         self.mono = channels == 1
         self.source_channels = int(channels)
         self.resampler = av.AudioResampler(format="s16", layout="mono" if self.mono else "stereo", rate=AUDIO_RATE)

@@ -69,11 +69,12 @@ def _one_pole(x: np.ndarray, tau: float) -> np.ndarray:
     return lfilter([1 - a], [1, -a], x, zi=[x[0] * a])[0] if len(x) else x
 
 
-def _engine(rng: np.random.Generator, rpm: np.ndarray, amp: np.ndarray, cylinders: int = 4) -> np.ndarray:
+def _engine(rng: np.random.Generator, rpm: np.ndarray, amp: np.ndarray, cylinders: int = 4,
+            harmonics: int = 6) -> np.ndarray:
     f0 = rpm / 60.0 * cylinders / 2.0
     phase = 2 * np.pi * np.cumsum(f0) / RATE
     out = np.zeros_like(rpm)
-    for k, a in enumerate((1.0, 0.6, 0.45, 0.3, 0.2, 0.12), 1):
+    for k, a in enumerate((1.0, 0.6, 0.45, 0.3, 0.2, 0.12)[:harmonics], 1):
         out += a * np.sin(k * phase + rng.uniform(0, 2 * np.pi))
     # Firing roughness: a little amplitude modulation at the crank rate.
     out *= 1 + 0.15 * np.sin(phase / 2 + rng.uniform(0, 2 * np.pi))
@@ -120,13 +121,14 @@ def synthesize(times: np.ndarray, speed: np.ndarray, rng: np.random.Generator, *
     for src in sources:
         pos = np.stack([np.interp(ts, frame_t, src.position[:, k]) for k in range(3)], 1)
         dist = np.linalg.norm(pos, axis=1)
-        live = np.nonzero(dist < 80.0)[0]
+        live = np.nonzero(dist < (80.0 if src.kind == 1 else 20.0))[0]
         if not len(live):
             continue
         a, b = live[0], live[-1] + 1
         sv = np.interp(ts[a:b], frame_t, src.speed)
         if src.kind == 1:
-            sig = _engine(rng, rpm_for_speed(sv), 0.012 + 0.01 * sv / 20.0, cylinders=int(rng.choice([4, 6])))
+            sig = _engine(rng, rpm_for_speed(sv), 0.012 + 0.01 * sv / 20.0, cylinders=int(rng.choice([4, 6])),
+                          harmonics=4)
             sig += 0.05 * (sv / 20.0) ** 1.1 * _filtered_noise(rng, b - a, (300.0, 2500.0), "band")
         else:  # footsteps: short thumps at ~1.8 Hz
             step = (np.sin(2 * np.pi * 1.8 * ts[a:b] + rng.uniform(0, 6.3)) > 0.97).astype(float)

@@ -160,6 +160,7 @@ class Renderer:
         self.g_lat = torch.from_numpy(g.lat).to(self.dev)
         self.crossings = torch.tensor(np.asarray(w.crossings, dtype=np.float32), device=self.dev)
         self.lamps = w.lamps
+        self.lamp_map = self._lamp_map() if (look.lights > 0 and len(w.lamps)) else None
         frustum = np.array([[K[0, 0], 0, K[0, 2] + 1], [-K[0, 0], 0, self.W - K[0, 2]],
                             [0, K[1, 1], K[1, 2] + 1], [0, -K[1, 1], self.H - K[1, 2]]])
         self.frustum = frustum / np.linalg.norm(frustum, axis=1, keepdims=True)
@@ -171,6 +172,28 @@ class Renderer:
         self.prim_seed_t = torch.from_numpy(w.prim_seed).to(self.dev)
         self.prim_half_t = torch.from_numpy(w.prim_half.astype(np.float32)).to(self.dev)
         self.prim_type_t = torch.from_numpy(w.prim_type).to(self.dev)
+        # Per-primitive constants for shading: half extents, colour, seed, kind, material.
+        self.prim_const = torch.from_numpy(np.concatenate([
+            w.prim_half, w.prim_color, (w.prim_seed % 997)[:, None], w.prim_type[:, None], w.prim_mat[:, None],
+        ], 1).astype(np.float32)).to(self.dev)
+
+    def _lamp_map(self) -> torch.Tensor:
+        """Irradiance of the street lamps on the ground grid (nz, nx)."""
+        g = self.world.ground
+        nz, nx = g.elev.shape
+        E = np.zeros((nz, nx), np.float32)
+        r = int(np.ceil(25.0 / g.cell))
+        for q in self.world.lamps:
+            ix, iz = int(round((q[0] - g.x0) / g.cell)), int(round((q[2] - g.z0) / g.cell))
+            x0, x1, z0, z1 = max(ix - r, 0), min(ix + r + 1, nx), max(iz - r, 0), min(iz + r + 1, nz)
+            if x0 >= x1 or z0 >= z1:
+                continue
+            xs = g.x0 + np.arange(x0, x1) * g.cell
+            zs = g.z0 + np.arange(z0, z1) * g.cell
+            h = g.elev[z0:z1, x0:x1] - q[1]  # lamp height above the ground (y down)
+            d2 = (xs[None, :] - q[0]) ** 2 + (zs[:, None] - q[2]) ** 2 + h**2
+            E[z0:z1, x0:x1] += 25.0 * (h / np.sqrt(d2)) / (d2 + 1.0)
+        return torch.from_numpy(E).to(self.dev)
 
     # ------------------------------------------------------------------ geometry
 
@@ -498,14 +521,10 @@ class Renderer:
         cone = torch.exp(((ln @ fwd) - 1.0) / 0.015)
         ndl = (-(normal * ln).sum(1)).clamp(min=0)
         out += (60.0 * cone * ndl / (dist2 + 2.0))[:, None] * torch.tensor([1.0, 0.95, 0.85], **f32)
-        if len(self.lamps):
-            # Street lamps: the six nearest, all at once (P, L).
-            dd = np.linalg.norm(self.lamps - Tc[:3, 3], axis=1)
-            near = torch.tensor(self.lamps[np.argsort(dd)[:6]], **f32)
-            lv = near[None, :, :] - X[:, None, :]
-            dist2 = (lv * lv).sum(2)
-            ndl = ((normal[:, None, :] * lv).sum(2) * torch.rsqrt(dist2.clamp(min=1e-6))).clamp(min=0)
-            e = (25.0 * ndl / (dist2 + 1.0)).sum(1)
+        if self.lamp_map is not None:
+            # Street lamps: a static light map over the ground grid (view-independent, so the
+            # lit world stays photometrically consistent), half strength on vertical surfaces.
+            e = self._lookup(self.lamp_map, X[:, 0], X[:, 2]) * (0.5 + 0.5 * (-normal[:, 1]).clamp(min=0))
             out += e[:, None] * torch.tensor([1.0, 0.75, 0.45], **f32)
         return out * hit[:, None]
 
@@ -575,34 +594,36 @@ class Renderer:
         lut = torch.full((self.world.num_prims,), -1, dtype=torch.int64, device=self.dev)
         lut[torch.from_numpy(idx).to(self.dev)] = torch.arange(len(idx), device=self.dev)
         loc = lut.index_select(0, pid)
-        A, ol = c["A"].index_select(0, loc), c["ol"].index_select(0, loc)
+        # Per-candidate frame (A = R_p^T R_c, local origin, R_p) and per-primitive constants,
+        # each gathered in one go.
+        Rp_all = torch.tensor(c["Tp"][idx, :3, :3].reshape(-1, 9), **f32)
+        fr = torch.cat([c["A"].reshape(-1, 9), c["ol"], Rp_all], 1).index_select(0, loc)
+        A, ol, Rp = fr[:, :9].reshape(-1, 3, 3), fr[:, 9:12], fr[:, 12:21].reshape(-1, 3, 3)
+        const = self.prim_const.index_select(0, pid)
+        half, color = const[:, 0:3], const[:, 3:6]
+        seed, kind, mat = const[:, 6], const[:, 7].long(), const[:, 8].long()
         xn = self.dc[:, 0].index_select(0, pi)
         yn = self.dc[:, 1].index_select(0, pi)
-        dl = A[:, :, 0] * xn[:, None] + A[:, :, 1] * yn[:, None] + A[:, :, 2]
-        q = ol + t[:, None] * dl
-        half = self.prim_half_t.index_select(0, pid)
-        kind = self.prim_type_t.index_select(0, pid)
-        mat = self.prim_mat_t.index_select(0, pid)
-        color = self.prim_color_t.index_select(0, pid)
-        seed = (self.prim_seed_t.index_select(0, pid) % 997).float()
-        # Local normals.
-        nl = torch.zeros_like(q)
+        dl = torch.addcmul(torch.addcmul(A[:, :, 2], A[:, :, 0], xn[:, None]), A[:, :, 1], yn[:, None])
+        q = torch.addcmul(ol, t[:, None], dl)  # local hit point
+        # Local normals: the box face; cylinder side or cap; sphere radial.
         rel = q.abs() / half.clamp(min=1e-6)
         axis = rel.argmax(1)
         box = kind == BOX
-        nl_box = torch.zeros_like(q).scatter(1, axis[:, None], torch.sign(q.gather(1, axis[:, None])))
-        nl = torch.where(box[:, None], nl_box, nl)
-        cyl = kind == CYLINDER
+        nl = torch.zeros_like(q).scatter(1, axis[:, None], torch.sign(q.gather(1, axis[:, None])))
         cap = (q[:, 1].abs() >= half[:, 1] - 1e-4)
-        radial = torch.stack([q[:, 0], torch.zeros_like(q[:, 0]), q[:, 2]], 1)
-        radial = radial / radial.norm(dim=1, keepdim=True).clamp(min=1e-6)
-        capn = torch.stack([torch.zeros_like(q[:, 0]), torch.sign(q[:, 1]), torch.zeros_like(q[:, 0])], 1)
-        nl = torch.where((cyl & cap)[:, None], capn, torch.where(cyl[:, None], radial, nl))
-        sph = kind == SPHERE
-        nl = torch.where(sph[:, None], q / q.norm(dim=1, keepdim=True).clamp(min=1e-6), nl)
-        Tp = c["Tp"]
-        Rp = torch.tensor(Tp[idx, :3, :3], **f32).index_select(0, loc)
-        normal = torch.einsum("nij,nj->ni", Rp, nl)
+        ci = torch.nonzero(kind == CYLINDER).squeeze(1)
+        if len(ci):
+            qc = q.index_select(0, ci)
+            radial = qc * torch.tensor([1.0, 0.0, 1.0], **f32)
+            radial = radial / radial.norm(dim=1, keepdim=True).clamp(min=1e-6)
+            capn = qc.sign() * torch.tensor([0.0, 1.0, 0.0], **f32)
+            nl.index_copy_(0, ci, torch.where(cap.index_select(0, ci)[:, None], capn, radial))
+        si = torch.nonzero(kind == SPHERE).squeeze(1)
+        if len(si):
+            qs = q.index_select(0, si)
+            nl.index_copy_(0, si, qs / qs.norm(dim=1, keepdim=True).clamp(min=1e-6))
+        normal = torch.bmm(Rp, nl[:, :, None]).squeeze(2)
         ndv = (normal * dn).sum(1).abs().clamp(min=0.1)
         fp = (t / fx / ndv).clamp(min=1e-3)
 

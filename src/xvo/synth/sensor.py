@@ -94,7 +94,7 @@ class Sensor:
             return to_uint8(tone(linear))
         img = linear
         # Motion blur: average along the flow over the shutter time.
-        if flow is not None and self.shutter > 0.01:
+        if flow is not None and self.shutter > 0.01 and float(flow.abs().max()) * self.shutter > 0.25:
             img = self._motion_blur(img, flow)
         img = blur(img, self.lens_sigma)
         # Auto-exposure towards a mid-grey mean luminance, smoothed over frames.
@@ -115,8 +115,11 @@ class Sensor:
 
     def _motion_blur(self, img: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
         h, w = self.h, self.w
-        ys, xs = torch.meshgrid(torch.arange(h, device=img.device, dtype=torch.float32),
-                                torch.arange(w, device=img.device, dtype=torch.float32), indexing="ij")
+        if getattr(self, "_grid", None) is None:
+            ys, xs = torch.meshgrid(torch.arange(h, device=img.device, dtype=torch.float32),
+                                    torch.arange(w, device=img.device, dtype=torch.float32), indexing="ij")
+            self._grid = (xs, ys)
+        xs, ys = self._grid
         src = img.permute(2, 0, 1)[None]
         acc = torch.zeros_like(img)
         taps = (-0.5, 0.0, 0.5)
