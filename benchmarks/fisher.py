@@ -150,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
         for label, high in (("s ~ U(0, 50)", 50.0), ("s ~ U(0, 1e4)", 1e4)):
             s = _sorted_s(args.batch, high, dtype, dev)
             ours = _time(_logc_and_grad(mf.log_normalizer, s), args.repeat, dev)
-            peer = _time(_logc_and_grad(PeerLogC.apply, s), max(5, args.repeat // 5), dev)
+            peer = _time(_logc_and_grad(PeerLogC.apply, s), max(3, args.repeat // 10), dev)
             key = f"{str(dtype)[6:]} {label}"
             res[f"speed {key}"] = {"xvo_ms": ours, "peer_ms": peer}
             print(f"  {key:24s} xvo.fisher {ours[0]:7.2f} / {ours[1]:7.2f}    peer (512-pt trapezoid) {peer[0]:7.2f} / {peer[1]:7.2f}")

@@ -126,17 +126,21 @@ def main() -> None:
         for k in range(40):
             ds[k % len(ds)]
         per_item = (time.perf_counter() - t) / 40
-        ours, peer = [], []
-        for _ in range(args.repeat):  # alternate the two, so both see the same machine load
+        ds8 = SequenceDataset(root, [seq], size=(384, 640), augment=AugmentConfig(flip_prob=0.5), audio_len=4410,
+                              labels=labels, uint8_images=True)
+        ours, ours8, peer = [], [], []
+        for _ in range(args.repeat):  # alternate, so all see the same machine load
             ours.append(time_loader(make_loader(ds, args.batch_size, workers=args.workers), args.batches, args.batch_size))
+            ours8.append(time_loader(make_loader(ds8, args.batch_size, workers=args.workers), args.batches, args.batch_size))
             peer.append(time_loader(torch.utils.data.DataLoader(NaivePairs(root, seq), batch_size=args.batch_size,
                                                                 shuffle=True, num_workers=args.workers),
                                     args.batches, args.batch_size))
-        ours, peer = float(np.median(ours)), float(np.median(peer))
+        ours, ours8, peer = (float(np.median(v)) for v in (ours, ours8, peer))
         src = "real dashcam frames 960x540 JPEG" if CLIP.is_file() else "synthetic 960x540 JPEG"
         print(f"source: {src}; {len(ds)} pairs; labels: {', '.join(labels) or 'none'}; audio L=4410")
         print(f"xvo SequenceDataset, 1 process: {1 / per_item:.1f} pairs/s ({per_item * 1e3:.1f} ms/pair)")
         print(f"xvo make_loader, {args.workers} workers, batch {args.batch_size}: {ours:.1f} pairs/s (median of {args.repeat})")
+        print(f"xvo make_loader, uint8_images=True: {ours8:.1f} pairs/s")
         print(f"peer (PIL + per-item WAV read, default DataLoader), {args.workers} workers: {peer:.1f} pairs/s")
 
 

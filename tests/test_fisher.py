@@ -134,6 +134,21 @@ def test_matches_mpmath_for_large_s(s):
     assert abs(float(out["entropy"]) - ref_h) < 1e-10
 
 
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_bessel_ratio_across_the_series_switch(dtype):
+    # q(x) = 1 - I1(x)/I0(x): direct below the switch, asymptotic series above it
+    mp = pytest.importorskip("mpmath")
+    xs = [0.0, 1e-3, 0.5, 3.0, 10.0, 19.99, 20.01, 35.0, 49.9, 50.1, 300.0, 1e4, 1e6]
+    with mp.workdps(30):
+        ref = torch.tensor([0.0 if x == 0 else float(1 - mp.besseli(1, x) / mp.besseli(0, x)) for x in xs],
+                           dtype=torch.float64)
+    x = torch.tensor(xs, dtype=dtype)
+    q = mf._one_minus_bessel_ratio(x, torch.special.i0e(x)).double()
+    ref[0] = 1.0  # q(0) = 1
+    rel = ((q - ref).abs() / ref).max()
+    assert rel < (1e-5 if dtype == torch.float32 else 1e-13), rel
+
+
 def test_small_s_series():
     # c = 1 + (s1^2 + s2^2 + s3^2)/6 + s1 s2 s3 / 6 + O(s^4)
     s = torch.tensor([[1e-3, 7e-4, -2e-4], [2e-3, 2e-3, 2e-3], [1e-4, 0.0, 0.0]], dtype=torch.float64)

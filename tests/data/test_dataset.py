@@ -251,3 +251,11 @@ def test_loader_reproducible_across_workers_and_epochs(tmp_path, make_sequence):
     e0, e1 = epoch_batches(l2, 0), epoch_batches(l2, 1)
     assert not all(torch.equal(x["i"], y["i"]) for x, y in zip(e0, e1, strict=True))
     assert e0[0]["img1"].shape == (2, 3, 24, 40) and e0[0]["pose_valid"].dtype == torch.bool
+
+
+def test_uint8_images_match_float(tmp_path, make_sequence):
+    make_sequence(tmp_path, n=3)
+    a = SequenceDataset(tmp_path, size=(24, 40), augment=AUG, audio_len=0)[(1, 3)]
+    b = SequenceDataset(tmp_path, size=(24, 40), augment=AUG, audio_len=0, uint8_images=True)[(1, 3)]
+    assert b["img1"].dtype == torch.uint8 and b["img1"].shape == (3, 24, 40)
+    assert torch.equal(b["img2"].float().div_(255), a["img2"])

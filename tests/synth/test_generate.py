@@ -51,8 +51,9 @@ def test_resume_skips_complete_and_redoes_interrupted(tmp_path):
     seq0 = tmp_path / "sequences" / "00"
     stamp = (seq0 / "meta.json").stat().st_mtime_ns
     before = _digest(tmp_path / "sequences" / "01")
-    # Interrupt sequence 01: no completion marker, a half-written frame.
-    (tmp_path / "sequences" / "01" / "meta.json").unlink()
+    # Interrupt sequence 01: the meta.json of a started run, a half-written frame.
+    meta = tmp_path / "sequences" / "01" / "meta.json"
+    meta.write_text(meta.read_text().replace('"complete": true', '"complete": false'))
     (tmp_path / "sequences" / "01" / "image_2" / "000002.png").write_bytes(b"broken")
     assert not is_complete(tmp_path, "01")
     generate("kitti", 2, 3, 0.05, 0, tmp_path, show_progress=False, audio=False)
@@ -102,3 +103,22 @@ def test_parallel_workers_write_the_same_dataset(tmp_path):
     generate("kitti", 2, 2, 0.03, 4, tmp_path / "one", show_progress=False, audio=False)
     generate("kitti", 2, 2, 0.03, 4, tmp_path / "two", show_progress=False, audio=False, workers=2)
     assert _digest(tmp_path / "one") == _digest(tmp_path / "two")
+
+
+def test_never_overwrites_a_sequence_it_did_not_write(tmp_path):
+    foreign = tmp_path / "sequences" / "00" / "image_2"
+    foreign.mkdir(parents=True)
+    (foreign / "000000.png").write_bytes(b"real data")
+    with pytest.raises(InputError, match="not written by xvo synth"):
+        generate_sequence("kitti", 2, 0.05, 0, tmp_path, "00")
+    assert (foreign / "000000.png").read_bytes() == b"real data"
+
+
+def test_poses_array_changes_are_not_skipped(tmp_path):
+    T = np.tile(np.eye(4), (3, 1, 1))
+    T[:, 2, 3] = [0.0, 1.0, 2.0]
+    generate_sequence("kitti", None, 0.03, 0, tmp_path, "00", trajectory=T, audio=False)
+    T2 = T.copy()
+    T2[:, 2, 3] *= 2
+    with pytest.raises(InputError, match="other settings"):
+        generate_sequence("kitti", None, 0.03, 0, tmp_path, "00", trajectory=T2, audio=False)

@@ -124,3 +124,16 @@ def test_bad_trajectory_names_file_and_line(tmp_path):
         good = tmp_path / "good.txt"
         good.write_text("1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0 0 1 0 0 0 0 1 1\n")
         generate_sequence("kitti", 5, 0.05, 0, tmp_path / "o", "00", trajectory=good)
+
+
+def test_lane_changes_go_both_ways_and_stay_in_lanes():
+    seen_inner = seen_back = 0
+    for seed in range(30):
+        st = _settings("kitti", seed)
+        p = procedural_path(400, st, np.random.default_rng(seed))
+        inner = p.lat_cam < LANES[0] + 0.05
+        if inner.any():
+            seen_inner += 1
+            seen_back += int((p.lat_cam[np.argmax(inner):] > LANES[1] - 0.05).any())
+        assert np.all(np.abs(np.diff(p.lat_cam)) < 0.6)  # smooth
+    assert seen_inner >= 3 and seen_back >= 1

@@ -101,6 +101,9 @@ class SequenceDataset(Dataset):
         require_poses: refuse sequences without ground-truth poses.
         pseudo: read ``pseudo/<seq>/labels.npz`` where present.
         seed: base seed of the per-item random generator.
+        uint8_images: give ``img1``/``img2`` as uint8 (3, H, W) instead of float in [0, 1]: a
+            quarter of the bytes between loader processes; convert on the device with
+            ``x.float().div_(255)``.
 
     Every sequence is validated up front (contiguous frames, one time and at most one pose per
     frame); errors name the sequence and file.
@@ -114,7 +117,7 @@ class SequenceDataset(Dataset):
                  size: tuple[int, int] | None = (384, 640), augment: AugmentConfig | None = None,
                  audio_len: int | None = DEFAULT_AUDIO_LEN, labels: Sequence[str] = LABELS,
                  label_size: tuple[int, int] | None = None, require_poses: bool = False,
-                 pseudo: bool = True, seed: int = 0):
+                 pseudo: bool = True, seed: int = 0, uint8_images: bool = False):
         if stride < 1:
             raise ValueError(f"stride must be >= 1, got {stride}")
         unknown = set(labels) - set(LABELS)
@@ -128,6 +131,7 @@ class SequenceDataset(Dataset):
         self.audio_len = int(audio_len or 0)
         self.labels = tuple(labels)
         self.seed = int(seed)
+        self.uint8_images = bool(uint8_images)
         self.epoch = 0
         available = list_sequences(self.root)
         names = list(seqs) if seqs is not None else available
@@ -190,8 +194,8 @@ class SequenceDataset(Dataset):
         size = self.size or im1.shape[:2]
         lsize = self.label_size or size
         out: dict[str, Any] = {"seq": info.seq, "i": i, "j": j}
-        out["img1"] = _image_tensor(warp_image(im1, win, size))
-        out["img2"] = _image_tensor(warp_image(im2, win, size))
+        out["img1"] = _image_tensor(warp_image(im1, win, size), self.uint8_images)
+        out["img2"] = _image_tensor(warp_image(im2, win, size), self.uint8_images)
 
         T = np.eye(4)
         if info.poses is not None:
@@ -255,8 +259,9 @@ class SequenceDataset(Dataset):
         return out
 
 
-def _image_tensor(img: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(img).permute(2, 0, 1).float().div_(255.0)
+def _image_tensor(img: np.ndarray, uint8: bool = False) -> torch.Tensor:
+    t = torch.from_numpy(img).permute(2, 0, 1)
+    return t.contiguous() if uint8 else t.float().div_(255.0)
 
 
 def _pose_fields(prefix: str, T: np.ndarray, flip: bool, valid: bool) -> dict[str, torch.Tensor]:

@@ -4,8 +4,9 @@ Per sequence, written through :mod:`xvo.layout`: ``image_2/`` RGB frames, ``dept
 uint16 PNG, metres), ``mask/`` (1 vehicle, 2 pedestrian: moving objects only; parked cars are
 background), ``flow/`` (KITTI flow PNG, forward i -> i+1, N - 1 files), ``times.txt``,
 ``calib.txt`` (P2 = [K | 0]), ``audio.wav`` (stereo 44.1 kHz), ``poses/<seq>.txt`` (KITTI
-camera-to-world, full float64 precision) and ``meta.json``, written last with
-``"complete": true``: a sequence with it is skipped on a rerun, one without it is redone.
+camera-to-world, full float64 precision) and ``meta.json``: written first with
+``"complete": false`` and rewritten last with ``"complete": true``. A rerun skips complete
+sequences and redoes interrupted ones; it never deletes a folder it did not write.
 With ``exact=True`` float copies are added beside the PNGs: ``depth/000000.npy`` (float32
 metres, 0 = invalid) and ``flow/000000.npy`` (float32 (H, W, 2), NaN = invalid).
 
@@ -21,6 +22,7 @@ metres, 0 = invalid) and ``flow/000000.npy`` (float32 (H, W, 2), NaN = invalid).
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import shutil
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -208,15 +210,25 @@ def generate_sequence(preset: str, frames: int | None, scale: float = 0.25, seed
     number of frames just finished. ``threads`` sets torch's CPU threads while rendering (1 is
     fastest for these small images on a shared machine; None leaves it)."""
     out_root = Path(out_root)
-    tr_key = trajectory if not isinstance(trajectory, np.ndarray) else "<array>"
+    if isinstance(trajectory, np.ndarray):
+        tr_key = "poses sha1:" + hashlib.sha1(np.ascontiguousarray(trajectory, dtype=np.float64).tobytes()).hexdigest()
+    else:
+        tr_key = trajectory
     params = _params(preset, frames, scale, seed, tr_key, sensor, exact, audio, time_of_day, weather)
     sp = SequencePaths(out_root, seq_name)
     if is_complete(out_root, seq_name, params):
         return sp.dir
-    # An interrupted sequence is redone from scratch.
+    # An interrupted sequence (our meta.json, not complete) is redone from scratch; anything
+    # else already there is not ours to delete.
     if sp.dir.exists():
+        meta = read_meta(sp.meta) if sp.meta.is_file() else {}
+        if meta.get("producer") != PRODUCER and any(sp.dir.iterdir()):
+            raise InputError(f"sequence {seq_name} exists and was not written by xvo synth; "
+                             "refusing to overwrite it (use another --out)", sp.dir)
         shutil.rmtree(sp.dir)
     sp.poses.unlink(missing_ok=True)
+    sp.dir.mkdir(parents=True)
+    write_meta(sp.meta, {"producer": PRODUCER, "version": __version__, "generation": params, "complete": False})
     with _torch_threads(threads if device == "cpu" else None):
         scene = build_scene(preset, frames, scale, seed, trajectory, device=device, sensor=sensor,
                             time_of_day=time_of_day, weather=weather)

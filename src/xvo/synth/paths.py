@@ -222,17 +222,20 @@ def procedural_path(frames: int, st: SceneSettings, rng: np.random.Generator) ->
 
     # Lane: outer right lane, with lane changes to the inner lane on straight stretches.
     lat = np.full(frames, LANES[1])
-    if frames > 20 and rng.random() < 0.5:
+    if frames > 20 and rng.random() < 0.6:
         s0, s1 = s_frames[0], s_frames[-1]
-        for _ in range(int(rng.integers(1, 3))):
-            a = rng.uniform(s0, s1)
+        starts = np.sort(rng.uniform(s0, s1, int(rng.integers(1, 4))))
+        last_end = -np.inf
+        for lo in starts:
             length = rng.uniform(30, 60)
-            lo, hi = a, a + length
-            if any(t0 - 10 < hi and lo < t1 + 10 for t0, t1, _ in turns):
+            hi = lo + length
+            if lo < last_end + 20 or any(t0 - 10 < hi and lo < t1 + 10 for t0, t1, _ in turns):
                 continue
+            cur = float(np.interp(lo, s_frames, lat))
+            other = LANES[0] if cur > sum(LANES) / 2 else LANES[1]  # to the other lane and stay
             x = np.clip((s_frames - lo) / length, 0, 1)
-            blend = 0.5 - 0.5 * np.cos(np.pi * x)
-            lat = lat + (LANES[0] - LANES[1]) * blend * (lat[-1] == LANES[1])
+            lat = lat + (other - cur) * (0.5 - 0.5 * np.cos(np.pi * x))
+            last_end = hi
     lat = np.clip(lat, LANES[0], LANES[1])
 
     T = _camera_poses(road, s_frames, lat, st)

@@ -1,0 +1,71 @@
+"""Pseudo-labelling and the confidence filter, end to end into the student's dataset."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from xvo.data.dataset import SequenceDataset
+from xvo.data.pseudo import pseudo_path, read_pseudo_labels
+from xvo.errors import InputError
+from xvo.model import XVO, model_config
+from xvo.train.label import pseudo_label
+
+from .conftest import TINY_MODEL
+
+
+@pytest.fixture()
+def unlabelled(tiny_dataset, tmp_path):
+    root = tmp_path / "pool"
+    shutil.copytree(tiny_dataset, root)
+    shutil.rmtree(root / "poses")  # unlabelled video: frames, times, audio only
+    return root
+
+
+@pytest.fixture(scope="module")
+def teacher():
+    torch.manual_seed(0)
+    net = XVO(model_config("small", overrides=TINY_MODEL)).eval()
+    with torch.no_grad():  # a concentrated Fisher head, so the entropies spread around a threshold
+        net.head.fisher.bias.copy_(torch.tensor([8.0, 0, 0, 0, 8.0, 0, 0, 0, 8.0]))
+    return net
+
+
+def test_fraction_rule_keeps_the_most_confident_pairs(teacher, unlabelled):
+    s = pseudo_label(teacher, unlabelled, rule="fraction", fraction=0.5, progress=False, teacher_id="t")
+    assert s.pairs == 14 and s.sequences == 2
+    assert s.kept == 7
+    every = np.concatenate([read_pseudo_labels(pseudo_path(unlabelled, q)).entropy for q in ("00", "01")])
+    kept = np.concatenate([read_pseudo_labels(pseudo_path(unlabelled, q)).keep for q in ("00", "01")])
+    assert every[kept].max() <= every[~kept].min()
+    summary = json.loads((unlabelled / "pseudo" / "summary.json").read_text())
+    assert summary["kept"] == 7 and summary["rule"] == "fraction"
+
+
+def test_entropy_rule_and_the_student_dataset_sees_kept_labels(teacher, unlabelled):
+    probe = pseudo_label(teacher, unlabelled, rule="fraction", fraction=1.0, progress=False, teacher_id="t")
+    h = np.sort(np.concatenate([read_pseudo_labels(pseudo_path(unlabelled, q)).entropy for q in ("00", "01")]))
+    tau = float((h[4] + h[5]) / 2)  # between the 5th and 6th most confident pair
+    s = pseudo_label(teacher, unlabelled, rule="entropy", tau=tau, progress=False, teacher_id="t")
+    assert probe.pairs == s.pairs and s.kept == 5
+    ds = SequenceDataset(unlabelled, size=(48, 80), audio_len=0, labels=())
+    items = [ds[i] for i in range(len(ds))]
+    assert sum(bool(it["pseudo_valid"]) for it in items) == 5
+    assert not any(bool(it["pose_valid"]) for it in items)
+    kept = next(it for it in items if it["pseudo_valid"])
+    assert float(kept["entropy"]) < tau
+
+
+def test_labels_of_another_teacher_are_not_mixed(teacher, unlabelled):
+    pseudo_label(teacher, unlabelled, rule="fraction", fraction=0.5, progress=False, teacher_id="a")
+    with pytest.raises(InputError, match="another teacher"):
+        pseudo_label(teacher, unlabelled, progress=False, teacher_id="b")
+
+
+def test_bad_fraction(teacher, unlabelled):
+    with pytest.raises(InputError, match="keep fraction"):
+        pseudo_label(teacher, unlabelled, rule="fraction", fraction=0.0, progress=False)

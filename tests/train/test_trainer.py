@@ -1,0 +1,133 @@
+"""The training loop: it learns, it resumes where it was killed, it initialises students from teachers."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from xvo.errors import InputError
+from xvo.model import XVO, model_config
+from xvo.train.config import OptimConfig, SplitConfig, TrainConfig
+from xvo.train.targets import loss_targets
+from xvo.train.trainer import load_init, train
+
+from .conftest import TINY_MODEL
+
+
+def _cfg(root, out, **kw) -> TrainConfig:
+    base = dict(name="t", out=str(out), model="small", model_overrides=TINY_MODEL,
+                data=[SplitConfig(root=str(root), seqs=["00"])], optim=OptimConfig(name="adamw", lr=3e-4),
+                epochs=50, batch_size=2, workers=0, log_every=1, ckpt_every=2, device="cpu")
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _log(out):
+    return [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+
+
+def test_training_reduces_the_loss_and_writes_a_loadable_model(tiny_dataset, tmp_path):
+    res = train(_cfg(tiny_dataset, tmp_path / "run", max_steps=12), progress=False)
+    assert res.steps == 12
+    log = _log(tmp_path / "run")
+    vo = [r["loss/vo"] for r in log if "loss/vo" in r]
+    assert np.mean(vo[-3:]) < np.mean(vo[:3])
+    model = XVO.from_pretrained(res.model_path)
+    assert model.config.input_size == (48, 80)
+    meta = json.loads((tmp_path / "run" / "model.json").read_text())
+    assert meta["training"]["global_step"] == 12
+
+
+def test_a_killed_run_resumes_from_its_last_checkpoint(tiny_dataset, tmp_path):
+    out = tmp_path / "run"
+    first = train(_cfg(tiny_dataset, out, max_steps=4), progress=False)
+    assert first.steps == 4
+    state = torch.load(out / "last_state.pt", weights_only=True)
+    assert state["global_step"] == 4
+    # the same command with a larger budget continues at step 5, it does not start over
+    second = train(_cfg(tiny_dataset, out, max_steps=7), progress=False)
+    assert second.steps == 7
+    steps = [r["step"] for r in _log(out) if "loss/total" in r]
+    assert steps == [1, 2, 3, 4, 5, 6, 7]
+
+
+def test_resume_false_starts_over(tiny_dataset, tmp_path):
+    out = tmp_path / "run"
+    train(_cfg(tiny_dataset, out, max_steps=2), progress=False)
+    res = train(_cfg(tiny_dataset, out, max_steps=2, resume=False), progress=False)
+    assert res.steps == 2
+
+
+def test_student_starts_from_the_teacher(tiny_dataset, tmp_path):
+    teacher = train(_cfg(tiny_dataset, tmp_path / "teacher", max_steps=1), progress=False)
+    student = XVO(model_config("small", aux=["seg", "depth"], overrides=TINY_MODEL))
+    fresh = load_init(student, teacher.model_path)
+    assert fresh and all(k.startswith("decoders.") for k in fresh)
+    t = XVO.from_pretrained(teacher.model_path)
+    for k, v in t.state_dict().items():
+        assert torch.equal(student.state_dict()[k], v)
+    res = train(_cfg(tiny_dataset, tmp_path / "student", aux=["seg", "flow", "depth", "audio"],
+                     init=str(teacher.model_path), max_steps=2), progress=False)
+    log = _log(tmp_path / "student")
+    assert {"loss/seg", "loss/flow", "loss/depth", "loss/audio"} <= set(log[-1])
+    assert all(np.isfinite(v) for k, v in log[-1].items() if k.startswith("loss/"))
+    assert res.steps == 2
+
+
+def test_init_from_another_configuration_is_refused(tiny_dataset, tmp_path):
+    teacher = train(_cfg(tiny_dataset, tmp_path / "teacher", max_steps=1), progress=False)
+    other = XVO(model_config("small"))  # 96 x 160 input: other token count, other head shape
+    with pytest.raises(InputError, match="does not fit this model"):
+        load_init(other, teacher.model_path)
+
+
+def test_validation_evaluates_and_keeps_the_best(tiny_dataset, tmp_path):
+    out = tmp_path / "run"
+    res = train(_cfg(tiny_dataset, out, max_steps=2, epochs=1, val=[SplitConfig(root=str(tiny_dataset), seqs=["01"])]),
+                progress=False)
+    assert res.val is not None and res.val["sequences"]["01"]["frames"] == 8
+    assert (out / "best.safetensors").is_file()
+    assert any("val/ate" in r for r in _log(out))
+
+
+def test_no_labels_is_a_clear_error(tmp_path):
+    from xvo.synth.generate import generate_sequence
+
+    root = tmp_path / "data"
+    generate_sequence("kitti", 4, scale=0.1, seed=0, out_root=root, seq_name="00")
+    (root / "poses" / "00.txt").unlink()
+    with pytest.raises(InputError, match="no pair of the training data has a pose label"):
+        train(_cfg(root, tmp_path / "run", max_steps=1), progress=False)
+
+
+def test_loss_targets_translate_dataset_keys():
+    B, h, w = 2, 3, 4
+    mask = torch.zeros(B, 2, h, w, dtype=torch.int64)
+    mask[0, 0, 0, 0] = 1
+    mask[0, 0, 0, 1] = 2
+    mask[0, 0, 0, 2] = 255
+    batch = {
+        "translation": torch.tensor([[0.0, 0.0, 1.0], [9.0, 9.0, 9.0]]),
+        "euler": torch.zeros(B, 3),
+        "pose_valid": torch.tensor([True, False]),
+        "pseudo_translation": torch.tensor([[5.0, 5.0, 5.0], [0.0, 0.0, 2.0]]),
+        "pseudo_euler": torch.ones(B, 3),
+        "pseudo_valid": torch.tensor([True, True]),
+        "mask": mask, "mask_valid": torch.tensor([True, False]),
+        "flow": torch.ones(B, 2, h, w), "flow_mask": torch.ones(B, h, w, dtype=torch.bool),
+        "flow_valid": torch.tensor([True, False]),
+        "depth": torch.ones(B, 2, h, w), "depth_mask": torch.ones(B, 2, h, w, dtype=torch.bool),
+        "depth_valid": torch.tensor([False, True]),
+    }
+    t = loss_targets(batch)
+    # ground truth wins where present; the pseudo-label fills in where it is not
+    assert t["translation"].tolist() == [[0.0, 0.0, 1.0], [0.0, 0.0, 2.0]]
+    assert t["euler"].tolist() == [[0.0] * 3, [1.0] * 3]
+    assert t["pose_valid"].tolist() == [True, True]
+    assert t["seg"][0, 0, 0, :3].tolist() == [1.0, 1.0, 0.0]
+    assert not t["seg_valid"][0, 0, 0, 2] and t["seg_valid"][0, 0, 0, 0] and not t["seg_valid"][1].any()
+    assert t["flow_valid"].shape == (B, 2, h, w) and t["flow_valid"][0].all() and not t["flow_valid"][1].any()
+    assert not t["depth_valid"][0].any() and t["depth_valid"][1].all()
