@@ -127,4 +127,4 @@ def test_demo_runs_the_whole_pipeline(tmp_path):
     steps_before = [json.loads(r)["step"] for r in log.read_text().splitlines() if "loss/total" in r]
     assert main(args) == 0
     steps_after = [json.loads(r)["step"] for r in log.read_text().splitlines() if "loss/total" in r]
-    assert steps_before == steps_after == [1, 2]
+    assert steps_before == steps_after == [2]  # logged every 20 steps and at the last
