@@ -1,0 +1,29 @@
+"""Every experiment config under configs/ loads into the typed TrainConfig and builds its model."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from xvo.config import load_config
+from xvo.model import model_config
+from xvo.train.config import TrainConfig
+
+CONFIGS = sorted((Path(__file__).resolve().parents[2] / "configs").glob("*.yaml"))
+
+
+def test_there_is_one_config_per_experiment():
+    names = {p.stem for p in CONFIGS}
+    assert {"teacher_kitti", "teacher_nuscenes", "student", "student_audio", "student_no_filter", "student_all"} <= names
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=[p.stem for p in CONFIGS])
+def test_config_loads(path):
+    cfg = load_config(TrainConfig, path)
+    assert cfg.name == path.stem
+    assert cfg.data and all(s.root for s in cfg.data)
+    mc = model_config(cfg.model, aux=cfg.aux, overrides=cfg.model_overrides)
+    assert set(mc.aux) == set(cfg.aux)
+    if cfg.name.startswith("student"):
+        assert cfg.init and "teacher" in cfg.init
