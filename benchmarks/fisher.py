@@ -139,6 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
     ap.add_argument("--json", type=Path, help="also write the figures here")
+    ap.add_argument("--no-peer", action="store_true", help="skip the (slow) peer timings")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     dev = args.device
@@ -150,10 +151,14 @@ def main(argv: list[str] | None = None) -> int:
         for label, high in (("s ~ U(0, 50)", 50.0), ("s ~ U(0, 1e4)", 1e4)):
             s = _sorted_s(args.batch, high, dtype, dev)
             ours = _time(_logc_and_grad(mf.log_normalizer, s), args.repeat, dev)
-            peer = _time(_logc_and_grad(PeerLogC.apply, s), max(3, args.repeat // 10), dev)
             key = f"{str(dtype)[6:]} {label}"
-            res[f"speed {key}"] = {"xvo_ms": ours, "peer_ms": peer}
-            print(f"  {key:24s} xvo.fisher {ours[0]:7.2f} / {ours[1]:7.2f}    peer (512-pt trapezoid) {peer[0]:7.2f} / {peer[1]:7.2f}")
+            line = f"  {key:24s} xvo.fisher {ours[0]:7.2f} / {ours[1]:7.2f}"
+            res[f"speed {key}"] = {"xvo_ms": ours}
+            if not args.no_peer:
+                peer = _time(_logc_and_grad(PeerLogC.apply, s), max(3, args.repeat // 10), dev)
+                res[f"speed {key}"]["peer_ms"] = peer
+                line += f"    peer (512-pt trapezoid) {peer[0]:7.2f} / {peer[1]:7.2f}"
+            print(line)
     A = torch.randn(args.batch, 3, 3, generator=torch.Generator().manual_seed(1)).mul(8.0).to(dev)
     R = mf.mode(torch.randn(args.batch, 3, 3, generator=torch.Generator().manual_seed(2)).to(dev))
 

@@ -55,8 +55,8 @@ def bench_model(args) -> list[dict]:
     cfg = model_config(args.config)
     net = XVO(cfg).to(args.device).eval()
     h, w = cfg.input_size
-    variants = [("eager", net)]
-    if args.compile:
+    variants = [("eager", net)] if "eager" in args.modes else []
+    if args.compile and "compile" in args.modes:
         try:
             variants.append(("compile", torch.compile(net)))
         except Exception as e:  # noqa: BLE001 - report, do not crash the benchmark
@@ -64,7 +64,7 @@ def bench_model(args) -> list[dict]:
     for mode, model in variants:
         for batch in args.batches:
             x = torch.rand(batch, 6, h, w, device=args.device)
-            for precision in ("float32", "bf16"):
+            for precision in args.precisions:
                 def run(model=model, x=x, bf16=precision == "bf16"):
                     with torch.inference_mode(), torch.autocast(args.device.split(":")[0], dtype=torch.bfloat16,
                                                                 enabled=bf16):
@@ -109,6 +109,9 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch default)")
     p.add_argument("--no-compile", dest="compile", action="store_false")
+    p.add_argument("--modes", nargs="+", default=["eager", "compile"], choices=["eager", "compile"])
+    p.add_argument("--precisions", nargs="+", default=["float32", "bf16"], choices=["float32", "bf16"])
+    p.add_argument("--no-correlation", dest="correlation", action="store_false")
     p.add_argument("--json", help="write the results here")
     args = p.parse_args()
     if args.threads:
@@ -118,7 +121,8 @@ def main() -> None:
             "gpu": torch.cuda.get_device_name() if args.device.startswith("cuda") else None,
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "config": args.config}
     print(info, flush=True)
-    result = {"info": info, "correlation": bench_correlation(args), "model": bench_model(args)}
+    result = {"info": info, "correlation": bench_correlation(args) if args.correlation else [],
+              "model": bench_model(args)}
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=2)

@@ -2,7 +2,7 @@
 
 Builds a dataset in the common layout (frames from the real dashcam clip when ../shared/data is
 there, else textured synthetic frames; 960 x 540 JPEG, stereo 44.1 kHz audio, optionally
-mask/flow/depth PNG labels), then times ``make_loader(SequenceDataset(...), workers=2)`` and, as
+mask/flow/depth PNG labels shaped like real ones), then times ``make_loader(SequenceDataset(...), workers=2)`` and, as
 the peer, the loader people usually write first: PIL decode + crop + resize per frame and the
 whole WAV read per item, in a default DataLoader.
 
@@ -47,10 +47,14 @@ def build(root: Path, frames: int, labels: bool) -> str:
         layout.write_audio(sp.audio, 0.3 * np.stack([np.sin(2 * np.pi * 300 * t), np.sin(2 * np.pi * 200 * t)], 1))
     sp = layout.SequencePaths(root, "dash")
     if labels:
-        rng = np.random.default_rng(1)
-        m = (rng.random((540, 960)) < 0.1).astype(np.uint8)
-        d = rng.uniform(1, 80, (540, 960))
-        f = rng.normal(0, 5, (540, 960, 2))
+        # label maps shaped like real ones (PNG cost depends on content): a ground-plane depth,
+        # an expanding flow field, two vehicle blobs
+        yy, xx = np.mgrid[0:540, 0:960].astype(np.float64)
+        d = np.where(yy > 280, 1.65 * 700 / np.maximum(yy - 270, 1), 80.0) + 0.01 * xx
+        f = np.stack([(xx - 480) * 0.02, (yy - 270) * 0.02], -1)
+        m = np.zeros((540, 960), np.uint8)
+        m[300:400, 100:300] = 1
+        m[280:330, 600:680] = 1
         for i in range(n):
             layout.write_mask(sp.mask_dir / layout.frame_name(i), m)
             layout.write_depth(sp.depth_dir / layout.frame_name(i), d)

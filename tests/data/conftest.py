@@ -11,12 +11,13 @@ import pytest
 
 def encode_video(path: Path, times: list[float] | None = None, n: int = 20, fps: int = 25,
                  size: tuple[int, int] = (64, 48), audio_channels: int = 0, audio_rate: int = 48000,
-                 rotation: int | None = None, tone_hz: float = 440.0) -> Path:
+                 rotation: int | None = None, tone_hz: float = 440.0, onset: float | None = None) -> Path:
     """Write an H.264 video (frame i: grey level ~ 10*i, a white bar at the left edge).
 
     ``times`` gives explicit frame timestamps in seconds (variable frame rate, ms time base);
     otherwise ``n`` frames at ``fps``. ``audio_channels`` 1/2 adds an AAC sine track of the same
-    duration; ``rotation`` sets the display matrix (counter-clockwise degrees)."""
+    duration (silent before ``onset`` seconds when given); ``rotation`` sets the display matrix
+    (counter-clockwise degrees)."""
     import av
 
     w, h = size
@@ -48,6 +49,8 @@ def encode_video(path: Path, times: list[float] | None = None, n: int = 20, fps:
             total = int(round(dur * audio_rate))
             t = np.arange(total) / audio_rate
             sig = (0.5 * np.sin(2 * np.pi * tone_hz * t)).astype(np.float32)
+            if onset is not None:
+                sig[t < onset] = 0.0
             for s0 in range(0, total, 1024):
                 chunk = sig[s0 : s0 + 1024]
                 planes = np.stack([chunk] * audio_channels)

@@ -44,7 +44,7 @@ def test_item_shapes_and_pose_label(tmp_path, make_sequence, stride, size):
         np.testing.assert_allclose(euler_to_rotation(it["euler"].double().numpy(), degrees=True), it["R"].numpy(), atol=1e-5)
         assert it["pose_valid"] and it["audio_valid"] and it["mask_valid"] and it["depth_valid"]
         assert it["audio"].shape == (2, 400)
-        assert it["mask"].shape == (2, H, W) and it["mask"].dtype == torch.int64
+        assert it["mask"].shape == (2, H, W) and it["mask"].dtype == torch.uint8
         assert set(it["mask"].unique().tolist()) <= {0, 1, 2}
         assert it["depth"].shape == it["depth_mask"].shape == (2, H, W)
         assert it["flow"].shape == (2, H, W) and it["flow_mask"].shape == (H, W)

@@ -214,3 +214,27 @@ def test_cli_max_side_zero_keeps_size_and_no_audio_flag(tmp_path, make_video):
     info = read_sequence(tmp_path / "o", "c")
     assert info.meta["resolution"] == [96, 64] and not info.has_audio and info.meta["audio"] is False
     assert main(["ingest", str(src), "--out", str(tmp_path / "o"), "--fps", "0"]) == 2
+
+
+def test_audio_on_the_video_clock(tmp_path, make_video):
+    """A tone starting at 0.5 s starts at sample 22050 of audio.wav (encoder delay compensated)."""
+    src = make_video(tmp_path / "onset.mp4", n=20, fps=20, audio_channels=2, onset=0.5)
+    ingest_video(src, tmp_path / "out")
+    audio, rate = read_audio(tmp_path / "out/sequences/onset/audio.wav")
+    env = np.abs(audio[:, 0])
+    start = int(np.argmax(env > 0.1))
+    assert abs(start / rate - 0.5) < 0.005
+    assert env[: int(0.45 * rate)].max() < 0.05
+
+
+@pytest.mark.parametrize("ext", ["mp4", "mkv"])
+def test_garbage_in_the_middle_is_clear(tmp_path, make_video, ext):
+    src = make_video(tmp_path / f"ok.{ext}", n=60, fps=25, audio_channels=2)
+    data = bytearray(src.read_bytes())
+    n = len(data)
+    data[n // 3 : n // 3 + n // 4] = np.random.default_rng(0).integers(0, 256, n // 4, dtype=np.uint8).tobytes()
+    bad = tmp_path / f"bad.{ext}"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(InputError, match=rf"bad\.{ext}: (corrupt video|truncated video)"):
+        ingest_video(bad, tmp_path / "out")
+    assert not (tmp_path / "out/sequences/bad").exists()

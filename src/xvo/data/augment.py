@@ -88,8 +88,10 @@ def warp_nearest(arr: np.ndarray, win: Window, size: tuple[int, int]) -> np.ndar
     y0, x0, ch, cw = win.pixels(H, W)
     rows = _nearest_index(y0, ch, size[0])
     cols = _nearest_index(x0, cw, size[1])
-    out = arr[rows[:, None], cols[None, :]]
-    return np.ascontiguousarray(out[:, ::-1] if win.flip else out)
+    if win.flip:
+        cols = cols[::-1]
+    # two 1-D takes: about twice as fast as one broadcast 2-D fancy index
+    return arr.take(rows, axis=0).take(cols, axis=1)
 
 
 def warp_image(img: np.ndarray, win: Window, size: tuple[int, int]) -> np.ndarray:
@@ -118,11 +120,9 @@ def warp_flow(flow: np.ndarray, valid: np.ndarray, win: Window, size: tuple[int,
     negates u."""
     H, W = flow.shape[:2]
     _, _, ch, cw = win.pixels(H, W)
-    scale = np.array([size[1] / cw, size[0] / ch], dtype=np.float32)
-    out = warp_nearest(flow, win, size).astype(np.float32) * scale
-    if win.flip:
-        out[..., 0] *= -1.0
+    scale = np.array([(-1.0 if win.flip else 1.0) * size[1] / cw, size[0] / ch], dtype=np.float32)
     v = warp_nearest(valid, win, size)
+    out = warp_nearest(flow, win, size).astype(np.float32, copy=False) * scale
     out[~v] = 0.0
     return out, v
 

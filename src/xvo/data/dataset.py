@@ -19,7 +19,7 @@ entropy             ()            its entropy (nats)
 pseudo_valid        ()            bool: a kept pseudo-label exists for the pair
 audio               (2, L)        float32 stereo window between the frames' timestamps
 audio_valid         ()            bool
-mask                (2, h, w)     int64 class ids of both frames (0 bg, 1 vehicle, 2 ped, 255 unknown)
+mask                (2, h, w)     uint8 class ids of both frames (0 bg, 1 vehicle, 2 ped, 255 unknown)
 mask_valid          ()            bool
 flow                (2, h, w)     forward flow i -> j in output pixels (u, v); stride 1 only
 flow_mask           (h, w)        bool, per-pixel validity of the flow
@@ -231,9 +231,9 @@ class SequenceDataset(Dataset):
         if "mask" in self.labels:
             if info.has_mask:
                 m = [warp_nearest(read_mask(info.paths.mask_dir / frame_name(k)), win, lsize) for k in (i, j)]
-                out["mask"] = torch.from_numpy(np.stack(m).astype(np.int64))
+                out["mask"] = torch.from_numpy(np.stack(m))
             else:
-                out["mask"] = torch.zeros(2, h, w, dtype=torch.int64)
+                out["mask"] = torch.zeros(2, h, w, dtype=torch.uint8)
             out["mask_valid"] = torch.tensor(info.has_mask)
         if "flow" in self.labels:
             flow_file = info.paths.flow_dir / frame_name(i)

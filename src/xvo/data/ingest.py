@@ -288,9 +288,11 @@ def _decode_into(source: Path, paths: SequencePaths, options: IngestOptions) -> 
                     if packet.stream is astream:
                         audio.add(frame)
                         continue
-                    if frame.pts is None:
-                        continue
-                    t = frame.pts * frame.time_base
+                    pts = frame.pts if frame.pts is not None else getattr(frame, "best_effort_timestamp", None)
+                    tb = frame.time_base or vstream.time_base
+                    if pts is None or tb is None:
+                        continue  # no timestamp at all: cannot be placed on the clock
+                    t = pts * tb
                     if origin is None:
                         origin = t
                         src_size = (frame.width, frame.height)
@@ -301,7 +303,7 @@ def _decode_into(source: Path, paths: SequencePaths, options: IngestOptions) -> 
                     if last_t is not None and t <= last_t:
                         continue  # out-of-order or duplicate timestamp
                     if frame.duration:
-                        frame_dt = frame.duration * frame.time_base
+                        frame_dt = frame.duration * tb
                     elif last_t is not None:
                         frame_dt = t - last_t
                     last_t = t

@@ -434,24 +434,25 @@ class Renderer:
 
     def _fbm(self, x, y, fp, scales, seed=0.0):
         """Sum of noise octaves at wavelengths ``scales`` (metres), faded out where an octave's
-        wavelength is below ~3 pixel footprints (analytic anti-aliasing). Mean 0, roughly [-1, 1]."""
-        out = torch.zeros_like(x)
-        amp_sum = 0.0
-        for k, lam in enumerate(scales):
-            fade = ((lam / fp) / 3.0 - 1.0).clamp(0, 1)
-            off = 37.17 * (k + 1) + seed
-            n = self._tex(x / lam + off, y / lam + 1.618 * off)
-            a = 1.0 / (k + 1)
-            out = out + a * fade * (2 * n - 1)
-            amp_sum += a
-        return out / amp_sum
+        wavelength is below ~3 pixel footprints (analytic anti-aliasing). Mean 0, roughly [-1, 1].
+        All octaves are sampled in one batched lookup."""
+        f32 = dict(dtype=x.dtype, device=x.device)
+        n_oct = len(scales)
+        inv = torch.tensor([1.0 / lam for lam in scales], **f32)[:, None]  # (O, 1)
+        off = torch.tensor([37.17 * (k + 1) for k in range(n_oct)], **f32)[:, None] + seed
+        amp = torch.tensor([1.0 / (k + 1) for k in range(n_oct)], **f32)[:, None]
+        amp = amp / amp.sum()
+        n = self._tex((x[None] * inv + off).reshape(-1), (y[None] * inv + 1.618 * off).reshape(-1)).view(n_oct, -1)
+        fade = (1.0 / (3.0 * inv * fp[None]) - 1.0).clamp(0, 1)
+        return (amp * fade * (2 * n - 1)).sum(0)
 
     def _shade(self, i: int, c: dict, is_prim: torch.Tensor, is_ground: torch.Tensor) -> torch.Tensor:
         L = self.look
         t, d, o = c["t"], c["d"], c["o"]
         P = t.shape[0]
         f32 = dict(dtype=torch.float32, device=self.dev)
-        dn = d / d.norm(dim=1, keepdim=True)
+        dnorm = d.norm(dim=1)
+        dn = d / dnorm[:, None]
         fx = float(self.K[0, 0])
         albedo = torch.zeros(P, 3, **f32)
         emit = torch.zeros(P, 3, **f32)
@@ -471,18 +472,17 @@ class Renderer:
             emit.index_copy_(0, pi, e)
             normal.index_copy_(0, pi, n)
 
-        sun_dir = torch.tensor(L.sun_dir, **f32)
-        ndl = (normal @ sun_dir).clamp(min=0)
-        up = (-normal[:, 1]).clamp(-1, 1)
-        light = torch.tensor(L.ambient, **f32) * (0.6 + 0.4 * up)[:, None] + torch.tensor(L.sun, **f32) * ndl[:, None]
+        # Sky light (more on up-facing surfaces) and sun: (P, 2) weights times two colours.
+        ndl = (normal @ torch.tensor(L.sun_dir, **f32)).clamp(min=0)
+        w = torch.stack([0.6 - 0.4 * normal[:, 1], ndl], 1)
+        light = w @ torch.tensor(np.stack([L.ambient, L.sun]), **f32)
         hit = is_prim | is_ground
         if L.night:
             light = light + self._night_lights(i, X, normal, hit)
-        col = albedo * light + emit
-        # Sky and haze.
-        dist = tt * d.norm(dim=1)
-        fog = 1 - torch.exp(-dist / L.visibility)
-        col = col * (1 - fog[:, None]) + torch.tensor(L.fog, **f32) * fog[:, None]
+        col = torch.addcmul(emit, albedo, light)
+        # Haze with distance, then the sky.
+        fog = 1 - torch.exp(tt * dnorm * (-1.0 / L.visibility))
+        col = torch.lerp(col, torch.tensor(L.fog, **f32).expand_as(col), fog[:, None])
         si = torch.nonzero(~hit).squeeze(1)
         if len(si):
             col.index_copy_(0, si, self._sky(dn.index_select(0, si)))

@@ -34,16 +34,18 @@ def _gauss_kernel(sigma: float, device) -> torch.Tensor:
 
 
 def blur(img: torch.Tensor, sigma: float) -> torch.Tensor:
-    """Separable Gaussian blur of (H, W, C)."""
+    """Separable Gaussian blur of (H, W, C) (edges replicated): sums of shifted slices, which
+    beat conv2d for these few-tap kernels on the CPU."""
     if sigma < 0.2:
         return img
     k = _gauss_kernel(sigma, img.device)
-    c = img.shape[2]
-    x = img.permute(2, 0, 1)[None]
     r = len(k) // 2
-    x = F.conv2d(F.pad(x, (r, r, 0, 0), mode="replicate"), k.view(1, 1, 1, -1).expand(c, 1, 1, -1), groups=c)
-    x = F.conv2d(F.pad(x, (0, 0, r, r), mode="replicate"), k.view(1, 1, -1, 1).expand(c, 1, -1, 1), groups=c)
-    return x[0].permute(1, 2, 0)
+    h, w = img.shape[:2]
+    x = F.pad(img.permute(2, 0, 1)[None], (r, r, 0, 0), mode="replicate")[0]
+    out = sum(k[j] * x[:, :, j:j + w] for j in range(len(k)))
+    x = F.pad(out[None], (0, 0, r, r), mode="replicate")[0]
+    out = sum(k[j] * x[:, j:j + h, :] for j in range(len(k)))
+    return out.permute(1, 2, 0)
 
 
 class Sensor:
@@ -77,6 +79,7 @@ class Sensor:
                       + (torch.arange(height, device=self.dev)[:, None] - cy) ** 2) / rad**2
                 dirt += rng.uniform(0.05, 0.2) * torch.exp(-d2)
         self.dirt = (1 - dirt.clamp(max=0.5))[..., None]
+        self.vig_dirt = self.vig * self.dirt
         drops = torch.zeros(height, width, device=self.dev)
         if rain:
             for _ in range(int(rng.integers(8, 25))):
@@ -102,7 +105,7 @@ class Sensor:
         target = 0.18 if not self.night else 0.09
         want = float(np.clip(target / max(lum, 1e-4), 0.25, 4.0))
         self.gain = want if self.gain is None else self.gain * 0.8 + want * 0.2
-        img = img * self.gain * self.vig * self.dirt
+        img = img * (self.gain * self.vig_dirt)
         if self.has_drops:
             soft = blur(img, 3.0 + 0.01 * self.w)
             img = img * (1 - self.drops) + (soft * 1.15 + 0.02) * self.drops
@@ -122,7 +125,7 @@ class Sensor:
         xs, ys = self._grid
         src = img.permute(2, 0, 1)[None]
         acc = torch.zeros_like(img)
-        taps = (-0.5, 0.0, 0.5)
+        taps = (-0.35, 0.35)  # two samples along the motion over the shutter time
         for a in taps:
             gx = (xs + a * self.shutter * flow[..., 0]) / (w - 1) * 2 - 1
             gy = (ys + a * self.shutter * flow[..., 1]) / (h - 1) * 2 - 1
