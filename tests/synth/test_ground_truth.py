@@ -177,3 +177,15 @@ def test_height_field_ground_of_a_climbing_trajectory():
         assert np.abs(rep - fr.flow.double().numpy())[static].max() < 0.05
         err, base, n = photometric_error(sc, frames, i)
         assert n > 500 and err < 4.0 and err < 0.35 * base, (err, base)
+
+
+def test_dusk_street_lamps_keep_photometric_consistency():
+    """Regression: lamp light is a static world-space map, so lit scenes still warp exactly."""
+    from xvo.synth import build_scene
+
+    sc = build_scene("nuscenes", 4, 0.1, seed=2, sensor=False, time_of_day="dusk", weather="clear")
+    assert sc.renderer.lamp_map is not None and float(sc.renderer.lamp_map.max()) > 0
+    frames = [sc.renderer.render(i) for i in range(3)]
+    for i in range(2):
+        err, base, n = photometric_error(sc, frames, i)
+        assert n > 1000 and err < 4.0 and err < 0.35 * base, (err, base)

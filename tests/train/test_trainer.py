@@ -131,3 +131,15 @@ def test_loss_targets_translate_dataset_keys():
     assert not t["seg_valid"][0, 0, 0, 2] and t["seg_valid"][0, 0, 0, 0] and not t["seg_valid"][1].any()
     assert t["flow_valid"].shape == (B, 2, h, w) and t["flow_valid"][0].all() and not t["flow_valid"][1].any()
     assert not t["depth_valid"][0].any() and t["depth_valid"][1].all()
+
+
+@pytest.mark.parametrize("replicas", [1, 3])
+def test_sampler_skip_continues_the_same_permutation(replicas):
+    from xvo.data.dataset import PairSampler
+
+    for rank in range(replicas):
+        full = PairSampler(20, seed=4, num_replicas=replicas, rank=rank)
+        full.set_epoch(2)
+        resumed = PairSampler(20, seed=4, num_replicas=replicas, rank=rank)
+        resumed.set_epoch(2, skip=4)
+        assert list(resumed) == list(full)[4:] and len(resumed) == len(full) - 4

@@ -327,12 +327,16 @@ class PairSampler(Sampler):
         self.length, self.shuffle, self.seed = int(length), shuffle, int(seed)
         self.num_replicas, self.rank = int(num_replicas), int(rank)
         self.epoch = 0
+        self.skip = 0
 
-    def set_epoch(self, epoch: int) -> None:
+    def set_epoch(self, epoch: int, skip: int = 0) -> None:
+        """Select the epoch's permutation; ``skip`` drops this rank's first indices of it (a run
+        resumed mid-epoch continues with the pairs it had not seen, without loading the others)."""
         self.epoch = int(epoch)
+        self.skip = max(0, int(skip))
 
     def __len__(self) -> int:
-        return math.ceil(self.length / self.num_replicas)
+        return max(0, math.ceil(self.length / self.num_replicas) - self.skip)
 
     def __iter__(self) -> Iterator[tuple[int, int]]:
         if self.shuffle:
@@ -340,11 +344,12 @@ class PairSampler(Sampler):
             order = torch.randperm(self.length, generator=g).tolist()
         else:
             order = list(range(self.length))
-        total = len(self) * self.num_replicas
+        total = math.ceil(self.length / self.num_replicas) * self.num_replicas
         if order and total > len(order):
             order += order[: total - len(order)]
         epoch = self.epoch
-        return iter([(idx, epoch) for idx in order[self.rank : total : self.num_replicas]])
+        share = order[self.rank : total : self.num_replicas][self.skip :]
+        return iter([(idx, epoch) for idx in share])
 
 
 def _worker_init(worker_id: int) -> None:

@@ -477,7 +477,7 @@ class Renderer:
         w = torch.stack([0.6 - 0.4 * normal[:, 1], ndl], 1)
         light = w @ torch.tensor(np.stack([L.ambient, L.sun]), **f32)
         hit = is_prim | is_ground
-        if L.night:
+        if L.lights > 0:
             light = light + self._night_lights(i, X, normal, hit)
         col = torch.addcmul(emit, albedo, light)
         # Haze with distance, then the sky.
@@ -511,7 +511,18 @@ class Renderer:
         f32 = dict(dtype=torch.float32, device=self.dev)
         Tc = self.path.poses_g[i]
         out = torch.zeros_like(X)
-        # Ego headlights: two lamps ahead-below the camera, a forward cone.
+        if self.look.night:
+            out += self._headlights(Tc, X, normal)
+        if self.lamp_map is not None:
+            # Street lamps: a static light map over the ground grid (view-independent, so the
+            # lit world stays photometrically consistent), half strength on vertical surfaces.
+            e = self._lookup(self.lamp_map, X[:, 0], X[:, 2]) * (0.5 + 0.5 * (-normal[:, 1]).clamp(min=0))
+            out += (self.look.lights * e)[:, None] * torch.tensor([1.0, 0.75, 0.45], **f32)
+        return out * hit[:, None]
+
+    def _headlights(self, Tc: np.ndarray, X: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
+        """Irradiance (P, 3) from the ego car's headlights: a forward cone below the camera."""
+        f32 = dict(dtype=torch.float32, device=self.dev)
         fwd = Tc[:3, 2] * np.array([1.0, 0.0, 1.0])
         fwd = torch.tensor(fwd / max(np.linalg.norm(fwd), 1e-9), **f32)
         lamp = torch.tensor(Tc[:3, 3] + np.array([0.0, 0.9, 0.0]) + 1.2 * Tc[:3, 2], **f32)
@@ -520,13 +531,7 @@ class Renderer:
         ln = lv / dist2.sqrt().clamp(min=1e-3)[:, None]
         cone = torch.exp(((ln @ fwd) - 1.0) / 0.015)
         ndl = (-(normal * ln).sum(1)).clamp(min=0)
-        out += (60.0 * cone * ndl / (dist2 + 2.0))[:, None] * torch.tensor([1.0, 0.95, 0.85], **f32)
-        if self.lamp_map is not None:
-            # Street lamps: a static light map over the ground grid (view-independent, so the
-            # lit world stays photometrically consistent), half strength on vertical surfaces.
-            e = self._lookup(self.lamp_map, X[:, 0], X[:, 2]) * (0.5 + 0.5 * (-normal[:, 1]).clamp(min=0))
-            out += e[:, None] * torch.tensor([1.0, 0.75, 0.45], **f32)
-        return out * hit[:, None]
+        return (60.0 * cone * ndl / (dist2 + 2.0))[:, None] * torch.tensor([1.0, 0.95, 0.85], **f32)
 
     def _ground_albedo(self, X, t, dn, fx):
         f32 = dict(dtype=torch.float32, device=self.dev)

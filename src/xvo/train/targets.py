@@ -53,5 +53,8 @@ def loss_targets(batch: dict[str, Any], device: torch.device | str = "cpu") -> d
 
 
 def model_input(batch: dict[str, Any], device: torch.device | str = "cpu") -> torch.Tensor:
-    """(B, 6, H, W): both frames on channels, as :class:`xvo.model.XVO` takes them."""
-    return torch.cat((batch["img1"], batch["img2"]), 1).to(device, non_blocking=True)
+    """(B, 6, H, W) float in [0, 1]: both frames on channels, as :class:`xvo.model.XVO` takes them.
+
+    uint8 frames (a quarter of the bytes through the loader's queues) become float on the device."""
+    x = torch.cat((batch["img1"], batch["img2"]), 1).to(device, non_blocking=True)
+    return x.float().div_(255.0) if x.dtype == torch.uint8 else x

@@ -119,7 +119,7 @@ def build_dataset(splits: list[SplitConfig], model_cfg, cfg: TrainConfig, train:
         parts.append(SequenceDataset(s.root, seqs=s.seqs, stride=s.stride, size=tuple(model_cfg.input_size),
                                      augment=augment, audio_len=model_cfg.audio.length if "audio" in aux else 0,
                                      labels=labels, label_size=tuple(model_cfg.dense_out_size), pseudo=s.pseudo,
-                                     seed=cfg.seed))
+                                     seed=cfg.seed, uint8_images=True))
     ds = parts[0] if len(parts) == 1 else ConcatPairs(parts)
     if len(ds) == 0:
         raise InputError("the training data has no frame pairs")
@@ -267,11 +267,10 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
     for epoch in range(start_epoch, cfg.epochs):
         if done:
             break
-        loader.sampler.set_epoch(epoch)
-        skip = start_step if epoch == start_epoch else 0
-        for step_in_epoch, batch in enumerate(loader):
-            if step_in_epoch < skip:
-                continue  # resuming mid-epoch: this epoch's first batches were already used
+        skip = start_step if epoch == start_epoch else 0  # resuming mid-epoch: those batches were used
+        loader.sampler.set_epoch(epoch, skip=skip * cfg.batch_size)
+        step_in_epoch = skip - 1
+        for step_in_epoch, batch in enumerate(loader, start=skip):
             lr = _lr_at(cfg, epoch, global_step)
             for g in optim.param_groups:
                 g["lr"] = lr
