@@ -111,3 +111,14 @@ def test_detect_format_rejects_other_column_counts(tmp_path):
 def test_write_is_atomic_and_leaves_no_temp_files(tmp_path):
     write_kitti(tmp_path / "a.txt", _poses(3))
     assert [p.name for p in tmp_path.iterdir()] == ["a.txt"]
+
+
+def test_kitti_and_tum_writers_round_trip_float64_exactly(tmp_path):
+    """Regression: the writers used %.9e, which loses the last digits of float64 poses."""
+    T = _poses(20, seed=9)
+    write_kitti(tmp_path / "a.txt", T)
+    np.testing.assert_array_equal(read_kitti(tmp_path / "a.txt")[:, :3], T[:, :3])
+    t = np.arange(20) * 0.1 + 1.7e9
+    write_tum(tmp_path / "a.tum", t, T)
+    t2, _ = read_tum(tmp_path / "a.tum")
+    np.testing.assert_array_equal(t2, t)

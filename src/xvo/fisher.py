@@ -240,7 +240,7 @@ def log_normalizer(s: torch.Tensor) -> torch.Tensor:
 
     >>> s = torch.tensor([[20.0, 20.0, 20.0]], dtype=torch.float64, requires_grad=True)
     >>> lc = log_normalizer(s); lc.sum().backward()
-    >>> round(float(lc), 6), round(float(s.grad[0, 0]), 6)
+    >>> round(float(lc.detach()), 6), round(float(s.grad[0, 0]), 6)
     (52.864152, 0.974838)
     """
     flat, lead, dtype = _prepare_s(s, "log_normalizer")

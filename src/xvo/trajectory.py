@@ -202,11 +202,17 @@ def _check_poses(poses: np.ndarray) -> np.ndarray:
     return poses
 
 
+def _format_rows(table: np.ndarray) -> str:
+    # repr of a Python float is the shortest text that reads back to the same float64:
+    # files round-trip exactly and stay as short as the numbers allow.
+    return "".join(" ".join(map(repr, row)) + "\n" for row in table.tolist())
+
+
 def write_kitti(path: str | Path, poses: np.ndarray) -> None:
-    """Write (N, 4, 4) or (N, 3, 4) poses as a KITTI file (atomically)."""
+    """Write (N, 4, 4) or (N, 3, 4) poses as a KITTI file (atomically); reads back bit-exact."""
     poses = _check_poses(poses)
     with atomic_path(path) as tmp:
-        np.savetxt(tmp, poses[:, :3, :4].reshape(len(poses), 12), fmt="%.9e")
+        tmp.write_text(_format_rows(poses[:, :3, :4].reshape(len(poses), 12)))
 
 
 def write_tum(path: str | Path, timestamps: np.ndarray, poses: np.ndarray) -> None:
@@ -218,7 +224,7 @@ def write_tum(path: str | Path, timestamps: np.ndarray, poses: np.ndarray) -> No
     q = rotation_to_quaternion(poses[:, :3, :3])
     table = np.concatenate([timestamps[:, None], poses[:, :3, 3], q], 1)
     with atomic_path(path) as tmp:
-        np.savetxt(tmp, table, fmt=["%.6f"] + ["%.9e"] * 7)
+        tmp.write_text(_format_rows(table))
 
 
 def write_trajectory(

@@ -47,6 +47,7 @@ from ..layout import (
     write_meta,
     write_times,
 )
+from ..trajectory import write_kitti
 from .audio import Source, synthesize
 from .paths import CameraPath, path_from_poses, procedural_path
 from .presets import SceneSettings, draw_settings, get_preset
@@ -147,12 +148,6 @@ def _torch_threads(n: int | None) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(old)
-
-
-def _write_poses(path: Path, poses: np.ndarray) -> None:
-    # Full float64 precision, so a given trajectory comes back exactly.
-    with atomic_path(path) as tmp:
-        np.savetxt(tmp, np.asarray(poses)[:, :3, :4].reshape(len(poses), 12), fmt="%.17g")
 
 
 def _write_frame(sp: SequencePaths, i: int, img, depth, mask, flow, valid, exact: bool) -> None:
@@ -258,7 +253,7 @@ def generate_sequence(preset: str, frames: int | None, scale: float = 0.25, seed
     st = scene.settings
     write_times(sp.times, scene.path.times)
     write_calib(sp.calib, st.K)
-    _write_poses(sp.poses, scene.path.poses)
+    write_kitti(sp.poses, scene.path.poses)  # exact: a given trajectory comes back bit for bit
     meta = {
         "source": "synthetic", "producer": PRODUCER, "version": __version__, "preset": preset,
         "seed": int(seed), "frames": n, "fps": st.fps, "width": st.width, "height": st.height,
