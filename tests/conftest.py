@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+
 from realdata import SHARED_DATA, shared_file  # noqa: F401  (re-exported for old imports)
 
 

@@ -9,7 +9,15 @@ from scipy.spatial.transform import Rotation
 from realdata import shared_file
 from xvo.errors import InputError
 from xvo.geometry import make_pose
-from xvo.trajectory import detect_format, read_kitti, read_trajectory, read_tum, write_kitti, write_trajectory, write_tum
+from xvo.trajectory import (
+    detect_format,
+    read_kitti,
+    read_trajectory,
+    read_tum,
+    write_kitti,
+    write_trajectory,
+    write_tum,
+)
 
 
 def _poses(n: int = 10, seed: int = 0) -> np.ndarray:

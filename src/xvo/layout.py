@@ -284,6 +284,17 @@ def write_audio(path: str | Path, samples: np.ndarray, rate: int = AUDIO_RATE) -
         wavfile.write(tmp, rate, a)
 
 
+def pcm_to_float(a: np.ndarray) -> np.ndarray:
+    """WAV sample array (int16, int32, uint8 or float) -> float32 in [-1, 1]."""
+    if a.dtype == np.int16:
+        return a.astype(np.float32) / 32768.0
+    if a.dtype == np.int32:
+        return a.astype(np.float32) / 2**31
+    if a.dtype == np.uint8:
+        return (a.astype(np.float32) - 128.0) / 128.0
+    return a.astype(np.float32)
+
+
 def read_audio(path: str | Path) -> tuple[np.ndarray, int]:
     """WAV -> float32 samples (N, 2) in [-1, 1] and the sample rate. Mono is duplicated."""
     from scipy.io import wavfile
@@ -295,14 +306,7 @@ def read_audio(path: str | Path) -> tuple[np.ndarray, int]:
         rate, a = wavfile.read(path, mmap=False)
     except (ValueError, OSError) as e:
         raise InputError(f"unreadable WAV file ({e})", path) from None
-    if a.dtype == np.int16:
-        a = a.astype(np.float32) / 32768.0
-    elif a.dtype == np.int32:
-        a = a.astype(np.float32) / 2**31
-    elif a.dtype == np.uint8:
-        a = (a.astype(np.float32) - 128.0) / 128.0
-    else:
-        a = a.astype(np.float32)
+    a = pcm_to_float(a)
     if a.ndim == 1:
         a = np.stack([a, a], 1)
     if a.shape[1] == 1:

@@ -72,7 +72,7 @@ def _data_line_numbers(text: str) -> list[int]:
     return [i for i, line in enumerate(text.splitlines(), 1) if line.strip() and not line.strip().startswith("#")]
 
 
-def _parse_table(path: Path, ncols: int, what: str) -> tuple[np.ndarray, "_LazyLines"]:
+def _parse_table(path: Path, ncols: int, what: str) -> tuple[np.ndarray, _LazyLines]:
     """Parse into an (N, ncols) float64 table; every problem names its line.
 
     The common case (a well-formed file) goes through NumPy's C parser; only a file
@@ -124,7 +124,7 @@ def _parse_table_slowly(text: str, path: Path, ncols: int, what: str) -> np.ndar
         raise
 
 
-def _check_rotations(R: np.ndarray, path: Path, line_numbers: "_LazyLines") -> None:
+def _check_rotations(R: np.ndarray, path: Path, line_numbers: _LazyLines) -> None:
     err = orthonormality_error(R)
     det = np.linalg.det(R)
     bad = (err > ORTHONORMAL_TOL) | (det <= 0)

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..layout import pcm_to_float
 
 DEFAULT_AUDIO_LEN = 4410  # 0.1 s at 44.1 kHz: one pair at 10 fps
 
@@ -99,15 +100,7 @@ class AudioTrack:
         out = np.zeros((max(0, stop - start), 2), np.float32)
         a, b = max(start, 0), min(stop, data.shape[0])
         if b > a:
-            chunk = np.asarray(data[a:b])
-            if chunk.dtype == np.int16:
-                chunk = chunk.astype(np.float32) / 32768.0
-            elif chunk.dtype == np.int32:
-                chunk = chunk.astype(np.float32) / 2**31
-            elif chunk.dtype == np.uint8:
-                chunk = (chunk.astype(np.float32) - 128.0) / 128.0
-            else:
-                chunk = chunk.astype(np.float32)
+            chunk = pcm_to_float(np.asarray(data[a:b]))
             out[a - start : b - start] = chunk if chunk.shape[1] == 2 else np.repeat(chunk, 2, 1)
         return out
 

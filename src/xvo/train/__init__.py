@@ -1,5 +1,5 @@
 """Training: teacher and student loops (:mod:`.trainer`), pseudo-labelling and filtering (:mod:`.label`)."""
 
-from .config import AugmentSettings, OptimConfig, SplitConfig, TrainConfig
+from .config import OptimConfig, SplitConfig, TrainConfig
 
-__all__ = ["AugmentSettings", "OptimConfig", "SplitConfig", "TrainConfig"]
+__all__ = ["OptimConfig", "SplitConfig", "TrainConfig"]

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
+from ..data.augment import AugmentConfig
 from ..errors import InputError
 
 
@@ -24,17 +25,6 @@ class SplitConfig:
     """Frame gap of a pair."""
     pseudo: bool = True
     """Use kept pseudo-labels of ``root/pseudo/`` where the sequence has no ground truth."""
-
-
-@dataclass
-class AugmentSettings:
-    """method.md section 4: with probability ``crop_prob`` crop k H x k W, k ~ U(crop_min, crop_max)."""
-
-    crop_prob: float = 0.7
-    crop_min: float = 0.7
-    crop_max: float = 1.0
-    flip_prob: float = 0.0
-    """Horizontal flip with the mirrored label (off in the paper; helps in-domain)."""
 
 
 @dataclass
@@ -65,7 +55,8 @@ class TrainConfig:
     """Checkpoint to start from (e.g. the teacher for a student); decoders it lacks start fresh."""
     data: list[SplitConfig] = field(default_factory=list)
     val: list[SplitConfig] = field(default_factory=list)
-    augment: AugmentSettings = field(default_factory=AugmentSettings)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    """method.md section 4: crop probability 0.7, k ~ U(0.7, 1); optional mirrored flips."""
     optim: OptimConfig = field(default_factory=OptimConfig)
     epochs: int = 15
     max_steps: int | None = None

@@ -103,15 +103,13 @@ def load_init(model, path: str | Path) -> list[str]:
 
 
 def build_dataset(splits: list[SplitConfig], model_cfg, cfg: TrainConfig, train: bool):
-    from ..data.augment import AugmentConfig
     from ..data.dataset import ConcatPairs, SequenceDataset
 
     if not splits:
         raise InputError("no training data: set data (a list of {root, seqs}) in the config")
     aux = set(model_cfg.aux)
     labels = [name for name, task in (("mask", "seg"), ("flow", "flow"), ("depth", "depth")) if task in aux]
-    a = cfg.augment
-    augment = AugmentConfig(a.crop_prob, a.crop_min, a.crop_max, a.flip_prob) if train else None
+    augment = cfg.augment if train else None
     parts = []
     for s in splits:
         if not s.root:
