@@ -32,14 +32,13 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
-        errors = []
         for a in args:
             if a is type(None):
                 continue
             try:
                 return _coerce(value, a, where)
-            except InputError as e:
-                errors.append(str(e))
+            except InputError:
+                continue
         raise InputError(f"{where}: {value!r} does not fit {tp}")
     if origin is typing.Literal:
         if value not in args:
@@ -57,7 +56,7 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
         if origin is tuple and args and args[-1] is not Ellipsis:
             if len(args) != len(value):
                 raise InputError(f"{where}: expected {len(args)} items, got {len(value)}")
-            return tuple(_coerce(v, a, where) for v, a in zip(value, args))
+            return tuple(_coerce(v, a, where) for v, a in zip(value, args, strict=True))
         inner = args[0] if args else Any
         seq = [_coerce(v, inner, where) for v in value]
         return tuple(seq) if origin is tuple else seq

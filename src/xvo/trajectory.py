@@ -115,7 +115,7 @@ def _parse_table_slowly(text: str, path: Path, ncols: int, what: str) -> np.ndar
     try:
         return np.array(fields, dtype=np.float64)
     except ValueError:
-        for ln, f in zip(line_numbers, fields):
+        for ln, f in zip(line_numbers, fields, strict=True):
             for tok in f:
                 try:
                     float(tok)
