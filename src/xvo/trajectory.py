@@ -109,7 +109,7 @@ class _LazyLines:
 
 def _parse_table_slowly(text: str, path: Path, ncols: int, what: str) -> np.ndarray:
     line_numbers, fields = _numeric_lines(text, path)
-    for ln, f in zip(line_numbers, fields):
+    for ln, f in zip(line_numbers, fields, strict=True):
         if len(f) != ncols:
             raise InputError(f"expected {ncols} numbers ({what}), found {len(f)}", path, ln)
     try:
