@@ -142,3 +142,15 @@ def test_label_folder_with_wrong_count(tmp_path):
     layout.write_mask(p.mask_dir / "000000.png", np.zeros((12, 16), np.uint8))
     with pytest.raises(InputError, match="1 mask files for 4 frames"):
         layout.read_sequence(tmp_path, "00")
+
+
+def test_atomic_writes_get_ordinary_permissions(tmp_path):
+    """Regression: files written through mkstemp kept mode 0600 (not readable by the group)."""
+    import os
+
+    from xvo.fileio import write_text_atomic
+
+    write_text_atomic(tmp_path / "a.txt", "x")
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o666 & ~umask

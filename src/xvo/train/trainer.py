@@ -77,29 +77,14 @@ def build_model(cfg: TrainConfig):
 def load_init(model, path: str | Path) -> list[str]:
     """Load a checkpoint into ``model``, allowing only decoders the checkpoint lacks (a teacher
     initialising a student). Returns the names of the freshly initialised tensors."""
-    from safetensors.torch import load_file
+    from safetensors import safe_open
 
-    from ..model.checkpoint import checkpoint_paths, read_sidecar
+    from ..model.checkpoint import checkpoint_paths, load_weights
 
-    weights, _ = checkpoint_paths(path)
-    read_sidecar(path)  # clear error for a missing or foreign checkpoint
-    state = load_file(str(weights))
-    own = model.state_dict()
-    unexpected = sorted(set(state) - set(own))
-    missing = sorted(set(own) - set(state))
-    bad_missing = [k for k in missing if not k.startswith("decoders.")]
-    shape = sorted(k for k in set(state) & set(own) if state[k].shape != own[k].shape)
-    if unexpected or bad_missing or shape:
-        parts = []
-        if shape:
-            parts.append(f"shape differs: {shape[:8]}")
-        if bad_missing:
-            parts.append(f"missing: {bad_missing[:8]}")
-        if unexpected:
-            parts.append(f"unexpected: {unexpected[:8]}")
-        raise InputError(f"init checkpoint does not fit this model ({'; '.join(parts)})", weights)
-    model.load_state_dict(state, strict=False)
-    return missing
+    load_weights(model, path, allow_missing=("decoders.",))
+    with safe_open(str(checkpoint_paths(path)[0]), "pt") as f:
+        have = set(f.keys())
+    return sorted(k for k in model.state_dict() if k not in have)
 
 
 def build_dataset(splits: list[SplitConfig], model_cfg, cfg: TrainConfig, train: bool):
@@ -224,9 +209,9 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
     state_file = run / "last_state.pt"
     resumed = cfg.resume and state_file.is_file() and (run / "last.safetensors").is_file()
     if resumed:
-        from safetensors.torch import load_file
+        from ..model.checkpoint import load_weights
 
-        model.load_state_dict(load_file(str(run / "last.safetensors")))
+        load_weights(model, run / "last.safetensors")  # a changed model config is a clear error
     elif cfg.init:
         load_init(model, cfg.init)
     model.to(device)
