@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -143,3 +144,28 @@ def test_sampler_skip_continues_the_same_permutation(replicas):
         resumed = PairSampler(20, seed=4, num_replicas=replicas, rank=rank)
         resumed.set_epoch(2, skip=4)
         assert list(resumed) == list(full)[4:] and len(resumed) == len(full) - 4
+
+
+@pytest.mark.slow
+def test_torchrun_two_processes_on_cpu(tiny_dataset, tmp_path):
+    """Distributed data parallel with gloo: two ranks share each epoch, rank 0 logs and saves."""
+    import shutil
+    import subprocess
+    import sys
+
+    torchrun = shutil.which("torchrun", path=str(Path(sys.executable).parent))
+    if torchrun is None:
+        pytest.skip("torchrun not found beside the Python interpreter")
+    cfg = tmp_path / "ddp.yaml"
+    cfg.write_text(
+        f"name: ddp\nout: {tmp_path / 'run'}\nmodel: small\nmodel_overrides: ['input_size=[48,80]']\n"
+        f"data: [{{root: {tiny_dataset}}}]\noptim: {{name: adamw, lr: 3.0e-4}}\nepochs: 2\n"
+        "batch_size: 2\nworkers: 0\nlog_every: 1\ndevice: cpu\n"
+    )
+    out = subprocess.run([torchrun, "--nproc-per-node", "2", "-m", "xvo", "train", "--config", str(cfg),
+                          "--no-progress"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.count("trained 6 steps") == 1  # 14 pairs / 2 ranks / batch 2 = 3 steps per epoch
+    steps = [r["step"] for r in _log(tmp_path / "run") if "loss/total" in r]
+    assert steps == [1, 2, 3, 4, 5, 6]
+    assert XVO.from_pretrained(tmp_path / "run" / "model.safetensors").config.input_size == (48, 80)

@@ -19,12 +19,16 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import os
+
     from ..config import load_config
     from ..train.config import TrainConfig
     from ..train.trainer import train
 
     cfg = load_config(TrainConfig, args.config, args.overrides)
     result = train(cfg, progress=not args.no_progress)
+    if os.environ.get("RANK", "0") != "0":
+        return 0  # under torchrun only rank 0 reports
     print(f"trained {result.steps} steps ({result.epochs} epochs); loss {result.first_loss:.4f} -> "
           f"{result.last_loss:.4f}; model: {result.model_path}")
     return 0
