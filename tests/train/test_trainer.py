@@ -40,6 +40,7 @@ def test_training_reduces_the_loss_and_writes_a_loadable_model(tiny_dataset, tmp
     assert model.config.input_size == (48, 80)
     meta = json.loads((tmp_path / "run" / "model.json").read_text())
     assert meta["training"]["global_step"] == 12
+    assert (tmp_path / "run" / "training.png").stat().st_size > 10_000
 
 
 def test_a_killed_run_resumes_from_its_last_checkpoint(tiny_dataset, tmp_path):

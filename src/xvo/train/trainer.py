@@ -9,6 +9,7 @@ A run folder holds everything a run needs to continue after being killed::
     <out>/best.safetensors      best validation t_rel (when ``val`` is set)
     <out>/log.jsonl             one JSON line per logging step / validation
     <out>/tb/                   TensorBoard events (when tensorboard is installed)
+    <out>/training.png          loss terms and validation figures against the step
 
 Checkpoints are written atomically; rerunning the same command resumes from ``last``.
 Distributed: ``torchrun --nproc-per-node N -m xvo train ...`` (one process per GPU); each
@@ -313,6 +314,10 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
         model.save(final, training={"name": cfg.name, "global_step": global_step, "epochs": epoch + 1,
                                     "data": [dataclasses.asdict(s) for s in cfg.data],
                                     "final_loss": last_loss})
+        from .plots import plot_training_log
+
+        if logger.path.is_file():
+            plot_training_log(logger.path, run / "training.png")
     if distributed:
         torch.distributed.destroy_process_group()
     return TrainResult(final, global_step, epoch + 1, last_loss, first_loss, val_result)
