@@ -14,13 +14,8 @@ import os
 import pkgutil
 import sys
 
-# Idle OpenMP threads sleep instead of spinning. With spinning, a CPU shared with other jobs
-# leaves each parallel region waiting on descheduled threads: inference measured 10x slower
-# (docs/benchmarks.md). Must be set before torch loads its OpenMP runtime.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
-from .. import __version__  # noqa: E402
-from ..errors import XvoError  # noqa: E402
+from .. import __version__
+from ..errors import XvoError
 
 
 def build_parser() -> argparse.ArgumentParser:
