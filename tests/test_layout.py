@@ -63,6 +63,31 @@ def test_flow_png_matches_kitti_devkit_encoding(tmp_path):
     assert raw[0, 0].tolist() == [2**15 + 96, 2**15 - 128, 1]
 
 
+@pytest.mark.parametrize("level, png_filter", [(0, None), (1, "IMWRITE_PNG_FILTER_UP"), (9, "IMWRITE_PNG_FILTER_PAETH"),
+                                               (None, None)])
+def test_png_speed_settings_keep_labels_lossless(tmp_path, level, png_filter):
+    import cv2
+
+    flt = getattr(cv2, png_filter, None) if png_filter else None
+    rng = np.random.default_rng(2)
+    d = rng.uniform(0.5, 200, (9, 13))
+    f = rng.uniform(-100, 100, (9, 13, 2))
+    m = rng.integers(0, 3, (9, 13)).astype(np.uint8)
+    layout.write_depth(tmp_path / "d.png", d, png_compression=level, png_filter=flt)
+    layout.write_flow(tmp_path / "f.png", f, png_compression=level, png_filter=flt)
+    layout.write_mask(tmp_path / "m.png", m, png_compression=level, png_filter=flt)
+    layout.write_depth(tmp_path / "d0.png", d)
+    layout.write_flow(tmp_path / "f0.png", f)
+    np.testing.assert_array_equal(layout.read_depth(tmp_path / "d.png")[0], layout.read_depth(tmp_path / "d0.png")[0])
+    np.testing.assert_array_equal(layout.read_flow(tmp_path / "f.png")[0], layout.read_flow(tmp_path / "f0.png")[0])
+    np.testing.assert_array_equal(layout.read_mask(tmp_path / "m.png"), m)
+
+
+def test_png_compression_out_of_range_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="0..9"):
+        layout.write_depth(tmp_path / "d.png", np.ones((2, 2)), png_compression=10)
+
+
 def test_mask_and_audio_round_trip(tmp_path):
     m = np.array([[0, 1], [2, 255]], np.uint8)
     layout.write_mask(tmp_path / "m.png", m)

@@ -106,6 +106,20 @@ def _cv2():
     return cv2
 
 
+def _png_params(compression: int | None, png_filter: int | None = None) -> list[int]:
+    """cv2.imencode parameters: zlib level 0-9 and a row filter (a cv2.IMWRITE_PNG_FILTER_*
+    value); None leaves OpenCV's default."""
+    cv2 = _cv2()
+    params = []
+    if compression is not None:
+        if not 0 <= int(compression) <= 9:
+            raise ValueError(f"PNG compression must be in 0..9, got {compression}")
+        params += [cv2.IMWRITE_PNG_COMPRESSION, int(compression)]
+    if png_filter is not None and hasattr(cv2, "IMWRITE_PNG_FILTER"):  # OpenCV >= 4.10
+        params += [cv2.IMWRITE_PNG_FILTER, int(png_filter)]
+    return params
+
+
 def write_image(path: str | Path, rgb: np.ndarray, jpeg_quality: int = 95) -> None:
     """Write an RGB uint8 image (H, W, 3) as PNG or JPEG (by extension), atomically."""
     cv2 = _cv2()
@@ -139,13 +153,16 @@ def read_image(path: str | Path) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)  # several times faster than a strided NumPy copy
 
 
-def write_depth(path: str | Path, depth_m: np.ndarray) -> None:
-    """Depth in metres (H, W) -> KITTI uint16 PNG (metres * 256; 0 = invalid, incl. NaN/inf/<=0)."""
+def write_depth(path: str | Path, depth_m: np.ndarray, png_compression: int | None = None,
+                png_filter: int | None = None) -> None:
+    """Depth in metres (H, W) -> KITTI uint16 PNG (metres * 256; 0 = invalid, incl. NaN/inf/<=0).
+    ``png_compression`` (zlib 0-9) and ``png_filter`` (cv2.IMWRITE_PNG_FILTER_*), here and in
+    :func:`write_flow` / :func:`write_mask`, trade file size for speed; None: OpenCV's default."""
     cv2 = _cv2()
     d = np.asarray(depth_m, dtype=np.float64)
     valid = np.isfinite(d) & (d > 0)
     q = np.where(valid, np.clip(np.round(d * DEPTH_SCALE), 1, 65535), 0).astype(np.uint16)
-    ok, buf = cv2.imencode(".png", q)
+    ok, buf = cv2.imencode(".png", q, _png_params(png_compression, png_filter))
     with atomic_path(path) as tmp:
         tmp.write_bytes(buf.tobytes())
 
@@ -160,7 +177,8 @@ def read_depth(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return (raw.astype(np.float32) / DEPTH_SCALE), valid
 
 
-def write_flow(path: str | Path, flow: np.ndarray, valid: np.ndarray | None = None) -> None:
+def write_flow(path: str | Path, flow: np.ndarray, valid: np.ndarray | None = None,
+               png_compression: int | None = None, png_filter: int | None = None) -> None:
     """Flow (H, W, 2) in pixels (u right, v down) -> KITTI flow PNG (uint16 RGB, B = valid)."""
     cv2 = _cv2()
     f = np.asarray(flow, dtype=np.float64)
@@ -170,7 +188,7 @@ def write_flow(path: str | Path, flow: np.ndarray, valid: np.ndarray | None = No
     enc = np.clip(np.round(np.nan_to_num(f) * FLOW_SCALE + FLOW_OFFSET), 0, 65535).astype(np.uint16)
     rgb = np.dstack([enc[..., 0], enc[..., 1], ok_px.astype(np.uint16)])
     rgb[~ok_px, :2] = 0
-    ok, buf = cv2.imencode(".png", rgb[:, :, ::-1])
+    ok, buf = cv2.imencode(".png", rgb[:, :, ::-1], _png_params(png_compression, png_filter))
     with atomic_path(path) as tmp:
         tmp.write_bytes(buf.tobytes())
 
@@ -188,13 +206,14 @@ def read_flow(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return flow, valid
 
 
-def write_mask(path: str | Path, mask: np.ndarray) -> None:
+def write_mask(path: str | Path, mask: np.ndarray, png_compression: int | None = None,
+               png_filter: int | None = None) -> None:
     """Class-id mask (H, W) uint8 (0 bg, 1 vehicle, 2 pedestrian, 255 unknown) -> PNG."""
     cv2 = _cv2()
     m = np.asarray(mask)
     if m.ndim != 2:
         raise ValueError(f"mask must be (H, W), got {m.shape}")
-    ok, buf = cv2.imencode(".png", m.astype(np.uint8))
+    ok, buf = cv2.imencode(".png", m.astype(np.uint8), _png_params(png_compression, png_filter))
     with atomic_path(path) as tmp:
         tmp.write_bytes(buf.tobytes())
 

@@ -69,3 +69,13 @@ def test_ego_sound_deterministic_per_seed():
     a = ego_sound(np.full(4410, 9.0), np.random.default_rng(3))
     b = ego_sound(np.full(4410, 9.0), np.random.default_rng(3))
     np.testing.assert_array_equal(a, b)
+
+
+def test_audibility_check_sees_a_source_passing_between_frames():
+    # Regression guard for skipping never-audible sources: the frames are far away but the
+    # straight path between them passes 1 m from the camera.
+    from xvo.synth.audio import _min_distance
+
+    assert _min_distance(np.array([[-100.0, 0.0, 1.0], [100.0, 0.0, 1.0]])) == pytest.approx(1.0)
+    assert _min_distance(np.array([[3.0, 4.0, 0.0], [3.0, 4.0, 0.0]])) == pytest.approx(5.0)
+    assert _min_distance(np.array([[0.0, 0.0, 90.0], [0.0, 0.0, 200.0]])) == pytest.approx(90.0)

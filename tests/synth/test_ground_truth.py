@@ -189,3 +189,15 @@ def test_dusk_street_lamps_keep_photometric_consistency():
     for i in range(2):
         err, base, n = photometric_error(sc, frames, i)
         assert n > 1000 and err < 4.0 and err < 0.35 * base, (err, base)
+
+
+def test_fast_remainder_equals_torch_remainder_bit_for_bit():
+    from xvo.synth.render import _mod_exact
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.cat([(torch.rand(20000, generator=g) - 0.5) * 4000, torch.tensor([0.0, -0.0, -1e-7, 256.0, -256.0])])
+    for m in (1.0, 256.0):
+        assert torch.equal(_mod_exact(x, m), torch.remainder(x, m))
+    seeds = torch.arange(0, 997, dtype=torch.float32)
+    for m in (3.0, 5.0, 7.0):
+        assert torch.equal(_mod_exact(seeds, m), torch.remainder(seeds, m))

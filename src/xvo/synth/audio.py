@@ -98,6 +98,17 @@ def ego_sound(speed: np.ndarray, rng: np.random.Generator, accel: np.ndarray | N
     return out
 
 
+def _min_distance(path: np.ndarray) -> float:
+    """Smallest distance from the origin to the polyline through the points ``path`` (N, 3)."""
+    p = np.asarray(path, dtype=np.float64)
+    if len(p) < 2:
+        return float(np.linalg.norm(p, axis=1).min()) if len(p) else np.inf
+    a, d = p[:-1], np.diff(p, axis=0)
+    dd = (d * d).sum(1)
+    u = np.clip(-(a * d).sum(1) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
+    return float(np.linalg.norm(a + u[:, None] * d, axis=1).min())
+
+
 def _pan(position: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Left/right gains and distance gain for positions (S, 3) in the camera frame."""
     dist = np.linalg.norm(position, axis=1)
@@ -119,9 +130,12 @@ def synthesize(times: np.ndarray, speed: np.ndarray, rng: np.random.Generator, *
     mono = ego_sound(v, rng, _one_pole(acc, 0.3) if S > 1 else None)
     out = np.stack([mono, mono], 1)
     for src in sources:
+        reach = 80.0 if src.kind == 1 else 20.0
+        if _min_distance(src.position) > reach + 1e-3:
+            continue  # never audible (the per-sample positions interpolate these linearly)
         pos = np.stack([np.interp(ts, frame_t, src.position[:, k]) for k in range(3)], 1)
         dist = np.linalg.norm(pos, axis=1)
-        live = np.nonzero(dist < (80.0 if src.kind == 1 else 20.0))[0]
+        live = np.nonzero(dist < reach)[0]
         if not len(live):
             continue
         a, b = live[0], live[-1] + 1

@@ -150,21 +150,43 @@ def _torch_threads(n: int | None) -> Iterator[None]:
         torch.set_num_threads(old)
 
 
+# Frames rendered at once (threads; one torch thread each). 1 measured fastest on 2 cores,
+# where the sensor and writing already run beside the renderer.
+RENDER_THREADS = 1
+
+
+def _label_png() -> dict:
+    """PNG settings of the depth and flow labels: zlib level 1 with the Up row filter encodes
+    these smooth uint16 images 1.3-1.5x faster than OpenCV's default and into about half the
+    bytes. RGB and masks keep OpenCV's default, the fastest for them."""
+    import cv2
+
+    return {"png_compression": 1, "png_filter": getattr(cv2, "IMWRITE_PNG_FILTER_UP", None)}
+
+
 def _write_frame(sp: SequencePaths, i: int, img, depth, mask, flow, valid, exact: bool) -> None:
     write_image(sp.image_dir / frame_name(i), img)
-    write_depth(sp.depth_dir / frame_name(i), depth)
+    write_depth(sp.depth_dir / frame_name(i), depth, **_label_png())
     write_mask(sp.mask_dir / frame_name(i), mask)
     if exact:
         with atomic_path(sp.depth_dir / frame_name(i, ".npy")) as tmp:
             with open(tmp, "wb") as fh:
                 np.save(fh, depth.astype(np.float32))
     if flow is not None:
-        write_flow(sp.flow_dir / frame_name(i), flow, valid)
+        write_flow(sp.flow_dir / frame_name(i), flow, valid, **_label_png())
         if exact:
             f = np.where(valid[..., None], flow, np.nan).astype(np.float32)
             with atomic_path(sp.flow_dir / frame_name(i, ".npy")) as tmp:
                 with open(tmp, "wb") as fh:
                     np.save(fh, f)
+
+
+def _finish_frame(scene: Scene, sp: SequencePaths, i: int, fr, exact: bool) -> None:
+    """Sensor and writing of one rendered frame (frames in order: the sensor has state)."""
+    img = scene.sensor(fr.linear, i, fr.flow)
+    flow = fr.flow.cpu().numpy() if fr.flow is not None else None
+    valid = fr.flow_valid.cpu().numpy() if fr.flow_valid is not None else None
+    _write_frame(sp, i, img, fr.depth.cpu().numpy(), fr.mask.cpu().numpy(), flow, valid, exact)
 
 
 def _params(preset, frames, scale, seed, trajectory, sensor, exact, audio, time_of_day, weather) -> dict:
@@ -230,24 +252,29 @@ def generate_sequence(preset: str, frames: int | None, scale: float = 0.25, seed
         n = scene.frames
         for d in (sp.image_dir, sp.depth_dir, sp.mask_dir, sp.flow_dir):
             d.mkdir(parents=True, exist_ok=True)
-        with ThreadPoolExecutor(max_workers=2) as pool:
-            # Audio depends only on the path and the world: synthesise it while frames render.
-            audio_job = pool.submit(scene_audio, scene) if audio else None
+        # A pipeline over threads (torch, NumPy and OpenCV release the GIL in their kernels, so
+        # the stages overlap on the cores): RENDER_THREADS render frames ahead, one worker
+        # applies the sensor and writes each frame, in order (auto-exposure is smoothed over
+        # frames), and audio, which depends only on the path and the world, runs beside them.
+        with ThreadPoolExecutor(max_workers=RENDER_THREADS) as render_pool, \
+                ThreadPoolExecutor(max_workers=1) as frames_pool, ThreadPoolExecutor(max_workers=1) as audio_pool:
+            audio_job = audio_pool.submit(scene_audio, scene) if audio else None
+            rendering = [render_pool.submit(scene.renderer.render, i) for i in range(min(n, RENDER_THREADS + 1))]
             pending = []
             for i in range(n):
-                fr = scene.renderer.render(i)
-                img = scene.sensor(fr.linear, i, fr.flow)
-                depth = fr.depth.cpu().numpy()
-                mask = fr.mask.cpu().numpy()
-                flow = fr.flow.cpu().numpy() if fr.flow is not None else None
-                valid = fr.flow_valid.cpu().numpy() if fr.flow_valid is not None else None
-                pending.append(pool.submit(_write_frame, sp, i, img, depth, mask, flow, valid, exact))
-                if len(pending) > 4:
+                fr = rendering[i].result()
+                rendering[i] = None  # free the frame once it is handed on
+                if i + RENDER_THREADS + 1 < n:
+                    rendering.append(render_pool.submit(scene.renderer.render, i + RENDER_THREADS + 1))
+                pending.append(frames_pool.submit(_finish_frame, scene, sp, i, fr, exact))
+                if len(pending) > 2:
                     pending.pop(0).result()
-                if progress is not None:
-                    progress(1)
+                    if progress is not None:
+                        progress(1)
             for f in pending:
                 f.result()
+                if progress is not None:
+                    progress(1)
             if audio_job is not None:
                 write_audio(sp.audio, audio_job.result())
     st = scene.settings

@@ -141,6 +141,8 @@ class Renderer:
         self.dc = torch.stack([self.xn.expand(self.H, -1).reshape(-1),
                                self.yn[:, None].expand(-1, self.W).reshape(-1),
                                torch.ones(self.H * self.W, **f32)], 1)  # (P, 3)
+        self.dc_norm = self.dc.norm(dim=1)  # (P,)
+        self._octave_cache: dict = {}
         self.tex = _noise_texture().to(self.dev)
         w = world
         self.radius = w.prim_radius()
@@ -172,10 +174,13 @@ class Renderer:
         self.prim_seed_t = torch.from_numpy(w.prim_seed).to(self.dev)
         self.prim_half_t = torch.from_numpy(w.prim_half.astype(np.float32)).to(self.dev)
         self.prim_type_t = torch.from_numpy(w.prim_type).to(self.dev)
+        self.mat_rank_t = torch.from_numpy(_material_rank()).to(self.dev)
+        self.prim_rank_t = self.mat_rank_t.index_select(0, self.prim_mat_t)
         # Per-primitive constants for shading: half extents, colour, seed, kind, material.
         self.prim_const = torch.from_numpy(np.concatenate([
             w.prim_half, w.prim_color, (w.prim_seed % 997)[:, None], w.prim_type[:, None], w.prim_mat[:, None],
         ], 1).astype(np.float32)).to(self.dev)
+        self.prim_const_rows = self.prim_const.T.contiguous()  # (9, K)
 
     def _lamp_map(self) -> torch.Tensor:
         """Irradiance of the street lamps on the ground grid (nz, nx)."""
@@ -253,7 +258,7 @@ class Renderer:
         # Height field: march on a geometric ladder of ray parameters (only rays that are not
         # clearly skyward), then refine the first bracket by bisection and regula falsi.
         out = torch.full_like(dy, INF)
-        cand = torch.nonzero(dy > -0.08).squeeze(1)
+        cand = _nonzero(dy > -0.08)
         if not len(cand):
             return out
         dc = d.index_select(0, cand)
@@ -303,8 +308,8 @@ class Renderer:
         ax, az = fx - ix, fz - iz
         flat = grid.reshape(-1)
         i00 = iz * nx + ix
-        v00, v01 = flat[i00], flat[i00 + 1]
-        v10, v11 = flat[i00 + nx], flat[i00 + nx + 1]
+        v00, v01 = flat.index_select(0, i00), flat.index_select(0, i00 + 1)
+        v10, v11 = flat.index_select(0, i00 + nx), flat.index_select(0, i00 + (nx + 1))
         return (v00 * (1 - ax) + v01 * ax) * (1 - az) + (v10 * (1 - ax) + v11 * ax) * az
 
     def cast(self, i: int) -> dict[str, torch.Tensor]:
@@ -330,43 +335,48 @@ class Renderer:
         ol = np.einsum("kji,kj->ki", Tp[idx, :3, :3], o[None] - Tp[idx, :3, 3])  # (k, 3)
         A_t, ol_t = torch.tensor(A, **f32), torch.tensor(ol, **f32)
         if len(idx):
-            bt = torch.from_numpy(box).to(self.dev)
-            widths = bt[:, 1] - bt[:, 0] + 1
-            areas = widths * (bt[:, 3] - bt[:, 2] + 1)
-            start = torch.cumsum(areas, 0) - areas
-            # One (primitive, pixel) pair per pixel of every screen box, as flat arrays.
-            ints = torch.repeat_interleave(torch.stack([bt[:, 0], bt[:, 2], widths, start,
-                                                        torch.arange(len(idx), device=self.dev)], 1), areas, 0)
-            k_of = ints[:, 4]
-            local = torch.arange(ints.shape[0], device=self.dev) - ints[:, 3]
-            row = torch.div(local, ints[:, 2], rounding_mode="floor")
-            pu = ints[:, 0] + (local - row * ints[:, 2])
-            pv = ints[:, 1] + row
-            pix = pv * self.W + pu
-            xn, yn = self.xn.index_select(0, pu), self.yn.index_select(0, pv)
+            # One (primitive, pixel) pair per pixel of every screen box, as flat arrays. The
+            # integer bookkeeping runs in NumPy on (primitive, row) segments: each is a run of
+            # consecutive pixel indices, so one repeat gives every pair's pixel.
+            widths = box[:, 1] - box[:, 0] + 1
+            heights = box[:, 3] - box[:, 2] + 1
+            areas = widths * heights
+            start = np.cumsum(areas) - areas
+            seg_k = np.repeat(np.arange(len(idx)), heights)
+            seg_row = np.arange(len(seg_k)) - np.repeat(np.cumsum(heights) - heights, heights)
+            seg_w = widths[seg_k]
+            seg_pix = (box[seg_k, 2] + seg_row) * self.W + box[seg_k, 0]  # first pixel of the run
+            seg_off = np.cumsum(seg_w) - seg_w  # first pair of the run
+            pix_np = np.repeat(seg_pix - seg_off, seg_w) + np.arange(int(areas.sum()))
+            pix = torch.from_numpy(pix_np).to(self.dev)
+            k_of = torch.from_numpy(np.repeat(np.arange(len(idx)), areas)).to(self.dev)
             idx_t = torch.from_numpy(idx).to(self.dev)
-            params = torch.cat([A_t.reshape(-1, 9), ol_t, self.prim_half_t.index_select(0, idx_t)], 1)
-            pk = torch.repeat_interleave(params, areas, 0)
-            Ak = pk[:, :9].reshape(-1, 3, 3)
-            dl = torch.addcmul(torch.addcmul(Ak[:, :, 2], Ak[:, :, 0], xn[:, None]), Ak[:, :, 1], yn[:, None])
-            olk, half = pk[:, 9:12], pk[:, 12:15]
+            # Per-pair frames as rows (15, n) so that each component is a contiguous vector.
+            params = np.concatenate([A.reshape(-1, 9), ol, self.world.prim_half[idx]], 1).astype(np.float32)
+            pk = torch.from_numpy(np.repeat(params.T, areas, axis=1)).to(self.dev)
+            xn, yn = self.dc[:, 0].index_select(0, pix), self.dc[:, 1].index_select(0, pix)
+            dl = torch.stack([torch.addcmul(torch.addcmul(pk[3 * j + 2], pk[3 * j], xn), pk[3 * j + 1], yn)
+                              for j in range(3)])  # (3, n) local ray directions
+            olk, half = pk[9:12], pk[12:15]
             kinds = self.world.prim_type[idx]
             t_el = torch.empty_like(xn)
             for kind, fn in ((BOX, _hit_box), (CYLINDER, _hit_cylinder), (SPHERE, _hit_sphere)):
                 ks = np.nonzero(kinds == kind)[0]
                 if not len(ks):
                     continue
-                lo_e, hi_e = int(start[ks[0]]), int(start[ks[-1]] + areas[ks[-1]])
-                sl = slice(lo_e, hi_e)
-                t_el[sl] = fn(olk[sl], dl[sl], half[sl])
+                sl = slice(int(start[ks[0]]), int(start[ks[-1]] + areas[ks[-1]]))
+                t_el[sl] = fn(olk[:, sl].T, dl[:, sl].T, half[:, sl].T)
             t_buf = t_buf.scatter_reduce(0, pix, t_el, reduce="amin", include_self=True)
-            # The nearest hit wins; ties go to the lowest candidate (deterministic).
-            big = torch.iinfo(torch.int64).max
-            win = (t_el <= t_buf.index_select(0, pix)) & torch.isfinite(t_el)
-            cand = torch.full((P,), big, dtype=torch.int64, device=self.dev)
-            cand = cand.scatter_reduce(0, pix, torch.where(win, k_of, big), reduce="amin", include_self=True)
-            hit = cand != big
-            pid = torch.where(hit, idx_t.index_select(0, cand.clamp(max=len(idx) - 1)), pid)
+            # The nearest hit wins; ties go to the lowest candidate (deterministic). Candidate
+            # numbers as float32 (exact below 2^24) with losers pushed past ``big``: cheaper
+            # on the CPU than a masked int64 select.
+            big = 2.0**25
+            lose = (t_el > t_buf.index_select(0, pix)) | (t_el == INF)
+            k_key = k_of.to(torch.float32) + lose * big
+            cand = torch.full((P,), 2 * big, dtype=torch.float32, device=self.dev)
+            cand = cand.scatter_reduce(0, pix, k_key, reduce="amin", include_self=True)
+            hit = cand < big
+            pid = torch.where(hit, idx_t.index_select(0, cand.clamp(max=len(idx) - 1).long()), pid)
         return dict(t=t_buf, pid=pid, d=d, o=o_t, idx=idx, A=A_t, ol=ol_t, Tp=Tp)
 
     # ------------------------------------------------------------------ frame
@@ -374,7 +384,7 @@ class Renderer:
     def render(self, i: int, flow: bool = True) -> Frame:
         """Render frame ``i`` with depth, mask and (for all but the last frame) flow to ``i + 1``."""
         c = self.cast(i)
-        t, pid, d, o = c["t"], c["pid"], c["d"], c["o"]
+        t, pid = c["t"], c["pid"]
         H, W = self.H, self.W
         is_prim = pid >= 0
         is_ground = pid == -1
@@ -385,13 +395,28 @@ class Renderer:
         depth = torch.where(labelled, t, torch.zeros_like(t))
         mask = torch.where(moving, self.class_t.index_select(0, group), torch.zeros_like(group)).to(torch.uint8)
         linear = self._shade(i, c, is_prim, is_ground)
-        fl = fv = None
-        if flow and i + 1 < len(self.path.poses_g):
-            fl, fv = self._flow(i, t, d, o, group, moving, labelled)
-            fl, fv = fl.reshape(H, W, 2), fv.reshape(H, W)
-        return Frame(linear.reshape(H, W, 3), depth.reshape(H, W), fl, fv, mask.reshape(H, W),
-                     torch.where(is_prim | is_ground, pid, torch.full_like(pid, -2)).reshape(H, W),
-                     moving.reshape(H, W))
+        fr = Frame(linear.reshape(H, W, 3), depth.reshape(H, W), None, None, mask.reshape(H, W),
+                   torch.where(is_prim | is_ground, pid, torch.full_like(pid, -2)).reshape(H, W),
+                   moving.reshape(H, W))
+        if flow:
+            fr.flow, fr.flow_valid = self.frame_flow(i, fr)
+        return fr
+
+    def frame_flow(self, i: int, fr: Frame) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """Forward flow (H, W, 2) to frame ``i + 1`` and its validity (H, W) of frame ``i``
+        rendered as ``fr`` (e.g. with ``flow=False``, to compute the flow elsewhere): it needs
+        only the frame's depth and labels. (None, None) for the last frame."""
+        if i + 1 >= len(self.path.poses_g):
+            return None, None
+        f32 = dict(dtype=torch.float32, device=self.dev)
+        Tc = self.path.poses_g[i]
+        d = self.dc @ torch.tensor(Tc[:3, :3], **f32).T  # the rays of cast(i)
+        o = torch.tensor(Tc[:3, 3], **f32)
+        depth = fr.depth.reshape(-1)  # t on labelled pixels, 0 elsewhere (t > NEAR > 0)
+        pid = fr.prim.reshape(-1)
+        group = torch.where(pid >= 0, self.prim_group_t.index_select(0, pid.clamp(min=0)), torch.zeros_like(pid))
+        fl, fv = self._flow(i, depth, d, o, group, fr.moving.reshape(-1), depth > 0)
+        return fl.reshape(self.H, self.W, 2), fv.reshape(self.H, self.W)
 
     def _flow(self, i, t, d, o, group, moving, labelled):
         f32 = dict(dtype=torch.float32, device=self.dev)
@@ -405,7 +430,7 @@ class Renderer:
         Mr = torch.tensor(M[:, :3, :3], **f32)
         Mt = torch.tensor(M[:, :3, 3] - o1, **f32)
         Xn = X - torch.tensor(o1, **f32)
-        mv = torch.nonzero(moving).squeeze(1)
+        mv = _nonzero(moving)
         if len(mv):
             g = group.index_select(0, mv)
             Xm = torch.einsum("pij,pj->pi", Mr.index_select(0, g), X.index_select(0, mv)) + Mt.index_select(0, g)
@@ -426,22 +451,36 @@ class Renderer:
 
     def _tex(self, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """Bilinear value noise in [0, 1] at texel coordinates (u, v) (256-periodic)."""
-        g = torch.stack([torch.remainder(u, 256.0), torch.remainder(v, 256.0)], -1)
-        g = g * (2.0 / 256.0) - 1.0
+        # (u mod 256) / 128 - 1 on each coordinate before interleaving them; scaling by powers
+        # of two is exact, so this equals the remainder form bit for bit.
+        su, sv = u * (1.0 / 256.0), v * (1.0 / 256.0)
+        g = torch.stack([(su - su.floor()) * 2.0 - 1.0, (sv - sv.floor()) * 2.0 - 1.0], -1)
         out = torch.nn.functional.grid_sample(self.tex, g.view(1, 1, -1, 2), mode="bilinear",
                                               padding_mode="border", align_corners=True)
         return out.view(-1)
+
+    def _octaves(self, scales: tuple, dtype, device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Per-octave inverse wavelength, texture offset and amplitude, each (O, 1) (cached)."""
+        key = (scales, dtype, device)
+        if key not in self._octave_cache:
+            self._octave_cache[key] = self._make_octaves(scales, dtype, device)
+        return self._octave_cache[key]
+
+    @staticmethod
+    def _make_octaves(scales: tuple, dtype, device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        f32 = dict(dtype=dtype, device=device)
+        inv = torch.tensor([1.0 / lam for lam in scales], **f32)[:, None]
+        off = torch.tensor([37.17 * (k + 1) for k in range(len(scales))], **f32)[:, None]
+        amp = torch.tensor([1.0 / (k + 1) for k in range(len(scales))], **f32)[:, None]
+        return inv, off, amp / amp.sum()
 
     def _fbm(self, x, y, fp, scales, seed=0.0):
         """Sum of noise octaves at wavelengths ``scales`` (metres), faded out where an octave's
         wavelength is below ~3 pixel footprints (analytic anti-aliasing). Mean 0, roughly [-1, 1].
         All octaves are sampled in one batched lookup."""
-        f32 = dict(dtype=x.dtype, device=x.device)
         n_oct = len(scales)
-        inv = torch.tensor([1.0 / lam for lam in scales], **f32)[:, None]  # (O, 1)
-        off = torch.tensor([37.17 * (k + 1) for k in range(n_oct)], **f32)[:, None] + seed
-        amp = torch.tensor([1.0 / (k + 1) for k in range(n_oct)], **f32)[:, None]
-        amp = amp / amp.sum()
+        inv, off, amp = self._octaves(tuple(scales), x.dtype, x.device)
+        off = off + seed
         n = self._tex((x[None] * inv + off).reshape(-1), (y[None] * inv + 1.618 * off).reshape(-1)).view(n_oct, -1)
         fade = (1.0 / (3.0 * inv * fp[None]) - 1.0).clamp(0, 1)
         return (amp * fade * (2 * n - 1)).sum(0)
@@ -451,22 +490,29 @@ class Renderer:
         t, d, o = c["t"], c["d"], c["o"]
         P = t.shape[0]
         f32 = dict(dtype=torch.float32, device=self.dev)
-        dnorm = d.norm(dim=1)
+        dnorm = self.dc_norm  # |d| = |dc|: d is dc rotated
         dn = d / dnorm[:, None]
         fx = float(self.K[0, 0])
         albedo = torch.zeros(P, 3, **f32)
         emit = torch.zeros(P, 3, **f32)
         normal = torch.zeros(P, 3, **f32)
         normal[:, 1] = -1.0
-        tt = torch.where(torch.isfinite(t), t, torch.zeros_like(t))
+        tt = t.nan_to_num(posinf=0.0)  # t is positive or inf (no hit)
         X = o + tt[:, None] * d
 
-        gi = torch.nonzero(is_ground).squeeze(1)
+        gi = _nonzero(is_ground)
         if len(gi):
             alb = self._ground_albedo(X.index_select(0, gi), tt.index_select(0, gi), dn.index_select(0, gi), fx)
             albedo.index_copy_(0, gi, alb)
-        pi = torch.nonzero(is_prim).squeeze(1)
+        pi = _nonzero(is_prim)
         if len(pi):
+            # Sorted by material so that each material is shaded on one slice.
+            key = self.prim_rank_t.index_select(0, c["pid"].index_select(0, pi))
+            if key.device.type == "cpu":  # NumPy's stable sort of small ints is a radix sort
+                order = torch.from_numpy(np.argsort(key.numpy().astype(np.int16), kind="stable"))
+            else:
+                order = torch.argsort(key, stable=True)
+            pi = pi.index_select(0, order)
             a, e, n = self._prim_albedo(c, pi, tt.index_select(0, pi), dn.index_select(0, pi), fx)
             albedo.index_copy_(0, pi, a)
             emit.index_copy_(0, pi, e)
@@ -483,7 +529,7 @@ class Renderer:
         # Haze with distance, then the sky.
         fog = 1 - torch.exp(tt * dnorm * (-1.0 / L.visibility))
         col = torch.lerp(col, torch.tensor(L.fog, **f32).expand_as(col), fog[:, None])
-        si = torch.nonzero(~hit).squeeze(1)
+        si = _nonzero(~hit)
         if len(si):
             col.index_copy_(0, si, self._sky(dn.index_select(0, si)))
         return col * L.exposure
@@ -508,30 +554,35 @@ class Renderer:
         return col
 
     def _night_lights(self, i, X, normal, hit):
+        """Irradiance (P, 3) of the headlights and street lamps on the hit points."""
         f32 = dict(dtype=torch.float32, device=self.dev)
         Tc = self.path.poses_g[i]
-        out = torch.zeros_like(X)
+        hf = hit.to(torch.float32)
+        out = None
         if self.look.night:
-            out += self._headlights(Tc, X, normal)
+            out = (self._headlights(Tc, X, normal) * hf)[:, None] * torch.tensor([1.0, 0.95, 0.85], **f32)
         if self.lamp_map is not None:
             # Street lamps: a static light map over the ground grid (view-independent, so the
             # lit world stays photometrically consistent), half strength on vertical surfaces.
             e = self._lookup(self.lamp_map, X[:, 0], X[:, 2]) * (0.5 + 0.5 * (-normal[:, 1]).clamp(min=0))
-            out += (self.look.lights * e)[:, None] * torch.tensor([1.0, 0.75, 0.45], **f32)
-        return out * hit[:, None]
+            lamp = ((self.look.lights * e) * hf)[:, None]
+            lamp_col = torch.tensor([1.0, 0.75, 0.45], **f32)
+            out = lamp * lamp_col if out is None else torch.addcmul(out, lamp, lamp_col)
+        return torch.zeros_like(X) if out is None else out
 
     def _headlights(self, Tc: np.ndarray, X: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
-        """Irradiance (P, 3) from the ego car's headlights: a forward cone below the camera."""
+        """Irradiance (P,) (white) from the ego car's headlights: a forward cone below the camera."""
         f32 = dict(dtype=torch.float32, device=self.dev)
         fwd = Tc[:3, 2] * np.array([1.0, 0.0, 1.0])
         fwd = torch.tensor(fwd / max(np.linalg.norm(fwd), 1e-9), **f32)
         lamp = torch.tensor(Tc[:3, 3] + np.array([0.0, 0.9, 0.0]) + 1.2 * Tc[:3, 2], **f32)
         lv = X - lamp
         dist2 = (lv * lv).sum(1)
-        ln = lv / dist2.sqrt().clamp(min=1e-3)[:, None]
-        cone = torch.exp(((ln @ fwd) - 1.0) / 0.015)
-        ndl = (-(normal * ln).sum(1)).clamp(min=0)
-        return (60.0 * cone * ndl / (dist2 + 2.0))[:, None] * torch.tensor([1.0, 0.95, 0.85], **f32)
+        inv = 1.0 / dist2.sqrt().clamp(min=1e-3)
+        # Dot products with the unit direction lv / |lv| without forming it.
+        cone = torch.exp(((lv @ fwd) * inv - 1.0) / 0.015)
+        ndl = ((normal * lv).sum(1) * -inv).clamp(min=0)
+        return 60.0 * cone * ndl / (dist2 + 2.0)
 
     def _ground_albedo(self, X, t, dn, fx):
         f32 = dict(dtype=torch.float32, device=self.dev)
@@ -561,7 +612,7 @@ class Renderer:
             ds = dsc.gather(1, dsc.abs().argmin(1, keepdim=True)).squeeze(1)
             box = (ds.abs() < CARRIAGEWAY).float()
             zebra_zone = _band(ds.abs(), CARRIAGEWAY + 3.5, 1.5, fp) * (al < CARRIAGEWAY).float()
-            stripes = _band(lat % 1.0, 0.5, 0.25, fp)
+            stripes = _band(_mod_exact(lat, 1.0), 0.5, 0.25, fp)
             stop = _band(ds, -(CARRIAGEWAY + 6.0), 0.2, fp) * ((lat > 0.2) & (lat < CARRIAGEWAY)).float()
             white = (white * (1 - box) + zebra_zone * stripes + stop).clamp(0, 1)
             cross_street = box > 0
@@ -570,7 +621,7 @@ class Renderer:
         marking = torch.tensor([0.62, 0.62, 0.60], **f32) * (0.85 + 0.15 * n1[:, None])
         col = asphalt * (1 - white[:, None]) + marking * white[:, None]
         # Kerb, sidewalk paving and verge: only where the ground is off the carriageway.
-        off = torch.nonzero((al > PARKING - 0.3) & ~cross_street).squeeze(1)
+        off = _nonzero((al > PARKING - 0.3) & ~cross_street)
         if len(off):
             alo, fpo, n1o = al.index_select(0, off), fp.index_select(0, off), n1.index_select(0, off)
             kerb = torch.tensor([0.30, 0.29, 0.27], **f32) * (0.9 + 0.1 * n1o[:, None])
@@ -590,7 +641,8 @@ class Renderer:
         return col
 
     def _prim_albedo(self, c, pi, t, dn, fx):
-        """Albedo, emission and world normal (each (n, 3)) of primitive pixels ``pi``."""
+        """Albedo, emission and world normal (each (n, 3)) of primitive pixels ``pi``, which
+        are sorted by material (:data:`_MAT_ORDER`) so that each material is one slice."""
         f32 = dict(dtype=torch.float32, device=self.dev)
         idx = c["idx"]
         pid = c["pid"].index_select(0, pi)
@@ -600,36 +652,41 @@ class Renderer:
         lut[torch.from_numpy(idx).to(self.dev)] = torch.arange(len(idx), device=self.dev)
         loc = lut.index_select(0, pid)
         # Per-candidate frame (A = R_p^T R_c, local origin, R_p) and per-primitive constants,
-        # each gathered in one go.
+        # each gathered in one go as rows (C, n): every component is a contiguous vector, and
+        # the (n, 3) views below (q, half, colour) have contiguous columns.
         Rp_all = torch.tensor(c["Tp"][idx, :3, :3].reshape(-1, 9), **f32)
-        fr = torch.cat([c["A"].reshape(-1, 9), c["ol"], Rp_all], 1).index_select(0, loc)
-        A, ol, Rp = fr[:, :9].reshape(-1, 3, 3), fr[:, 9:12], fr[:, 12:21].reshape(-1, 3, 3)
-        const = self.prim_const.index_select(0, pid)
-        half, color = const[:, 0:3], const[:, 3:6]
-        seed, kind, mat = const[:, 6], const[:, 7].long(), const[:, 8].long()
+        fr = torch.cat([c["A"].reshape(-1, 9), c["ol"], Rp_all], 1).T.contiguous().index_select(1, loc)
+        const = self.prim_const_rows.index_select(1, pid)
+        half, color = const[0:3].T, const[3:6].T
+        seed, kind, mat = const[6], const[7].long(), const[8].long()
+        seg = _material_slices(self.mat_rank_t.index_select(0, mat))
         xn = self.dc[:, 0].index_select(0, pi)
         yn = self.dc[:, 1].index_select(0, pi)
-        dl = torch.addcmul(torch.addcmul(A[:, :, 2], A[:, :, 0], xn[:, None]), A[:, :, 1], yn[:, None])
-        q = torch.addcmul(ol, t[:, None], dl)  # local hit point
+        dl = torch.stack([torch.addcmul(torch.addcmul(fr[3 * j + 2], fr[3 * j], xn), fr[3 * j + 1], yn)
+                          for j in range(3)])
+        q = torch.addcmul(fr[9:12], t[None], dl).T  # local hit point (n, 3)
         # Local normals: the box face; cylinder side or cap; sphere radial.
         rel = q.abs() / half.clamp(min=1e-6)
         axis = rel.argmax(1)
         box = kind == BOX
         nl = torch.zeros_like(q).scatter(1, axis[:, None], torch.sign(q.gather(1, axis[:, None])))
         cap = (q[:, 1].abs() >= half[:, 1] - 1e-4)
-        ci = torch.nonzero(kind == CYLINDER).squeeze(1)
+        ci = _nonzero(kind == CYLINDER)
         if len(ci):
             qc = q.index_select(0, ci)
             radial = qc * torch.tensor([1.0, 0.0, 1.0], **f32)
             radial = radial / radial.norm(dim=1, keepdim=True).clamp(min=1e-6)
             capn = qc.sign() * torch.tensor([0.0, 1.0, 0.0], **f32)
             nl.index_copy_(0, ci, torch.where(cap.index_select(0, ci)[:, None], capn, radial))
-        si = torch.nonzero(kind == SPHERE).squeeze(1)
+        si = _nonzero(kind == SPHERE)
         if len(si):
             qs = q.index_select(0, si)
             nl.index_copy_(0, si, qs / qs.norm(dim=1, keepdim=True).clamp(min=1e-6))
-        normal = torch.bmm(Rp, nl[:, :, None]).squeeze(2)
-        ndv = (normal * dn).sum(1).abs().clamp(min=0.1)
+        nx_, ny_, nz_ = nl[:, 0], nl[:, 1], nl[:, 2]
+        nrm = [torch.addcmul(torch.addcmul(fr[12 + 3 * j] * nx_, fr[13 + 3 * j], ny_), fr[14 + 3 * j], nz_)
+               for j in range(3)]  # R_p nl
+        normal = torch.stack(nrm, 1)
+        ndv = torch.addcmul(torch.addcmul(nrm[0] * dn[:, 0], nrm[1], dn[:, 1]), nrm[2], dn[:, 2]).abs().clamp(min=0.1)
         fp = (t / fx / ndv).clamp(min=1e-3)
 
         alb = color.clone()
@@ -641,16 +698,15 @@ class Renderer:
         h = half[:, 1] - q[:, 1]
         top = box & (axis == 1) & (q[:, 1] < 0)
 
-        m = mat == M_FACADE
-        if m.any():
-            j = torch.nonzero(m).squeeze(1)
-            aj, hj, fj, cj, sj = a.index_select(0, j), h.index_select(0, j), fp.index_select(0, j), color.index_select(0, j), seed.index_select(0, j)
-            spacing = 2.2 + (sj % 7) * 0.2
-            floor_h = 3.0 + (sj % 3) * 0.25
+        j = seg[M_FACADE]
+        if j is not None:
+            aj, hj, fj, cj, sj = a[j], h[j], fp[j], color[j], seed[j]
+            spacing = 2.2 + _mod_exact(sj, 7.0) * 0.2
+            floor_h = 3.0 + _mod_exact(sj, 3.0) * 0.25
             ground_h = 4.0
             cu = (aj % spacing) / spacing
             cv = ((hj - ground_h) % floor_h) / floor_h
-            win_w = 0.25 + (sj % 5) * 0.03
+            win_w = 0.25 + _mod_exact(sj, 5.0) * 0.03
             fpu, fpv = fj / spacing, fj / floor_h
             win = _band(cu, 0.5, win_w, fpu) * _band(cv, 0.55, 0.27, fpv) * (hj > ground_h).float()
             shop = _band((aj % 7.0) / 7.0, 0.5, 0.38, fj / 7.0) * _band(hj, 1.9, 1.3, fj)
@@ -663,18 +719,17 @@ class Renderer:
             wsum = (win + shop).clamp(0, 1)[:, None]
             col = wall * (1 - wsum) + glass * wsum
             roof = torch.tensor([0.16, 0.16, 0.17], **f32) * (0.8 + 0.4 * wall_n[:, None])
-            col = torch.where(top.index_select(0, j)[:, None], roof, col)
-            alb.index_copy_(0, j, col)
+            col = torch.where(top[j][:, None], roof, col)
+            alb[j] = col
             if self.look.lights > 0:
                 lit = ((rnd > (0.55 if night else 0.85)).float() * wsum.squeeze(1))[:, None]
                 warm = torch.tensor([1.0, 0.7, 0.35], **f32) * (0.4 + 0.8 * rnd[:, None])
-                emit.index_copy_(0, j, lit * warm * (1.0 if night else 0.3) * (~top.index_select(0, j)).float()[:, None])
+                emit[j] = lit * warm * (1.0 if night else 0.3) * (~top[j]).float()[:, None]
         for mm in (M_CAR, M_BUS):
-            m = mat == mm
-            if not m.any():
+            j = seg[mm]
+            if j is None:
                 continue
-            j = torch.nonzero(m).squeeze(1)
-            qj, hj_, ax, fj, cj = q.index_select(0, j), half.index_select(0, j), axis.index_select(0, j), fp.index_select(0, j), color.index_select(0, j)
+            qj, hj_, ax, fj, cj = q[j], half[j], axis[j], fp[j], color[j]
             hh = hj_[:, 1] - qj[:, 1]  # height above the body's bottom
             col = cj * (0.92 + 0.08 * self._fbm(qj[:, 0] + qj[:, 1], qj[:, 2], fj, (0.5,))[:, None])
             bumper = (hh < 0.18).float()[:, None]
@@ -694,64 +749,94 @@ class Renderer:
             else:
                 door = _band(qj[:, 2], 0.05, 0.012, fj) * (ax == 0).float()
                 col = col * (1 - 0.6 * door[:, None])
-            alb.index_copy_(0, j, col)
+            alb[j] = col
             e = torch.zeros_like(col)
             e = torch.where(front[:, None], lamp[:, None] * torch.tensor([1.0, 0.95, 0.8], **f32) * (6.0 if night else 0.3), e)
             e = torch.where(rear[:, None], lamp[:, None] * torch.tensor([1.0, 0.05, 0.02], **f32) * (2.0 if night else 0.15), e)
-            emit.index_copy_(0, j, e)
-        m = mat == M_GLASS
-        if m.any():
-            j = torch.nonzero(m).squeeze(1)
-            qj, hj_, ax, fj, cj = q.index_select(0, j), half.index_select(0, j), axis.index_select(0, j), fp.index_select(0, j), color.index_select(0, j)
-            glass = torch.tensor([0.03, 0.035, 0.045], **f32).expand(len(j), 3)
+            emit[j] = e
+        j = seg[M_GLASS]
+        if j is not None:
+            qj, hj_, ax, fj, cj = q[j], half[j], axis[j], fp[j], color[j]
+            glass = torch.tensor([0.03, 0.035, 0.045], **f32).expand(j.stop - j.start, 3)
             pillar = torch.zeros_like(qj[:, 0])
             side = ax == 0
             pillar = torch.where(side, (1 - _band(qj[:, 2], 0, hj_[:, 2] - 0.14, fj)) + _band(qj[:, 2], -0.1, 0.06, fj), pillar)
             fb = ax == 2
             pillar = torch.where(fb, 1 - _band(qj[:, 0], 0, hj_[:, 0] - 0.09, fj), pillar)
-            pillar = torch.where(box.index_select(0, j) & (ax == 1), torch.ones_like(pillar), pillar).clamp(0, 1)
-            alb.index_copy_(0, j, glass * (1 - pillar[:, None]) + cj * pillar[:, None])
-        m = mat == M_TYRE
-        if m.any():
-            j = torch.nonzero(m).squeeze(1)
-            qj, hj_ = q.index_select(0, j), half.index_select(0, j)
+            pillar = torch.where(box[j] & (ax == 1), torch.ones_like(pillar), pillar).clamp(0, 1)
+            alb[j] = glass * (1 - pillar[:, None]) + cj * pillar[:, None]
+        j = seg[M_TYRE]
+        if j is not None:
+            qj, hj_ = q[j], half[j]
             rr = torch.sqrt(qj[:, 0] ** 2 + qj[:, 2] ** 2) / hj_[:, 0]
-            capj = cap.index_select(0, j)
-            rim = (_band(rr, 0.0, 0.55, fp.index_select(0, j)) * capj.float())[:, None]
-            alb.index_copy_(0, j, (0.025 * (1 - rim) + 0.3 * rim).expand(-1, 3).contiguous())
-        m = (mat == M_SHIRT) | (mat == M_TROUSERS) | (mat == M_TRUNK) | (mat == M_POLE)
-        if m.any():
-            j = torch.nonzero(m).squeeze(1)
-            qj = q.index_select(0, j)
-            n = self._fbm(qj[:, 0] * 2 + qj[:, 2] * 2, qj[:, 1], fp.index_select(0, j), (0.4, 0.1), seed.index_select(0, j))
-            strength = torch.where(mat.index_select(0, j) == M_TRUNK, 0.4, 0.12)
-            alb.index_copy_(0, j, color.index_select(0, j) * (1 + strength * n)[:, None])
-        m = mat == M_SKIN
-        if m.any():
-            j = torch.nonzero(m).squeeze(1)
-            qj, hj_ = q.index_select(0, j), half.index_select(0, j)
+            capj = cap[j]
+            rim = (_band(rr, 0.0, 0.55, fp[j]) * capj.float())[:, None]
+            alb[j] = (0.025 * (1 - rim) + 0.3 * rim).expand(-1, 3).contiguous()
+        j = seg["cloth_wood_metal"]
+        if j is not None:
+            qj = q[j]
+            n = self._fbm(qj[:, 0] * 2 + qj[:, 2] * 2, qj[:, 1], fp[j], (0.4, 0.1), seed[j])
+            strength = torch.where(mat[j] == M_TRUNK, 0.4, 0.12)
+            alb[j] = color[j] * (1 + strength * n)[:, None]
+        j = seg[M_SKIN]
+        if j is not None:
+            qj, hj_ = q[j], half[j]
             hair = (qj[:, 1] < -0.25 * hj_[:, 0]).float()[:, None]
-            hair_col = torch.tensor([0.05, 0.03, 0.02], **f32) * (1 + (seed.index_select(0, j) % 5)[:, None] * 0.6)
-            alb.index_copy_(0, j, color.index_select(0, j) * (1 - hair) + hair_col * hair)
-        m = mat == M_LAMP
-        if m.any():
-            j = torch.nonzero(m).squeeze(1)
-            under = (axis.index_select(0, j) == 1) & (q[:, 1].index_select(0, j) > 0)
-            alb.index_copy_(0, j, torch.where(under[:, None], torch.full_like(color.index_select(0, j), 0.8), torch.full_like(color.index_select(0, j), 0.25)))
+            hair_col = torch.tensor([0.05, 0.03, 0.02], **f32) * (1 + _mod_exact(seed[j], 5.0)[:, None] * 0.6)
+            alb[j] = color[j] * (1 - hair) + hair_col * hair
+        j = seg[M_LAMP]
+        if j is not None:
+            under = (axis[j] == 1) & (q[:, 1][j] > 0)
+            alb[j] = torch.where(under[:, None], torch.full_like(color[j], 0.8), torch.full_like(color[j], 0.25))
             if self.look.lights > 0:
-                emit.index_copy_(0, j, under.float()[:, None] * torch.tensor([1.0, 0.8, 0.5], **f32) * 8.0 * self.look.lights)
-        m = mat == M_FOLIAGE
-        if m.any():
-            j = torch.nonzero(m).squeeze(1)
-            qj, fj = q.index_select(0, j), fp.index_select(0, j)
-            n = self._fbm(qj[:, 0] + 0.7 * qj[:, 2], qj[:, 1] - 0.3 * qj[:, 2], fj, (1.2, 0.45, 0.15), seed.index_select(0, j))
-            n2 = self._fbm(qj[:, 2] - 0.5 * qj[:, 0], qj[:, 1] * 1.3, fj, (0.7, 0.25), seed.index_select(0, j) + 5)
-            alb.index_copy_(0, j, color.index_select(0, j) * (0.75 + 0.45 * n + 0.3 * n2)[:, None].clamp(min=0.2))
+                emit[j] = under.float()[:, None] * torch.tensor([1.0, 0.8, 0.5], **f32) * 8.0 * self.look.lights
+        j = seg[M_FOLIAGE]
+        if j is not None:
+            qj, fj = q[j], fp[j]
+            n = self._fbm(qj[:, 0] + 0.7 * qj[:, 2], qj[:, 1] - 0.3 * qj[:, 2], fj, (1.2, 0.45, 0.15), seed[j])
+            n2 = self._fbm(qj[:, 2] - 0.5 * qj[:, 0], qj[:, 1] * 1.3, fj, (0.7, 0.25), seed[j] + 5)
+            alb[j] = color[j] * (0.75 + 0.45 * n + 0.3 * n2)[:, None].clamp(min=0.2)
         return alb.clamp(min=0), emit, normal
+
+
+# Material order of the primitive pixels in shading: the materials shaded together are adjacent.
+_MAT_ORDER = (M_FACADE, M_CAR, M_BUS, M_GLASS, M_TYRE, M_SHIRT, M_TROUSERS, M_POLE, M_TRUNK, M_SKIN,
+              M_LAMP, M_FOLIAGE)
+
+
+def _material_rank() -> np.ndarray:
+    rank = np.full(max(_MAT_ORDER) + 1, len(_MAT_ORDER), dtype=np.int64)
+    rank[list(_MAT_ORDER)] = np.arange(len(_MAT_ORDER))
+    return rank
+
+
+def _material_slices(rank: torch.Tensor) -> dict:
+    """Slices (or None when empty) of each material in pixels sorted by material ``rank`` (n,)."""
+    ends = torch.bincount(rank, minlength=len(_MAT_ORDER) + 1).cumsum(0).tolist()
+    starts = [0] + ends[:-1]
+    seg = {m: (slice(starts[r], ends[r]) if ends[r] > starts[r] else None) for r, m in enumerate(_MAT_ORDER)}
+    lo, hi = starts[_MAT_ORDER.index(M_SHIRT)], ends[_MAT_ORDER.index(M_TRUNK)]
+    seg["cloth_wood_metal"] = slice(lo, hi) if hi > lo else None
+    return seg
 
 
 _EDGES = np.array([[0, 1], [2, 3], [4, 5], [6, 7], [0, 2], [1, 3], [4, 6], [5, 7],
                    [0, 4], [1, 5], [2, 6], [3, 7]])
+
+
+def _nonzero(mask: torch.Tensor) -> torch.Tensor:
+    """Indices (n,) int64 of the True entries of a 1-D bool ``mask``; on the CPU through NumPy,
+    about 10x faster than torch.nonzero there."""
+    if mask.device.type == "cpu":
+        return torch.from_numpy(np.flatnonzero(mask.numpy()))
+    return torch.nonzero(mask).squeeze(1)
+
+
+def _mod_exact(x: torch.Tensor, m: float) -> torch.Tensor:
+    """``torch.remainder(x, m)`` as x - floor(x / m) m, several times faster on the CPU. Equal
+    bit for bit where it is used: m a power of two (exact scaling), or x integer-valued and
+    small (the quotient is then never within rounding of an integer it is not)."""
+    return x - torch.floor(x * (1.0 / m) if m in (1.0, 256.0) else x / m) * m
 
 
 def _band(x: torch.Tensor, centre, half_width, fp) -> torch.Tensor:
@@ -760,12 +845,17 @@ def _band(x: torch.Tensor, centre, half_width, fp) -> torch.Tensor:
 
 
 def _hit_box(o: torch.Tensor, d: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
-    """Ray parameter of the entry into boxes |x| <= h (slab test); inf on a miss. (n, 3) each."""
-    inv = 1.0 / torch.where(d.abs() < 1e-12, torch.full_like(d, 1e-12), d)
-    t1 = (-h - o) * inv
-    t2 = (h - o) * inv
-    tmin = torch.minimum(t1, t2).amax(1)
-    tmax = torch.maximum(t1, t2).amin(1)
+    """Ray parameter of the entry into boxes |x| <= h (slab test); inf on a miss. (n, 3) each
+    (column-wise, so views of (3, n) tensors run on contiguous components)."""
+    tmin = tmax = None
+    for j in range(3):
+        dj = d[:, j]
+        inv = 1.0 / dj.abs().clamp(min=1e-12).copysign(dj)  # avoid 0 * inf on parallel rays
+        t1 = (-h[:, j] - o[:, j]) * inv
+        t2 = (h[:, j] - o[:, j]) * inv
+        lo, hi = torch.minimum(t1, t2), torch.maximum(t1, t2)
+        tmin = lo if tmin is None else torch.maximum(tmin, lo)
+        tmax = hi if tmax is None else torch.minimum(tmax, hi)
     ok = (tmax >= tmin) & (tmin > NEAR)
     return torch.where(ok, tmin, torch.full_like(tmin, INF))
 
@@ -792,9 +882,10 @@ def _hit_cylinder(o: torch.Tensor, d: torch.Tensor, h: torch.Tensor) -> torch.Te
 
 def _hit_sphere(o: torch.Tensor, d: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
     r = h[:, 0]
-    a = (d * d).sum(1)
-    b = 2 * (o * d).sum(1)
-    cc = (o * o).sum(1) - r * r
+    ox, oy, oz, dx, dy, dz = o[:, 0], o[:, 1], o[:, 2], d[:, 0], d[:, 1], d[:, 2]
+    a = dx * dx + dy * dy + dz * dz
+    b = 2 * (ox * dx + oy * dy + oz * dz)
+    cc = ox * ox + oy * oy + oz * oz - r * r
     disc = b * b - 4 * a * cc
     t = (-b - disc.clamp(min=0).sqrt()) / (2 * a)
     return torch.where((disc >= 0) & (t > NEAR), t, torch.full_like(t, INF))

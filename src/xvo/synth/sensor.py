@@ -18,12 +18,25 @@ import torch.nn.functional as F
 
 def tone(linear: torch.Tensor) -> torch.Tensor:
     """Filmic-ish tone curve and sRGB gamma: linear radiance >= 0 -> [0, 1]."""
-    x = 1.0 - torch.exp(-linear.clamp(min=0) * 1.4)
-    return x.clamp(0, 1) ** (1 / 2.2)
+    return _tone_(linear.clamp(min=0))
+
+
+def _tone_(x: torch.Tensor) -> torch.Tensor:
+    """:func:`tone` in place on ``x`` (already >= 0). In-place steps keep the image in the cache,
+    which matters more on the CPU than the arithmetic."""
+    x = x.mul_(-1.4).exp_().neg_().add_(1.0).clamp_(0, 1)
+    # x ** (1 / 2.2) as exp(log(x) / 2.2) (log 0 = -inf -> 0): several times faster on the
+    # CPU than a fractional pow, equal to within float rounding.
+    return x.log_().mul_(1 / 2.2).exp_()
 
 
 def to_uint8(img01: torch.Tensor) -> np.ndarray:
-    return (img01 * 255.0 + 0.5).clamp(0, 255).to(torch.uint8).cpu().numpy()
+    return _to_uint8_(img01 * 255.0)
+
+
+def _to_uint8_(x255: torch.Tensor) -> np.ndarray:
+    """:func:`to_uint8` of an image already scaled by 255, in place."""
+    return x255.add_(0.5).clamp_(0, 255).to(torch.uint8).cpu().numpy()
 
 
 def _gauss_kernel(sigma: float, device) -> torch.Tensor:
@@ -39,6 +52,12 @@ def blur(img: torch.Tensor, sigma: float) -> torch.Tensor:
     if sigma < 0.2:
         return img
     k = _gauss_kernel(sigma, img.device)
+    if img.device.type == "cpu" and img.dtype == torch.float32 and img.shape[-1] <= 4:
+        import cv2  # the same separable filter, vectorised, several times faster
+
+        kn = k.numpy()
+        out = cv2.sepFilter2D(np.ascontiguousarray(img.numpy()), -1, kn, kn, borderType=cv2.BORDER_REPLICATE)
+        return torch.from_numpy(out.reshape(img.shape))
     r = len(k) // 2
     h, w = img.shape[:2]
     x = F.pad(img.permute(2, 0, 1)[None], (r, r, 0, 0), mode="replicate")[0]
@@ -101,34 +120,36 @@ class Sensor:
             img = self._motion_blur(img, flow)
         img = blur(img, self.lens_sigma)
         # Auto-exposure towards a mid-grey mean luminance, smoothed over frames.
-        lum = float((img * torch.tensor([0.2126, 0.7152, 0.0722], device=img.device)).sum(-1).mean())
+        lum = float((img.reshape(-1, 3) @ self._lum_w(img.device)).mean())
         target = 0.18 if not self.night else 0.09
         want = float(np.clip(target / max(lum, 1e-4), 0.25, 4.0))
         self.gain = want if self.gain is None else self.gain * 0.8 + want * 0.2
-        img = img * (self.gain * self.vig_dirt)
+        img = img * (self.gain * self.vig_dirt)  # a fresh tensor: the steps below work in place
         if self.has_drops:
             soft = blur(img, 3.0 + 0.01 * self.w)
             img = img * (1 - self.drops) + (soft * 1.15 + 0.02) * self.drops
-        out = tone(img)
+        out = _tone_(img.clamp_(min=0))
         g = torch.Generator(device="cpu").manual_seed(self.seed * 100003 + index)
         n1 = torch.randn(out.shape, generator=g).to(out.device)
-        sigma = torch.sqrt(self.read_noise**2 + self.shot_noise**2 * out)
-        out = (out + sigma * n1).clamp(0, 1)
-        return to_uint8(out)
+        # sigma = sqrt(read^2 + shot^2 * out); out + sigma * n1, clamped to [0, 1].
+        sigma = torch.mul(out, self.shot_noise**2).add_(self.read_noise**2).sqrt_()
+        out = out.addcmul_(sigma, n1).clamp_(0, 1)
+        return _to_uint8_(out.mul_(255.0))
+
+    def _lum_w(self, device) -> torch.Tensor:
+        return torch.tensor([0.2126, 0.7152, 0.0722], device=device)
 
     def _motion_blur(self, img: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
         h, w = self.h, self.w
         if getattr(self, "_grid", None) is None:
             ys, xs = torch.meshgrid(torch.arange(h, device=img.device, dtype=torch.float32),
                                     torch.arange(w, device=img.device, dtype=torch.float32), indexing="ij")
-            self._grid = (xs, ys)
-        xs, ys = self._grid
-        src = img.permute(2, 0, 1)[None]
-        acc = torch.zeros_like(img)
+            # Pixel centres in grid_sample's normalised coordinates, and pixels -> normalised.
+            self._grid = torch.stack([xs / (w - 1) * 2 - 1, ys / (h - 1) * 2 - 1], -1)  # (H, W, 2)
+            self._to_norm = torch.tensor([2.0 / (w - 1), 2.0 / (h - 1)], device=img.device)
         taps = (-0.35, 0.35)  # two samples along the motion over the shutter time
-        for a in taps:
-            gx = (xs + a * self.shutter * flow[..., 0]) / (w - 1) * 2 - 1
-            gy = (ys + a * self.shutter * flow[..., 1]) / (h - 1) * 2 - 1
-            g = torch.stack([gx, gy], -1)[None]
-            acc += F.grid_sample(src, g, mode="bilinear", padding_mode="border", align_corners=True)[0].permute(1, 2, 0)
-        return acc / len(taps)
+        step = flow * (self.shutter * self._to_norm)  # (H, W, 2) normalised
+        g = torch.stack([torch.add(self._grid, step, alpha=a) for a in taps])  # (taps, H, W, 2)
+        src = img.permute(2, 0, 1)[None].expand(len(taps), -1, -1, -1)
+        out = F.grid_sample(src, g, mode="bilinear", padding_mode="border", align_corners=True)
+        return (out.sum(0) / len(taps)).permute(1, 2, 0)
