@@ -141,6 +141,7 @@ class Renderer:
         self.dc = torch.stack([self.xn.expand(self.H, -1).reshape(-1),
                                self.yn[:, None].expand(-1, self.W).reshape(-1),
                                torch.ones(self.H * self.W, **f32)], 1)  # (P, 3)
+        self.dcT = self.dc.T.contiguous()  # (3, P)
         self.dc_norm = self.dc.norm(dim=1)  # (P,)
         self._octave_cache: dict = {}
         self.tex = _noise_texture().to(self.dev)
@@ -163,6 +164,10 @@ class Renderer:
         self.crossings = torch.tensor(np.asarray(w.crossings, dtype=np.float32), device=self.dev)
         self.lamps = w.lamps
         self.lamp_map = self._lamp_map() if (look.lights > 0 and len(w.lamps)) else None
+        # The appearance-only ground maps as (1, C, nz, nx) images for grid_sample (several
+        # times faster than the gathers of :meth:`_lookup`, which the geometry keeps).
+        self.g_s_lat = torch.stack([self.g_s, self.g_lat])[None]
+        self.lamp_img = None if self.lamp_map is None else self.lamp_map[None, None]
         frustum = np.array([[K[0, 0], 0, K[0, 2] + 1], [-K[0, 0], 0, self.W - K[0, 2]],
                             [0, K[1, 1], K[1, 2] + 1], [0, -K[1, 1], self.H - K[1, 2]]])
         self.frustum = frustum / np.linalg.norm(frustum, axis=1, keepdims=True)
@@ -312,6 +317,17 @@ class Renderer:
         v10, v11 = flat.index_select(0, i00 + nx), flat.index_select(0, i00 + (nx + 1))
         return (v00 * (1 - ax) + v01 * ax) * (1 - az) + (v10 * (1 - ax) + v11 * ax) * az
 
+    def _sample(self, img: torch.Tensor, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """Bilinear samples (C, n) of ground-grid maps ``img`` (1, C, nz, nx) at (x, z) (n,)
+        each, clamped to the grid (for appearance: :meth:`_lookup` is exact to float rounding)."""
+        g = self.world.ground
+        nz, nx = img.shape[-2:]
+        gx = (x - g.x0) * (2.0 / (g.cell * (nx - 1))) - 1.0
+        gz = (z - g.z0) * (2.0 / (g.cell * (nz - 1))) - 1.0
+        grid = torch.stack([gx, gz], -1).view(1, 1, -1, 2)
+        out = torch.nn.functional.grid_sample(img, grid, mode="bilinear", padding_mode="border", align_corners=True)
+        return out.view(img.shape[1], -1)
+
     def cast(self, i: int) -> dict[str, torch.Tensor]:
         """Cast all rays of frame ``i``: depth buffer t (P,), primitive id (P,) and the per-primitive
         frames of the visible primitives."""
@@ -354,7 +370,7 @@ class Renderer:
             # Per-pair frames as rows (15, n) so that each component is a contiguous vector.
             params = np.concatenate([A.reshape(-1, 9), ol, self.world.prim_half[idx]], 1).astype(np.float32)
             pk = torch.from_numpy(np.repeat(params.T, areas, axis=1)).to(self.dev)
-            xn, yn = self.dc[:, 0].index_select(0, pix), self.dc[:, 1].index_select(0, pix)
+            xn, yn = self.dcT[0].index_select(0, pix), self.dcT[1].index_select(0, pix)
             dl = torch.stack([torch.addcmul(torch.addcmul(pk[3 * j + 2], pk[3 * j], xn), pk[3 * j + 1], yn)
                               for j in range(3)])  # (3, n) local ray directions
             olk, half = pk[9:12], pk[12:15]
@@ -451,11 +467,13 @@ class Renderer:
 
     def _tex(self, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """Bilinear value noise in [0, 1] at texel coordinates (u, v) (256-periodic)."""
-        # (u mod 256) / 128 - 1 on each coordinate before interleaving them; scaling by powers
-        # of two is exact, so this equals the remainder form bit for bit.
-        su, sv = u * (1.0 / 256.0), v * (1.0 / 256.0)
-        g = torch.stack([(su - su.floor()) * 2.0 - 1.0, (sv - sv.floor()) * 2.0 - 1.0], -1)
-        out = torch.nn.functional.grid_sample(self.tex, g.view(1, 1, -1, 2), mode="bilinear",
+        # (u mod 256) / 128 - 1 on each coordinate; scaling by powers of two is exact, so this
+        # equals the remainder form bit for bit. The coordinates are the rows of one (2, n)
+        # tensor (in place: one pass per step), handed to grid_sample as a transposed
+        # (1, 1, n, 2) view instead of being interleaved into a new tensor.
+        uv = torch.stack([u, v]).mul_(1.0 / 256.0)
+        uv = uv.sub_(uv.floor()).mul_(2.0).sub_(1.0)
+        out = torch.nn.functional.grid_sample(self.tex, uv.T[None, None], mode="bilinear",
                                               padding_mode="border", align_corners=True)
         return out.view(-1)
 
@@ -487,23 +505,27 @@ class Renderer:
 
     def _shade(self, i: int, c: dict, is_prim: torch.Tensor, is_ground: torch.Tensor) -> torch.Tensor:
         L = self.look
-        t, d, o = c["t"], c["d"], c["o"]
+        t, o = c["t"], c["o"]
         P = t.shape[0]
         f32 = dict(dtype=torch.float32, device=self.dev)
+        # Structure of arrays: one contiguous (P,) vector per component of the ray directions,
+        # hit points, normals and colours ((P, 3) arrays with a stride-3 inner dimension ran
+        # several times slower per element on the CPU).
         dnorm = self.dc_norm  # |d| = |dc|: d is dc rotated
-        dn = d / dnorm[:, None]
+        dT = torch.tensor(self.path.poses_g[i][:3, :3], **f32) @ self.dcT  # the rays d, (3, P)
+        dn = [dT[k] / dnorm for k in range(3)]
         fx = float(self.K[0, 0])
-        albedo = torch.zeros(P, 3, **f32)
-        emit = torch.zeros(P, 3, **f32)
-        normal = torch.zeros(P, 3, **f32)
-        normal[:, 1] = -1.0
         tt = t.nan_to_num(posinf=0.0)  # t is positive or inf (no hit)
-        X = o + tt[:, None] * d
+        X = [o[k] + tt * dT[k] for k in range(3)]
+        albedo = [torch.zeros(P, **f32) for _ in range(3)]
+        emit = [torch.zeros(P, **f32) for _ in range(3)]
+        normal = [torch.zeros(P, **f32), torch.full((P,), -1.0, **f32), torch.zeros(P, **f32)]
 
         gi = _nonzero(is_ground)
         if len(gi):
-            alb = self._ground_albedo(X.index_select(0, gi), tt.index_select(0, gi), dn.index_select(0, gi), fx)
-            albedo.index_copy_(0, gi, alb)
+            alb = self._ground_albedo(_gather_rows(X, gi), tt.index_select(0, gi), _gather_rows(dn, gi), fx)
+            for k in range(3):
+                albedo[k].index_copy_(0, gi, alb[:, k])
         pi = _nonzero(is_prim)
         if len(pi):
             # Sorted by material so that each material is shaded on one slice.
@@ -513,82 +535,96 @@ class Renderer:
             else:
                 order = torch.argsort(key, stable=True)
             pi = pi.index_select(0, order)
-            a, e, n = self._prim_albedo(c, pi, tt.index_select(0, pi), dn.index_select(0, pi), fx)
-            albedo.index_copy_(0, pi, a)
-            emit.index_copy_(0, pi, e)
-            normal.index_copy_(0, pi, n)
+            a, e, n = self._prim_albedo(c, pi, tt.index_select(0, pi), _gather_rows(dn, pi), fx)
+            for k in range(3):
+                albedo[k].index_copy_(0, pi, a[:, k])
+                emit[k].index_copy_(0, pi, e[:, k])
+                normal[k].index_copy_(0, pi, n[k])
 
-        # Sky light (more on up-facing surfaces) and sun: (P, 2) weights times two colours.
-        ndl = (normal @ torch.tensor(L.sun_dir, **f32)).clamp(min=0)
-        w = torch.stack([0.6 - 0.4 * normal[:, 1], ndl], 1)
-        light = w @ torch.tensor(np.stack([L.ambient, L.sun]), **f32)
+        # Sky light (more on up-facing surfaces) and sun.
+        sd = [float(v) for v in L.sun_dir]
+        ndl = torch.add(torch.add(normal[0] * sd[0], normal[1], alpha=sd[1]), normal[2], alpha=sd[2]).clamp(min=0)
+        w_sky = 0.6 - 0.4 * normal[1]
         hit = is_prim | is_ground
-        if L.lights > 0:
-            light = light + self._night_lights(i, X, normal, hit)
-        col = torch.addcmul(emit, albedo, light)
+        night = self._night_lights(i, X, normal, hit) if L.lights > 0 else None
         # Haze with distance, then the sky.
         fog = 1 - torch.exp(tt * dnorm * (-1.0 / L.visibility))
-        col = torch.lerp(col, torch.tensor(L.fog, **f32).expand_as(col), fog[:, None])
         si = _nonzero(~hit)
-        if len(si):
-            col.index_copy_(0, si, self._sky(dn.index_select(0, si)))
-        return col * L.exposure
+        sky = self._sky(_gather_rows(dn, si)) if len(si) else None
+        cols = []
+        for k in range(3):
+            light = torch.add(w_sky * float(L.ambient[k]), ndl, alpha=float(L.sun[k]))
+            if night is not None:
+                light = light.add_(night[k])
+            col = torch.lerp(torch.addcmul(emit[k], albedo[k], light), torch.tensor(float(L.fog[k]), **f32), fog)
+            if sky is not None:
+                col.index_copy_(0, si, sky[k])
+            cols.append(col)
+        return torch.stack(cols, 1).mul_(L.exposure)
 
-    def _sky(self, dn: torch.Tensor) -> torch.Tensor:
+    def _sky(self, dn: torch.Tensor) -> list[torch.Tensor]:
+        """Sky radiance (3 vectors (n,)) in the unit directions ``dn`` (n, 3)."""
         L = self.look
-        f32 = dict(dtype=torch.float32, device=self.dev)
-        e = (-dn[:, 1]).clamp(min=0)
-        k = (1 - torch.exp(-e * 4.0))[:, None]
-        col = torch.tensor(L.sky_horizon, **f32) * (1 - k) + torch.tensor(L.sky_zenith, **f32) * k
-        cosang = dn @ torch.tensor(L.sun_dir, **f32)
+        dx, dy, dz = dn[:, 0], dn[:, 1], dn[:, 2]
+        e = (-dy).clamp(min=0)
+        k = 1 - torch.exp(-e * 4.0)
+        col = [float(L.sky_horizon[j]) * (1 - k) + float(L.sky_zenith[j]) * k for j in range(3)]
         if not L.night:
+            sd = [float(v) for v in L.sun_dir]
+            cosang = torch.add(torch.add(dx * sd[0], dy, alpha=sd[1]), dz, alpha=sd[2])
             glow = torch.exp((cosang - 1) * 60.0) * 3.0 + torch.exp((cosang - 1) * 6.0) * 0.3
-            col = col + glow[:, None] * torch.tensor(L.sun, **f32) * (1 - 0.8 * min(L.clouds, 1.0))
+            f = 1 - 0.8 * min(L.clouds, 1.0)
+            col = [torch.add(col[j], glow, alpha=float(L.sun[j]) * f) for j in range(3)]
         if L.clouds > 0:
             ee = e.clamp(min=0.02)
-            cx, cz = dn[:, 0] / ee * 40.0, dn[:, 2] / ee * 40.0
+            cx, cz = dx / ee * 40.0, dz / ee * 40.0
             n = self._tex(cx / 25.0, cz / 25.0) * 0.6 + self._tex(cx / 9.0 + 50, cz / 9.0) * 0.4
             cover = ((n - (1 - L.clouds)) * 3).clamp(0, 1) * (e > 0.02).float()
-            cloud_col = torch.tensor(L.sky_horizon, **f32) * 1.1 + (0.0 if L.night else 0.15)
-            col = col * (1 - cover[:, None]) + cloud_col * cover[:, None]
+            keep = 1 - cover
+            for j in range(3):
+                cloud = float(L.sky_horizon[j]) * 1.1 + (0.0 if L.night else 0.15)
+                col[j] = torch.add(col[j] * keep, cover, alpha=cloud)
         return col
 
-    def _night_lights(self, i, X, normal, hit):
-        """Irradiance (P, 3) of the headlights and street lamps on the hit points."""
-        f32 = dict(dtype=torch.float32, device=self.dev)
+    def _night_lights(self, i, X, normal, hit) -> list[torch.Tensor] | None:
+        """Irradiance (3 vectors (P,)) of the headlights and street lamps on the hit points
+        ``X`` with ``normal`` (3 vectors (P,) each); None when there is none."""
         Tc = self.path.poses_g[i]
         hf = hit.to(torch.float32)
         out = None
         if self.look.night:
-            out = (self._headlights(Tc, X, normal) * hf)[:, None] * torch.tensor([1.0, 0.95, 0.85], **f32)
+            hl = self._headlights(Tc, X, normal) * hf
+            out = [hl * c for c in (1.0, 0.95, 0.85)]
         if self.lamp_map is not None:
             # Street lamps: a static light map over the ground grid (view-independent, so the
             # lit world stays photometrically consistent), half strength on vertical surfaces.
-            e = self._lookup(self.lamp_map, X[:, 0], X[:, 2]) * (0.5 + 0.5 * (-normal[:, 1]).clamp(min=0))
-            lamp = ((self.look.lights * e) * hf)[:, None]
-            lamp_col = torch.tensor([1.0, 0.75, 0.45], **f32)
-            out = lamp * lamp_col if out is None else torch.addcmul(out, lamp, lamp_col)
-        return torch.zeros_like(X) if out is None else out
+            e = self._sample(self.lamp_img, X[0], X[2])[0] * (0.5 + 0.5 * (-normal[1]).clamp(min=0))
+            lamp = (self.look.lights * e) * hf
+            lamp_col = (1.0, 0.75, 0.45)
+            out = [lamp * c for c in lamp_col] if out is None else [
+                torch.add(o, lamp, alpha=c) for o, c in zip(out, lamp_col, strict=True)]
+        return out
 
-    def _headlights(self, Tc: np.ndarray, X: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
-        """Irradiance (P,) (white) from the ego car's headlights: a forward cone below the camera."""
-        f32 = dict(dtype=torch.float32, device=self.dev)
+    def _headlights(self, Tc: np.ndarray, X: list, normal: list) -> torch.Tensor:
+        """Irradiance (P,) (white) from the ego car's headlights: a forward cone below the camera.
+        ``X`` and ``normal``: 3 vectors (P,) each."""
         fwd = Tc[:3, 2] * np.array([1.0, 0.0, 1.0])
-        fwd = torch.tensor(fwd / max(np.linalg.norm(fwd), 1e-9), **f32)
-        lamp = torch.tensor(Tc[:3, 3] + np.array([0.0, 0.9, 0.0]) + 1.2 * Tc[:3, 2], **f32)
-        lv = X - lamp
-        dist2 = (lv * lv).sum(1)
+        fwd = fwd / max(np.linalg.norm(fwd), 1e-9)
+        lamp = Tc[:3, 3] + np.array([0.0, 0.9, 0.0]) + 1.2 * Tc[:3, 2]
+        lv = [X[k] - float(lamp[k]) for k in range(3)]
+        dist2 = torch.addcmul(torch.addcmul(lv[0] * lv[0], lv[1], lv[1]), lv[2], lv[2])
         inv = 1.0 / dist2.sqrt().clamp(min=1e-3)
         # Dot products with the unit direction lv / |lv| without forming it.
-        cone = torch.exp(((lv @ fwd) * inv - 1.0) / 0.015)
-        ndl = ((normal * lv).sum(1) * -inv).clamp(min=0)
+        lf = torch.add(lv[0] * float(fwd[0]), lv[2], alpha=float(fwd[2]))  # fwd has no y
+        cone = torch.exp((lf * inv - 1.0) / 0.015)
+        nlv = torch.addcmul(torch.addcmul(normal[0] * lv[0], normal[1], lv[1]), normal[2], lv[2])
+        ndl = (nlv * -inv).clamp(min=0)
         return 60.0 * cone * ndl / (dist2 + 2.0)
 
     def _ground_albedo(self, X, t, dn, fx):
         f32 = dict(dtype=torch.float32, device=self.dev)
         x, z = X[:, 0], X[:, 2]
-        s = self._lookup(self.g_s, x, z)
-        lat = self._lookup(self.g_lat, x, z)
+        s, lat = self._sample(self.g_s_lat, x, z)
         al = lat.abs()
         # Pixel footprint on the ground (m): grows with distance and at grazing angles.
         # (t / fx is the footprint across the ray; the ground is seen at 1 / |cos| more.)
@@ -641,8 +677,9 @@ class Renderer:
         return col
 
     def _prim_albedo(self, c, pi, t, dn, fx):
-        """Albedo, emission and world normal (each (n, 3)) of primitive pixels ``pi``, which
-        are sorted by material (:data:`_MAT_ORDER`) so that each material is one slice."""
+        """Albedo and emission (each (n, 3)) and world normal (3 vectors (n,)) of primitive
+        pixels ``pi``, which are sorted by material (:data:`_MAT_ORDER`) so that each material
+        is one slice."""
         f32 = dict(dtype=torch.float32, device=self.dev)
         idx = c["idx"]
         pid = c["pid"].index_select(0, pi)
@@ -655,37 +692,45 @@ class Renderer:
         # each gathered in one go as rows (C, n): every component is a contiguous vector, and
         # the (n, 3) views below (q, half, colour) have contiguous columns.
         Rp_all = torch.tensor(c["Tp"][idx, :3, :3].reshape(-1, 9), **f32)
-        fr = torch.cat([c["A"].reshape(-1, 9), c["ol"], Rp_all], 1).T.contiguous().index_select(1, loc)
-        const = self.prim_const_rows.index_select(1, pid)
+        fr = _gather_cols(torch.cat([c["A"].reshape(-1, 9), c["ol"], Rp_all], 1).T.contiguous(), loc)
+        const = _gather_cols(self.prim_const_rows, pid)
         half, color = const[0:3].T, const[3:6].T
         seed, kind, mat = const[6], const[7].long(), const[8].long()
         seg = _material_slices(self.mat_rank_t.index_select(0, mat))
-        xn = self.dc[:, 0].index_select(0, pi)
-        yn = self.dc[:, 1].index_select(0, pi)
+        xn = self.dcT[0].index_select(0, pi)
+        yn = self.dcT[1].index_select(0, pi)
         dl = torch.stack([torch.addcmul(torch.addcmul(fr[3 * j + 2], fr[3 * j], xn), fr[3 * j + 1], yn)
                           for j in range(3)])
         q = torch.addcmul(fr[9:12], t[None], dl).T  # local hit point (n, 3)
-        # Local normals: the box face; cylinder side or cap; sphere radial.
-        rel = q.abs() / half.clamp(min=1e-6)
-        axis = rel.argmax(1)
+        # The dominant axis of |q| / half, component-wise (argmax over the stride-n rows of
+        # q was several times slower); ties go to the lower axis, as with argmax.
+        hc = const[0:3].clamp(min=1e-6)
+        r0, r1, r2 = (q[:, k].abs() / hc[k] for k in range(3))
+        ax1 = r1 > r0
+        ax2 = r2 > torch.maximum(r0, r1)
+        axis = torch.where(ax2, 2, ax1.to(torch.int64))
         box = kind == BOX
-        nl = torch.zeros_like(q).scatter(1, axis[:, None], torch.sign(q.gather(1, axis[:, None])))
-        cap = (q[:, 1].abs() >= half[:, 1] - 1e-4)
-        ci = _nonzero(kind == CYLINDER)
-        if len(ci):
-            qc = q.index_select(0, ci)
-            radial = qc * torch.tensor([1.0, 0.0, 1.0], **f32)
-            radial = radial / radial.norm(dim=1, keepdim=True).clamp(min=1e-6)
-            capn = qc.sign() * torch.tensor([0.0, 1.0, 0.0], **f32)
-            nl.index_copy_(0, ci, torch.where(cap.index_select(0, ci)[:, None], capn, radial))
-        si = _nonzero(kind == SPHERE)
-        if len(si):
-            qs = q.index_select(0, si)
-            nl.index_copy_(0, si, qs / qs.norm(dim=1, keepdim=True).clamp(min=1e-6))
-        nx_, ny_, nz_ = nl[:, 0], nl[:, 1], nl[:, 2]
+        # Local normals, one vector per component: the box face (the sign of q on the dominant
+        # axis); cylinder side (radial) or cap; sphere radial.
+        q0, q1, q2 = q.T
+        sq = q.T.sign()
+        z = torch.zeros_like(r0)
+        nl = [torch.where(~(ax1 | ax2), sq[0], z), torch.where(ax1 & ~ax2, sq[1], z), torch.where(ax2, sq[2], z)]
+        cap = (q1.abs() >= half[:, 1] - 1e-4)
+        cyl = kind == CYLINDER
+        if bool(cyl.any()):
+            rr = torch.sqrt(q0 * q0 + q2 * q2).clamp(min=1e-6)
+            side = cyl & ~cap
+            nl = [torch.where(side, q0 / rr, torch.where(cyl, z, nl[0])),
+                  torch.where(cyl & cap, sq[1], torch.where(cyl, z, nl[1])),
+                  torch.where(side, q2 / rr, torch.where(cyl, z, nl[2]))]
+        sph = kind == SPHERE
+        if bool(sph.any()):
+            rs = torch.sqrt(q0 * q0 + q1 * q1 + q2 * q2).clamp(min=1e-6)
+            nl = [torch.where(sph, qk / rs, nk) for qk, nk in zip((q0, q1, q2), nl, strict=True)]
+        nx_, ny_, nz_ = nl
         nrm = [torch.addcmul(torch.addcmul(fr[12 + 3 * j] * nx_, fr[13 + 3 * j], ny_), fr[14 + 3 * j], nz_)
                for j in range(3)]  # R_p nl
-        normal = torch.stack(nrm, 1)
         ndv = torch.addcmul(torch.addcmul(nrm[0] * dn[:, 0], nrm[1], dn[:, 1]), nrm[2], dn[:, 2]).abs().clamp(min=0.1)
         fp = (t / fx / ndv).clamp(min=1e-3)
 
@@ -796,7 +841,7 @@ class Renderer:
             n = self._fbm(qj[:, 0] + 0.7 * qj[:, 2], qj[:, 1] - 0.3 * qj[:, 2], fj, (1.2, 0.45, 0.15), seed[j])
             n2 = self._fbm(qj[:, 2] - 0.5 * qj[:, 0], qj[:, 1] * 1.3, fj, (0.7, 0.25), seed[j] + 5)
             alb[j] = color[j] * (0.75 + 0.45 * n + 0.3 * n2)[:, None].clamp(min=0.2)
-        return alb.clamp(min=0), emit, normal
+        return alb.clamp(min=0), emit, nrm
 
 
 # Material order of the primitive pixels in shading: the materials shaded together are adjacent.
@@ -830,6 +875,20 @@ def _nonzero(mask: torch.Tensor) -> torch.Tensor:
     if mask.device.type == "cpu":
         return torch.from_numpy(np.flatnonzero(mask.numpy()))
     return torch.nonzero(mask).squeeze(1)
+
+
+def _gather_rows(rows: list, idx: torch.Tensor) -> torch.Tensor:
+    """The entries ``idx`` (n,) of 3 vectors, as an (n, 3) view with contiguous columns."""
+    return torch.stack([r.index_select(0, idx) for r in rows]).T
+
+
+def _gather_cols(rows: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``rows.index_select(1, idx)`` for (C, K) ``rows``, one row at a time (a 1-D gather per
+    row beats the strided gather along dim 1 on the CPU)."""
+    out = rows.new_empty((rows.shape[0], len(idx)))
+    for r in range(rows.shape[0]):
+        torch.index_select(rows[r], 0, idx, out=out[r])
+    return out
 
 
 def _mod_exact(x: torch.Tensor, m: float) -> torch.Tensor:
