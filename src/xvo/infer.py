@@ -23,7 +23,7 @@ import numpy as np
 
 from .errors import InputError
 from .fileio import atomic_path
-from .geometry import integrate_relative
+from .geometry import integrate_relative, rebase
 from .layout import IMAGE_EXTS, read_image, read_sequence
 from .trajectory import write_kitti, write_tum
 
@@ -112,11 +112,16 @@ def read_frames(files: Iterable[Path]) -> Iterator[np.ndarray]:
         yield img
 
 
+def sequence_frames(root: str | Path, seq: str) -> tuple[list[Path], np.ndarray]:
+    """Frame files and times (s) of sequence ``seq`` of a dataset in the common layout (validated)."""
+    info = read_sequence(root, seq)
+    return [info.frame_path(i) for i in range(info.num_frames)], info.times
+
+
 def predict_sequence(model, root: str | Path, seq: str, batch_size: int = 8, progress: bool = False) -> TrajectoryPrediction:
     """Predict sequence ``seq`` of a dataset in the common layout."""
-    info = read_sequence(root, seq)
-    files = [info.frame_path(i) for i in range(info.num_frames)]
-    return predict_frames(model, read_frames(files), batch_size, progress, total=len(files), times=info.times)
+    files, times = sequence_frames(root, seq)
+    return predict_frames(model, read_frames(files), batch_size, progress, total=len(files), times=times)
 
 
 def write_prediction(pred: TrajectoryPrediction, out_dir: str | Path, name: str = "trajectory",
@@ -152,7 +157,7 @@ def plot_prediction(pred: TrajectoryPrediction, path: str | Path, gt: np.ndarray
     ax = axes[0]
     p = pred.poses[:, :3, 3]
     if gt is not None:
-        g = gt[:, :3, 3]
+        g = rebase(gt)[:, :3, 3]  # the prediction starts at the identity
         ax.plot(g[:, 0], g[:, 2], "k--", lw=1.2, label="ground truth")
     ax.plot(p[:, 0], p[:, 2], color="0.6", lw=0.8)
     sc = ax.scatter(p[1:, 0], p[1:, 2], c=pred.entropy, s=8, cmap="viridis_r", label="prediction")

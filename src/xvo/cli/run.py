@@ -31,8 +31,13 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from ..errors import InputError
-    from ..infer import image_folder_frames, predict_frames, read_frames, write_prediction
-    from ..layout import read_sequence
+    from ..infer import (
+        image_folder_frames,
+        predict_frames,
+        read_frames,
+        sequence_frames,
+        write_prediction,
+    )
     from ..model import XVO
     from ..train.trainer import resolve_device
 
@@ -43,16 +48,14 @@ def run(args: argparse.Namespace) -> int:
     model = XVO.from_pretrained(args.model).to(resolve_device(args.device)).eval()
     times = None
     if src.is_dir() and (src / "image_2").is_dir():
-        info = read_sequence(src.parent.parent, src.name)
-        files, times = [info.frame_path(i) for i in range(info.num_frames)], info.times
+        files, times = sequence_frames(src.parent.parent, src.name)
     elif src.is_dir():
         files = image_folder_frames(src)
     else:
         from ..data.ingest import IngestOptions, ingest_video
 
         res = ingest_video(src, out / "frames", seq="video", options=IngestOptions(fps=args.fps, max_side=args.max_side))
-        info = read_sequence(out / "frames", res.seq)
-        files, times = [info.frame_path(i) for i in range(info.num_frames)], info.times
+        files, times = sequence_frames(out / "frames", res.seq)
     pred = predict_frames(model, read_frames(files), batch_size=args.batch, progress=True, total=len(files), times=times)
     gt = None
     if args.gt:
