@@ -1,4 +1,6 @@
-"""Atomic file writes: a killed job never leaves a half-written file behind."""
+"""File access for every command: atomic writes (a killed job never leaves a half-written file
+behind) and checked reads (a file that cannot be read or decoded is an :class:`InputError`
+naming it, never a traceback)."""
 
 from __future__ import annotations
 
@@ -9,6 +11,8 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
+
+from .errors import InputError
 
 
 def _current_umask() -> int:
@@ -52,3 +56,103 @@ def write_text_atomic(path: str | Path, text: str) -> None:
 
 def write_json_atomic(path: str | Path, obj: Any) -> None:
     write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+# --------------------------------------------------------------------------- checked reads
+
+
+def _os_reason(e: OSError) -> str:
+    if isinstance(e, PermissionError):
+        return "permission denied"
+    if isinstance(e, IsADirectoryError):
+        return "is a folder, not a file"
+    if isinstance(e, FileNotFoundError):
+        return "no such file"
+    return e.strerror or type(e).__name__
+
+
+def read_bytes(path: str | Path, what: str = "file") -> bytes:
+    """The bytes of ``path``; a missing, unreadable or folder path is an :class:`InputError`."""
+    path = Path(path)
+    try:
+        return path.read_bytes()
+    except OSError as e:
+        raise InputError(f"cannot read {what}: {_os_reason(e)}", path) from None
+
+
+def read_text(path: str | Path, what: str = "text file") -> str:
+    """``path`` decoded as UTF-8 (newlines normalised to ``\\n``).
+
+    Raises :class:`InputError` naming the file (and the line of the first undecodable byte) for
+    binary content, and for a missing, unreadable (permissions) or folder path.
+
+    >>> import tempfile, pathlib
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "t.txt"
+    >>> _ = p.write_bytes(b"ok\\n\\xff\\n")
+    >>> try:
+    ...     read_text(p, "times.txt")
+    ... except InputError as e:
+    ...     print(str(e).split(": ", 1)[1])
+    not UTF-8 text (byte 0xff at offset 3): not a valid times.txt
+    """
+    path = Path(path)
+    data = read_bytes(path, what)
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = data.count(b"\n", 0, e.start) + 1
+        raise InputError(f"not UTF-8 text (byte 0x{data[e.start]:02x} at offset {e.start}): not a valid {what}",
+                         path, line) from None
+    return text.replace("\r\n", "\n").replace("\r", "\n")
+
+
+def read_json(path: str | Path, what: str = "JSON file", expect: type | None = None) -> Any:
+    """Parse ``path`` as JSON; with ``expect`` (``dict`` or ``list``) the top level must be one.
+
+    Every failure (unreadable, not UTF-8, invalid or too deeply nested JSON, wrong top-level
+    type) is an :class:`InputError` naming the file and, where known, the line."""
+    path = Path(path)
+    text = read_text(path, what)
+    try:
+        obj = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise InputError(f"invalid JSON ({e.msg}, column {e.colno}): not a valid {what}", path, e.lineno) from None
+    except RecursionError:
+        raise InputError(f"JSON nested too deeply: not a valid {what}", path) from None
+    if expect is not None and not isinstance(obj, expect):
+        want = {dict: "a JSON object", list: "a JSON array"}.get(expect, expect.__name__)
+        raise InputError(f"expected {want} at the top level, got {_json_type(obj)}: not a valid {what}", path)
+    return obj
+
+
+def _json_type(obj: Any) -> str:
+    return {dict: "an object", list: "an array", str: "a string", bool: "a boolean", type(None): "null",
+            int: "a number", float: "a number"}.get(type(obj), type(obj).__name__)
+
+
+# --------------------------------------------------------------------------- output folders
+
+
+def check_out_dir(path: str | Path, flag: str = "--out") -> Path:
+    """Check that ``path`` can be the output folder of a command, without creating anything.
+
+    Raises :class:`InputError` when ``path`` (or a folder above it) is an existing file, or when
+    the nearest existing folder is not writable. Returns ``Path(path)``."""
+    p = Path(path)
+    if str(path) == "":
+        raise InputError(f"{flag}: empty path")
+    if p.exists() and not p.is_dir():
+        raise InputError(f"{flag} must be a folder, but a file is there", p)
+    probe = p
+    while not probe.exists():
+        if probe.is_symlink():
+            raise InputError(f"{flag}: {probe} is a broken symbolic link", p)
+        parent = probe.parent
+        if parent == probe:
+            break
+        probe = parent
+    if probe.exists() and not probe.is_dir():
+        raise InputError(f"{flag}: {probe} is a file, so no folder can be made inside it", p)
+    if probe.exists() and not os.access(probe, os.W_OK | os.X_OK):
+        raise InputError(f"{flag}: {'folder' if probe == p else probe} is not writable (permission denied)", p)
+    return p

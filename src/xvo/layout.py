@@ -19,7 +19,6 @@ Absent optional parts mean "no label", never "zero label". All writers are atomi
 
 from __future__ import annotations
 
-import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from .errors import InputError, MissingFileError
-from .fileio import atomic_path, write_json_atomic, write_text_atomic
+from .fileio import atomic_path, read_json, read_text, write_json_atomic, write_text_atomic
 from .trajectory import read_kitti, write_kitti
 
 AUDIO_RATE = 44100
@@ -38,6 +37,50 @@ DEPTH_SCALE = 256.0
 FLOW_SCALE = 64.0
 FLOW_OFFSET = 2**15
 _FRAME_RE = re.compile(r"^(\d{6})\.(png|jpg|jpeg)$", re.IGNORECASE)
+MAX_NAME_BYTES = 200
+
+
+def name_problem(name: object) -> str | None:
+    """Why ``name`` cannot be a sequence (or other single folder) name, or None when it can.
+
+    A name is one path component: not empty, not ``.`` or ``..``, no ``/`` or ``\\``, no NUL or
+    other control character, not starting with ``.`` (hidden; the temporary files of atomic
+    writes and ``.ingest-tmp`` start with one), at most 200 bytes of UTF-8."""
+    if not isinstance(name, str):
+        return f"a name must be a string, got {type(name).__name__}"
+    if name == "":
+        return "empty name"
+    if name in (".", ".."):
+        return f"{name!r} is not a folder name"
+    if "/" in name or "\\" in name:
+        return "contains a path separator"
+    if any(ord(c) < 32 or ord(c) == 127 for c in name):
+        return "contains a control character"
+    if name.startswith("."):
+        return "starts with '.'"
+    if name != name.strip():
+        return "starts or ends with white space"
+    if len(name.encode("utf-8", "surrogateescape")) > MAX_NAME_BYTES:
+        return f"longer than {MAX_NAME_BYTES} bytes"
+    return None
+
+
+def check_name(name: object, what: str = "sequence name", path: str | Path | None = None,
+               line: int | None = None) -> str:
+    """Return ``name`` when it is a safe single folder name (:func:`name_problem`), else raise
+    :class:`InputError` naming ``path`` (the file the name came from) and ``line``.
+
+    >>> check_name("scene-0061")
+    'scene-0061'
+    >>> check_name("../../victim", "scene name", "scene.json")
+    Traceback (most recent call last):
+    ...
+    xvo.errors.InputError: scene.json: scene name '../../victim' cannot be used as a folder name (contains a path separator)
+    """
+    problem = name_problem(name)
+    if problem is not None:
+        raise InputError(f"{what} {name!r} cannot be used as a folder name ({problem})", path, line)
+    return name  # type: ignore[return-value]
 
 
 def frame_name(index: int, ext: str = ".png") -> str:
@@ -51,6 +94,9 @@ class SequencePaths:
 
     root: Path
     seq: str
+
+    def __post_init__(self) -> None:
+        check_name(self.seq)  # nothing is ever read or written outside <root>/sequences/<seq>
 
     @property
     def dir(self) -> Path:
@@ -241,7 +287,7 @@ def read_times(path: str | Path) -> np.ndarray:
     if not path.is_file():
         raise InputError("missing times.txt", path)
     values = []
-    for i, line in enumerate(path.read_text().splitlines(), 1):
+    for i, line in enumerate(read_text(path, "times.txt").splitlines(), 1):
         s = line.strip()
         if not s:
             continue
@@ -270,23 +316,35 @@ def write_calib(path: str | Path, K: np.ndarray) -> None:
 
 
 def read_calib(path: str | Path) -> np.ndarray:
-    """calib.txt -> K (3, 3) from the P2 line (or P0 when there is no P2)."""
+    """calib.txt -> K (3, 3) from the P2 line (or P0 when there is no P2).
+
+    Every non-blank line must be ``KEY: numbers`` (finite); a ``P<k>`` line holds 12 numbers and
+    its K must look like intrinsics (fx, fy > 0, last row 0 0 1): errors name the file and line."""
     path = Path(path)
-    rows: dict[str, np.ndarray] = {}
-    for i, line in enumerate(path.read_text().splitlines(), 1):
-        if ":" not in line:
+    rows: dict[str, tuple[np.ndarray, int]] = {}
+    for i, line in enumerate(read_text(path, "calib.txt").splitlines(), 1):
+        if not line.strip():
             continue
+        if ":" not in line:
+            raise InputError(f"expected 'KEY: numbers' (e.g. 'P2: 12 numbers'), got {line.strip()[:40]!r}", path, i)
         key, rest = line.split(":", 1)
+        key = key.strip()
         try:
             vals = np.array(rest.split(), dtype=np.float64)
         except ValueError:
             raise InputError(f"not numbers after {key}:", path, i) from None
-        if key.strip().startswith("P") and vals.size != 12:
-            raise InputError(f"{key.strip()} needs 12 numbers, found {vals.size}", path, i)
-        rows[key.strip()] = vals
+        if not np.isfinite(vals).all():
+            raise InputError(f"{key}: NaN or infinite value", path, i)
+        if re.fullmatch(r"P\d", key):
+            if vals.size != 12:
+                raise InputError(f"{key} needs 12 numbers, found {vals.size}", path, i)
+            K = vals.reshape(3, 4)[:, :3]
+            if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1]) and K[1, 0] == 0):
+                raise InputError(f"{key} is not a camera matrix (needs fx, fy > 0 and last row 0 0 1 | tz)", path, i)
+        rows[key] = (vals, i)
     for key in ("P2", "P0"):
         if key in rows:
-            return rows[key].reshape(3, 4)[:, :3].copy()
+            return rows[key][0].reshape(3, 4)[:, :3].copy()
     raise InputError("no P2 (or P0) line", path)
 
 
@@ -345,11 +403,9 @@ def write_meta(path: str | Path, meta: dict[str, Any]) -> None:
 
 
 def read_meta(path: str | Path) -> dict[str, Any]:
-    path = Path(path)
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError(f"invalid JSON ({e.msg})", path, e.lineno) from None
+    """meta.json -> dict; an unreadable file, invalid JSON or anything but an object is an
+    :class:`InputError` naming the file."""
+    return read_json(path, "meta.json", expect=dict)
 
 
 # --------------------------------------------------------------------------- sequences
@@ -384,7 +440,10 @@ def list_sequences(root: str | Path) -> list[str]:
     d = Path(root) / "sequences"
     if not d.is_dir():
         raise MissingFileError(f"{d}: not a dataset root (expected a 'sequences/' folder)")
-    return sorted(p.name for p in d.iterdir() if p.is_dir())
+    try:
+        return sorted(p.name for p in d.iterdir() if p.is_dir() and name_problem(p.name) is None)
+    except PermissionError:
+        raise InputError("cannot list sequences: permission denied", d) from None
 
 
 def _frame_indices(folder: Path) -> tuple[list[int], str]:
@@ -440,6 +499,9 @@ def read_sequence(root: str | Path, seq: str, require_poses: bool = False) -> Se
     elif require_poses:
         raise InputError(f"sequence {seq}: no pose file (labelled data needs one)", paths.poses)
     meta = read_meta(paths.meta) if paths.meta.is_file() else {}
+    has_calib = paths.calib.is_file()
+    if has_calib:
+        read_calib(paths.calib)  # garbage is an error here, not later in training
     return SequenceInfo(
         paths=paths,
         num_frames=n,
@@ -450,7 +512,7 @@ def read_sequence(root: str | Path, seq: str, require_poses: bool = False) -> Se
         has_mask=_check_label_dir(paths.mask_dir, n, seq, "mask", n),
         has_depth=_check_label_dir(paths.depth_dir, n, seq, "depth", n),
         has_flow=_check_label_dir(paths.flow_dir, n, seq, "flow", n - 1),
-        has_calib=paths.calib.is_file(),
+        has_calib=has_calib,
         meta=meta,
     )
 

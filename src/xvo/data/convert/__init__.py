@@ -4,21 +4,26 @@
 - :mod:`.nuscenes`: nuScenes CAM_FRONT key frames and sweeps from the devkit's JSON tables.
 - :mod:`.argoverse2`: Argoverse 2 sensor logs (a ring or stereo camera), subsampled to 10 Hz.
 
-Every converter writes ``meta.json`` last: it marks a complete sequence, so an interrupted
-conversion resumes (complete sequences are skipped, incomplete ones redone).
+Every converter writes ``meta.json`` twice: first ``{"complete": false, "producer": ...}`` when
+it starts a sequence, last the full record with ``"complete": true``. A complete sequence is
+skipped on a rerun, an incomplete one *of this converter* is redone; a folder the converter did
+not write is never deleted (the run stops with an error instead). Every name that becomes a path
+(scene names, log ids, sequence names, a table's file names) is checked first: nothing outside
+``--out`` is written or removed, and nothing outside ``--dataroot`` is read through a table.
 """
 
 from __future__ import annotations
 
 import os
 import shutil
-from pathlib import Path
+from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Any
 
 import numpy as np
 
+from ... import __version__
 from ...errors import InputError
-from ...layout import SequencePaths, read_meta
+from ...layout import SequencePaths, check_name, read_meta, write_meta
 
 LINK_MODES = ("symlink", "hardlink", "copy")
 
@@ -56,14 +61,46 @@ def is_complete(out_root: Path, seq: str, source: str) -> bool:
     return False
 
 
-def start_sequence(out_root: Path, seq: str) -> SequencePaths:
-    """Clear what an interrupted run left of ``seq`` and return its paths."""
-    paths = SequencePaths(out_root, seq)
-    if paths.dir.exists():
-        shutil.rmtree(paths.dir)
-    paths.poses.unlink(missing_ok=True)
-    paths.image_dir.mkdir(parents=True)
+def start_sequence(out_root: Path, seq: str, producer: str, source_id: str) -> SequencePaths:
+    """Clear what an interrupted run of ``producer`` left of ``seq``, mark the sequence as
+    started (an incomplete meta.json) and return its paths.
+
+    Raises :class:`InputError` rather than delete a folder (or pose file) that ``producer`` did
+    not write: only an incomplete sequence whose meta.json names ``producer`` (or an empty
+    folder) is removed."""
+    paths = SequencePaths(out_root, check_name(seq))
+    if paths.dir.is_symlink() or (paths.dir.exists() and not paths.dir.is_dir()):
+        raise InputError(f"sequence {seq}: not a folder; refusing to replace it (use another --out)", paths.dir)
+    if paths.dir.is_dir():
+        meta = read_meta(paths.meta) if paths.meta.is_file() else {}
+        if meta.get("producer") == producer:
+            shutil.rmtree(paths.dir)
+        elif not any(paths.dir.iterdir()):
+            paths.dir.rmdir()
+        else:
+            raise InputError(f"sequence {seq} exists and was not written by {producer}; refusing to delete it "
+                             "(use another --out)", paths.dir)
+        paths.poses.unlink(missing_ok=True)  # the pose file of our own interrupted sequence
+    elif paths.poses.exists() or paths.poses.is_symlink():
+        raise InputError(f"sequence {seq}: a pose file is there without its sequence; refusing to overwrite it "
+                         "(use another --out)", paths.poses)
+    paths.dir.mkdir(parents=True)
+    write_meta(paths.meta, {"producer": producer, "version": __version__, "source_id": source_id, "complete": False})
+    paths.image_dir.mkdir()
     return paths
+
+
+def source_file(dataroot: Path, name: object, table: Path, where: str) -> Path:
+    """``dataroot / name`` for a file name read from a dataset table; ``name`` must be a relative
+    path that stays inside ``dataroot`` (no absolute path, drive, ``..`` or backslash)."""
+    if not isinstance(name, str) or not name:
+        raise InputError(f"{where}: expected a file name (a non-empty string), got {name!r}", table)
+    parts = PurePosixPath(name).parts
+    if (PurePosixPath(name).is_absolute() or PureWindowsPath(name).drive or "\\" in name or "\x00" in name
+            or ".." in parts):
+        raise InputError(f"{where}: file name {name!r} must be a relative path inside --dataroot "
+                         "(no absolute path, '..' or backslash)", table)
+    return dataroot.joinpath(*parts)
 
 
 def drop_repeated_times(times: np.ndarray) -> np.ndarray:
@@ -81,3 +118,4 @@ def require_fields(record: Any, fields: tuple[str, ...], path: Path, where: str)
     missing = [f for f in fields if f not in record]
     if missing:
         raise InputError(f"{where}: missing field(s) {missing} (expected {list(fields)})", path)
+

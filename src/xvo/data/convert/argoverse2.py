@@ -29,14 +29,24 @@ import numpy as np
 
 from ... import __version__
 from ...errors import InputError, MissingFileError, XvoError
+from ...fileio import check_out_dir
 from ...geometry import make_pose, quaternion_to_rotation, rebase
-from ...layout import frame_name, write_calib, write_meta, write_poses, write_times
+from ...layout import (
+    check_name,
+    frame_name,
+    name_problem,
+    write_calib,
+    write_meta,
+    write_poses,
+    write_times,
+)
 from ..sampling import select_nearest
 from . import is_complete, place_file, start_sequence
 
 POSE_COLUMNS = ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")
 EXTRINSIC_COLUMNS = ("sensor_name", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")
 INTRINSIC_COLUMNS = ("sensor_name", "fx_px", "fy_px", "cx_px", "cy_px", "width_px", "height_px")
+PRODUCER = "xvo convert argoverse2"
 CAMERAS = ("ring_front_center", "ring_front_left", "ring_front_right", "ring_rear_left", "ring_rear_right",
            "ring_side_left", "ring_side_right", "stereo_front_left", "stereo_front_right")
 
@@ -110,7 +120,7 @@ def list_logs(dataroot: str | Path, split: str) -> list[str]:
     d = Path(dataroot) / split
     if not d.is_dir():
         raise MissingFileError(f"{d}: no such Argoverse 2 split folder (--dataroot holds train/, val/, test/)")
-    return sorted(p.name for p in d.iterdir() if p.is_dir() and (p / "sensors").is_dir())
+    return sorted(p.name for p in d.iterdir() if p.is_dir() and (p / "sensors").is_dir() and name_problem(p.name) is None)
 
 
 def camera_track(log_dir: Path, camera: str = "ring_front_center", fps: float = 10.0) -> dict[str, Any]:
@@ -164,9 +174,9 @@ def convert_argoverse2(dataroot: str | Path, out: str | Path, split: str = "test
 
     if camera not in CAMERAS:
         raise InputError(f"unknown camera {camera!r}; choose from {', '.join(CAMERAS)}")
-    out = Path(out)
+    out = check_out_dir(out)
     available = list_logs(dataroot, split)
-    names = list(logs) if logs else available
+    names = [check_name(n, "--logs: log id") for n in logs] if logs else available
     missing = sorted(set(names) - set(available))
     if missing:
         raise InputError(f"no such log(s) {missing[:10]} in split {split}", Path(dataroot) / split)
@@ -177,14 +187,14 @@ def convert_argoverse2(dataroot: str | Path, out: str | Path, split: str = "test
         if not overwrite and is_complete(out, log_id, source_id):
             continue
         track = camera_track(log_dir, camera, fps)
-        paths = start_sequence(out, log_id)
+        paths = start_sequence(out, log_id, PRODUCER, source_id)
         for i, img in enumerate(track["images"]):
             place_file(img, paths.image_dir / frame_name(i, img.suffix.lower()), mode)
         write_times(paths.times, track["times"])
         write_calib(paths.calib, track["K"])
         write_poses(out, log_id, track["poses"])
         write_meta(paths.meta, {
-            "source": "argoverse2", "source_id": source_id, "producer": "xvo convert argoverse2", "version": __version__,
+            "source": "argoverse2", "source_id": source_id, "producer": PRODUCER, "version": __version__,
             "split": split, "log_id": log_id, "camera": camera, "fps": float(fps), "frames": len(track["images"]),
             "source_frames": track["source_frames"], "dropped_outside_poses": track["dropped_outside_poses"],
             "resolution": track["resolution"], "start_timestamp_ns": track["start_ns"],

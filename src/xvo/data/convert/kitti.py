@@ -8,34 +8,41 @@ validates a download; :func:`convert_kitti` writes a *view* (symlinks by default
 
 from __future__ import annotations
 
-import shutil
 from collections.abc import Sequence
 from pathlib import Path
 
 from ... import __version__
 from ...errors import InputError
+from ...fileio import check_out_dir
 from ...layout import (
     SequenceInfo,
     SequencePaths,
+    check_name,
     list_sequences,
+    read_calib,
     read_image,
     read_sequence,
     write_meta,
 )
-from . import is_complete, place_file
+from . import is_complete, place_file, start_sequence
 
 KITTI_FPS = 10.0
+PRODUCER = "xvo convert kitti"
+
+
+def _names(root: Path, seqs: Sequence[str] | None) -> list[str]:
+    names = [check_name(s, "--seqs: sequence name") for s in seqs] if seqs else list_sequences(root)
+    missing = [s for s in names if not (root / "sequences" / s).is_dir()]
+    if missing:
+        raise InputError(f"no such KITTI sequence(s) {missing}", root / "sequences")
+    return names
 
 
 def check_kitti(dataroot: str | Path, seqs: Sequence[str] | None = None) -> list[SequenceInfo]:
     """Validate KITTI odometry sequences in place (frames contiguous, one time and one pose per
     frame); returns what each holds. Errors name the sequence and file."""
     root = Path(dataroot)
-    names = list(seqs) if seqs else list_sequences(root)
-    missing = [s for s in names if not (root / "sequences" / s).is_dir()]
-    if missing:
-        raise InputError(f"no such KITTI sequence(s) {missing}", root / "sequences")
-    return [read_sequence(root, s) for s in names]
+    return [read_sequence(root, s) for s in _names(root, seqs)]
 
 
 def convert_kitti(dataroot: str | Path, out: str | Path, seqs: Sequence[str] | None = None, camera: str = "image_2",
@@ -43,11 +50,12 @@ def convert_kitti(dataroot: str | Path, out: str | Path, seqs: Sequence[str] | N
     """Write a view of KITTI odometry at ``out``: ``image_2`` taken from ``camera`` (image_0 ...
     image_3), times, calib and poses (from ``poses_dir``, default ``dataroot/poses``) placed by
     ``mode`` (symlink, hardlink or copy), plus meta.json. Returns the sequences written."""
-    root, out = Path(dataroot), Path(out)
+    root, out = Path(dataroot), check_out_dir(out)
     if root.resolve() == out.resolve():
         raise InputError("--out must differ from --dataroot (KITTI is read in place; no conversion needed)", out)
+    check_name(camera, "--camera: camera folder")
     pdir = Path(poses_dir) if poses_dir else root / "poses"
-    names = list(seqs) if seqs else list_sequences(root)
+    names = _names(root, seqs)
     written = []
     for seq in names:
         src = SequencePaths(root, seq)
@@ -57,10 +65,9 @@ def convert_kitti(dataroot: str | Path, out: str | Path, seqs: Sequence[str] | N
         source_id = f"kitti:{src.dir.resolve()}:{camera}"
         if not overwrite and is_complete(out, seq, source_id):
             continue
-        dst = SequencePaths(out, seq)
-        if dst.dir.exists():
-            shutil.rmtree(dst.dir)
-        dst.dir.mkdir(parents=True)
+        if src.calib.is_file():
+            read_calib(src.calib)  # garbage calib.txt is an error naming the file and line
+        dst = start_sequence(out, seq, PRODUCER, source_id)
         frames = sorted(p for p in cam_dir.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
         for f in frames:
             place_file(f, dst.image_dir / f.name, mode)
@@ -68,13 +75,12 @@ def convert_kitti(dataroot: str | Path, out: str | Path, seqs: Sequence[str] | N
             if (src.dir / name).is_file():
                 place_file(src.dir / name, dst.dir / name, mode)
         pose_file = pdir / f"{seq}.txt"
-        dst.poses.unlink(missing_ok=True)
         if pose_file.is_file():
             place_file(pose_file, dst.poses, "copy")
         info = read_sequence(out, seq)  # validates the view: counts, contiguity, times
         h, w = read_image(info.frame_path(0)).shape[:2]
         write_meta(dst.meta, {
-            "source": "kitti", "source_id": source_id, "producer": "xvo convert kitti", "version": __version__,
+            "source": "kitti", "source_id": source_id, "producer": PRODUCER, "version": __version__,
             "sequence": seq, "camera": camera, "frames": info.num_frames, "fps": KITTI_FPS,
             "resolution": [w, h], "poses": info.poses is not None, "audio": False, "link": mode, "complete": True,
         })

@@ -15,7 +15,7 @@ shapely, pycocotools and more, and offers nothing needed here beyond these joins
 
 from __future__ import annotations
 
-import json
+import math
 from collections import defaultdict
 from collections.abc import Sequence
 from pathlib import Path
@@ -25,9 +25,20 @@ import numpy as np
 
 from ... import __version__
 from ...errors import InputError, MissingFileError
+from ...fileio import check_out_dir, read_json
 from ...geometry import make_pose, quaternion_to_rotation, rebase
-from ...layout import frame_name, write_calib, write_meta, write_poses, write_times
-from . import drop_repeated_times, is_complete, place_file, require_fields, start_sequence
+from ...layout import check_name, frame_name, write_calib, write_meta, write_poses, write_times
+from . import (
+    drop_repeated_times,
+    is_complete,
+    place_file,
+    require_fields,
+    source_file,
+    start_sequence,
+)
+
+PRODUCER = "xvo convert nuscenes"
+MAX_COORDINATE_M = 1e7  # map coordinates beyond 10,000 km are corrupt
 
 CHANNEL = "CAM_FRONT"
 TABLES: dict[str, tuple[str, ...]] = {
@@ -40,6 +51,55 @@ TABLES: dict[str, tuple[str, ...]] = {
     "sensor": ("token", "channel", "modality"),
     "log": ("token", "location"),
 }
+OPTIONAL_INT_FIELDS = ("width", "height")
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _numbers(n: int):
+    def check(v: Any) -> str | None:
+        if isinstance(v, list) and len(v) == n and all(_is_number(x) for x in v):
+            return None
+        return f"a list of {n} finite numbers"
+    return check
+
+
+def _matrix_or_empty(v: Any) -> str | None:
+    if isinstance(v, list) and (v == [] or (len(v) == 3 and all(
+            isinstance(row, list) and len(row) == 3 and all(_is_number(x) for x in row) for row in v))):
+        return None
+    return "a 3 x 3 list of finite numbers (or [] for a sensor without intrinsics)"
+
+
+def _type(tp: type, label: str):
+    def check(v: Any) -> str | None:
+        ok = isinstance(v, tp) and not (tp is int and (isinstance(v, bool) or abs(v) >= 2**62))
+        return None if ok else label
+    return check
+
+
+_STR, _INT, _BOOL = _type(str, "a string"), _type(int, "an integer (below 2**62)"), _type(bool, "true or false")
+FIELD_TYPES = {
+    "timestamp": _INT, "nbr_samples": _INT, "is_key_frame": _BOOL,
+    "rotation": _numbers(4), "translation": _numbers(3), "camera_intrinsic": _matrix_or_empty,
+    "name": _STR, "filename": _STR, "channel": _STR, "modality": _STR, "location": _STR,
+}
+
+
+def check_types(record: dict[str, Any], fields: tuple[str, ...], path: Path, where: str) -> None:
+    """Every field of ``record`` has the devkit's type (tokens strings, timestamps integers in
+    microseconds, rotation 4 and translation 3 finite numbers, ...): else an :class:`InputError`
+    naming the file, the record and the field."""
+    for f in fields + tuple(k for k in OPTIONAL_INT_FIELDS if k in record):
+        check = FIELD_TYPES.get(f, _STR if f == "token" or f.endswith("_token") else _INT if f in OPTIONAL_INT_FIELDS else None)
+        if check is None:
+            continue
+        want = check(record[f])
+        if want is not None:
+            got = repr(record[f])
+            raise InputError(f"{where}: field '{f}' must be {want}, got {got[:60]}{'...' if len(got) > 60 else ''}", path)
 
 
 def load_table(version_dir: Path, name: str) -> list[dict[str, Any]]:
@@ -47,15 +107,11 @@ def load_table(version_dir: Path, name: str) -> list[dict[str, Any]]:
     path = version_dir / f"{name}.json"
     if not path.is_file():
         raise MissingFileError(f"{path}: nuScenes table missing (expected the devkit's {name}.json in {version_dir})")
-    try:
-        records = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError(f"invalid JSON ({e.msg})", path, e.lineno) from None
-    if not isinstance(records, list):
-        raise InputError(f"expected a JSON array of records, got {type(records).__name__}", path)
+    records = read_json(path, f"nuScenes {name}.json table", expect=list)
     fields = TABLES[name]
     for k, r in enumerate(records):
         require_fields(r, fields, path, f"record {k}")
+        check_types(r, fields, path, f"record {k}")
     return records
 
 
@@ -64,6 +120,9 @@ def _pose(rotation_wxyz: Sequence[float], translation: Sequence[float], path: Pa
     t = np.asarray(translation, dtype=np.float64)
     if q.shape != (4,) or t.shape != (3,) or not (np.isfinite(q).all() and np.isfinite(t).all()) or np.linalg.norm(q) < 1e-9:
         raise InputError(f"{where}: expected rotation [w, x, y, z] and translation [x, y, z], got {list(q)} {list(t)}", path)
+    if not 0.5 < np.linalg.norm(q) < 2.0 or np.abs(t).max() > MAX_COORDINATE_M:
+        raise InputError(f"{where}: rotation must be a unit quaternion and translation within {MAX_COORDINATE_M:g} m, "
+                         f"got {list(q)} {list(t)}", path)
     return make_pose(quaternion_to_rotation(q[[1, 2, 3, 0]]), t)
 
 
@@ -124,6 +183,19 @@ class NuScenesTables:
             chosen = [s for s in chosen if self.region(s) in set(regions)]
         return chosen
 
+    def check_names(self, scenes: Sequence[dict[str, Any]]) -> None:
+        """Every scene name must be a safe, unique folder name (before anything is written)."""
+        path = self.version_dir / "scene.json"
+        index = {id(s): k for k, s in enumerate(self.scenes)}
+        seen: dict[str, str] = {}
+        for s in scenes:
+            where = f"record {index.get(id(s), '?')}: field 'name'"
+            check_name(s["name"], f"{where}: scene name", path)
+            if s["name"] in seen:
+                raise InputError(f"{where}: scene name {s['name']!r} is used by scenes {seen[s['name']]} and "
+                                 f"{s['token']} (one folder each needed)", path)
+            seen[s["name"]] = s["token"]
+
     def camera_track(self, scene: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, list[Path], np.ndarray, list[dict]]:
         """(times (N,), camera-to-world poses (N, 4, 4) re-based, image paths, K (3, 3), records)."""
         recs = self.frames.get(scene["token"], [])
@@ -143,13 +215,17 @@ class NuScenesTables:
             T_ego_cam = _pose(cal["rotation"], cal["translation"], self.version_dir / "calibrated_sensor.json",
                               f"calibrated_sensor {cal['token']}")
             poses.append(T_world_ego @ T_ego_cam)
-            img = self.dataroot / r["filename"]
+            img = source_file(self.dataroot, r["filename"], self.version_dir / "sample_data.json",
+                              f"sample_data {r['token']}: field 'filename'")
             if not img.is_file():
                 raise InputError(f"scene {scene['name']}: image of sample_data {r['token']} is missing", img)
             paths.append(img)
-        K = np.asarray(self.calib[recs[0]["calibrated_sensor_token"]]["camera_intrinsic"], dtype=np.float64)
-        if K.shape != (3, 3):
-            raise InputError(f"camera_intrinsic must be 3 x 3, got shape {K.shape}", self.version_dir / "calibrated_sensor.json")
+        cal0 = self.calib[recs[0]["calibrated_sensor_token"]]
+        K = np.asarray(cal0["camera_intrinsic"], dtype=np.float64)  # types checked on loading
+        if K.shape != (3, 3) or not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1])):
+            raise InputError(f"calibrated_sensor {cal0['token']}: field 'camera_intrinsic' must be a 3 x 3 camera "
+                             f"matrix (fx, fy > 0, last row 0 0 1), got {cal0['camera_intrinsic']}",
+                             self.version_dir / "calibrated_sensor.json")
         times = (np.array([r["timestamp"] for r in recs], dtype=np.int64) - int(recs[0]["timestamp"])) / 1e6
         return times, rebase(np.stack(poses)), paths, K, recs
 
@@ -161,9 +237,10 @@ def convert_nuscenes(dataroot: str | Path, out: str | Path, version: str = "v1.0
     (complete ones from an earlier run are skipped)."""
     from tqdm import tqdm
 
-    out = Path(out)
+    out = check_out_dir(out)
     tables = NuScenesTables(dataroot, version)
     chosen = tables.select(scenes, regions)
+    tables.check_names(chosen)
     written = []
     for scene in tqdm(chosen, unit="scene", disable=not progress, desc="nuscenes"):
         seq = str(scene["name"])
@@ -171,7 +248,7 @@ def convert_nuscenes(dataroot: str | Path, out: str | Path, version: str = "v1.0
         if not overwrite and is_complete(out, seq, source_id):
             continue
         times, poses, images, K, recs = tables.camera_track(scene)
-        paths = start_sequence(out, seq)
+        paths = start_sequence(out, seq, PRODUCER, source_id)
         for i, img in enumerate(images):
             place_file(img, paths.image_dir / frame_name(i, img.suffix.lower()), mode)
         write_times(paths.times, times)
@@ -180,7 +257,7 @@ def convert_nuscenes(dataroot: str | Path, out: str | Path, version: str = "v1.0
         dt = np.diff(times)
         w, h = recs[0].get("width"), recs[0].get("height")
         write_meta(paths.meta, {
-            "source": "nuscenes", "source_id": source_id, "producer": "xvo convert nuscenes", "version": __version__,
+            "source": "nuscenes", "source_id": source_id, "producer": PRODUCER, "version": __version__,
             "nuscenes_version": version, "scene": seq, "scene_token": scene["token"], "region": tables.region(scene),
             "channel": CHANNEL, "frames": len(images), "key_frames": int(sum(bool(r["is_key_frame"]) for r in recs)),
             "fps": round(float(1.0 / np.median(dt)), 3), "max_gap_s": round(float(dt.max()), 6),
