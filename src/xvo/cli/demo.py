@@ -1,11 +1,15 @@
-"""``xvo demo``: the whole pipeline in minutes on a CPU, with no data and no weights.
+"""``xvo demo``: the whole pipeline on a CPU, with no data and no weights to download.
 
-1. renders a small synthetic driving dataset (KITTI-like camera, exact poses),
-2. trains the ``small`` teacher on some sequences,
-3. predicts the trajectory of a held-out sequence with per-frame uncertainty,
-4. evaluates it against the ground truth and plots both.
+1. renders synthetic driving sequences (KITTI-like camera, exact poses; the speed changes
+   within and between drives: stops, accelerations, turns),
+2. trains the ``small`` teacher on them for a fixed time, starting from the flow-pretrained
+   encoder shipped with xvo,
+3. predicts a long held-out drive's trajectory with per-frame uncertainty,
+4. evaluates it (no alignment: metric scale), plots it, and prints a verdict against the
+   constant-motion baseline (the training mean step for every pair).
 
-Every step is resumable: rerunning the command reuses what is already there.
+Every step is resumable: rerunning the command reuses what is already there. Defaults take
+about 15 minutes on 2 CPU cores; ``--quick`` about 3.
 """
 
 from __future__ import annotations
@@ -14,66 +18,39 @@ import argparse
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from ..train.learning import DemoConfig
+
+    d = DemoConfig()
     p = sub.add_parser(
         "demo",
-        help="synthesise data, train a small teacher, predict and evaluate (no data needed)",
+        help="synthesise data, train a small teacher, predict, evaluate against a baseline (no data needed)",
         description=__doc__.split("\n\n")[0] if __doc__ else None,
     )
-    p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
-    p.add_argument("--train-sequences", type=int, default=3, help="synthetic training sequences (default 3)")
-    p.add_argument("--frames", type=int, default=80, help="frames per sequence (default 80)")
-    p.add_argument("--scale", type=float, default=0.2, help="resolution scale of the kitti preset (default 0.2)")
-    p.add_argument("--steps", type=int, default=300, help="training steps (default 300)")
-    p.add_argument("--batch", type=int, default=8)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="auto")
+    p.add_argument("--out", default=d.out, help=f"output folder (default {d.out})")
+    p.add_argument("--quick", action="store_true", help="CI size: fewer, shorter drives and a 75 s budget (~3 min)")
+    p.add_argument("--train-sequences", type=int, default=None, help=f"training drives (default {d.train_sequences})")
+    p.add_argument("--frames", type=int, default=None, help=f"frames per training drive (default {d.frames})")
+    p.add_argument("--test-frames", type=int, default=None, help=f"frames of the held-out drive (default {d.test_frames})")
+    p.add_argument("--scale", type=float, default=None, help=f"resolution scale of the kitti preset (default {d.scale})")
+    p.add_argument("--budget", type=float, default=None, help=f"training seconds (default {d.budget_s:.0f})")
+    p.add_argument("--batch", type=int, default=None, help=f"batch size (default {d.batch_size})")
+    p.add_argument("--model", default=None, help="model preset: small (default), small-paper or plain-cnn")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--device", default=None, help="auto (default), cpu or cuda")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from ..errors import InputError
-    from ..eval import evaluate_detailed
-    from ..eval.plots import plot_evaluation
-    from ..eval.report import format_table, write_metrics
-    from ..infer import predict_sequence, write_prediction
-    from ..layout import read_sequence
-    from ..model import XVO
-    from ..synth.generate import generate_sequence
-    from ..train.config import OptimConfig, SplitConfig, TrainConfig
-    from ..train.trainer import resolve_device, train
+    from ..train.learning import DemoConfig, run_demo
 
-    if args.train_sequences < 1 or args.frames < 10 or args.steps < 1:
-        raise InputError("demo needs --train-sequences >= 1, --frames >= 10 and --steps >= 1")
-    out = Path(args.out)
-    data = out / "data"
-    names = [f"{i:02d}" for i in range(args.train_sequences + 1)]
-    print(f"[1/4] synthesising {len(names)} sequences of {args.frames} frames into {data}")
-    for k, name in enumerate(names):
-        generate_sequence("kitti", args.frames, scale=args.scale, seed=args.seed * 1000 + k, out_root=data,
-                          seq_name=name, threads=None)
-    train_seqs, test_seq = names[:-1], names[-1]
-
-    print(f"[2/4] training the small teacher for {args.steps} steps on sequences {', '.join(train_seqs)}")
-    cfg = TrainConfig(name="demo-teacher", out=str(out / "teacher"), model="small",
-                      data=[SplitConfig(root=str(data), seqs=train_seqs)],
-                      optim=OptimConfig(name="adamw", lr=3e-4, lr_decay=1.0, grad_clip=5.0),
-                      epochs=10_000, max_steps=args.steps, batch_size=args.batch, workers=1,
-                      seed=args.seed, device=args.device, log_every=20, ckpt_every=100)
-    trained = train(cfg)
-    print(f"      loss {trained.first_loss:.4f} -> {trained.last_loss:.4f}; model {trained.model_path}")
-
-    print(f"[3/4] predicting held-out sequence {test_seq}")
-    model = XVO.from_pretrained(trained.model_path).to(resolve_device(args.device)).eval()
-    pred = predict_sequence(model, data, test_seq, progress=True)
-    gt = read_sequence(data, test_seq).poses
-    paths = write_prediction(pred, out / "prediction", name=test_seq, gt=gt)
-
-    print("[4/4] evaluating against the ground truth (no alignment: metric scale)")
-    result = evaluate_detailed({test_seq: gt}, {test_seq: pred.poses}, align="none", protocol="xvo")
-    write_metrics(out / "eval", result.metrics)
-    plot_evaluation(out / "eval", result)
-    print(format_table(result.metrics))
-    print(f"trajectory {paths['kitti']}, uncertainty {paths['uncertainty']}, plots {paths['plot']} and {out / 'eval'}")
+    given = {"train_sequences": args.train_sequences, "frames": args.frames, "test_frames": args.test_frames,
+             "scale": args.scale, "budget_s": args.budget, "batch_size": args.batch, "model": args.model,
+             "seed": args.seed, "device": args.device, "out": args.out}
+    given = {k: v for k, v in given.items() if v is not None}
+    cfg = DemoConfig.quick(**given) if args.quick else DemoConfig(**given)
+    if cfg.train_sequences < 1 or cfg.frames < 2 or cfg.test_frames < 10 or cfg.budget_s <= 0 or cfg.batch_size < 1:
+        raise InputError("demo needs --train-sequences >= 1, --frames >= 2, --test-frames >= 10, "
+                         "--budget > 0 and --batch >= 1")
+    run_demo(cfg)
     return 0

@@ -56,6 +56,16 @@ class TransformerConfig:
 @dataclass
 class HeadConfig:
     hidden: int = 128
+    activation: Literal["tanh", "gelu"] = "tanh"
+    """Hidden activation: ``tanh`` is the paper's; ``gelu`` does not saturate."""
+    norm: bool = False
+    """LayerNorm before each hidden activation (keeps pre-activations at unit scale: with a
+    flattened 5,120-number input and tanh, they otherwise grow until every unit saturates and
+    the head passes no gradient: the collapse of issue 9)."""
+    standardize: bool = False
+    """Regress z-scores of the pose, ``pose = pose_mean + pose_std * raw`` with the training
+    labels' statistics (buffers, set by the trainer): every axis weighs the same in the loss
+    and the output starts at the mean step, not at 0."""
     fisher_init_std: float = 0.01
     """Std of the initial weights of the 9-number matrix-Fisher output (small A at start)."""
 
@@ -109,6 +119,9 @@ class LossConfig:
 @dataclass
 class ModelConfig:
     name: str = "paper"
+    architecture: Literal["xvo", "plain-cnn"] = "xvo"
+    """``xvo``: flow encoder -> tokens -> head; ``plain-cnn``: the learning benchmark's peer, a
+    plain 8-layer CNN with BatchNorm on the stacked pair (no flow, no transformer, no decoders)."""
     input_size: tuple[int, int] = (384, 640)
     """Network input (rows, cols); frames of any size are resized to it."""
     aux: list[str] = field(default_factory=list)
@@ -168,6 +181,8 @@ class ModelConfig:
             )
         if self.audio.length < 1:
             raise InputError("model.audio.length must be positive")
+        if self.architecture == "plain-cnn" and self.aux:
+            raise InputError("model.aux: the plain-cnn peer has no auxiliary decoders")
 
     def with_aux(self, aux: list[str] | tuple[str, ...]) -> ModelConfig:
         return dataclasses.replace(self, aux=list(aux))
@@ -188,13 +203,28 @@ def _small() -> ModelConfig:
             upfeat=8,
         ),
         transformer=TransformerConfig(patch=(3, 4), width=64, depth=4, heads=4, mlp=256),
-        head=HeadConfig(hidden=64),
+        head=HeadConfig(hidden=128, activation="gelu", norm=True, standardize=True),
         dense=DenseDecoderConfig(channels=[64, 32, 32, 16, 16, 16, 8, 8, 8, 8, 8]),
         audio=AudioDecoderConfig(length=4410, adapter=32, unet=[32, 48, 64], up=[32, 16, 16, 8, 8, 8], heads=2),
     )
 
 
-PRESETS = {"paper": _paper, "small": _small}
+def _small_paper() -> ModelConfig:
+    """``small`` with the paper's head exactly (tanh, raw targets): collapses on a CPU budget."""
+    cfg = _small()
+    cfg.name = "small-paper"
+    cfg.head = HeadConfig(hidden=64)
+    return cfg
+
+
+def _plain_cnn() -> ModelConfig:
+    cfg = _small()  # input size and (unused) token grid of ``small``
+    cfg.name, cfg.architecture = "plain-cnn", "plain-cnn"
+    cfg.head = HeadConfig(hidden=256, activation="gelu", standardize=True)
+    return cfg
+
+
+PRESETS = {"paper": _paper, "small": _small, "small-paper": _small_paper, "plain-cnn": _plain_cnn}
 
 
 def model_config(

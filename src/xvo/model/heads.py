@@ -1,4 +1,9 @@
-"""VO head: flattened tokens -> FC -> tanh -> FC -> tanh -> 6 pose numbers and 9 matrix-Fisher parameters."""
+"""VO head: flattened tokens -> FC -> act -> FC -> act -> 6 pose numbers and 9 matrix-Fisher parameters.
+
+The paper's head is ``act = tanh`` with no normalisation. ``norm`` adds a LayerNorm before each
+activation and ``activation="gelu"`` avoids saturation; ``standardize`` makes the 6 pose outputs
+z-scores of the training labels (``pose_mean`` / ``pose_std`` buffers, saved with the weights).
+"""
 
 from __future__ import annotations
 
@@ -8,26 +13,39 @@ import torch.nn as nn
 from .config import HeadConfig
 
 
+def _hidden(cfg: HeadConfig, cin: int) -> list[nn.Module]:
+    layers: list[nn.Module] = [nn.Linear(cin, cfg.hidden)]
+    if cfg.norm:
+        layers.append(nn.LayerNorm(cfg.hidden))
+    layers.append(nn.Tanh() if cfg.activation == "tanh" else nn.GELU())
+    return layers
+
+
 class VOHead(nn.Module):
     def __init__(self, cfg: HeadConfig, in_features: int):
         super().__init__()
-        self.mlp = nn.Sequential(
-            nn.Flatten(1),
-            nn.Linear(in_features, cfg.hidden),
-            nn.Tanh(),
-            nn.Linear(cfg.hidden, cfg.hidden),
-            nn.Tanh(),
-        )
+        self.mlp = nn.Sequential(nn.Flatten(1), *_hidden(cfg, in_features), *_hidden(cfg, cfg.hidden))
         self.pose = nn.Linear(cfg.hidden, 6)
         self.fisher = nn.Linear(cfg.hidden, 9)
         # Small initial A: the uncertainty loss starts near the uniform distribution.
         nn.init.normal_(self.fisher.weight, std=cfg.fisher_init_std)
         nn.init.zeros_(self.fisher.bias)
+        self.standardize = cfg.standardize
+        if cfg.standardize:  # start at the mean step: the raw output is ~0 at init
+            nn.init.normal_(self.pose.weight, std=0.01)
+            nn.init.zeros_(self.pose.bias)
+        self.register_buffer("pose_mean", torch.zeros(6))
+        self.register_buffer("pose_std", torch.ones(6))
 
-    def forward(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, N, D) -> pose (B, 6) = (tx, ty, tz, ex, ey, ez), A (B, 3, 3) row-major."""
-        h = self.mlp(tokens)
-        return self.pose(h), self.fisher(h).view(-1, 3, 3)
+    def set_pose_statistics(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """Mean and std (6,) of the training labels (translation m, Euler in the model's unit)."""
+        self.pose_mean.copy_(torch.as_tensor(mean, dtype=self.pose_mean.dtype))
+        self.pose_std.copy_(torch.as_tensor(std, dtype=self.pose_std.dtype).clamp_min(1e-6))
+
+    def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, N, D) tokens or (B, F) features -> pose (B, 6) = (tx, ty, tz, ex, ey, ez), A (B, 3, 3)."""
+        h = self.mlp(features)
+        return self.pose_mean + self.pose_std * self.pose(h), self.fisher(h).view(-1, 3, 3)
 
 
 __all__ = ["VOHead"]

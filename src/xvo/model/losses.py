@@ -54,10 +54,15 @@ def _masked_mean(err: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 def vo_loss(pred: torch.Tensor, translation: torch.Tensor, euler: torch.Tensor, cfg: LossConfig,
-            euler_unit: str = "deg") -> torch.Tensor:
-    """(B,) squared pose error; ``pred`` (B, 6) in metres / ``euler_unit``, labels in metres / degrees."""
+            euler_unit: str = "deg", scale: torch.Tensor | None = None) -> torch.Tensor:
+    """(B,) squared pose error; ``pred`` (B, 6) in metres / ``euler_unit``, labels in metres / degrees.
+
+    ``scale`` (6,): per-axis label std of a standardising head; errors are then in z-scores."""
     target_e = euler if euler_unit == "deg" else euler * (math.pi / 180.0)
-    err = torch.cat(((pred[:, :3] - translation) ** 2, cfg.lambda_theta * (pred[:, 3:] - target_e) ** 2), 1)
+    d = pred - torch.cat((translation, target_e), 1)
+    if scale is not None:
+        d = d / scale.to(d.dtype)
+    err = torch.cat((d[:, :3] ** 2, cfg.lambda_theta * d[:, 3:] ** 2), 1)
     return err.mean(1) if cfg.vo_reduction == "mean" else err.sum(1)
 
 
@@ -102,7 +107,7 @@ def xvo_loss(out: XVOOutput, batch: dict, cfg: LossConfig) -> dict[str, torch.Te
         # Invalid rows may hold anything (NaN included): zero them so no NaN reaches the gradient.
         t = torch.where(pv[:, None] > 0, t, torch.zeros_like(t))
         e = torch.where(pv[:, None] > 0, e, torch.zeros_like(e))
-        terms["vo"] = _masked_mean(vo_loss(pose, t, e, cfg, out.euler_unit), pv)
+        terms["vo"] = _masked_mean(vo_loss(pose, t, e, cfg, out.euler_unit, out.pose_scale), pv)
         R = euler_to_rotation(e.to(A.dtype), degrees=True)
         terms["unc"] = _masked_mean(fisher.nll(A, R, rho=cfg.rho), pv.to(A.dtype)).to(pose.dtype)
     else:

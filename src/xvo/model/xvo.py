@@ -35,6 +35,8 @@ class XVOOutput:
     fisher: torch.Tensor
     """(B, 3, 3) matrix-Fisher parameter A of the rotation."""
     euler_unit: str = "deg"
+    pose_scale: torch.Tensor | None = None
+    """(6,) label std of a standardising head: the VO loss is computed on z-scores."""
     seg: torch.Tensor | None = None
     """(B, 2, h, w) dynamic-object probability per input frame."""
     flow: torch.Tensor | None = None
@@ -86,6 +88,14 @@ class PairPrediction:
 class XVO(nn.Module):
     """Two-frame pose network of method.md section 2; ``config.aux`` adds the auxiliary decoders."""
 
+    def __new__(cls, config: ModelConfig | None = None, *args, **kwargs):
+        # XVO(config) builds the architecture the config names (the peer is a subclass).
+        if cls is XVO and config is not None and config.architecture == "plain-cnn":
+            from .peer import PlainCNN
+
+            cls = PlainCNN
+        return super().__new__(cls)
+
     def __init__(self, config: ModelConfig):
         super().__init__()
         config.validate()
@@ -111,13 +121,18 @@ class XVO(nn.Module):
         h, w = self.config.input_size
         if pair.dim() != 4 or pair.shape[1] != 6 or tuple(pair.shape[-2:]) != (h, w):
             raise ValueError(f"XVO: expected input (B, 6, {h}, {w}), got {tuple(pair.shape)}")
-        tokens = self.transformer(self.encoder(pair))
+        tokens = self.features(pair)
         pose, fisher = self.head(tokens)
-        out = XVOOutput(pose=pose, fisher=fisher, euler_unit=self.config.euler_unit)
+        out = XVOOutput(pose=pose, fisher=fisher, euler_unit=self.config.euler_unit,
+                        pose_scale=self.head.pose_std if self.head.standardize else None)
         if aux:
             for task, dec in self.decoders.items():
                 setattr(out, task, dec(tokens))
         return out
+
+    def features(self, pair: torch.Tensor) -> torch.Tensor:
+        """(B, 6, H, W) -> (B, N, D) tokens: what the head and the decoders read."""
+        return self.transformer(self.encoder(pair))
 
     # ------------------------------------------------------------------ inference
     def prepare(self, img1: Any, img2: Any) -> torch.Tensor:

@@ -7,7 +7,8 @@ in), times, speed and the camera's place on the road.
 
 Two sources:
 - :func:`procedural_path`: straight roads, gentle curves and 90-degree turns at intersections,
-  a cruise speed with bounded accelerations, stops at intersections, lane changes;
+  a wanted speed that changes every few seconds (traffic: slow-downs, speed-ups, halts) with
+  bounded accelerations, stops at intersections, lane changes;
 - :func:`path_from_poses`: any trajectory (e.g. a real KITTI / nuScenes / Argoverse 2 file):
   the road is built from the trajectory itself, the camera driving in the right lane, and the
   given poses are the ones written back.
@@ -145,6 +146,31 @@ def _speeds(poses: np.ndarray, times: np.ndarray) -> np.ndarray:
     return np.abs(np.gradient(p, times, axis=0)).__pow__(2).sum(1) ** 0.5
 
 
+def _speed_targets(duration: float, v_cruise: float, speed_range: tuple[float, float],
+                   rng: np.random.Generator):
+    """Piecewise-constant wanted speed over time: a new target every 2-6 s, drawn between a
+    crawl and the top of the preset's range, with the occasional halt (target 0 for 1-4 s)."""
+    edges, values, t = [0.0], [v_cruise], 0.0
+    lo, hi = speed_range
+    while t < duration:
+        t += rng.uniform(2.0, 6.0)
+        r = rng.random()
+        if r < 0.12:
+            v = 0.0
+            edges.append(t)
+            values.append(v)
+            t += rng.uniform(1.0, 4.0)
+            v = rng.uniform(lo, hi)
+        elif r < 0.4:
+            v = rng.uniform(0.15 * lo, lo)
+        else:
+            v = rng.uniform(lo, hi)
+        edges.append(t)
+        values.append(v)
+    edges_a, values_a = np.asarray(edges), np.asarray(values)
+    return lambda time: values_a[np.searchsorted(edges_a, time, side="right") - 1]
+
+
 def procedural_path(frames: int, st: SceneSettings, rng: np.random.Generator) -> CameraPath:
     """A drive of ``frames`` frames: cruise, curves, intersection turns and stops, lane changes."""
     fps = st.fps
@@ -197,13 +223,18 @@ def procedural_path(frames: int, st: SceneSettings, rng: np.random.Generator) ->
     s_now = MARGIN
     v = 0.0 if rng.random() < 0.25 else v_cruise
     wait = rng.uniform(1.0, 3.0) if v == 0.0 else 0.0
+    # Traffic: the wanted speed changes every few seconds (slow-downs, speed-ups, short stops),
+    # so speed varies within a sequence as it does in real driving, not only between sequences.
+    targets = _speed_targets(duration, v_cruise, st.speed_range, rng)
     s_track = np.empty(frames * sub + 1)
     for k in range(frames * sub + 1):
         s_track[k] = s_now
         if wait > 0:
             wait -= dt
             continue
-        v_allowed = v_cruise
+        v_allowed = float(targets(k * dt))
+        if v_allowed <= 0.0 and v == 0.0:
+            continue
         for t0, t1, vl in limits:
             if s_now <= t1:
                 d = max(t0 - s_now, 0.0)

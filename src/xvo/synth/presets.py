@@ -119,11 +119,17 @@ def _choice(rng: np.random.Generator, table: dict[str, float]) -> str:
 
 def draw_settings(
     preset: Preset, scale: float, rng: np.random.Generator, *, time_of_day: str | None = None,
-    weather: str | None = None,
+    weather: str | None = None, focal_scale: float = 1.0,
 ) -> SceneSettings:
-    """Draw one sequence's settings; ``scale`` resizes the image and the intrinsics."""
+    """Draw one sequence's settings; ``scale`` resizes the image and the intrinsics.
+
+    ``focal_scale`` multiplies the focal length at the same image size (> 1: a narrower field
+    of view, < 1: a wider one): the same drive seen through another lens, the domain shift a
+    calibration-free model has to absorb."""
     if not (0.01 <= scale <= 4.0):
         raise InputError(f"scale must be in [0.01, 4], got {scale}")
+    if not (0.2 <= focal_scale <= 5.0):
+        raise InputError(f"focal_scale must be in [0.2, 5], got {focal_scale}")
     w = max(8, int(round(preset.width * scale)))
     h = max(8, int(round(preset.height * scale)))
     sx, sy = w / preset.width, h / preset.height
@@ -137,6 +143,7 @@ def draw_settings(
         # Pixel centres: u_scaled = s * (u + 0.5) - 0.5.
         cx = (preset.cx if preset.cx is not None else (preset.width - 1) / 2 + 0.5) * sx - 0.5 + 0.5 * sx
         cy = (preset.cy if preset.cy is not None else (preset.height - 1) / 2 + 0.5) * sy - 0.5 + 0.5 * sy
+    f *= focal_scale
     K = np.array([[f, 0.0, cx], [0.0, f * (sy / sx if preset.focal else 1.0), cy], [0.0, 0.0, 1.0]])
     u = lambda r: float(rng.uniform(*r))  # noqa: E731
     tod = time_of_day or _choice(rng, preset.times_of_day)

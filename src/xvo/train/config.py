@@ -35,10 +35,15 @@ class OptimConfig:
     nesterov: bool = True
     weight_decay: float = 0.0
     lr_decay: float = 0.99
-    """Multiplicative learning-rate decay per epoch (the paper: 0.99)."""
+    """Multiplicative learning-rate decay per epoch (the paper: 0.99; ``schedule: step``)."""
+    schedule: Literal["step", "cosine"] = "step"
+    """``step``: lr x lr_decay^epoch (the paper); ``cosine``: from lr to 0 over the run's steps
+    (or its time budget), after the warm-up."""
     warmup_steps: int = 0
     grad_clip: float = 10.0
     """Clip the global gradient norm (0: off)."""
+    encoder_lr_scale: float = 1.0
+    """Learning-rate factor of the flow encoder (e.g. 0.3 to keep flow-pretrained features)."""
 
 
 @dataclass
@@ -53,6 +58,10 @@ class TrainConfig:
     model_overrides: list[str] = field(default_factory=list)
     init: str | None = None
     """Checkpoint to start from (e.g. the teacher for a student); decoders it lacks start fresh."""
+    init_encoder: str | None = None
+    """Flow-encoder weights to start from: a file written by ``xvo pretrain-encoder``, or
+    ``builtin`` for the flow-pretrained ``small`` encoder shipped with xvo (the role MaskFlownet's
+    weights play for the paper's model). Ignored when ``init`` or a resume loads the encoder."""
     data: list[SplitConfig] = field(default_factory=list)
     val: list[SplitConfig] = field(default_factory=list)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
@@ -61,6 +70,14 @@ class TrainConfig:
     epochs: int = 15
     max_steps: int | None = None
     """Stop after this many optimiser steps in all (for quick runs)."""
+    time_budget_s: float | None = None
+    """Stop after this many seconds of training (this process's; resumed runs add up)."""
+    unc_start_step: int = 0
+    """Switch the matrix-Fisher term on at this step (let the pose fit first)."""
+    collapse_threshold: float = 0.05
+    """Warn when the predictions' spread over a batch falls below this fraction of the labels'."""
+    max_bad_steps: int = 20
+    """Non-finite losses or gradients skip the step; this many in a row stop the run."""
     batch_size: int = 6
     """Per process; with torchrun the global batch is batch_size x world size."""
     workers: int = 2
@@ -70,6 +87,8 @@ class TrainConfig:
     log_every: int = 20
     ckpt_every: int = 500
     """Also checkpoint every this many steps (0: only at epoch ends), so a killed run loses little."""
+    keep_every: int = 0
+    """Also keep ``step_NNNNNN.safetensors`` every this many steps (0: none): learning curves."""
     val_every: int = 1
     """Validate every this many epochs (when ``val`` is set)."""
     resume: bool = True

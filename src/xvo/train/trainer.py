@@ -34,6 +34,7 @@ import torch
 from ..errors import InputError
 from ..fileio import atomic_path, write_text_atomic
 from .config import SplitConfig, TrainConfig
+from .monitor import HealthMonitor
 from .targets import loss_targets, model_input
 
 
@@ -45,6 +46,9 @@ class TrainResult:
     last_loss: float
     first_loss: float
     val: dict[str, Any] | None = None
+    health: dict[str, Any] | None = None
+    """``collapse``: the figures when the predictions stopped depending on the input (or None);
+    ``last``: the newest health figures."""
 
 
 # --------------------------------------------------------------------------- set-up helpers
@@ -148,28 +152,77 @@ class _Logger:
             self.tb.close()
 
 
-def _lr_at(cfg: TrainConfig, epoch: int, step: int) -> float:
+def _lr_at(cfg: TrainConfig, epoch: int, step: int, progress: float = 0.0) -> float:
+    """Learning rate at ``step``; ``progress`` in [0, 1] is the fraction of the run done (cosine)."""
     o = cfg.optim
     warm = min(1.0, (step + 1) / o.warmup_steps) if o.warmup_steps > 0 else 1.0
+    if o.schedule == "cosine":
+        return o.lr * warm * 0.5 * (1.0 + math.cos(math.pi * min(1.0, max(0.0, progress))))
     return o.lr * (o.lr_decay**epoch) * warm
 
 
-def _optimizer(cfg: TrainConfig, params) -> torch.optim.Optimizer:
+def _optimizer(cfg: TrainConfig, model: torch.nn.Module) -> torch.optim.Optimizer:
+    """One parameter group per learning-rate factor (``lr_scale``: the encoder's may differ)."""
     o = cfg.optim
+    enc = getattr(model, "encoder", None)
+    enc_ids = {id(p) for p in enc.parameters()} if enc is not None else set()
+    groups = [{"params": [p for p in model.parameters() if id(p) not in enc_ids], "lr_scale": 1.0}]
+    if enc_ids:
+        groups.append({"params": list(enc.parameters()), "lr_scale": o.encoder_lr_scale})
     if o.name == "sgd":
-        return torch.optim.SGD(params, lr=o.lr, momentum=o.momentum, nesterov=o.nesterov and o.momentum > 0,
+        return torch.optim.SGD(groups, lr=o.lr, momentum=o.momentum, nesterov=o.nesterov and o.momentum > 0,
                                weight_decay=o.weight_decay)
-    return torch.optim.AdamW(params, lr=o.lr, weight_decay=o.weight_decay)
+    return torch.optim.AdamW(groups, lr=o.lr, weight_decay=o.weight_decay)
+
+
+def pose_statistics(ds) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std (6,) of the pose labels (translation m, Euler deg) of every labelled pair.
+
+    Ground truth where a sequence has it, else its kept pseudo-labels (what the loss will see)."""
+    from ..geometry import relative_poses, rotation_to_euler
+
+    rows = []
+    for p in getattr(ds, "datasets", [ds]):
+        for s in p.seqs:
+            if s.info.poses is not None:
+                T = s.info.poses
+                rel = np.linalg.inv(T[: -p.stride]) @ T[p.stride :] if p.stride > 1 else relative_poses(T)
+                rows.append(np.concatenate([rel[:, :3, 3], rotation_to_euler(rel[:, :3, :3], degrees=True)], 1))
+            elif s.pseudo_labels is not None and s.pseudo:
+                rows.append(s.pseudo_labels.pose[sorted(s.pseudo.values())])
+    y = np.concatenate(rows) if rows else np.zeros((0, 6))
+    if len(y) < 2:
+        raise InputError("fewer than 2 labelled pairs: cannot standardise the pose targets")
+    return y.mean(0), y.std(0)
+
+
+def _set_pose_statistics(model, ds, cfg: TrainConfig, flip: bool) -> None:
+    mean, std = pose_statistics(ds)
+    if flip:  # mirrored pairs negate tx, yaw and roll: their mean tends to 0
+        mean = mean.copy()
+        mean[[0, 4, 5]] *= 1.0 - 2.0 * min(1.0, max(0.0, flip))
+    if model.config.euler_unit == "rad":
+        mean[3:], std[3:] = np.radians(mean[3:]), np.radians(std[3:])
+    model.head.set_pose_statistics(torch.from_numpy(mean), torch.from_numpy(std))
+
+
+def load_encoder_init(model, spec: str) -> Path:
+    """Load flow-encoder weights (``builtin`` or a file of ``xvo pretrain-encoder``) into ``model``."""
+    from .pretrain import builtin_encoder_path, load_encoder
+
+    path = builtin_encoder_path(model.config) if spec == "builtin" else Path(spec)
+    load_encoder(model, path)
+    return path
 
 
 def _save(model, optim, run: Path, epoch: int, step_in_epoch: int, global_step: int, cfg: TrainConfig,
-          name: str = "last", extra: dict[str, Any] | None = None) -> None:
+          name: str = "last", extra: dict[str, Any] | None = None, trained_s: float = 0.0) -> None:
     info = {"name": cfg.name, "epoch": epoch, "step_in_epoch": step_in_epoch, "global_step": global_step,
             "data": [dataclasses.asdict(s) for s in cfg.data], **(extra or {})}
     model.save(run / f"{name}.safetensors", training=info)
     if name == "last":
         state = {"optimizer": optim.state_dict(), "epoch": epoch, "step_in_epoch": step_in_epoch,
-                 "global_step": global_step}
+                 "global_step": global_step, "trained_s": float(trained_s)}
         with atomic_path(run / "last_state.pt") as tmp:
             torch.save(state, tmp)
 
@@ -213,10 +266,16 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
         from ..model.checkpoint import load_weights
 
         load_weights(model, run / "last.safetensors")  # a changed model config is a clear error
-    elif cfg.init:
-        load_init(model, cfg.init)
+    else:
+        if cfg.init:
+            load_init(model, cfg.init)
+        elif cfg.init_encoder:
+            load_encoder_init(model, cfg.init_encoder)
+        if model.head.standardize:
+            _set_pose_statistics(model, ds, cfg, cfg.augment.flip_prob)
     model.to(device)
-    optim = _optimizer(cfg, model.parameters())
+    optim = _optimizer(cfg, model)
+    state: dict[str, Any] = {}
     if resumed:
         state = torch.load(state_file, map_location=device, weights_only=True)
         optim.load_state_dict(state["optimizer"])
@@ -240,13 +299,20 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
     amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(cfg.amp)
     scaler = torch.amp.GradScaler("cuda", enabled=cfg.amp == "fp16" and device.type == "cuda")
     logger = _Logger(run, main)
+    monitor = HealthMonitor(model, threshold=cfg.collapse_threshold,
+                            start_step=max(100, min(1000, total_steps // 5)))
+    budget = cfg.time_budget_s
+    trained_s = float(state.get("trained_s", 0.0)) if resumed else 0.0
+    t_start = time.perf_counter() - trained_s
+    bad_steps = 0
     model.train()
     first_loss = last_loss = math.nan
     window: dict[str, list[float]] = {}
     t_window, n_window = time.perf_counter(), 0
     bar = tqdm(total=total_steps, initial=global_step, unit="step", disable=not (progress and main), desc=cfg.name)
     val_result = None
-    done = global_step >= total_steps
+    warned = False
+    done = global_step >= total_steps or (budget is not None and trained_s >= budget)
     epoch = start_epoch
     for epoch in range(start_epoch, cfg.epochs):
         if done:
@@ -255,24 +321,44 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
         loader.sampler.set_epoch(epoch, skip=skip * cfg.batch_size)
         step_in_epoch = skip - 1
         for step_in_epoch, batch in enumerate(loader, start=skip):
-            lr = _lr_at(cfg, epoch, global_step)
+            elapsed = time.perf_counter() - t_start
+            progress_frac = max(global_step / total_steps, elapsed / budget if budget else 0.0)
+            lr = _lr_at(cfg, epoch, global_step, progress_frac)
             for g in optim.param_groups:
-                g["lr"] = lr
+                g["lr"] = lr * g.get("lr_scale", 1.0)
             x = model_input(batch, device)
             targets = loss_targets(batch, device)
             ctx = torch.autocast(device.type, dtype=amp_dtype) if amp_dtype is not None else nullcontext()
             with ctx:
                 out = net(x)
-            terms = xvo_loss(_float_output(out), targets, model.config.loss)
+            loss_cfg = model.config.loss
+            if global_step < cfg.unc_start_step:
+                loss_cfg = dataclasses.replace(loss_cfg, lambda_u=0.0)
+            terms = xvo_loss(_float_output(out), targets, loss_cfg)
             loss = terms["total"]
-            if not torch.isfinite(loss):
-                raise FloatingPointError(f"loss is {loss.item()} at epoch {epoch} step {step_in_epoch}; "
-                                         "lower optim.lr or check the labels")
+            log_now = main and ((global_step + 1) % cfg.log_every == 0 or global_step + 1 == total_steps)
+            monitor.observe(out.pose.float(), torch.cat((targets["translation"], targets["euler"]), 1),
+                            targets["pose_valid"])
             optim.zero_grad(set_to_none=True)
-            scaler.scale(loss).backward()
-            if cfg.optim.grad_clip > 0:
-                scaler.unscale_(optim)
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip)
+            finite = bool(torch.isfinite(loss))
+            if finite:
+                scaler.scale(loss).backward()
+                if log_now:
+                    monitor.observe_grads()
+                if cfg.optim.grad_clip > 0:
+                    scaler.unscale_(optim)
+                    norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip)
+                    finite = bool(torch.isfinite(norm)) or cfg.amp == "fp16"  # fp16: the scaler skips
+            if not finite:
+                # Skip the update: one bad batch (a NaN label, an overflow) must not poison the weights.
+                bad_steps += 1
+                if bad_steps >= cfg.max_bad_steps:
+                    raise FloatingPointError(
+                        f"{bad_steps} steps in a row with a non-finite loss or gradient (last: epoch {epoch}, "
+                        f"step {global_step + 1}, loss {loss.item()}); lower optim.lr or check the labels")
+                optim.zero_grad(set_to_none=True)
+                continue
+            bad_steps = 0
             scaler.step(optim)
             scaler.update()
             global_step += 1
@@ -288,20 +374,30 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
                 dt = time.perf_counter() - t_window
                 rec = {"epoch": epoch, "step": global_step, "lr": lr,
                        **{f"loss/{k}": float(np.mean(v)) for k, v in window.items()},
-                       "pairs_per_s": n_window * world / max(dt, 1e-9)}
+                       **monitor.record(global_step),
+                       "pairs_per_s": n_window * world / max(dt, 1e-9),
+                       "time_s": time.perf_counter() - t_start}
                 logger.log(rec, global_step)
                 window, t_window, n_window = {}, time.perf_counter(), 0
+                if monitor.collapse is not None and not warned:
+                    warned = True
+                    bar.write(monitor.warning()) if progress else print(monitor.warning(), flush=True)
+            trained_s = time.perf_counter() - t_start
+            if main and cfg.keep_every and global_step % cfg.keep_every == 0:
+                model.save(run / f"step_{global_step:06d}.safetensors",
+                           training={"global_step": global_step, "trained_s": trained_s})
             if main and cfg.ckpt_every and global_step % cfg.ckpt_every == 0:
-                _save(model, optim, run, epoch, step_in_epoch + 1, global_step, cfg)
-            if global_step >= total_steps:
+                _save(model, optim, run, epoch, step_in_epoch + 1, global_step, cfg, trained_s=trained_s)
+            if global_step >= total_steps or (budget is not None and trained_s >= budget):
                 done = True
                 break
         epoch_finished = not done or step_in_epoch + 1 == steps_per_epoch
+        trained_s = time.perf_counter() - t_start
         if main:
             if epoch_finished:
-                _save(model, optim, run, epoch + 1, 0, global_step, cfg)
+                _save(model, optim, run, epoch + 1, 0, global_step, cfg, trained_s=trained_s)
             else:
-                _save(model, optim, run, epoch, step_in_epoch + 1, global_step, cfg)
+                _save(model, optim, run, epoch, step_in_epoch + 1, global_step, cfg, trained_s=trained_s)
             if cfg.val and ((epoch + 1) % cfg.val_every == 0 or done):
                 val_result = validate(model, cfg.val, run, epoch, logger, global_step)
                 model.train()
@@ -309,18 +405,43 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
             torch.distributed.barrier()
     bar.close()
     logger.close()
+    monitor.close()
     final = run / "model.safetensors"
+    health = {"collapse": monitor.collapse, "last": _last_health(logger.path) if main else {}}
     if main:
         model.save(final, training={"name": cfg.name, "global_step": global_step, "epochs": epoch + 1,
                                     "data": [dataclasses.asdict(s) for s in cfg.data],
-                                    "final_loss": last_loss})
+                                    "final_loss": last_loss, "health": health})
+        summary = {"name": cfg.name, "steps": global_step, "epochs": epoch + 1, "trained_s": trained_s,
+                   "first_loss": _finite_or_none(first_loss), "last_loss": _finite_or_none(last_loss),
+                   "model": str(final), "health": health, "collapsed": monitor.collapse is not None}
+        write_text_atomic(run / "summary.json", json.dumps(summary, indent=2) + "\n")
         from .plots import plot_training_log
 
         if logger.path.is_file():
             plot_training_log(logger.path, run / "training.png")
     if distributed:
         torch.distributed.destroy_process_group()
-    return TrainResult(final, global_step, epoch + 1, last_loss, first_loss, val_result)
+    return TrainResult(final, global_step, epoch + 1, last_loss, first_loss, val_result, health)
+
+
+def _finite_or_none(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+def _last_health(log: Path) -> dict[str, float]:
+    """The newest health/* figures of a log.jsonl (empty when none)."""
+    if not log.is_file():
+        return {}
+    for line in reversed(log.read_text().splitlines()):
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        h = {k: v for k, v in rec.items() if k.startswith("health/")}
+        if h:
+            return h
+    return {}
 
 
 def _float_output(out):

@@ -1,0 +1,273 @@
+"""Does a model read motion from pixels? Per-pair error figures, the constant-motion baseline,
+and rendering of a fixed synthetic data recipe (the learning benchmark, ``xvo demo``, CI).
+
+A model that ignores its input predicts one motion for every pair; the best such model is
+the training set's mean step. Every learning figure of the project is reported next to it.
+
+Per-pair figures of predicted relative poses against the ground truth (both (N, 4, 4)):
+
+- ``trans_err``: mean ||t_pred - t_gt|| in metres;
+- ``step_err``: relative step-length error sum |(||t_pred|| - ||t_gt||)| / sum ||t_gt|| (over
+  the distance driven, so standing still does not divide by zero);
+- ``yaw_err``: mean |yaw_pred - yaw_gt| in degrees, yaw = rotation about the camera's y axis.
+
+>>> import numpy as np
+>>> gt = np.tile(np.eye(4), (4, 1, 1)); gt[:, 2, 3] = [0.5, 1.0, 1.0, 1.5]
+>>> e = pair_errors(gt, gt)
+>>> float(e["trans_err"]), float(e["step_err"]), float(e["yaw_err"])
+(0.0, 0.0, 0.0)
+>>> c = constant_prediction(gt, len(gt))  # the mean step, 1 m forward, for every pair
+>>> round(float(pair_errors(c, gt)["trans_err"]), 3)
+0.25
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..geometry import euler_to_rotation, make_pose, relative_poses, rotation_to_euler
+
+
+def pair_errors(pred_rel: np.ndarray, gt_rel: np.ndarray) -> dict[str, float]:
+    """Per-pair error figures (module docstring) of (N, 4, 4) relative poses."""
+    pred_rel, gt_rel = np.asarray(pred_rel, np.float64), np.asarray(gt_rel, np.float64)
+    if pred_rel.shape != gt_rel.shape or pred_rel.ndim != 3 or len(gt_rel) == 0:
+        raise ValueError(f"pair_errors: expected two equal (N, 4, 4) arrays, got {pred_rel.shape} and {gt_rel.shape}")
+    tp, tg = pred_rel[:, :3, 3], gt_rel[:, :3, 3]
+    lp, lg = np.linalg.norm(tp, axis=1), np.linalg.norm(tg, axis=1)
+    yaw_p = rotation_to_euler(pred_rel[:, :3, :3], degrees=True)[:, 1]
+    yaw_g = rotation_to_euler(gt_rel[:, :3, :3], degrees=True)[:, 1]
+    return {
+        "trans_err": float(np.linalg.norm(tp - tg, axis=1).mean()),
+        "step_err": float(np.abs(lp - lg).sum() / max(lg.sum(), 1e-9)),
+        "yaw_err": float(np.abs(yaw_p - yaw_g).mean()),
+        "pairs": int(len(gt_rel)),
+    }
+
+
+def mean_motion(train_rel: np.ndarray) -> np.ndarray:
+    """(4, 4): the training set's mean step (mean translation, mean Euler angles)."""
+    train_rel = np.asarray(train_rel, np.float64)
+    t = train_rel[:, :3, 3].mean(0)
+    e = rotation_to_euler(train_rel[:, :3, :3], degrees=True).mean(0)
+    return make_pose(euler_to_rotation(e, degrees=True), t)
+
+
+def constant_prediction(train_rel: np.ndarray, n: int) -> np.ndarray:
+    """(n, 4, 4): the constant-motion baseline, the training mean step for every pair."""
+    return np.tile(mean_motion(train_rel), (n, 1, 1))
+
+
+def ratio_verdict(model: dict[str, float], baseline: dict[str, float]) -> str:
+    """One line comparing a model's per-pair errors with the constant baseline's."""
+    parts = []
+    for k, unit in (("trans_err", "m"), ("step_err", ""), ("yaw_err", "deg")):
+        m, b = model[k], baseline[k]
+        fmt = (lambda v: f"{100 * v:.1f} %") if k == "step_err" else (lambda v, u=unit: f"{v:.3f} {u}")
+        parts.append(f"{k} {fmt(m)} vs {fmt(b)} ({m / b:.2f}x)" if b > 0 else f"{k} {fmt(m)}")
+    return "; ".join(parts)
+
+
+# --------------------------------------------------------------------------- data recipes
+
+
+@dataclass
+class SequenceJob:
+    """One sequence to render: a name, the preset, frames, seed and an optional trajectory."""
+
+    name: str
+    preset: str
+    frames: int | None
+    seed: int
+    trajectory: np.ndarray | None = None
+    """(N, 4, 4) camera-to-world poses to drive along (None: a procedural drive)."""
+    focal_scale: float = 1.0
+
+
+def procedural_jobs(prefix: str, count: int, frames: int, seed: int, preset: str = "kitti",
+                    focal_scale: float = 1.0) -> list[SequenceJob]:
+    """``count`` procedural drives named ``<prefix>NN`` (seeds derived from ``seed``)."""
+    from ..synth.generate import sequence_seed
+
+    return [SequenceJob(f"{prefix}{i:02d}", preset, frames, sequence_seed(seed, i), None, focal_scale)
+            for i in range(count)]
+
+
+def render_jobs(jobs: Sequence[SequenceJob], root: str | Path, scale: float, workers: int = 1,
+                progress: bool = True, audio: bool = False) -> list[str]:
+    """Render (or reuse: complete sequences are skipped) every job into ``root``; returns the names."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from tqdm import tqdm
+
+    from ..synth.generate import generate_sequence
+
+    root = Path(root)
+    kwargs = {"audio": audio}
+    bar = tqdm(total=len(jobs), unit="seq", desc=f"rendering {root.name}", disable=not progress)
+    if workers <= 1:
+        for j in jobs:
+            generate_sequence(j.preset, j.frames, scale, j.seed, root, j.name, j.trajectory,
+                              focal_scale=j.focal_scale, **kwargs)
+            bar.update(1)
+    else:
+        import multiprocessing as mp
+
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+            futures = [ex.submit(generate_sequence, j.preset, j.frames, scale, j.seed, root, j.name,
+                                 j.trajectory, focal_scale=j.focal_scale, **kwargs) for j in jobs]
+            for f in futures:
+                f.result()
+                bar.update(1)
+    bar.close()
+    return [j.name for j in jobs]
+
+
+def write_json(path: str | Path, data: dict) -> None:
+    from ..fileio import write_text_atomic
+
+    write_text_atomic(Path(path), json.dumps(data, indent=2, allow_nan=False) + "\n")
+
+
+def finite(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+__all__ = ["SequenceJob", "constant_prediction", "mean_motion", "pair_errors", "procedural_jobs",
+           "ratio_verdict", "relative_poses", "render_jobs"]
+
+
+# --------------------------------------------------------------------------- the demo
+
+
+@dataclass
+class DemoConfig:
+    """``xvo demo``: procedural drives (speed changing within and between them) of the kitti
+    preset, the ``small`` teacher from the shipped flow-pretrained encoder, one long held-out
+    drive. ``quick()`` is the CI-sized variant (about 3 minutes on 2 cores)."""
+
+    out: str = "out/demo"
+    train_sequences: int = 64
+    frames: int = 40
+    test_frames: int = 240
+    scale: float = 0.26
+    budget_s: float = 600.0
+    batch_size: int = 32
+    lr: float = 2e-3
+    model: str = "small"
+    seed: int = 0
+    device: str = "auto"
+    workers: int = 2
+
+    @classmethod
+    def quick(cls, **kw) -> DemoConfig:
+        return cls(**{"train_sequences": 24, "frames": 24, "test_frames": 100, "scale": 0.2, "budget_s": 75.0,
+                      **kw})
+
+
+def train_config_for(cfg: DemoConfig, root: Path, seqs: list[str], run: Path):
+    """The teacher recipe of the demo and the learning benchmark (AdamW, cosine, standardised
+    targets, flow-pretrained encoder at 0.3x the learning rate, crops and mirrored flips)."""
+    from ..data.augment import AugmentConfig
+    from .config import OptimConfig, SplitConfig, TrainConfig
+
+    xvo = cfg.model != "plain-cnn"
+    return TrainConfig(
+        name=f"demo-{cfg.model}", out=str(run), model=cfg.model, data=[SplitConfig(root=str(root), seqs=seqs)],
+        init_encoder="builtin" if xvo else None,
+        augment=AugmentConfig(crop_prob=0.7, crop_min=0.7, crop_max=1.0, flip_prob=0.5),
+        optim=OptimConfig(name="adamw", lr=cfg.lr, schedule="cosine", warmup_steps=30, grad_clip=5.0,
+                          weight_decay=1e-4, encoder_lr_scale=0.3 if xvo else 1.0),
+        epochs=100_000, time_budget_s=cfg.budget_s, batch_size=cfg.batch_size, workers=cfg.workers,
+        seed=cfg.seed, device=cfg.device, log_every=10, ckpt_every=100, unc_start_step=100)
+
+
+def run_demo(cfg: DemoConfig, say=print) -> dict:
+    """Render, train, predict the held-out drive, evaluate, compare with the constant baseline.
+
+    Returns (and writes to ``<out>/verdict.json``) the figures and the verdict."""
+    import time
+
+    from ..eval import evaluate_detailed
+    from ..eval.plots import plot_evaluation
+    from ..eval.report import format_table, write_metrics
+    from ..infer import predict_sequence, write_prediction
+    from ..layout import read_sequence
+    from ..model import XVO
+    from .trainer import resolve_device, train
+
+    out = Path(cfg.out)
+    data = out / "data"
+    times: dict[str, float] = {}
+    t = time.perf_counter()
+    train_jobs = procedural_jobs("train", cfg.train_sequences, cfg.frames, cfg.seed)
+    test_jobs = procedural_jobs("test", 1, cfg.test_frames, cfg.seed + 1)
+    say(f"[1/4] rendering {len(train_jobs)} training drives of {cfg.frames} frames and one held-out drive "
+        f"of {cfg.test_frames} frames into {data}")
+    train_seqs = render_jobs(train_jobs, data, cfg.scale, workers=cfg.workers)
+    (test_seq,) = render_jobs(test_jobs, data, cfg.scale, workers=1)
+    times["render_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    run = out / "teacher"
+    tcfg = train_config_for(cfg, data, train_seqs, run)
+    say(f"[2/4] training the {cfg.model} teacher for {cfg.budget_s:.0f} s on {len(train_seqs)} drives "
+        f"(flow-pretrained encoder, resumable: rerun to continue)")
+    trained = train(tcfg)
+    times["train_s"] = time.perf_counter() - t
+    if trained.health and trained.health.get("collapse"):
+        say("      the health monitor flagged a collapse (see the warning above)")
+
+    t = time.perf_counter()
+    say(f"[3/4] predicting held-out drive {test_seq}")
+    model = XVO.from_pretrained(trained.model_path).to(resolve_device(cfg.device)).eval()
+    pred = predict_sequence(model, data, test_seq, progress=True)
+    gt = read_sequence(data, test_seq).poses
+    paths = write_prediction(pred, out / "prediction", name=test_seq, gt=gt)
+    times["predict_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    say("[4/4] evaluating against the ground truth (no alignment: metric scale)")
+    result = evaluate_detailed({test_seq: gt}, {test_seq: pred.poses}, align="none", protocol="xvo")
+    write_metrics(out / "eval", result.metrics)
+    plot_evaluation(out / "eval", result)
+    train_rel = np.concatenate([relative_poses(read_sequence(data, s).poses) for s in train_seqs])
+    gt_rel = relative_poses(gt)
+    const = constant_prediction(train_rel, len(gt_rel))
+    model_err, const_err = pair_errors(pred.relative, gt_rel), pair_errors(const, gt_rel)
+    const_metrics = evaluate_detailed({test_seq: gt}, {test_seq: _integrate(const)}, align="none",
+                                      protocol="xvo").metrics["mean"]
+    times["evaluate_s"] = time.perf_counter() - t
+    say(format_table(result.metrics))
+    reads = model_err["trans_err"] < 0.5 * const_err["trans_err"] and model_err["yaw_err"] < 0.4 * const_err["yaw_err"]
+    verdict = ("the model reads motion from the pixels: per-pair error below half of the constant-motion "
+               "baseline's" if reads else
+               "the model is NOT clearly better than predicting the mean step for every pair")
+    mean = result.metrics["mean"]
+    summary = {
+        "verdict": verdict, "reads_motion": bool(reads),
+        "model": {**model_err, "t_rel": mean.get("t_rel"), "r_rel": mean.get("r_rel"), "ate": mean.get("ate")},
+        "constant": {**const_err, "t_rel": const_metrics.get("t_rel"), "r_rel": const_metrics.get("r_rel"),
+                     "ate": const_metrics.get("ate")},
+        "train_pairs": int(len(train_rel)), "test_pairs": int(len(gt_rel)), "steps": trained.steps,
+        "collapsed": bool(trained.health and trained.health.get("collapse")), "times": times,
+        "config": {k: v for k, v in vars(cfg).items()},
+    }
+    write_json(out / "verdict.json", summary)
+    say(f"held-out drive {test_seq}, {len(gt_rel)} pairs: {ratio_verdict(model_err, const_err)}")
+    say(f"VERDICT: {verdict}")
+    say("times: " + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in times.items()))
+    say(f"trajectory {paths['kitti']}, uncertainty {paths['uncertainty']}, plots {paths['plot']} and {out / 'eval'}")
+    return summary
+
+
+def _integrate(rel: np.ndarray) -> np.ndarray:
+    from ..geometry import integrate_relative
+
+    return integrate_relative(rel)
