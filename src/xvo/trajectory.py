@@ -2,7 +2,10 @@
 
 Readers validate as they parse and raise :class:`xvo.errors.InputError` naming the file
 and the line: wrong column count, text that is not a number, NaN/inf, a rotation that
-is not orthonormal, an empty file. Writers are atomic.
+is not orthonormal, an empty file. Writers are atomic. A KITTI file gets timestamps from a
+times file (one time in seconds per line, KITTI's ``times.txt``) with
+``read_trajectory(path, times=...)``; :func:`orthonormalize` projects the rotations of
+poses read from a file (6-9 digits) onto exact rotations, the same way a TUM copy stores them.
 
 >>> import numpy as np, tempfile, pathlib
 >>> p = pathlib.Path(tempfile.mkdtemp()) / "traj.txt"
@@ -182,17 +185,50 @@ def detect_format(path: str | Path) -> Format:
     )
 
 
-def read_trajectory(path: str | Path, fmt: Format | Literal["auto"] = "auto") -> Trajectory:
-    """Read a KITTI or TUM trajectory (``fmt='auto'`` detects it from the column count)."""
+def read_times(path: str | Path) -> np.ndarray:
+    """A times file (KITTI ``times.txt``: one time in seconds per line) -> (N,) float64.
+
+    Times must be finite and strictly increasing; errors name the file and line."""
+    from .layout import read_times as _read_times  # layout imports this module
+
+    return _read_times(path)
+
+
+def read_trajectory(
+    path: str | Path, fmt: Format | Literal["auto"] = "auto", times: str | Path | None = None
+) -> Trajectory:
+    """Read a KITTI or TUM trajectory (``fmt='auto'`` detects it from the column count).
+
+    ``times``: a times file giving a KITTI trajectory one timestamp per pose (for TUM it
+    replaces the file's own timestamps); its line count must equal the pose count."""
     path = Path(path)
     if fmt == "auto":
         fmt = detect_format(path)
     if fmt == "kitti":
-        return Trajectory(read_kitti(path), None, str(path))
-    if fmt == "tum":
+        traj = Trajectory(read_kitti(path), None, str(path))
+    elif fmt == "tum":
         t, T = read_tum(path)
-        return Trajectory(T, t, str(path))
-    raise InputError(f"unknown trajectory format {fmt!r} (expected kitti or tum)")
+        traj = Trajectory(T, t, str(path))
+    else:
+        raise InputError(f"unknown trajectory format {fmt!r} (expected kitti or tum)")
+    if times is not None:
+        t = read_times(times)
+        if len(t) != len(traj):
+            raise InputError(f"times file has {len(t)} times for the {len(traj)} poses of {path}", times)
+        traj.timestamps = t
+    return traj
+
+
+def orthonormalize(poses: np.ndarray) -> np.ndarray:
+    """Poses (N, 4, 4) with each rotation replaced by the exact rotation of its unit quaternion.
+
+    A rotation read from a KITTI file is orthonormal to its 6-9 printed digits only; its
+    unit quaternion (Shepperd's method, as a TUM file stores it) gives the nearest exact
+    rotation to first order. Poses that are exact rotations already change only by rounding
+    (~1e-16), so a KITTI and a TUM copy of a trajectory give the same metrics."""
+    out = np.array(poses, dtype=np.float64, copy=True)
+    out[:, :3, :3] = quaternion_to_rotation(rotation_to_quaternion(out[:, :3, :3]))
+    return out
 
 
 def _check_poses(poses: np.ndarray) -> np.ndarray:

@@ -1,12 +1,20 @@
 """Alignment of a predicted trajectory to ground truth before computing metrics.
 
-Modes (../shared/spec/evaluation.md), applied to the prediction:
+Modes, applied to the prediction:
 
 - ``none``: unchanged (the paper's protocol for metric-scale methods);
-- ``scale``: one factor s = sum(g . p) / sum(p . p) over positions, on the translations;
-- ``se3``: Umeyama rigid alignment of the positions; ``sim3``: Umeyama with scale;
+- ``scale-origin``: one factor s = sum(g . p) / sum(p . p) over positions, about the origin
+  (the first frame after re-basing), on the translations: kitti-odom-eval's ``--align scale``.
+  ``scale`` is accepted as its old name;
+- ``scale-umeyama``: the scale of the Umeyama similarity (positions centred, rotation
+  fitted), applied alone about the origin: evo's ``-s`` / ``--correct_scale`` without ``-a``;
+- ``se3``: Umeyama rigid alignment of the positions (evo ``-a``, kitti-odom-eval ``6dof``);
+  ``sim3``: Umeyama with scale (evo ``-as``, kitti-odom-eval ``7dof``);
 - ``step-scale``: every predicted relative translation rescaled to the ground-truth step
   length, then re-integrated (how up-to-scale methods such as TartanVO are evaluated).
+
+The two scale factors differ whenever the path does not pass through the origin's
+least-squares optimum (ORB-SLAM2 on KITTI 00: ATE 7.224 m vs 7.380 m), so a table must say which.
 
 Both trajectories are expected re-based (frame 0 = identity); :func:`xvo.eval.evaluate`
 does that first.
@@ -14,7 +22,7 @@ does that first.
 >>> import numpy as np
 >>> gt = np.tile(np.eye(4), (5, 1, 1)); gt[:, 0, 3] = np.arange(5.0)
 >>> pred = gt.copy(); pred[:, :3, 3] *= 0.5
->>> align(gt, pred, "scale")[:, 0, 3]
+>>> align(gt, pred, "scale-origin")[:, 0, 3]
 array([0., 1., 2., 3., 4.])
 """
 
@@ -26,8 +34,18 @@ import numpy as np
 
 from ..geometry import integrate_relative
 
-AlignMode = Literal["none", "scale", "se3", "sim3", "step-scale"]
-ALIGN_MODES: tuple[str, ...] = ("none", "scale", "se3", "sim3", "step-scale")
+AlignMode = Literal["none", "scale-origin", "scale-umeyama", "se3", "sim3", "step-scale"]
+ALIGN_MODES: tuple[str, ...] = ("none", "scale-origin", "scale-umeyama", "se3", "sim3", "step-scale")
+ALIGN_ALIASES: dict[str, str] = {"scale": "scale-origin"}
+"""Old names accepted for a mode; results always record the canonical name."""
+
+
+def canonical_mode(mode: str) -> str:
+    """The canonical name of an alignment mode (``scale`` -> ``scale-origin``); ValueError if unknown."""
+    mode = ALIGN_ALIASES.get(mode, mode)
+    if mode not in ALIGN_MODES:
+        raise ValueError(f"unknown alignment {mode!r} (expected one of {', '.join(ALIGN_MODES)})")
+    return mode
 
 _DEGENERATE = 1e-12  # variance (m^2) below which positions carry no orientation/scale
 
@@ -93,15 +111,17 @@ def align(gt: np.ndarray, pred: np.ndarray, mode: str = "none") -> np.ndarray:
     pred = np.asarray(pred, dtype=np.float64)
     if gt.shape != pred.shape:
         raise ValueError(f"gt and pred shapes differ: {gt.shape} vs {pred.shape}")
+    mode = canonical_mode(mode)
     if mode == "none":
         return pred.copy()
-    if mode == "scale":
+    if mode in ("scale-origin", "scale-umeyama"):
         out = pred.copy()
-        out[:, :3, 3] *= scale_factor(gt, pred)
+        if mode == "scale-origin":
+            out[:, :3, 3] *= scale_factor(gt, pred)
+        else:
+            out[:, :3, 3] *= umeyama(pred[:, :3, 3], gt[:, :3, 3], with_scale=True)[0]
         return out
     if mode in ("se3", "sim3"):
         s, R, t = umeyama(pred[:, :3, 3], gt[:, :3, 3], with_scale=mode == "sim3")
         return apply_similarity(pred, s, R, t)
-    if mode == "step-scale":
-        return step_scale(gt, pred) if len(pred) > 1 else pred.copy()
-    raise ValueError(f"unknown alignment {mode!r} (expected one of {', '.join(ALIGN_MODES)})")
+    return step_scale(gt, pred) if len(pred) > 1 else pred.copy()

@@ -1,12 +1,16 @@
-"""Figures of an evaluation (matplotlib, Agg, no pyplot state): one PNG per sequence and a summary.
+"""Figures of an evaluation (matplotlib, Agg, no pyplot state): one per sequence and a summary.
 
-- ``<seq>.png``: the top-down path, ground truth against prediction, and the translation
-  and rotation errors against segment length;
-- ``summary.png``: t_rel, r_rel and ATE per sequence, and the pooled errors against
-  segment length.
+One method (:class:`Evaluation`) or several overlaid (:class:`Comparison`):
 
-The top-down view drops the axis along which the ground truth extends least (the
-vertical one for driving: y for KITTI cameras, z for z-up worlds).
+- ``<seq>.<fmt>``: the top-down path (ground truth and every method), the ATE of every
+  frame, and the KITTI segment errors against segment length and against speed (the
+  devkit's four error plots);
+- ``summary.<fmt>``: t_rel, r_rel and ATE RMSE per sequence (a bar per method), and the
+  pooled errors against segment length.
+
+The top-down view leaves out the camera's up axis: y for KITTI cameras (x right, y down,
+z forward), so the view is x-z; pass ``up="z"`` for z-up worlds. It does not guess from
+the data: a straight path has no "flattest" axis. Formats: png (150 dpi), pdf, svg.
 """
 
 from __future__ import annotations
@@ -18,109 +22,210 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from ..errors import InputError
 from ..fileio import atomic_path
 from .metrics import SegmentErrors
-from .pipeline import Evaluation, SequenceResult
+from .pipeline import Comparison, Evaluation, SequenceResult
 
 _AXES = "xyz"
+PLOT_FORMATS: tuple[str, ...] = ("png", "pdf", "svg")
 _GT_STYLE = {"color": "0.2", "lw": 1.6, "label": "ground truth"}
-_PRED_STYLE = {"color": "tab:red", "lw": 1.2, "label": "prediction"}
+_COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive")
+FRAME_PERIOD_S = 0.1
+"""Frame period assumed for segment speeds when a sequence has no timestamps (KITTI: 10 Hz)."""
 
 
-def top_down_axes(positions: np.ndarray) -> tuple[int, int]:
-    """The two axes (i, j), i < j, of positions (N, 3) that span the top-down view."""
-    up = int(np.argmin(np.ptp(positions, axis=0)))
-    i, j = (a for a in range(3) if a != up)
+def top_down_axes(up: str | int = "y") -> tuple[int, int]:
+    """The two axes (i, j), i < j, of the top-down view: all but the camera's ``up`` axis.
+
+    >>> top_down_axes("y"), top_down_axes("z")
+    ((0, 2), (0, 1))
+    """
+    k = _AXES.index(up) if isinstance(up, str) else int(up)
+    if k not in (0, 1, 2):
+        raise InputError(f"up axis must be x, y or z, got {up!r}")
+    i, j = (a for a in range(3) if a != k)
     return i, j
 
 
-def _save(fig: Figure, path: Path) -> Path:
+def _save(fig: Figure, path: Path, fmt: str) -> Path:
+    if fmt not in PLOT_FORMATS:
+        raise InputError(f"unknown figure format {fmt!r} (expected one of: {', '.join(PLOT_FORMATS)})")
     FigureCanvasAgg(fig)
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
+        fig.savefig(tmp, format=fmt, dpi=150)
     return path
 
 
-def _errors_by_length(ax_t, ax_r, seg: SegmentErrors, label: str | None = None) -> None:
-    L, t, r, counts = seg.by_length()
+def _plain(ax) -> None:
+    """No offset or scientific notation on the tick labels (``1e-6+2.2e-2`` nobody can read)."""
+    for axis in (ax.xaxis, ax.yaxis):
+        fmt = axis.get_major_formatter()
+        if hasattr(fmt, "set_useOffset"):
+            fmt.set_useOffset(False)
+
+
+def segment_speeds(result: SequenceResult) -> np.ndarray:
+    """Speed (M,) in m/s of each KITTI segment: length / time from its first to its last frame.
+
+    Timestamps where the sequence has them; else the devkit's rule, length / (0.1 s x frames)."""
+    seg = result.segments
+    if result.times is not None:
+        dt = result.times[seg.last] - result.times[seg.first]
+    else:
+        dt = FRAME_PERIOD_S * (seg.last - seg.first + 1)
+    return seg.length / np.maximum(dt, 1e-9)
+
+
+def _by_speed(speed: np.ndarray, err: np.ndarray, bins: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Mean error per speed bin: (bin centres, means), empty bins dropped."""
+    if len(speed) == 0:
+        return np.zeros(0), np.zeros(0)
+    edges = np.linspace(speed.min(), speed.max() + 1e-9, bins + 1)
+    k = np.clip(np.searchsorted(edges, speed, side="right") - 1, 0, bins - 1)
+    counts = np.bincount(k, minlength=bins)
+    sums = np.bincount(k, err, minlength=bins)
     ok = counts > 0
-    ax_t.plot(L[ok], t[ok], "o-", label=label)
-    ax_r.plot(L[ok], r[ok], "o-", label=label)
-    for ax, what in ((ax_t, "translation error [%]"), (ax_r, "rotation error [deg/100 m]")):
-        ax.set_xlabel("segment length [m]")
-        ax.set_ylabel(what)
-        ax.grid(alpha=0.3)
-        if not ok.any():
-            ax.text(0.5, 0.5, "no segment\n(path < 100 m)", ha="center", va="center", transform=ax.transAxes)
+    return (0.5 * (edges[:-1] + edges[1:]))[ok], sums[ok] / counts[ok]
+
+
+def _label_errors(ax, what: str, x: str) -> None:
+    ax.set_xlabel(x)
+    ax.set_ylabel(what)
+    ax.grid(alpha=0.3)
+    _plain(ax)
 
 
 def _fmt(v: float | None, spec: str) -> str:
     return "-" if v is None else format(v, spec)
 
 
-def plot_sequence(path: str | Path, result: SequenceResult) -> Path:
-    """Write the figure of one evaluated sequence to ``path`` (PNG)."""
-    fig = Figure(figsize=(14, 4.6))
-    ax_path, ax_t, ax_r = fig.subplots(1, 3, gridspec_kw={"width_ratios": [1.3, 1, 1]})
-    g, p = result.gt[:, :3, 3], result.pred[:, :3, 3]
-    i, j = top_down_axes(g)
+def plot_sequence(
+    path: str | Path, results: SequenceResult | dict[str, SequenceResult], fmt: str = "png", up: str = "y"
+) -> Path:
+    """Write the figure of one sequence to ``path``: one method or ``{name: result}`` overlaid."""
+    runs = results if isinstance(results, dict) else {"prediction": results}
+    first = next(iter(runs.values()))
+    fig = Figure(figsize=(15, 8.5))
+    grid = fig.add_gridspec(2, 3, width_ratios=[1.3, 1, 1])
+    ax_path, ax_ate = fig.add_subplot(grid[0, 0]), fig.add_subplot(grid[1, 0])
+    ax_tl, ax_rl = fig.add_subplot(grid[0, 1]), fig.add_subplot(grid[0, 2])
+    ax_ts, ax_rs = fig.add_subplot(grid[1, 1]), fig.add_subplot(grid[1, 2])
+    i, j = top_down_axes(up)
+    g = first.gt[:, :3, 3]
     ax_path.plot(g[:, i], g[:, j], **_GT_STYLE)
-    ax_path.plot(p[:, i], p[:, j], **_PRED_STYLE)
     ax_path.plot(g[0, i], g[0, j], "ks", ms=6, label="start")
+    any_segment = False
+    for k, (name, r) in enumerate(runs.items()):
+        c = _COLOURS[k % len(_COLOURS)]
+        p = r.pred[:, :3, 3]
+        ax_path.plot(p[:, i], p[:, j], color=c, lw=1.2, label=name)
+        x = r.times - r.times[0] if r.times is not None else np.arange(len(p))
+        if r.errors is not None:
+            ax_ate.plot(x, r.errors.ate, color=c, lw=1.0, label=name)
+        L, t, rr, counts = r.segments.by_length()
+        ok = counts > 0
+        any_segment |= bool(ok.any())
+        ax_tl.plot(L[ok], t[ok], "o-", color=c, label=name)
+        ax_rl.plot(L[ok], rr[ok], "o-", color=c, label=name)
+        v = segment_speeds(r) * 3.6
+        vs, ts = _by_speed(v, r.segments.t_err * 100.0)
+        _, rs = _by_speed(v, r.segments.r_err * 180.0 / np.pi * 100.0)
+        ax_ts.plot(vs, ts, "o-", color=c, label=name)
+        ax_rs.plot(vs, rs, "o-", color=c, label=name)
     ax_path.set_xlabel(f"{_AXES[i]} [m]")
     ax_path.set_ylabel(f"{_AXES[j]} [m]")
     ax_path.set_aspect("equal", adjustable="datalim")
     ax_path.grid(alpha=0.3)
+    _plain(ax_path)
     ax_path.legend(loc="best", fontsize=8)
-    _errors_by_length(ax_t, ax_r, result.segments)
-    m = result.metrics
-    fig.suptitle(
-        f"{result.seq}: t_rel {_fmt(m['t_rel'], '.2f')} %, r_rel {_fmt(m['r_rel'], '.2f')} deg/100 m, "
-        f"ATE {_fmt(m['ate'], '.2f')} m, se {_fmt(m['scale_error'], '.3f')}  "
-        f"({m['frames']} frames, {m['length_m']:.0f} m)"
-    )
+    _label_errors(ax_ate, "ATE [m]", "time [s]" if first.times is not None else "frame")
+    _label_errors(ax_tl, "translation error [%]", "segment length [m]")
+    _label_errors(ax_rl, "rotation error [deg/100 m]", "segment length [m]")
+    _label_errors(ax_ts, "translation error [%]", "speed [km/h]")
+    _label_errors(ax_rs, "rotation error [deg/100 m]", "speed [km/h]")
+    if not any_segment:
+        for ax in (ax_tl, ax_rl, ax_ts, ax_rs):
+            ax.text(0.5, 0.5, "no segment\n(path < 100 m)", ha="center", va="center", transform=ax.transAxes)
+    if len(runs) > 1:
+        ax_tl.legend(fontsize=8)
+        fig.suptitle(f"{first.seq}: {len(runs)} methods ({first.metrics['frames']} frames, "
+                     f"{first.metrics['length_m']:.0f} m)")
+    else:
+        m = first.metrics
+        fig.suptitle(
+            f"{first.seq}: t_rel {_fmt(m['t_rel'], '.2f')} %, r_rel {_fmt(m['r_rel'], '.2f')} deg/100 m, "
+            f"ATE rmse {_fmt(m['ate'], '.2f')} m, se {_fmt(m['scale_error'], '.3f')}  "
+            f"({m['frames']} frames, {m['length_m']:.0f} m)"
+        )
     fig.tight_layout()
-    return _save(fig, Path(path))
+    return _save(fig, Path(path), fmt)
 
 
-def plot_summary(path: str | Path, evaluation: Evaluation) -> Path:
-    """Write the summary figure of an evaluation (all sequences) to ``path`` (PNG)."""
-    seqs = list(evaluation.sequences)
-    rows = [evaluation.sequences[s].metrics for s in seqs]
+def _as_comparison(evaluation: Evaluation | Comparison) -> dict[str, Evaluation]:
+    return evaluation.methods if isinstance(evaluation, Comparison) else {evaluation.name: evaluation}
+
+
+def plot_summary(path: str | Path, evaluation: Evaluation | Comparison, fmt: str = "png") -> Path:
+    """Write the summary figure (all sequences, a bar per method) to ``path``."""
+    methods = _as_comparison(evaluation)
+    first = next(iter(methods.values()))
+    seqs = list(dict.fromkeys(s for e in methods.values() for s in e.sequences))
     fig = Figure(figsize=(13, 8))
     axes = fig.subplots(2, 2)
     x = np.arange(len(seqs))
-    bars = (("t_rel", "t_rel [%]"), ("r_rel", "r_rel [deg/100 m]"), ("ate", "ATE [m]"))
+    width = 0.8 / len(methods)
+    bars = (("t_rel", "t_rel [%]"), ("r_rel", "r_rel [deg/100 m]"), ("ate", "ATE rmse [m]"))
     for ax, (key, label) in zip(axes.flat[:3], bars, strict=True):
-        vals = np.array([np.nan if r[key] is None else r[key] for r in rows], dtype=float)
-        ax.bar(x, np.nan_to_num(vals), color="tab:blue")
-        mean = evaluation.metrics["mean"][key]
-        if mean is not None:
-            ax.axhline(mean, color="tab:red", ls="--", lw=1, label=f"mean {mean:.3g}")
-            ax.legend(fontsize=8)
+        for k, (name, ev) in enumerate(methods.items()):
+            vals = np.array([np.nan if s not in ev.sequences or ev.sequences[s].metrics[key] is None
+                             else ev.sequences[s].metrics[key] for s in seqs], dtype=float)
+            c = _COLOURS[k % len(_COLOURS)]
+            ax.bar(x - 0.4 + width * (k + 0.5), np.nan_to_num(vals), width, color=c, label=name)
+            mean = ev.metrics["mean"][key]
+            if mean is not None:
+                ax.axhline(mean, color=c, ls="--", lw=1, label=f"{name} mean {mean:.3g}")
+        ax.legend(fontsize=8)
         ax.set_xticks(x, seqs, rotation=90 if len(seqs) > 16 else 0, fontsize=8)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3, axis="y")
+        _plain(ax)
     ax_len = axes.flat[3]
-    ax_r = ax_len.twinx()
-    L, t, r, counts = SegmentErrors.concat([evaluation.sequences[s].segments for s in seqs]).by_length()
-    ok = counts > 0
-    ax_len.plot(L[ok], t[ok], "o-", color="tab:blue", label="translation [%]")
-    ax_r.plot(L[ok], r[ok], "s--", color="tab:orange", label="rotation [deg/100 m]")
+    for k, (name, ev) in enumerate(methods.items()):
+        L, t, r, counts = SegmentErrors.concat([sr.segments for sr in ev.sequences.values()]).by_length()
+        ok = counts > 0
+        c = _COLOURS[k % len(_COLOURS)]
+        ax_len.plot(L[ok], t[ok], "o-", color=c, label=f"{name} translation [%]")
+        ax_len.plot(L[ok], r[ok], "s--", color=c, label=f"{name} rotation [deg/100 m]")
     ax_len.set_xlabel("segment length [m] (all segments pooled)")
-    ax_len.set_ylabel("translation error [%]")
-    ax_r.set_ylabel("rotation error [deg/100 m]")
+    ax_len.set_ylabel("error [%] and [deg/100 m]")
     ax_len.grid(alpha=0.3)
-    handles = ax_len.get_lines() + ax_r.get_lines()
-    ax_len.legend(handles, [h.get_label() for h in handles], fontsize=8, loc="best")
-    fig.suptitle(f"{len(seqs)} sequences, protocol {evaluation.protocol}, align {evaluation.align}")
+    _plain(ax_len)
+    ax_len.legend(fontsize=8, loc="best")
+    fig.suptitle(f"{len(seqs)} sequences, {len(methods)} method(s), protocol {first.protocol}, align {first.align}")
     fig.tight_layout()
-    return _save(fig, Path(path))
+    return _save(fig, Path(path), fmt)
 
 
-def plot_evaluation(out_dir: str | Path, evaluation: Evaluation, seqs: Sequence[str] | None = None) -> list[Path]:
-    """Write ``<seq>.png`` for each sequence and ``summary.png`` into ``out_dir``."""
+def plot_evaluation(
+    out_dir: str | Path, evaluation: Evaluation, seqs: Sequence[str] | None = None, fmt: str = "png", up: str = "y"
+) -> list[Path]:
+    """Write ``<seq>.<fmt>`` for each sequence and ``summary.<fmt>`` into ``out_dir``."""
     out = Path(out_dir)
-    written = [plot_sequence(out / f"{s}.png", evaluation.sequences[s]) for s in (seqs or evaluation.sequences)]
-    written.append(plot_summary(out / "summary.png", evaluation))
+    written = [plot_sequence(out / f"{s}.{fmt}", evaluation.sequences[s], fmt, up)
+               for s in (seqs or evaluation.sequences)]
+    written.append(plot_summary(out / f"summary.{fmt}", evaluation, fmt))
+    return written
+
+
+def plot_comparison(
+    out_dir: str | Path, comparison: Comparison | Evaluation, fmt: str = "png", up: str = "y"
+) -> list[Path]:
+    """Like :func:`plot_evaluation` for several methods: their paths and errors overlaid."""
+    methods = _as_comparison(comparison)
+    out = Path(out_dir)
+    seqs = list(dict.fromkeys(s for e in methods.values() for s in e.sequences))
+    written = [plot_sequence(out / f"{s}.{fmt}", {n: e.sequences[s] for n, e in methods.items() if s in e.sequences},
+                             fmt, up) for s in seqs]
+    written.append(plot_summary(out / f"summary.{fmt}", comparison, fmt))
     return written
