@@ -24,6 +24,9 @@ everything to ``results.json``. Needs ../shared/data (the trajectories and the r
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import platform
 import sys
 import time
 from pathlib import Path
@@ -117,7 +120,8 @@ ROWS = {
 }
 
 
-def train_row(row: str, root: Path, names: list[str], budget: float, out: Path, workers: int) -> Path:
+def train_row(row: str, root: Path, names: list[str], budget: float, out: Path, workers: int,
+              snapshots: int = 6) -> Path:
     from xvo.config import from_dict
     from xvo.train.config import TrainConfig
     from xvo.train.trainer import train
@@ -126,7 +130,8 @@ def train_row(row: str, root: Path, names: list[str], budget: float, out: Path, 
     cfg = from_dict(TrainConfig, {"name": f"bench-{row}", "out": str(out), "model": preset,
                                   "data": [{"root": str(root), "seqs": names}], "epochs": 100000,
                                   "time_budget_s": budget, "workers": workers, "log_every": 10,
-                                  "ckpt_every": 200, "keep_every": 0, **settings}, where=row)
+                                  "ckpt_every": 200, "keep_every_s": budget / snapshots, **settings},
+                   where=row)
     res = train(cfg)
     print(f"[{row}] {res.steps} steps in {budget:.0f} s; collapsed: {res.health['collapse'] is not None}", flush=True)
     return res.model_path
@@ -175,19 +180,127 @@ def _traj_metrics(m: dict) -> dict:
     return {k: m.get(k) for k in ("t_rel", "r_rel", "ate")}
 
 
+def curve(run: Path, sets: dict, train_rel: np.ndarray, pairs_per_seq: int = 100) -> list[dict]:
+    """Held-out per-pair errors of every kept snapshot (first ``pairs_per_seq`` pairs of each sequence)."""
+    from xvo.geometry import relative_poses
+    from xvo.infer import predict_frames, read_frames, sequence_frames
+    from xvo.layout import read_sequence
+    from xvo.model import XVO
+    from xvo.model.checkpoint import read_sidecar
+    from xvo.train.learning import pair_errors
+
+    root, names = sets["held-out"]
+    gts, frames = [], []
+    for n in names:
+        files, _ = sequence_frames(root, n)
+        frames.append(list(read_frames(files[: pairs_per_seq + 1])))
+        gts.append(relative_poses(read_sequence(root, n).poses[: pairs_per_seq + 1]))
+    points = []
+    for snap in sorted(run.glob("step_*.safetensors")) + [run / "model.safetensors"]:
+        model = XVO.from_pretrained(snap).eval()
+        pred = np.concatenate([predict_frames(model, f, batch_size=32).relative for f in frames])
+        info = read_sidecar(snap).get("training", {})
+        points.append({"trained_s": info.get("trained_s"), "step": info.get("global_step"),
+                       **pair_errors(pred, np.concatenate(gts))})
+    return points
+
+
+def plot_curves(results: dict, path: Path) -> None:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(12, 3.6))
+    FigureCanvasAgg(fig)
+    keys = (("trans_err", "translation error / pair (m)"), ("step_err", "step-length error"),
+            ("yaw_err", "yaw error / pair (deg)"))
+    axes = fig.subplots(1, 3)
+    for ax, (k, label) in zip(axes, keys, strict=True):
+        for row, r in results["rows"].items():
+            pts = [p for p in r.get("curve", []) if p["trained_s"] is not None]
+            if pts:
+                ax.plot([p["trained_s"] for p in pts], [p[k] for p in pts], marker="o", label=row)
+        const = next(iter(results["rows"].values()))["eval"]["held-out"]["constant"][k]
+        ax.axhline(const, color="k", ls="--", lw=1, label="constant motion")
+        ax.set_xlabel("training time (s, 2 cores)")
+        ax.set_ylabel(label)
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("Learning benchmark: held-out synthetic drives (first 100 pairs of each)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def markdown(results: dict) -> str:
+    lines = ["| model | test set | trans. err (m) | step err | yaw err (deg) | t_rel (%) | r_rel (deg/100 m) | ATE (m) |",
+             "|---|---|---|---|---|---|---|---|"]
+    def f(v, nd=3):
+        return "-" if v is None else f"{v:.{nd}f}"
+    first = True
+    for row, r in results["rows"].items():
+        for tag, e in r["eval"].items():
+            for who in (["model"] + (["constant"] if first else [])):
+                m = e[who]
+                name = row if who == "model" else "constant motion"
+                lines.append(f"| {name} | {tag} | {f(m['trans_err'])} | {f(100 * m['step_err'], 1)} % | "
+                             f"{f(m['yaw_err'])} | {f(m['t_rel'], 2)} | {f(m['r_rel'], 2)} | {f(m['ate'], 2)} |")
+        first = False
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default=str(REPO / "out" / "bench-learning"))
-    ap.add_argument("--workers", type=int, default=2, help="rendering processes")
+    ap.add_argument("--workers", type=int, default=2, help="rendering and loading processes")
+    ap.add_argument("--budget", type=float, default=600.0, help="training seconds per model (default 600)")
+    ap.add_argument("--models", nargs="+", default=["xvo", "cnn"], choices=sorted(ROWS))
     ap.add_argument("--render-only", action="store_true")
+    ap.add_argument("--tag", default="", help="suffix of the run folders (several budgets side by side)")
     args = ap.parse_args(argv)
     if not (SHARED / "trajectories").is_dir():
         print(f"skipped: {SHARED} (real trajectories) is absent", file=sys.stderr)
         return 0
+    import torch
+
+    from xvo.geometry import relative_poses
+    from xvo.layout import read_sequence
+    from xvo.model import XVO
+    from xvo.train.learning import write_json
+
     out = Path(args.out)
     root, names, sets = render(out / "data", args.workers)
     if args.render_only:
         return 0
+    train_rel = np.concatenate([relative_poses(read_sequence(root, n).poses) for n in names])
+    results = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+                          f"torch {torch.__version__}, {torch.get_num_threads()} threads",
+               "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "budget_s": args.budget,
+               "train_pairs": int(len(train_rel)), "rows": {}}
+    res_file = out / f"results{args.tag}.json"
+    if res_file.is_file():
+        results["rows"] = json.loads(res_file.read_text()).get("rows", {})
+    for row in args.models:
+        run = out / "runs" / f"{row}{args.tag}"
+        t = time.perf_counter()
+        model_path = train_row(row, root, names, args.budget, run, args.workers)
+        summary = json.loads((run / "summary.json").read_text())
+        model = XVO.from_pretrained(model_path).eval()
+        ev = evaluate_model(model, sets, train_rel)
+        results["rows"][row] = {"preset": ROWS[row][0], "steps": summary["steps"], "trained_s": summary["trained_s"],
+                                "pairs_seen": summary["steps"] * ROWS[row][1].get("batch_size", 6),
+                                "collapsed": summary["collapsed"], "health": summary["health"]["last"],
+                                "parameters": sum(p.numel() for p in model.parameters()),
+                                "eval": ev, "curve": curve(run, sets, train_rel)}
+        write_json(res_file, results)
+        print(f"[{row}] done in {time.perf_counter() - t:.0f} s", flush=True)
+        for tag, e in ev.items():
+            m, c = e["model"], e["constant"]
+            print(f"  {tag:13s} trans {m['trans_err']:.3f} m (const {c['trans_err']:.3f}), "
+                  f"step {100 * m['step_err']:.1f} % ({100 * c['step_err']:.1f}), yaw {m['yaw_err']:.3f} deg "
+                  f"({c['yaw_err']:.3f}), t_rel {m['t_rel']}", flush=True)
+    plot_curves(results, out / f"learning{args.tag}.png")
+    (out / f"results{args.tag}.md").write_text(markdown(results) + "\n")
+    print(markdown(results))
     return 0
 
 

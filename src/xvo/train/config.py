@@ -76,6 +76,8 @@ class TrainConfig:
     """Switch the matrix-Fisher term on at this step (let the pose fit first)."""
     collapse_threshold: float = 0.05
     """Warn when the predictions' spread over a batch falls below this fraction of the labels'."""
+    collapse_start_step: int | None = None
+    """First step the collapse check counts (default: a fifth of the run, between 100 and 1000)."""
     max_bad_steps: int = 20
     """Non-finite losses or gradients skip the step; this many in a row stop the run."""
     batch_size: int = 6
@@ -87,8 +89,9 @@ class TrainConfig:
     log_every: int = 20
     ckpt_every: int = 500
     """Also checkpoint every this many steps (0: only at epoch ends), so a killed run loses little."""
-    keep_every: int = 0
-    """Also keep ``step_NNNNNN.safetensors`` every this many steps (0: none): learning curves."""
+    keep_every_s: float = 0.0
+    """Also keep ``step_NNNNNN.safetensors`` every this many seconds of training (0: none), with
+    ``trained_s`` in its sidecar: learning curves against time."""
     val_every: int = 1
     """Validate every this many epochs (when ``val`` is set)."""
     resume: bool = True

@@ -51,7 +51,7 @@ class PretrainConfig:
     """Dataset root of the rendered flow data (rendered there when missing; reused)."""
     sequences_per_preset: int = 16
     frames: int = 24
-    steps: int = 400
+    steps: int = 300
     batch_size: int = 32
     lr: float = 2e-3
     weight_decay: float = 1e-4

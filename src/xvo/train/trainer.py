@@ -196,8 +196,14 @@ def pose_statistics(ds) -> tuple[np.ndarray, np.ndarray]:
     return y.mean(0), y.std(0)
 
 
+# Floors of the label std a standardising head divides by (m, m, m, deg, deg, deg): an axis that
+# hardly varies in the training data (a straight, level drive) must not blow its errors up.
+STD_FLOOR = np.array([0.01, 0.01, 0.01, 0.01, 0.01, 0.01])
+
+
 def _set_pose_statistics(model, ds, cfg: TrainConfig, flip: bool) -> None:
     mean, std = pose_statistics(ds)
+    std = np.maximum(std, STD_FLOOR)
     if flip:  # mirrored pairs negate tx, yaw and roll: their mean tends to 0
         mean = mean.copy()
         mean[[0, 4, 5]] *= 1.0 - 2.0 * min(1.0, max(0.0, flip))
@@ -299,12 +305,13 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
     amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(cfg.amp)
     scaler = torch.amp.GradScaler("cuda", enabled=cfg.amp == "fp16" and device.type == "cuda")
     logger = _Logger(run, main)
-    monitor = HealthMonitor(model, threshold=cfg.collapse_threshold,
-                            start_step=max(100, min(1000, total_steps // 5)))
+    start = cfg.collapse_start_step if cfg.collapse_start_step is not None else max(100, min(1000, total_steps // 5))
+    monitor = HealthMonitor(model, threshold=cfg.collapse_threshold, start_step=start)
     budget = cfg.time_budget_s
     trained_s = float(state.get("trained_s", 0.0)) if resumed else 0.0
     t_start = time.perf_counter() - trained_s
     bad_steps = 0
+    next_keep = (math.floor(trained_s / cfg.keep_every_s) + 1) * cfg.keep_every_s if cfg.keep_every_s > 0 else math.inf
     model.train()
     first_loss = last_loss = math.nan
     window: dict[str, list[float]] = {}
@@ -383,7 +390,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
                     warned = True
                     bar.write(monitor.warning()) if progress else print(monitor.warning(), flush=True)
             trained_s = time.perf_counter() - t_start
-            if main and cfg.keep_every and global_step % cfg.keep_every == 0:
+            if main and cfg.keep_every_s > 0 and trained_s >= next_keep:
+                next_keep += cfg.keep_every_s
                 model.save(run / f"step_{global_step:06d}.safetensors",
                            training={"global_step": global_step, "trained_s": trained_s})
             if main and cfg.ckpt_every and global_step % cfg.ckpt_every == 0:

@@ -1,0 +1,140 @@
+"""Issue 9: the network reads motion from pixels, and a run whose output ignores its input is flagged.
+
+The learning test trains the small teacher (``xvo demo --quick``: rendered drives whose
+speed changes, the shipped flow-pretrained encoder, 75 s of training) and requires its
+held-out per-pair errors to be well below the constant-motion baseline's: a model that
+ignores its input cannot pass it.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from xvo.geometry import euler_to_rotation, make_pose
+from xvo.train.config import OptimConfig, SplitConfig, TrainConfig
+from xvo.train.learning import DemoConfig, constant_prediction, pair_errors, run_demo
+from xvo.train.monitor import HealthMonitor, TanhSaturation, pose_spread
+from xvo.train.trainer import pose_statistics, train
+
+from .conftest import TINY_MODEL
+
+
+def _poses(t: np.ndarray, yaw_deg: np.ndarray) -> np.ndarray:
+    e = np.stack([np.zeros_like(yaw_deg), yaw_deg, np.zeros_like(yaw_deg)], 1)
+    return make_pose(euler_to_rotation(e, degrees=True), t)
+
+
+@pytest.mark.parametrize("n", [1, 7])
+def test_pair_errors_measure_translation_step_length_and_yaw(n):
+    t = np.tile([0.0, 0.0, 1.0], (n, 1))
+    gt = _poses(t, np.zeros(n))
+    pred = _poses(t * 1.1 + [0.05, 0.0, 0.0], np.full(n, 0.2))
+    e = pair_errors(pred, gt)
+    assert e["trans_err"] == pytest.approx(np.hypot(0.05, 0.1))
+    assert e["step_err"] == pytest.approx(np.hypot(0.05, 1.1) - 1.0)
+    assert e["yaw_err"] == pytest.approx(0.2)
+    assert e["pairs"] == n
+
+
+def test_constant_baseline_is_the_training_mean_step_and_scores_its_spread():
+    rng = np.random.default_rng(0)
+    speeds = rng.uniform(0.0, 1.5, 200)
+    gt = _poses(np.stack([np.zeros(200), np.zeros(200), speeds], 1), rng.normal(0, 0.5, 200))
+    const = constant_prediction(gt, 200)
+    assert np.allclose(const[:, 2, 3], speeds.mean())
+    e = pair_errors(const, gt)
+    assert e["trans_err"] == pytest.approx(np.abs(speeds - speeds.mean()).mean(), rel=1e-9)
+    assert e["step_err"] > 0.3  # standing still and 1.5 m steps both get the mean
+
+
+def test_pair_errors_reject_mismatched_shapes():
+    with pytest.raises(ValueError, match="equal"):
+        pair_errors(np.tile(np.eye(4), (3, 1, 1)), np.tile(np.eye(4), (2, 1, 1)))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_pose_spread_is_zero_for_an_input_blind_prediction_and_one_for_the_labels(dtype):
+    y = torch.randn(32, 6, dtype=dtype)
+    assert pose_spread(y.mean(0).expand(32, 6), y) == pytest.approx(0.0, abs=1e-12)
+    assert pose_spread(y, y) == pytest.approx(1.0)
+    assert pose_spread(0.5 * y, y) == pytest.approx(0.5)
+    assert np.isnan(pose_spread(y[:1], y[:1]))
+
+
+def test_tanh_saturation_counts_saturated_units():
+    net = torch.nn.Sequential(torch.nn.Linear(4, 4), torch.nn.Tanh())
+    with torch.no_grad():
+        net[0].weight.fill_(0.0)
+        net[0].bias.copy_(torch.tensor([10.0, -10.0, 0.0, 0.1]))
+    sat = TanhSaturation(net)
+    net(torch.randn(5, 4))
+    assert sat.pop() == pytest.approx(0.5)
+    assert sat.pop() == 0.0
+    sat.remove()
+
+
+def test_monitor_waits_for_patience_windows_after_the_start_step():
+    model = torch.nn.Linear(2, 2)
+    mon = HealthMonitor(model, threshold=0.05, patience=2, start_step=10)
+    y = torch.randn(16, 6)
+    for step in (5, 10):
+        mon.observe(y.mean(0).expand(16, 6), y)
+        mon.record(step)
+    assert mon.collapse is None  # step 5 is before the start: one low window so far
+    mon.observe(y.mean(0).expand(16, 6), y)
+    mon.record(15)
+    assert mon.collapse["step"] == 15 and "no longer depend on the input" in mon.warning()
+
+
+def _cfg(root, out, **kw) -> TrainConfig:
+    base = dict(name="t", out=str(out), model="small", model_overrides=TINY_MODEL,
+                data=[SplitConfig(root=str(root), seqs=["00", "01"])], optim=OptimConfig(name="adamw", lr=1e-3),
+                epochs=1000, batch_size=4, workers=0, log_every=2, ckpt_every=0, device="cpu",
+                collapse_start_step=4)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_issue9_collapsed_run_is_flagged(tiny_dataset, tmp_path, monkeypatch, capsys):
+    """Regression (issue 9): a model whose output ignores its input is reported, in one warning
+    line and in the run summary. The collapse is forced: the network sees a blank pair."""
+    from xvo.model import XVO
+
+    real = XVO.features
+    monkeypatch.setattr(XVO, "features", lambda self, pair: real(self, torch.zeros_like(pair)))
+    res = train(_cfg(tiny_dataset, tmp_path / "run", max_steps=12), progress=False)
+    assert res.health["collapse"] is not None and res.health["collapse"]["health/spread"] < 0.05
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if "WARNING" in ln]
+    assert len(lines) == 1 and "no longer depend on the input" in lines[0] and "spread" in lines[0]
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["collapsed"] is True and summary["health"]["collapse"]["step"] >= 4
+    log = [json.loads(r) for r in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert all("health/spread" in r and "health/grad/head" in r for r in log if "loss/total" in r)
+
+
+def test_standardised_head_starts_at_the_training_mean_step(tiny_dataset, tmp_path):
+    from xvo.model import XVO
+    from xvo.train.trainer import build_dataset
+
+    cfg = _cfg(tiny_dataset, tmp_path / "run", max_steps=1, optim=OptimConfig(name="adamw", lr=1e-9))
+    model = XVO.from_pretrained(train(cfg, progress=False).model_path)
+    mean, std = pose_statistics(build_dataset(cfg.data, model.config, cfg, True))
+    assert np.allclose(model.head.pose_std.numpy(), np.maximum(std, 0.01), rtol=1e-5)
+    out = model.eval()(torch.rand(3, 6, 48, 80))
+    assert torch.allclose(out.pose[:, 2], torch.tensor(mean[2], dtype=torch.float32), atol=0.3 * std[2])
+
+
+@pytest.mark.slow
+def test_issue9_quick_demo_reads_motion_from_pixels(tmp_path):
+    """The CI learning test: the small teacher beats the constant-motion baseline on a held-out drive."""
+    s = run_demo(DemoConfig.quick(out=str(tmp_path / "demo"), device="cpu"), say=lambda *_: None)
+    m, c = s["model"], s["constant"]
+    assert m["trans_err"] < 0.5 * c["trans_err"], s
+    assert m["yaw_err"] < 0.4 * c["yaw_err"], s
+    assert s["reads_motion"] and not s["collapsed"]
+    assert (tmp_path / "demo" / "prediction" / "test00.png").is_file()
+    assert (tmp_path / "demo" / "eval" / "metrics.json").is_file()
