@@ -61,7 +61,7 @@ def write_json_atomic(path: str | Path, obj: Any) -> None:
 # --------------------------------------------------------------------------- checked reads
 
 
-def _os_reason(e: OSError) -> str:
+def os_reason(e: OSError) -> str:
     if isinstance(e, PermissionError):
         return "permission denied"
     if isinstance(e, IsADirectoryError):
@@ -77,7 +77,7 @@ def read_bytes(path: str | Path, what: str = "file") -> bytes:
     try:
         return path.read_bytes()
     except OSError as e:
-        raise InputError(f"cannot read {what}: {_os_reason(e)}", path) from None
+        raise InputError(f"cannot read {what}: {os_reason(e)}", path) from None
 
 
 def read_text(path: str | Path, what: str = "text file") -> str:
@@ -131,6 +131,12 @@ def _json_type(obj: Any) -> str:
 
 
 # --------------------------------------------------------------------------- output folders
+
+
+def holds_files(folder: str | Path) -> bool:
+    """True when ``folder`` (recursively) holds any file or link: a folder of only empty folders
+    can be removed without losing anything."""
+    return any(p.is_file() or p.is_symlink() or not p.is_dir() for p in Path(folder).rglob("*"))
 
 
 def check_out_dir(path: str | Path, flag: str = "--out") -> Path:

@@ -18,21 +18,29 @@ def register(sub: argparse._SubParsersAction) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--tau", type=float, default=None, help="keep pairs with entropy below this (default -5.668 nats)")
     g.add_argument("--keep", type=float, default=None, metavar="Q", help="keep the most confident fraction Q instead")
-    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--batch", type=int, default=8, help="frame pairs per forward pass (default 8)")
     p.add_argument("--device", default="auto")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..model import XVO
-    from ..train.label import pseudo_label
+    from ..errors import InputError
+    from ..model.checkpoint import checkpoint_paths
+    from ..train.label import pseudo_label, teacher_fingerprint
     from ..train.trainer import resolve_device
+    from ._model import load_model_checked
 
-    model = XVO.from_pretrained(args.model).to(resolve_device(args.device)).eval()
+    if args.batch < 1:
+        raise InputError(f"--batch must be at least 1, got {args.batch}")
+    if args.keep is not None and not 0.0 < args.keep <= 1.0:
+        raise InputError(f"--keep must lie in (0, 1], got {args.keep}")
+    device = resolve_device(args.device)
+    model = load_model_checked(args.model, device)
+    weights, _ = checkpoint_paths(args.model)
     rule = "fraction" if args.keep is not None else "entropy"
     s = pseudo_label(model, args.data, seqs=args.seqs, rule=rule, tau=args.tau,
                      fraction=args.keep if args.keep is not None else 0.3, batch_size=args.batch,
-                     teacher_id=str(args.model))
+                     teacher_id=teacher_fingerprint(weights), teacher_source=str(weights))
     print(f"labelled {s.pairs} pairs in {s.sequences} sequences; kept {s.kept} ({100 * s.kept_fraction:.1f} %) "
           f"with entropy {'<' if rule == 'entropy' else '<='} {s.threshold:.4f}")
     return 0

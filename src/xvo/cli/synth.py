@@ -34,24 +34,81 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+# The world is built along the camera path: a path beyond these bounds cannot be rendered in any
+# reasonable time (a 100 km jump between two poses runs for hours), so it is refused up front.
+MAX_COORDINATE_M = 1e5
+MAX_STEP_M = 50.0  # per frame: 500 m/s at 10 Hz
+MAX_PATH_M = 20_000.0  # four times KITTI's longest sequence
+
+
+def check_device(name: str) -> str:
+    """``--device``: cpu, cuda or cuda:N (with that GPU present); returns the name."""
+    import torch
+
+    from ..errors import InputError
+
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, ValueError):
+        raise InputError(f"--device {name!r}: unknown device (use cpu, cuda or cuda:N)") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise InputError(f"--device {name}: no CUDA device available")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise InputError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s)")
+    elif dev.type != "cpu":
+        raise InputError(f"--device {name!r}: xvo synth renders on cpu or cuda")
+    return name
+
+
+def check_drivable(poses, path) -> None:
+    """Refuse a camera path the synthetic world cannot be built along (far-off coordinates,
+    jumps, or too long), naming the file and the pose."""
+    import numpy as np
+
+    from ..errors import InputError
+
+    t = np.asarray(poses)[:, :3, 3]
+    far = np.nonzero(np.abs(t).max(1) > MAX_COORDINATE_M)[0]
+    if far.size:
+        raise InputError(f"pose {int(far[0])}: position {t[far[0]].tolist()} lies beyond {MAX_COORDINATE_M:g} m "
+                         "of the origin (the synthetic world is built along the path)", path)
+    step = np.linalg.norm(np.diff(t, axis=0), axis=1)
+    if step.size and step.max() > MAX_STEP_M:
+        k = int(np.argmax(step))
+        raise InputError(f"pose {k} -> {k + 1}: the camera jumps {step[k]:.4g} m in one frame "
+                         f"(at most {MAX_STEP_M:g} m can be rendered)", path)
+    if step.sum() > MAX_PATH_M:
+        raise InputError(f"the path is {step.sum() / 1000:.4g} km long; at most {MAX_PATH_M / 1000:g} km can be "
+                         "rendered (use --frames to take its start)", path)
+
+
 def run(args: argparse.Namespace) -> int:
     from ..errors import InputError
+    from ..fileio import check_out_dir
+    from ..layout import check_name
     from ..synth import generate
+    from ..synth.generate import load_trajectory, plan
 
     if args.frames is None and args.trajectory is None:
         raise InputError("--frames is required without --trajectory")
+    if args.frames is not None and args.frames < 2:
+        raise InputError(f"--frames must be at least 2, got {args.frames}")
     if args.sequences is not None and args.sequences < 1:
         raise InputError(f"--sequences must be at least 1, got {args.sequences}")
     if args.workers < 1:
         raise InputError(f"--workers must be at least 1, got {args.workers}")
-    if args.device.startswith("cuda"):
-        import torch
-
-        if not torch.cuda.is_available():
-            raise InputError(f"--device {args.device}: no CUDA device available")
+    device = check_device(args.device)
+    out = check_out_dir(args.out)
+    # --help promises one sequence by default; with a trajectory folder: one per file
+    sequences = 1 if args.sequences is None and args.trajectory is None else args.sequences
+    if args.trajectory is not None:
+        for name, traj in plan(sequences, args.trajectory):
+            check_name(name, "sequence name (the trajectory file's name)", traj)
+            check_drivable(load_trajectory(traj, args.frames), traj)
     names = generate(
-        args.preset, args.sequences, args.frames, args.scale, args.seed, args.out, args.trajectory,
-        show_progress=not args.quiet, workers=args.workers, device=args.device, sensor=not args.no_sensor,
+        args.preset, sequences, args.frames, args.scale, args.seed, out, args.trajectory,
+        show_progress=not args.quiet, workers=args.workers, device=device, sensor=not args.no_sensor,
         exact=args.exact, audio=not args.no_audio, time_of_day=args.time_of_day, weather=args.weather,
     )
     print(f"{len(names)} sequence(s) in {args.out}: {', '.join(names)}")

@@ -12,9 +12,11 @@ One video becomes one sequence ``<out>/sequences/<name>/``:
   an audio track gets *no* audio.wav and ``"audio": false`` in meta.json;
 - ``meta.json``: source, duration, rates, resolutions, rotation, audio, producer, version.
 
-A sequence is written in a scratch folder ``<out>/.ingest-tmp/`` and moved into place only when
-complete, so ``sequences/<name>/meta.json`` doubles as the completion marker: re-running skips
-finished videos, and a failed (corrupt, truncated) video leaves nothing behind.
+A sequence is written in a scratch folder ``<out>/.ingest-tmp/<name>.<random>.part/`` and moved
+into place only when complete, so ``sequences/<name>/meta.json`` doubles as the completion marker:
+re-running skips finished videos, a failed (corrupt, truncated) video leaves nothing behind, and
+the scratch folders a killed run left of a sequence are removed when that sequence is redone.
+A sequence folder that ``xvo ingest`` did not write is never replaced.
 """
 
 from __future__ import annotations
@@ -36,9 +38,11 @@ import numpy as np
 
 from .. import __version__
 from ..errors import InputError
+from ..fileio import check_out_dir, holds_files
 from ..layout import (
     AUDIO_RATE,
     SequencePaths,
+    check_name,
     frame_name,
     read_meta,
     write_audio,
@@ -50,6 +54,8 @@ from .sampling import TickSelector, as_fraction
 
 VIDEO_EXTS = (".mp4", ".mkv", ".mov", ".avi", ".webm", ".m4v", ".mpg", ".mpeg", ".ts", ".mts", ".flv", ".wmv", ".3gp")
 TMP_DIR = ".ingest-tmp"
+TMP_SUFFIX = ".part"
+PRODUCER = "xvo ingest"
 # A stream that ends this much before its declared duration is treated as truncated.
 TRUNCATION_TOLERANCE_S = 1.0
 TRUNCATION_TOLERANCE_FRAC = 0.05
@@ -217,8 +223,8 @@ def ingest_video(source: str | Path, out_root: str | Path, seq: str | None = Non
     stream, has no decodable frame, fails to decode, or is truncated; nothing is left behind."""
     options = options or IngestOptions()
     source = Path(source)
-    out_root = Path(out_root)
-    seq = seq or sanitize_name(source.stem)
+    out_root = check_out_dir(out_root)
+    seq = check_name(seq or sanitize_name(source.stem))
     paths = SequencePaths(out_root, seq)
     if paths.meta.is_file() and not overwrite:
         meta = read_meta(paths.meta)
@@ -227,17 +233,20 @@ def ingest_video(source: str | Path, out_root: str | Path, seq: str | None = Non
         if meta.get("source") != str(source.resolve()):
             raise InputError(f"sequence {seq} already exists from another source ({meta.get('source')}); "
                              "rename the video or use another --out", paths.dir)
+    _check_replaceable(paths)
     if not source.is_file():
         raise InputError("no such video file", source)
     tmp_parent = out_root / TMP_DIR
     tmp_parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f"{seq}.", dir=tmp_parent))
+    remove_stale_scratch(tmp_parent, seq)
+    tmp = Path(tempfile.mkdtemp(prefix=f"{seq}.", suffix=TMP_SUFFIX, dir=tmp_parent))
     try:
         meta = _decode_into(source, SequencePaths(tmp, seq), options)
         final = paths.dir
         final.parent.mkdir(parents=True, exist_ok=True)
-        if final.exists():
-            shutil.rmtree(final)
+        _check_replaceable(paths)
+        if final.exists():  # moved aside first: a kill in between leaves no half-deleted sequence
+            os.replace(final, tmp / "replaced")
         os.replace(tmp / "sequences" / seq, final)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -246,6 +255,31 @@ def ingest_video(source: str | Path, out_root: str | Path, seq: str | None = Non
         except OSError:
             pass
     return IngestResult(str(source), seq, "done", meta["frames"], meta["duration"], meta=meta)
+
+
+def _check_replaceable(paths: SequencePaths) -> None:
+    """A sequence folder may be replaced only when xvo ingest wrote it (or it is empty)."""
+    d = paths.dir
+    if d.is_symlink() or (d.exists() and not d.is_dir()):
+        raise InputError(f"sequence {paths.seq}: not a folder; refusing to replace it (use another --out)", d)
+    if not d.is_dir() or not holds_files(d):
+        return
+    meta = read_meta(paths.meta) if paths.meta.is_file() else {}
+    if meta.get("producer") != PRODUCER:
+        raise InputError(f"sequence {paths.seq} exists and was not written by xvo ingest; refusing to replace it "
+                         "(rename the video or use another --out)", d)
+
+
+def remove_stale_scratch(tmp_parent: Path, seq: str) -> list[Path]:
+    """Remove the scratch folders a killed run left of ``seq`` in ``<out>/.ingest-tmp`` (one job
+    writes a given sequence at a time, so any such folder is stale). Returns what was removed."""
+    pattern = re.compile(rf"^{re.escape(seq)}\.[a-z0-9_]{{8}}({re.escape(TMP_SUFFIX)})?$")
+    removed = []
+    for p in tmp_parent.iterdir() if tmp_parent.is_dir() else ():
+        if p.is_dir() and not p.is_symlink() and pattern.match(p.name):
+            shutil.rmtree(p, ignore_errors=True)
+            removed.append(p)
+    return removed
 
 
 def _decode_into(source: Path, paths: SequencePaths, options: IngestOptions) -> dict[str, Any]:
@@ -335,7 +369,7 @@ def _decode_into(source: Path, paths: SequencePaths, options: IngestOptions) -> 
         ow, oh = out_size if rot in (0, 180) else out_size[::-1]
         meta = {
             "source": str(source.resolve()),
-            "producer": "xvo ingest",
+            "producer": PRODUCER,
             "version": __version__,
             "duration": round(float(duration), 6),
             "frames": len(times),
@@ -389,6 +423,7 @@ def ingest_many(inputs: Iterable[str | Path], out_root: str | Path, options: Ing
     from tqdm import tqdm
 
     options = options or IngestOptions()
+    check_out_dir(out_root)
     sources = find_videos(inputs)
     if not sources:
         raise InputError("no video files found in the given inputs")

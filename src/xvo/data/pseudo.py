@@ -12,13 +12,16 @@ pose        (P, 6)    float, the teacher's relative pose inv(T_i) T_j as
 fisher      (P, 9)    float, matrix-Fisher parameter A, row-major
 entropy     (P,)      float, entropy of the rotation distribution (nats, relative to uniform)
 keep        (P,)      optional bool, the filter's decision (absent: all kept)
+teacher     ()        optional str, the teacher's fingerprint (``sha256:<hex>`` of its weights)
 ==========  ========  =====================================================================
 
-Written atomically; readers validate keys, shapes and finiteness and name the file.
+Written atomically; readers validate keys, shapes and finiteness and name the file; a truncated
+or foreign file is an :class:`~xvo.errors.InputError`, never a traceback.
 """
 
 from __future__ import annotations
 
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,6 +44,7 @@ class PseudoLabels:
     fisher: np.ndarray
     entropy: np.ndarray
     keep: np.ndarray
+    teacher: str = ""
 
     def lookup(self) -> dict[tuple[int, int], int]:
         """(i, j) -> row, for the kept rows."""
@@ -52,7 +56,7 @@ def pseudo_path(root: str | Path, seq: str) -> Path:
 
 
 def write_pseudo_labels(root: str | Path, seq: str, pairs: np.ndarray, pose: np.ndarray, fisher: np.ndarray,
-                        entropy: np.ndarray, keep: np.ndarray | None = None) -> Path:
+                        entropy: np.ndarray, keep: np.ndarray | None = None, teacher: str = "") -> Path:
     """Write ``pseudo/<seq>/labels.npz`` atomically; returns its path."""
     arrays = {
         "pairs": np.asarray(pairs, np.int64).reshape(-1, 2),
@@ -66,8 +70,9 @@ def write_pseudo_labels(root: str | Path, seq: str, pairs: np.ndarray, pose: np.
     if len(n) != 1:
         raise ValueError(f"pseudo-label arrays differ in length: { {k: len(a) for k, a in arrays.items()} }")
     path = pseudo_path(root, seq)
+    extra = {"teacher": np.array(str(teacher))} if teacher else {}
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        np.savez(f, **arrays)
+        np.savez(f, **arrays, **extra)
     return path
 
 
@@ -77,11 +82,15 @@ def read_pseudo_labels(path: str | Path) -> PseudoLabels:
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as e:
-        raise InputError(f"unreadable pseudo-label archive ({e})", path) from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as e:
+        reason = "empty file" if isinstance(e, EOFError) else str(e) or type(e).__name__
+        raise InputError(f"unreadable pseudo-label archive ({reason}); remove it to label the sequence again", path) from None
     missing = [k for k in ("pairs", "pose", "fisher", "entropy") if k not in data]
     if missing:
         raise InputError(f"pseudo-label archive lacks {missing} (expected keys pairs, pose, fisher, entropy[, keep])", path)
+    for key in ("pairs", "pose", "fisher", "entropy", "keep"):
+        if key in data and data[key].dtype.kind not in "iufb":
+            raise InputError(f"'{key}' must hold numbers, got dtype {data[key].dtype}", path)
     P = data["pairs"].shape[0] if data["pairs"].ndim == 2 else -1
     for key, width in _SHAPES.items():
         if data[key].shape != (P, width):
@@ -94,8 +103,11 @@ def read_pseudo_labels(path: str | Path) -> PseudoLabels:
     for key in ("pose", "fisher", "entropy"):
         if not np.isfinite(data[key]).all():
             raise InputError(f"'{key}' holds NaN or infinite values", path)
+    teacher = data.get("teacher")
+    if teacher is not None and (teacher.shape != () or teacher.dtype.kind != "U"):
+        raise InputError(f"'teacher' must be one string, got {teacher.dtype} {teacher.shape}", path)
     pairs = data["pairs"].astype(np.int64)
     if (pairs[:, 1] <= pairs[:, 0]).any() or (pairs < 0).any():
         raise InputError("'pairs' must hold frame indices (i, j) with 0 <= i < j", path)
     return PseudoLabels(pairs, data["pose"].astype(np.float64), data["fisher"].astype(np.float64),
-                        data["entropy"].astype(np.float64), keep)
+                        data["entropy"].astype(np.float64), keep, "" if teacher is None else str(teacher))

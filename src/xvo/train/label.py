@@ -10,13 +10,18 @@ A and the entropy H of that distribution, written to ``<root>/pseudo/<seq>/label
 - ``fraction``: keep the most confident q of all pairs of the pool (a threshold that does not
   depend on rho or on how far the teacher trained).
 
-A sequence already labelled by the same teacher is skipped, so an interrupted run resumes;
-``<root>/pseudo/summary.json`` records the rule, the threshold and what was kept.
+The teacher is identified by the SHA-256 of its weights file (:func:`teacher_fingerprint`), not
+by its path: the same checkpoint under another path is the same teacher, and a checkpoint
+replaced at the same path is another one. ``<root>/pseudo/teacher.json`` records it, and every
+``labels.npz`` carries it too. A sequence already labelled by the same teacher is skipped, so an
+interrupted run resumes; ``<root>/pseudo/summary.json`` records the rule, the threshold and what
+was kept.
 """
 
 from __future__ import annotations
 
-import json
+import hashlib
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -24,7 +29,22 @@ from typing import Literal
 import numpy as np
 
 from ..errors import InputError
-from ..fileio import write_json_atomic
+from ..fileio import read_json, write_json_atomic
+
+
+def teacher_fingerprint(weights: str | Path) -> str:
+    """``sha256:<hex>`` of the teacher's weights file: what identifies a teacher."""
+    from ..fileio import os_reason
+
+    path = Path(weights)
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                h.update(chunk)
+    except OSError as e:
+        raise InputError(f"cannot read the teacher's weights: {os_reason(e)}", path) from None
+    return "sha256:" + h.hexdigest()
 
 
 @dataclass
@@ -42,15 +62,18 @@ class LabelSummary:
 
 def pseudo_label(model, root: str | Path, seqs: list[str] | None = None, rule: Literal["entropy", "fraction"] = "entropy",
                  tau: float | None = None, fraction: float = 0.3, batch_size: int = 8, teacher_id: str = "",
-                 progress: bool = True) -> LabelSummary:
-    """Label every pair of ``root``'s sequences with ``model`` and apply the filter."""
+                 progress: bool = True, teacher_source: str = "") -> LabelSummary:
+    """Label every pair of ``root``'s sequences with ``model`` and apply the filter.
+
+    ``teacher_id`` identifies the teacher (the CLI passes :func:`teacher_fingerprint`);
+    ``teacher_source`` (its path) is recorded and named in errors about its outputs."""
     from tqdm import tqdm
 
     from ..data.pseudo import pseudo_path, read_pseudo_labels, write_pseudo_labels
     from ..fisher import TAU_U
     from ..geometry import pose_to_vector
     from ..infer import predict_sequence
-    from ..layout import list_sequences
+    from ..layout import list_sequences, read_sequence
 
     root = Path(root)
     if rule not in ("entropy", "fraction"):
@@ -58,25 +81,48 @@ def pseudo_label(model, root: str | Path, seqs: list[str] | None = None, rule: L
     if rule == "fraction" and not 0.0 < fraction <= 1.0:
         raise InputError(f"keep fraction must lie in (0, 1], got {fraction}")
     tau = TAU_U if tau is None else float(tau)
+    if not math.isfinite(tau):
+        raise InputError(f"--tau must be a finite number of nats, got {tau}")
+    if batch_size < 1:
+        raise InputError(f"--batch must be at least 1, got {batch_size}")
     names = seqs or list_sequences(root)
+    for seq in names:
+        read_sequence(root, seq)  # names and sequences checked before anything is written
     marker = root / "pseudo" / "teacher.json"
-    done_by = json.loads(marker.read_text()).get("teacher") if marker.is_file() else None
+    done_by = None
+    if marker.is_file():
+        done_by = read_json(marker, "pseudo-label teacher record", expect=dict).get("teacher")
+        if not isinstance(done_by, str):
+            raise InputError("field 'teacher' must be a string (remove the pseudo/ folder to start over)", marker)
     if done_by is not None and done_by != teacher_id:
         raise InputError(f"pseudo-labels of another teacher ({done_by}) are there; remove {root / 'pseudo'} first", marker)
-    write_json_atomic(marker, {"teacher": teacher_id})
+    write_json_atomic(marker, {"teacher": teacher_id, "source": teacher_source})
+    source = teacher_source or "the teacher"
 
     entropies: dict[str, np.ndarray] = {}
     for seq in tqdm(names, unit="seq", desc="pseudo-label", disable=not progress):
         path = pseudo_path(root, seq)
         if path.is_file():
-            entropies[seq] = read_pseudo_labels(path).entropy
+            old = read_pseudo_labels(path)
+            if old.teacher and old.teacher != teacher_id:
+                raise InputError(f"labelled by another teacher ({old.teacher}); remove {root / 'pseudo'} first", path)
+            entropies[seq] = old.entropy
             continue
-        pred = predict_sequence(model, root, seq, batch_size=batch_size)
+        try:
+            pred = predict_sequence(model, root, seq, batch_size=batch_size)
+        except (np.linalg.LinAlgError, torch_linalg_error()) as e:
+            raise InputError(f"{source} gives non-finite outputs on sequence {seq} ({type(e).__name__}); "
+                             "check the checkpoint's weights", teacher_source or None) from None
         n = len(pred.relative)
         pairs = np.stack([np.arange(n), np.arange(1, n + 1)], 1)
         pose = pose_to_vector(pred.relative, degrees=True)
+        for key, arr in (("pose", pose), ("fisher", pred.fisher), ("entropy", pred.entropy)):
+            bad = np.nonzero(~np.isfinite(np.asarray(arr).reshape(n, -1)).all(1))[0]
+            if bad.size:
+                raise InputError(f"{source} gives a non-finite {key} on sequence {seq}, pair {int(bad[0])} "
+                                 f"({bad.size} of {n} pairs); check the checkpoint's weights", teacher_source or None)
         write_pseudo_labels(root, seq, pairs, pose, pred.fisher.reshape(n, 9), pred.entropy,
-                            keep=pred.entropy < tau)
+                            keep=pred.entropy < tau, teacher=teacher_id)
         entropies[seq] = pred.entropy
 
     every = np.concatenate(list(entropies.values())) if entropies else np.zeros(0)
@@ -89,7 +135,8 @@ def pseudo_label(model, root: str | Path, seqs: list[str] | None = None, rule: L
         kept += int(keep.sum())
         labels = read_pseudo_labels(pseudo_path(root, seq))
         if not np.array_equal(labels.keep, keep):
-            write_pseudo_labels(root, seq, labels.pairs, labels.pose, labels.fisher, labels.entropy, keep=keep)
+            write_pseudo_labels(root, seq, labels.pairs, labels.pose, labels.fisher, labels.entropy, keep=keep,
+                                teacher=labels.teacher or teacher_id)
     summary = LabelSummary(len(entropies), int(every.size), kept, threshold, rule)
     write_json_atomic(root / "pseudo" / "summary.json", {
         "teacher": teacher_id, "rule": rule, "threshold": threshold, "sequences": summary.sequences,
@@ -97,3 +144,10 @@ def pseudo_label(model, root: str | Path, seqs: list[str] | None = None, rule: L
         "entropy_quantiles": {str(q): float(np.quantile(every, q)) for q in (0.05, 0.25, 0.5, 0.75, 0.95)},
     })
     return summary
+
+
+def torch_linalg_error() -> type[Exception]:
+    """torch's linear-algebra error (an SVD of NaN), without importing torch at module load."""
+    import torch
+
+    return getattr(torch.linalg, "LinAlgError", RuntimeError)

@@ -7,7 +7,8 @@
 Every converter writes ``meta.json`` twice: first ``{"complete": false, "producer": ...}`` when
 it starts a sequence, last the full record with ``"complete": true``. A complete sequence is
 skipped on a rerun, an incomplete one *of this converter* is redone; a folder the converter did
-not write is never deleted (the run stops with an error instead). Every name that becomes a path
+not write is never deleted (the run stops with an error instead; a folder holding only empty
+folders is removed). Every name that becomes a path
 (scene names, log ids, sequence names, a table's file names) is checked first: nothing outside
 ``--out`` is written or removed, and nothing outside ``--dataroot`` is read through a table.
 """
@@ -23,6 +24,7 @@ import numpy as np
 
 from ... import __version__
 from ...errors import InputError
+from ...fileio import holds_files
 from ...layout import SequencePaths, check_name, read_meta, write_meta
 
 LINK_MODES = ("symlink", "hardlink", "copy")
@@ -75,8 +77,8 @@ def start_sequence(out_root: Path, seq: str, producer: str, source_id: str) -> S
         meta = read_meta(paths.meta) if paths.meta.is_file() else {}
         if meta.get("producer") == producer:
             shutil.rmtree(paths.dir)
-        elif not any(paths.dir.iterdir()):
-            paths.dir.rmdir()
+        elif not holds_files(paths.dir):
+            shutil.rmtree(paths.dir)
         else:
             raise InputError(f"sequence {seq} exists and was not written by {producer}; refusing to delete it "
                              "(use another --out)", paths.dir)
