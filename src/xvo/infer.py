@@ -15,6 +15,8 @@ identity. Frames stream through in batches, so a long video needs little memory.
 
 from __future__ import annotations
 
+import fnmatch
+import re
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,8 +26,11 @@ import numpy as np
 from .errors import InputError
 from .fileio import atomic_path
 from .geometry import integrate_relative, rebase
-from .layout import IMAGE_EXTS, read_image, read_sequence
+from .layout import IMAGE_EXTS, read_image, read_sequence, read_times
 from .trajectory import write_kitti, write_tum
+
+DEFAULT_FPS = 10.0
+"""Frame rate assumed for an image folder without times.txt and without --fps."""
 
 
 @dataclass
@@ -90,13 +95,85 @@ def predict_frames(model, frames: Iterable[np.ndarray], batch_size: int = 8, pro
                                 np.concatenate(spread), times)
 
 
-def image_folder_frames(folder: str | Path) -> list[Path]:
-    """Image files of a folder in name order (PNG / JPEG)."""
+def _name_pattern(path: Path) -> str:
+    """The file name with every run of digits as '#': frames of one camera share it."""
+    return re.sub(r"\d+", "#", path.stem) + path.suffix.lower()
+
+
+def image_kind(path: Path) -> tuple[str, int, int, str]:
+    """(name pattern, width, height, 'grey' | 'colour') of an image file, from its header only."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            w, h = im.size
+            mode = im.mode
+    except (UnidentifiedImageError, OSError) as e:
+        raise InputError(f"cannot read the image: {e}", path) from None
+    grey = mode in ("1", "L", "LA", "I", "I;16", "I;16B", "I;16L", "F")
+    return _name_pattern(path), w, h, "grey" if grey else "colour"
+
+
+def image_folder_frames(folder: str | Path, glob: str | None = None) -> list[Path]:
+    """Image files (PNG / JPEG) of a folder in name order, optionally those matching ``glob``.
+
+    The frames must be of one kind: one name pattern (digits aside: ``000012.png`` and
+    ``000013.png`` share ``#.png``), one size and one channel count (grey or colour). A
+    folder holding several kinds (a grey and a colour camera, say) is an error that lists
+    them: choose one with ``glob`` (``xvo run --glob``)."""
     folder = Path(folder)
-    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXTS)
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXTS and p.is_file())
+    if glob is not None:
+        files = [p for p in files if fnmatch.fnmatchcase(p.name, glob)]
     if len(files) < 2:
-        raise InputError(f"found {len(files)} image(s) (PNG or JPEG); need at least two", folder)
+        what = "PNG or JPEG" + (f" matching {glob!r}" if glob else "")
+        raise InputError(f"found {len(files)} image(s) ({what}); need at least two", folder)
+    kinds: dict[tuple[str, int, int, str], list[Path]] = {}
+    for f in files:
+        kinds.setdefault(image_kind(f), []).append(f)
+    if len(kinds) > 1:
+        desc = "; ".join(f"{len(v)} x {k[0]!r} ({k[1]}x{k[2]} {k[3]}, e.g. {v[0].name})" for k, v in kinds.items())
+        example = next(iter(kinds))[0].replace("#", "*")
+        raise InputError(f"the folder mixes {len(kinds)} kinds of images: {desc}; choose one with --glob "
+                         f"(e.g. --glob '{example}')", folder)
     return files
+
+
+def _frame_number(path: Path) -> int | None:
+    digits = re.findall(r"\d+", path.stem)
+    return int(digits[-1]) if digits else None
+
+
+def folder_times(folder: str | Path, files: list[Path], fps: float | None = None) -> tuple[np.ndarray, str]:
+    """Times (N,) in seconds of the frames ``files`` of an image folder, and where they came from.
+
+    ``fps`` given: frame k at k / fps. Else ``times.txt`` in the folder or beside it (KITTI:
+    ``sequences/06/times.txt`` beside ``image_0/``): one line per frame of the folder, or
+    one per frame of the whole sequence, then each file's number (the last digits of its
+    name, ``000012.png`` -> line 13) picks its line. Else k / 10 s."""
+    n = len(files)
+    if fps is not None:
+        if not fps > 0:
+            raise InputError(f"--fps must be > 0, got {fps}")
+        return np.arange(n) / float(fps), f"{fps:g} fps"
+    folder = Path(folder)
+    for cand in (folder / "times.txt", folder.parent / "times.txt"):
+        if not cand.is_file():
+            continue
+        t = read_times(cand)
+        if len(t) == n:
+            return t, str(cand)
+        idx = [_frame_number(f) for f in files]
+        if all(i is not None and i < len(t) for i in idx):
+            times = t[np.asarray(idx)]
+            bad = np.nonzero(np.diff(times) <= 0)[0]
+            if bad.size:
+                raise InputError(f"frame numbers of {files[bad[0]].name} and {files[bad[0] + 1].name} do not "
+                                 "increase: cannot take their times from times.txt", cand)
+            return times, f"{cand} (by frame number)"
+        raise InputError(f"times.txt has {len(t)} lines for {n} frames, and the frame numbers in the file "
+                         "names do not index it; pass --fps instead", cand)
+    return np.arange(n) / DEFAULT_FPS, f"{DEFAULT_FPS:g} fps (no times.txt)"
 
 
 def read_frames(files: Iterable[Path]) -> Iterator[np.ndarray]:
@@ -125,12 +202,13 @@ def predict_sequence(model, root: str | Path, seq: str, batch_size: int = 8, pro
 
 
 def write_prediction(pred: TrajectoryPrediction, out_dir: str | Path, name: str = "trajectory",
-                     gt: np.ndarray | None = None, plot: bool = True) -> dict[str, Path]:
-    """Write ``<name>.txt`` (KITTI), ``<name>.tum`` (TUM), ``<name>_uncertainty.csv`` and a plot."""
+                     gt: np.ndarray | None = None, plot: bool = True, plot_format: str = "png") -> dict[str, Path]:
+    """Write ``<name>.txt`` (KITTI), ``<name>.tum`` (TUM), ``<name>_uncertainty.csv`` and a plot
+    ``<name>.<plot_format>`` (png, pdf or svg). Without times, frame k is at k / 10 s."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"kitti": out / f"{name}.txt", "tum": out / f"{name}.tum", "uncertainty": out / f"{name}_uncertainty.csv"}
-    times = pred.times if pred.times is not None else np.arange(len(pred)) * 0.1
+    times = pred.times if pred.times is not None else np.arange(len(pred)) / DEFAULT_FPS
     write_kitti(paths["kitti"], pred.poses)
     write_tum(paths["tum"], times, pred.poses)
     step = np.linalg.norm(pred.relative[:, :3, 3], axis=1)
@@ -141,17 +219,23 @@ def write_prediction(pred: TrajectoryPrediction, out_dir: str | Path, name: str 
     with atomic_path(paths["uncertainty"]) as tmp:
         tmp.write_text("\n".join(rows) + "\n")
     if plot:
-        paths["plot"] = out / f"{name}.png"
-        plot_prediction(pred, paths["plot"], gt=gt, title=name)
+        paths["plot"] = out / f"{name}.{plot_format}"
+        plot_prediction(pred, paths["plot"], gt=gt, title=name, fmt=plot_format)
     return paths
 
 
-def plot_prediction(pred: TrajectoryPrediction, path: str | Path, gt: np.ndarray | None = None, title: str = "") -> None:
-    """Top-down path coloured by entropy, and entropy and step length against frame."""
+def plot_prediction(pred: TrajectoryPrediction, path: str | Path, gt: np.ndarray | None = None, title: str = "",
+                    fmt: str = "png") -> None:
+    """Top-down path (x-z: the camera's y axis is up) coloured by entropy, and entropy and step
+    length against frame. Tick labels and the colour bar use plain numbers, never an offset."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import ScalarFormatter
+
+    if fmt not in ("png", "pdf", "svg"):
+        raise InputError(f"unknown figure format {fmt!r} (expected png, pdf or svg)")
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 5), gridspec_kw={"width_ratios": [1.2, 1]})
     ax = axes[0]
@@ -161,7 +245,11 @@ def plot_prediction(pred: TrajectoryPrediction, path: str | Path, gt: np.ndarray
         ax.plot(g[:, 0], g[:, 2], "k--", lw=1.2, label="ground truth")
     ax.plot(p[:, 0], p[:, 2], color="0.6", lw=0.8)
     sc = ax.scatter(p[1:, 0], p[1:, 2], c=pred.entropy, s=8, cmap="viridis_r", label="prediction")
-    fig.colorbar(sc, ax=ax, label="rotation entropy (nats)")
+    cbar = fig.colorbar(sc, ax=ax, label="rotation entropy (nats)")
+    plain = ScalarFormatter(useOffset=False)
+    plain.set_scientific(False)
+    cbar.formatter = plain
+    cbar.update_ticks()
     ax.set_xlabel("x (m)")
     ax.set_ylabel("z (m)")
     ax.set_aspect("equal", adjustable="datalim")
@@ -176,7 +264,12 @@ def plot_prediction(pred: TrajectoryPrediction, path: str | Path, gt: np.ndarray
     ax3.plot(k, np.linalg.norm(pred.relative[:, :3, 3], axis=1), color="tab:orange", lw=0.8)
     ax3.set_ylabel("step length (m)", color="tab:orange")
     ax2.set_title("uncertainty and speed")
+    for a in (ax, ax2, ax3):
+        for axis in (a.xaxis, a.yaxis):
+            f = axis.get_major_formatter()
+            if hasattr(f, "set_useOffset"):
+                f.set_useOffset(False)
     fig.tight_layout()
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
+        fig.savefig(tmp, dpi=150, format=fmt)
     plt.close(fig)

@@ -45,7 +45,8 @@ def test_prints_table_and_writes_nothing_without_out(capsys, files, tmp_path):
     gt, pred = files
     assert main(["evaluate", "--gt", str(gt), "--pred", str(pred)]) == 0
     out = capsys.readouterr().out
-    assert "protocol: xvo" in out and out.splitlines()[-1].startswith("mean")
+    assert "protocol: xvo" in out and any(ln.startswith("mean") for ln in out.splitlines())
+    assert "ate_rmse_m" in out and "rpe_t_mean_m" in out and "rpe_r_mean_deg" in out
     assert sorted(p.name for p in tmp_path.iterdir()) == ["gt.txt", "pred.txt"]
 
 
@@ -57,7 +58,8 @@ def test_out_and_plot(capsys, files, tmp_path):
     assert rc == 0
     m = json.loads((out / "metrics.json").read_text())
     assert (m["protocol"], m["align"], list(m["sequences"])) == ("devkit", "sim3", ["s1"])
-    assert sorted(p.name for p in out.iterdir()) == ["metrics.csv", "metrics.json", "s1.png", "summary.png"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "metrics.csv", "metrics.json", "metrics.md", "metrics.tex", "s1.png", "summary.png"]
 
 
 @pytest.mark.parametrize(
@@ -89,7 +91,7 @@ def test_mismatched_pose_counts(capsys, files, tmp_path):
     short = tmp_path / "short.txt"
     short.write_text("".join(pred.read_text().splitlines(keepends=True)[:-2]))
     err = _one_line_error(capsys, ["evaluate", "--gt", str(gt), "--pred", str(short)])
-    assert f"{gt} has 150 poses" in err and f"{short} has 148" in err
+    assert f"{gt} has 150 poses" in err and f"{short} has 148" in err and "timestamps" in err
 
 
 def test_malformed_ground_truth_and_missing_sequence(capsys, files, tmp_path):
@@ -119,7 +121,7 @@ def test_acceptance_via_command_line(capsys, real, tmp_path):
     mean = json.loads((tmp_path / "metrics.json").read_text())["mean"]
     assert mean["t_rel"] == pytest.approx(0.700, abs=1e-3) and mean["r_rel"] == pytest.approx(0.253, abs=1e-3)
     assert mean["ate"] == pytest.approx(7.790, abs=1e-3)
-    assert "0.700  0.253   7.790" in capsys.readouterr().out
+    assert "0.700  0.253       7.790" in capsys.readouterr().out
 
 
 @pytest.mark.skipif(not XVO.exists(), reason=f"console script not installed beside {sys.executable}")

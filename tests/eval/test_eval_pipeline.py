@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from xvo.errors import InputError
-from xvo.eval import METRIC_KEYS, evaluate, evaluate_detailed
-from xvo.trajectory import read_kitti, write_kitti, write_tum
+from xvo.eval import METRIC_KEYS, STAT_KEYS, STATS_KEYS, evaluate, evaluate_detailed
+from xvo.trajectory import orthonormalize, read_kitti, write_kitti, write_tum
 
 ORB = "reference/kitti00_orbslam2_stereo.txt"
 GT00 = "trajectories/kitti/00.txt"
@@ -41,7 +41,7 @@ def test_orbslam2_kitti00_aligned_ate(orb_files, mode, expected):
 
 
 @pytest.mark.parametrize("protocol", ["xvo", "devkit"])
-@pytest.mark.parametrize("mode", ["none", "scale", "se3", "sim3", "step-scale"])
+@pytest.mark.parametrize("mode", ["none", "scale-origin", "scale-umeyama", "se3", "sim3", "step-scale"])
 def test_kitti_ground_truth_against_itself_is_zero(real, mode, protocol):
     gt = real("trajectories/kitti/04.txt")
     m = evaluate(gt, gt, align=mode, protocol=protocol)
@@ -53,8 +53,8 @@ def test_kitti_ground_truth_against_itself_is_zero(real, mode, protocol):
 
 def test_vectorised_metrics_match_the_reference_loop_on_a_real_sequence(real, bench):
     """Cross-check against the kitti-odom-eval-style loops of benchmarks/evaluate.py."""
-    gt = read_kitti(real("trajectories/kitti/07.txt"))
-    pred = bench.perturb(gt, seed=7)
+    gt = orthonormalize(read_kitti(real("trajectories/kitti/07.txt")))  # as evaluate does with inputs
+    pred = orthonormalize(bench.perturb(gt, seed=7))
     for protocol in ("xvo", "devkit"):
         ref = bench.ref_evaluate({"07": gt}, {"07": pred}, protocol)
         ours = evaluate({"07": gt}, {"07": pred}, protocol=protocol)
@@ -77,7 +77,8 @@ def test_vectorised_metrics_match_the_reference_loop_on_synthetic_paths(bench, t
                 assert ours["sequences"][s][key] == pytest.approx(value, rel=1e-9, abs=1e-12), (s, key)
 
 
-@pytest.mark.parametrize("mode, t_rel, se", [("none", 25.0, 0.2), ("scale", 0.0, 0.0), ("step-scale", 0.0, 0.0)])
+@pytest.mark.parametrize("mode, t_rel, se", [("none", 25.0, 0.2), ("scale", 0.0, 0.0), ("scale-origin", 0.0, 0.0),
+                                             ("scale-umeyama", 0.0, 0.0), ("step-scale", 0.0, 0.0)])
 def test_straight_line_scaled_by_1_25_through_evaluate(traj, mode, t_rel, se):
     gt = traj.straight_line(1001)
     pred = gt.copy()
@@ -129,11 +130,14 @@ def test_all_sequences_short_gives_null_mean(traj):
 def test_structure_of_the_result(traj):
     gt = traj.curvy(300)
     m = evaluate({"00": gt}, {"00": traj.noisy(gt)}, align="sim3", protocol="devkit")
-    assert list(m) == ["protocol", "align", "sequences", "mean"]
+    assert list(m) == ["evaluator", "protocol", "align", "settings", "inputs", "sequences", "mean"]
     assert (m["protocol"], m["align"]) == ("devkit", "sim3")
-    assert list(m["sequences"]["00"]) == list(METRIC_KEYS) == list(m["mean"])
-    assert isinstance(m["sequences"]["00"]["frames"], int)
-    assert all(isinstance(v, float) for k, v in m["mean"].items() if k != "frames")
+    keys = [*METRIC_KEYS, "rpe_pairs", *STATS_KEYS]
+    assert list(m["sequences"]["00"]) == keys == list(m["mean"])
+    assert isinstance(m["sequences"]["00"]["frames"], int) and m["mean"]["rpe_pairs"] == 299
+    assert all(isinstance(m["mean"][k], float) for k in METRIC_KEYS if k != "frames")
+    for k in STATS_KEYS:
+        assert list(m["mean"][k]) == list(STAT_KEYS) and all(isinstance(v, float) for v in m["mean"][k].values())
 
 
 def test_rebased_before_metrics(traj):
@@ -248,7 +252,7 @@ def test_bad_options_and_paths(tmp_path, traj):
     with pytest.raises(InputError, match="no such file or directory"):
         evaluate(tmp_path / "nope", gt)
     (tmp_path / "empty").mkdir()
-    with pytest.raises(InputError, match=r"no <seq>\.txt trajectory files"):
+    with pytest.raises(InputError, match=r"no <seq>\.txt or <seq>\.tum trajectory files"):
         evaluate(tmp_path / "empty", gt)
     with pytest.raises(InputError, match="named twice"):
         evaluate(gt, gt, seqs=["a", "a"])

@@ -1,77 +1,161 @@
-"""``xvo run``: a metric trajectory with per-frame uncertainty from a video or an image folder."""
+"""``xvo run``: a metric trajectory with per-frame uncertainty from a video, an image folder or dataset sequences."""
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+
+EPILOG = """\
+Outputs in OUT, for each sequence NAME (the sequence name, the video's or folder's name, or --name):
+  NAME.txt (KITTI), NAME.tum (TUM, with the frames' times), NAME_uncertainty.csv, NAME.png,
+so that `xvo evaluate --gt POSES --pred OUT` finds NAME.txt. With --gt: metrics.json, .csv,
+.md and .tex in OUT (alignment --align) and the evaluation figures in OUT/eval.
+Times: a sequence's times.txt; a video decoded at --fps (default 10); an image folder: frame k at
+k / --fps when given, else times.txt in or beside the folder, else 10 fps.
+Examples:
+  xvo run data/sequences/07 --model m.safetensors --out runs/ --gt data/poses
+  xvo run data --seqs 00 01 --model m.safetensors --out runs/ && xvo evaluate --gt data/poses --pred runs/
+  xvo run frames/ --glob '*-color.png' --fps 10 --model m.safetensors --out runs/
+"""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from ..eval.align import ALIGN_ALIASES, ALIGN_MODES
+
     p = sub.add_parser(
         "run",
-        help="run a model on a video, an image folder or a dataset sequence",
+        help="run a model on a video, an image folder, a dataset sequence or several",
         description="Predict the camera trajectory (metres, no calibration) of INPUT: a video file "
-        "(decoded at --fps), a folder of PNG/JPEG frames, or a sequence folder of the common layout. "
-        "Writes OUT/trajectory.txt (KITTI), .tum, _uncertainty.csv and a plot.",
+        "(decoded at --fps), a folder of PNG/JPEG frames, a sequence folder of the common layout "
+        "(<root>/sequences/<seq>), or a dataset root with --seqs.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("input", help="video file, image folder, or <root>/sequences/<seq>")
+    p.add_argument("input", help="video file, image folder, <root>/sequences/<seq>, or a dataset <root>")
     p.add_argument("--model", required=True, help="checkpoint (.safetensors)")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--fps", type=float, default=10.0, help="frame rate to decode a video at (default 10)")
+    p.add_argument("--seqs", nargs="+", metavar="SEQ", help="sequences of a dataset root (default: all of them)")
+    p.add_argument("--name", help="output name of a single input (default: its sequence, video or folder name)")
+    p.add_argument("--fps", type=float, default=None,
+                   help="frame rate: to decode a video at (default 10), or of an image folder (overrides its times.txt)")
+    p.add_argument("--glob", metavar="PATTERN", help="image folder: only the files matching PATTERN (e.g. '*-color.png')")
     p.add_argument("--max-side", type=int, default=640, help="longest side of decoded video frames")
-    p.add_argument("--gt", help="ground-truth trajectory (KITTI/TUM) to evaluate against")
+    p.add_argument("--gt", help="ground truth to evaluate against: a trajectory file (KITTI/TUM) or a folder of <seq>.txt")
+    p.add_argument("--gt-times", metavar="PATH", help="times file for a KITTI --gt (associates by timestamp)")
+    p.add_argument("--align", choices=(*ALIGN_MODES, *ALIGN_ALIASES), default="none",
+                   help="alignment for the evaluation with --gt (default none; see xvo evaluate --help)")
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--device", default="auto")
     p.add_argument("--no-plot", action="store_true")
+    p.add_argument("--plot-format", choices=("png", "pdf", "svg"), default="png")
     p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    from pathlib import Path
+def _is_dataset_root(path: Path) -> bool:
+    return path.is_dir() and (path / "sequences").is_dir()
 
+
+def _is_sequence_folder(path: Path) -> bool:
+    return path.is_dir() and (path / "image_2").is_dir() and path.parent.name == "sequences"
+
+
+def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from ..errors import InputError
     from ..infer import (
+        folder_times,
         image_folder_frames,
         predict_frames,
         read_frames,
         sequence_frames,
         write_prediction,
     )
-    from ..model import XVO
-    from ..train.trainer import resolve_device
 
     src = Path(args.input)
     out = Path(args.out)
     if not src.exists():
         raise InputError("no such file or folder", src)
-    model = XVO.from_pretrained(args.model).to(resolve_device(args.device)).eval()
-    times = None
-    if src.is_dir() and (src / "image_2").is_dir():
-        files, times = sequence_frames(src.parent.parent, src.name)
+    if args.seqs and not _is_dataset_root(src):
+        raise InputError("--seqs needs a dataset root (a folder with sequences/)", src)
+    if args.name and _is_dataset_root(src):
+        raise InputError("--name names a single input; a dataset root's outputs are named after its sequences", src)
+    if args.glob and (src.is_file() or _is_dataset_root(src) or _is_sequence_folder(src)):
+        raise InputError("--glob filters the files of an image folder", src)
+
+    from ..model import XVO
+    from ..train.trainer import resolve_device
+
+    model = XVO.from_pretrained(args.model).to(resolve_device(args.device)).eval()  # a bad checkpoint fails first
+    # (name, frame files, times) of every sequence to predict; a video is decoded first
+    jobs: list[tuple[str, list[Path], np.ndarray | None]] = []
+    if _is_dataset_root(src):
+        from ..layout import list_sequences
+
+        for seq in args.seqs or list_sequences(src):
+            if not (src / "sequences" / seq).is_dir():
+                raise InputError(f"no sequence {seq!r} in this dataset (has: {' '.join(list_sequences(src))})", src)
+            jobs.append((seq, *sequence_frames(src, seq)))
+    elif _is_sequence_folder(src):
+        jobs.append((args.name or src.name, *sequence_frames(src.parent.parent, src.name)))
     elif src.is_dir():
-        files = image_folder_frames(src)
+        files = image_folder_frames(src, args.glob)
+        times, where = folder_times(src, files, args.fps)
+        print(f"{len(files)} frames of {src}, times from {where}")
+        jobs.append((args.name or src.name, files, times))
     else:
         from ..data.ingest import IngestOptions, ingest_video
 
-        res = ingest_video(src, out / "frames", seq="video", options=IngestOptions(fps=args.fps, max_side=args.max_side))
-        files, times = sequence_frames(out / "frames", res.seq)
-    pred = predict_frames(model, read_frames(files), batch_size=args.batch, progress=True, total=len(files), times=times)
-    gt = None
+        fps = 10.0 if args.fps is None else args.fps
+        res = ingest_video(src, out / "frames", seq="video", options=IngestOptions(fps=fps, max_side=args.max_side))
+        jobs.append((args.name or src.stem, *sequence_frames(out / "frames", res.seq)))
+
+    preds = {}
+    for name, files, times in jobs:
+        pred = predict_frames(model, read_frames(files), batch_size=args.batch, progress=True, total=len(files),
+                              times=times)
+        gt_poses = None
+        if args.gt and not args.no_plot:
+            gt_poses = _gt_for_plot(Path(args.gt), name, len(pred))
+        paths = write_prediction(pred, out, name=name, gt=gt_poses, plot=not args.no_plot,
+                                 plot_format=args.plot_format)
+        length = float(np.linalg.norm(pred.relative[:, :3, 3], axis=1).sum())
+        print(f"{name}: {len(pred)} frames, path length {length:.1f} m, "
+              f"median rotation entropy {float(np.median(pred.entropy)):.3f} nats")
+        for kind, p in paths.items():
+            print(f"  {kind:12s} {p}")
+        preds[name] = pred
     if args.gt:
-        from ..trajectory import read_trajectory
-
-        gt = read_trajectory(args.gt).poses
-        if len(gt) != len(pred):
-            raise InputError(f"ground truth has {len(gt)} poses for {len(pred)} frames", args.gt)
-    paths = write_prediction(pred, out, gt=gt, plot=not args.no_plot)
-    length = float(np.linalg.norm(pred.relative[:, :3, 3], axis=1).sum())
-    print(f"{len(pred)} frames, path length {length:.1f} m, median rotation entropy {float(np.median(pred.entropy)):.3f} nats")
-    for kind, p in paths.items():
-        print(f"  {kind:12s} {p}")
-    if gt is not None:
-        from ..eval import evaluate
-        from ..eval.report import format_table
-
-        print(format_table(evaluate({"run": gt}, {"run": pred.poses})))
+        _evaluate(args, out, preds)
     return 0
+
+
+def _gt_for_plot(gt: Path, name: str, n: int):
+    """Ground-truth poses to draw beside the prediction, where they pair by order; else None."""
+    from ..errors import InputError
+    from ..trajectory import read_trajectory
+
+    path = gt / f"{name}.txt" if gt.is_dir() else gt
+    try:
+        poses = read_trajectory(path).poses
+    except InputError:
+        return None  # the evaluation below reports the problem
+    return poses if len(poses) == n else None
+
+
+def _evaluate(args: argparse.Namespace, out: Path, preds: dict) -> None:
+    from ..eval import evaluate_detailed
+    from ..eval.plots import plot_evaluation
+    from ..eval.report import format_table, write_metrics
+    from ..trajectory import Trajectory
+
+    result = evaluate_detailed(
+        args.gt, {n: Trajectory(p.poses, p.times) for n, p in preds.items()}, align=args.align,
+        seqs=list(preds), gt_times=args.gt_times, name=Path(args.model).stem,
+    )
+    print(format_table(result.metrics))
+    paths = write_metrics(out, result.metrics)
+    print("wrote " + ", ".join(str(p) for p in paths))
+    if not args.no_plot:
+        plot_evaluation(out / "eval", result, fmt=args.plot_format)
+
