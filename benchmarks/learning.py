@@ -111,10 +111,17 @@ COMMON = {"optim": {"name": "adamw", "lr": 2e-3, "schedule": "cosine", "warmup_s
                     "weight_decay": 1e-4},
           "batch_size": 32, "augment": {"crop_prob": 0.7, "crop_min": 0.7, "crop_max": 1.0, "flip_prob": 0.5},
           "unc_start_step": 100}
+PRETRAINED = {"init_encoder": "builtin", "freeze": ["encoder.stage1"],
+              "optim": {**COMMON["optim"], "encoder_lr_scale": 0.3}}
 ROWS = {
     "cnn": ("plain-cnn", COMMON),
-    "xvo": ("small", {**COMMON, "init_encoder": "builtin", "optim": {**COMMON["optim"], "encoder_lr_scale": 0.3}}),
+    "xvo": ("small", {**COMMON, **PRETRAINED}),
+    "xvo-end-to-end": ("small", {**COMMON, **PRETRAINED, "freeze": []}),
+    "xvo-tanh-head": ("small-paper", {**COMMON, **PRETRAINED}),
     "xvo-scratch": ("small", COMMON),
+    "xvo-layernorm": ("small", {**COMMON, **PRETRAINED, "model_overrides": ["head.norm=layer"]}),
+    "xvo-layernorm-lr5e-4": ("small", {**COMMON, **PRETRAINED, "model_overrides": ["head.norm=layer"],
+                                       "optim": {**PRETRAINED["optim"], "lr": 5e-4}}),
     "small-paper": ("small-paper", {"optim": {"name": "adamw", "lr": 3e-4, "lr_decay": 1.0, "grad_clip": 5.0},
                                     "batch_size": 8, "augment": {"crop_prob": 0.7}}),
 }
@@ -248,59 +255,100 @@ def markdown(results: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", default=str(REPO / "out" / "bench-learning"))
-    ap.add_argument("--workers", type=int, default=2, help="rendering and loading processes")
-    ap.add_argument("--budget", type=float, default=600.0, help="training seconds per model (default 600)")
-    ap.add_argument("--models", nargs="+", default=["xvo", "cnn"], choices=sorted(ROWS))
-    ap.add_argument("--render-only", action="store_true")
-    ap.add_argument("--tag", default="", help="suffix of the run folders (several budgets side by side)")
-    args = ap.parse_args(argv)
-    if not (SHARED / "trajectories").is_dir():
-        print(f"skipped: {SHARED} (real trajectories) is absent", file=sys.stderr)
-        return 0
+def run_row(row: str, args, root: Path, names: list[str], sets: dict, train_rel: np.ndarray) -> dict:
+    """Train one row for the budget, evaluate it, write ``rows/<row><tag>.json``; returns the record."""
     import torch
 
-    from xvo.geometry import relative_poses
-    from xvo.layout import read_sequence
     from xvo.model import XVO
     from xvo.train.learning import write_json
 
     out = Path(args.out)
-    root, names, sets = render(out / "data", args.workers)
+    run = out / "runs" / f"{row}{args.tag}"
+    t = time.perf_counter()
+    model_path = train_row(row, root, names, args.budget, run, args.workers)
+    summary = json.loads((run / "summary.json").read_text())
+    model = XVO.from_pretrained(model_path).eval()
+    ev = evaluate_model(model, sets, train_rel)
+    rec = {"preset": ROWS[row][0], "settings": ROWS[row][1], "steps": summary["steps"],
+           "trained_s": summary["trained_s"], "threads": torch.get_num_threads(),
+           "pairs_seen": summary["steps"] * ROWS[row][1].get("batch_size", 6),
+           "collapsed": summary["collapsed"], "health": summary["health"]["last"],
+           "parameters": sum(p.numel() for p in model.parameters()), "eval": ev,
+           "curve": curve(run, sets, train_rel)}
+    write_json(out / "rows" / f"{row}{args.tag}.json", rec)
+    print(f"[{row}] done in {time.perf_counter() - t:.0f} s", flush=True)
+    for tag, e in ev.items():
+        m, c = e["model"], e["constant"]
+        print(f"  {tag:13s} trans {m['trans_err']:.3f} m (const {c['trans_err']:.3f}), "
+              f"step {100 * m['step_err']:.1f} % ({100 * c['step_err']:.1f}), yaw {m['yaw_err']:.3f} deg "
+              f"({c['yaw_err']:.3f}), t_rel {m['t_rel']}", flush=True)
+    return rec
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default=str(REPO / "out" / "bench-learning"))
+    ap.add_argument("--workers", type=int, default=1, help="rendering / loading processes per row")
+    ap.add_argument("--budget", type=float, default=600.0, help="training seconds per model (default 600)")
+    ap.add_argument("--models", nargs="+", default=["xvo", "cnn"], choices=sorted(ROWS))
+    ap.add_argument("--jobs", type=int, default=2,
+                    help="rows trained at once, one core (torch thread) each (default 2: side by side)")
+    ap.add_argument("--tag", default="", help="suffix of the run folders and results (several budgets side by side)")
+    ap.add_argument("--render-only", action="store_true")
+    ap.add_argument("--report-only", action="store_true", help="only collect rows/*.json into the report")
+    ap.add_argument("--no-report", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if not (SHARED / "trajectories").is_dir():
+        print(f"skipped: {SHARED} (real trajectories) is absent", file=sys.stderr)
+        return 0
+    import subprocess
+
+    import torch
+
+    from xvo.geometry import relative_poses
+    from xvo.layout import read_sequence
+    from xvo.train.learning import write_json
+
+    out = Path(args.out)
+    root, names, sets = render(out / "data", max(args.workers, 2))
     if args.render_only:
         return 0
     train_rel = np.concatenate([relative_poses(read_sequence(root, n).poses) for n in names])
+    if not args.report_only:
+        if args.jobs > 1 and len(args.models) > 1:
+            # One process per row, one torch thread each, the rows side by side on the cores.
+            env = {**os.environ, "OMP_NUM_THREADS": "1"}
+            base = [sys.executable, __file__, "--out", args.out, "--budget", str(args.budget), "--tag", args.tag,
+                    "--workers", str(args.workers), "--jobs", "1", "--models"]
+            pending = list(args.models)
+            running: list[subprocess.Popen] = []
+            while pending or running:
+                while pending and len(running) < args.jobs:
+                    running.append(subprocess.Popen([*base, pending.pop(0), "--no-report"], env=env))
+                time.sleep(2)
+                for p in [p for p in running if p.poll() is not None]:
+                    running.remove(p)
+                    if p.returncode:
+                        raise SystemExit(f"a benchmark row failed (exit {p.returncode}): {p.args}")
+        else:
+            for row in args.models:
+                run_row(row, args, root, names, sets, train_rel)
+    if args.no_report:
+        return 0
+    rows = {}
+    for row in ROWS:
+        f = out / "rows" / f"{row}{args.tag}.json"
+        if f.is_file():
+            rows[row] = json.loads(f.read_text())
     results = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-                          f"torch {torch.__version__}, {torch.get_num_threads()} threads",
+                          f"torch {torch.__version__}",
                "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "budget_s": args.budget,
-               "train_pairs": int(len(train_rel)), "rows": {}}
-    res_file = out / f"results{args.tag}.json"
-    if res_file.is_file():
-        results["rows"] = json.loads(res_file.read_text()).get("rows", {})
-    for row in args.models:
-        run = out / "runs" / f"{row}{args.tag}"
-        t = time.perf_counter()
-        model_path = train_row(row, root, names, args.budget, run, args.workers)
-        summary = json.loads((run / "summary.json").read_text())
-        model = XVO.from_pretrained(model_path).eval()
-        ev = evaluate_model(model, sets, train_rel)
-        results["rows"][row] = {"preset": ROWS[row][0], "steps": summary["steps"], "trained_s": summary["trained_s"],
-                                "pairs_seen": summary["steps"] * ROWS[row][1].get("batch_size", 6),
-                                "collapsed": summary["collapsed"], "health": summary["health"]["last"],
-                                "parameters": sum(p.numel() for p in model.parameters()),
-                                "eval": ev, "curve": curve(run, sets, train_rel)}
-        write_json(res_file, results)
-        print(f"[{row}] done in {time.perf_counter() - t:.0f} s", flush=True)
-        for tag, e in ev.items():
-            m, c = e["model"], e["constant"]
-            print(f"  {tag:13s} trans {m['trans_err']:.3f} m (const {c['trans_err']:.3f}), "
-                  f"step {100 * m['step_err']:.1f} % ({100 * c['step_err']:.1f}), yaw {m['yaw_err']:.3f} deg "
-                  f"({c['yaw_err']:.3f}), t_rel {m['t_rel']}", flush=True)
-    plot_curves(results, out / f"learning{args.tag}.png")
-    (out / f"results{args.tag}.md").write_text(markdown(results) + "\n")
-    print(markdown(results))
+               "train_pairs": int(len(train_rel)), "rows": rows}
+    write_json(out / f"results{args.tag}.json", results)
+    if rows:
+        plot_curves(results, out / f"learning{args.tag}.png")
+        (out / f"results{args.tag}.md").write_text(markdown(results) + "\n")
+        print(markdown(results))
     return 0
 
 

@@ -138,3 +138,61 @@ def test_issue9_quick_demo_reads_motion_from_pixels(tmp_path):
     assert s["reads_motion"] and not s["collapsed"]
     assert (tmp_path / "demo" / "prediction" / "test00.png").is_file()
     assert (tmp_path / "demo" / "eval" / "metrics.json").is_file()
+
+
+def test_freeze_fixes_the_named_parameters_and_rejects_unknown_prefixes():
+    from xvo.errors import InputError
+    from xvo.model import XVO, model_config
+    from xvo.train.trainer import freeze
+
+    net = XVO(model_config("small", overrides=TINY_MODEL))
+    names = freeze(net, ["encoder.stage1"])
+    assert names and all(n.startswith("encoder.stage1.") for n in names)
+    assert all(p.requires_grad for n, p in net.named_parameters() if not n.startswith("encoder.stage1."))
+    with pytest.raises(InputError, match="freeze: no parameter"):
+        freeze(net, ["encoder.stage9"])
+
+
+def test_encoder_weights_load_strictly_with_clear_errors(tmp_path):
+    from safetensors.torch import save_file
+
+    from xvo.errors import InputError
+    from xvo.model import XVO, model_config
+    from xvo.train.pretrain import builtin_encoder_path, load_encoder
+
+    src = XVO(model_config("small"))
+    path = tmp_path / "enc.safetensors"
+    save_file({f"encoder.{k}": v.contiguous() for k, v in src.encoder.state_dict().items()}, str(path))
+    dst = XVO(model_config("small"))
+    load_encoder(dst, path)
+    for k, v in src.encoder.state_dict().items():
+        assert torch.equal(v, dst.encoder.state_dict()[k])
+    with pytest.raises(InputError, match="shape differs"):
+        load_encoder(XVO(model_config("paper")), path)
+    with pytest.raises(InputError, match="not found"):
+        load_encoder(dst, tmp_path / "missing.safetensors")
+    (tmp_path / "junk.safetensors").write_bytes(b"not a tensor file")
+    with pytest.raises(InputError, match="safetensors"):
+        load_encoder(dst, tmp_path / "junk.safetensors")
+    with pytest.raises(InputError, match="no shipped encoder"):
+        builtin_encoder_path(model_config("paper"))
+
+
+def test_builtin_small_encoder_is_shipped_and_computes_flow(tmp_path):
+    """The shipped weights load into `small`, and on a drive it never saw (another seed) its flow
+    is far closer to the exact flow than zero flow is."""
+    from xvo.data.dataset import SequenceDataset
+    from xvo.model import XVO, model_config
+    from xvo.synth.generate import generate_sequence
+    from xvo.train.pretrain import _epe, builtin_encoder_path, flow_outputs, load_encoder
+
+    net = XVO(model_config("small")).eval()
+    load_encoder(net, builtin_encoder_path(net.config))
+    generate_sequence("kitti", 6, scale=0.26, seed=4242, out_root=tmp_path, seq_name="00", audio=False)
+    ds = SequenceDataset(tmp_path, size=(96, 160), audio_len=0, labels=["flow"], label_size=(24, 40))
+    x = torch.stack([torch.cat((ds[i]["img1"], ds[i]["img2"])) for i in range(len(ds))])
+    y = torch.stack([ds[i]["flow"] for i in range(len(ds))])
+    v = torch.stack([ds[i]["flow_mask"] for i in range(len(ds))])
+    with torch.no_grad():
+        _, flow = flow_outputs(net.encoder, x)
+    assert _epe(flow, y, v) < 0.6 * _epe(torch.zeros_like(y), y, v)

@@ -58,10 +58,11 @@ class HeadConfig:
     hidden: int = 128
     activation: Literal["tanh", "gelu"] = "tanh"
     """Hidden activation: ``tanh`` is the paper's; ``gelu`` does not saturate."""
-    norm: bool = False
-    """LayerNorm before each hidden activation (keeps pre-activations at unit scale: with a
-    flattened 5,120-number input and tanh, they otherwise grow until every unit saturates and
-    the head passes no gradient: the collapse of issue 9)."""
+    norm: Literal["none", "layer", "batch"] = "none"
+    """Normalisation before each hidden activation. ``batch`` (BatchNorm) removes what every pair
+    shares (the position embeddings, the mean motion) and scales what differs between pairs to
+    unit variance; ``layer`` (LayerNorm) only fixes the scale. Without either, a tanh head's
+    pre-activations grow until every unit saturates and no gradient passes (issue 9)."""
     standardize: bool = False
     """Regress z-scores of the pose, ``pose = pose_mean + pose_std * raw`` with the training
     labels' statistics (buffers, set by the trainer): every axis weighs the same in the loss
@@ -203,7 +204,7 @@ def _small() -> ModelConfig:
             upfeat=8,
         ),
         transformer=TransformerConfig(patch=(3, 4), width=64, depth=4, heads=4, mlp=256),
-        head=HeadConfig(hidden=128, activation="gelu", norm=True, standardize=True),
+        head=HeadConfig(hidden=128, activation="gelu", norm="batch", standardize=True),
         dense=DenseDecoderConfig(channels=[64, 32, 32, 16, 16, 16, 8, 8, 8, 8, 8]),
         audio=AudioDecoderConfig(length=4410, adapter=32, unet=[32, 48, 64], up=[32, 16, 16, 8, 8, 8], heads=2),
     )

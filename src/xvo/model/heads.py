@@ -1,7 +1,7 @@
 """VO head: flattened tokens -> FC -> act -> FC -> act -> 6 pose numbers and 9 matrix-Fisher parameters.
 
-The paper's head is ``act = tanh`` with no normalisation. ``norm`` adds a LayerNorm before each
-activation and ``activation="gelu"`` avoids saturation; ``standardize`` makes the 6 pose outputs
+The paper's head is ``act = tanh`` with no normalisation. ``norm`` adds a BatchNorm or LayerNorm
+before each activation and ``activation="gelu"`` avoids saturation; ``standardize`` makes the 6 pose outputs
 z-scores of the training labels (``pose_mean`` / ``pose_std`` buffers, saved with the weights).
 """
 
@@ -15,8 +15,10 @@ from .config import HeadConfig
 
 def _hidden(cfg: HeadConfig, cin: int) -> list[nn.Module]:
     layers: list[nn.Module] = [nn.Linear(cin, cfg.hidden)]
-    if cfg.norm:
+    if cfg.norm == "layer":
         layers.append(nn.LayerNorm(cfg.hidden))
+    elif cfg.norm == "batch":
+        layers.append(nn.BatchNorm1d(cfg.hidden))
     layers.append(nn.Tanh() if cfg.activation == "tanh" else nn.GELU())
     return layers
 

@@ -56,6 +56,9 @@ class TrainConfig:
     aux: list[str] = field(default_factory=list)
     """Auxiliary tasks of the student (``audio``, ``seg``, ``flow``, ``depth``); empty: teacher."""
     model_overrides: list[str] = field(default_factory=list)
+    freeze: list[str] = field(default_factory=list)
+    """Parameter-name prefixes kept fixed, e.g. ``[encoder.stage1]``: a flow-pretrained first
+    stage keeps its features and its backward pass is skipped (about 40 % of a ``small`` step)."""
     init: str | None = None
     """Checkpoint to start from (e.g. the teacher for a student); decoders it lacks start fresh."""
     init_encoder: str | None = None

@@ -173,14 +173,15 @@ class DemoConfig:
 
 def train_config_for(cfg: DemoConfig, root: Path, seqs: list[str], run: Path):
     """The teacher recipe of the demo and the learning benchmark (AdamW, cosine, standardised
-    targets, flow-pretrained encoder at 0.3x the learning rate, crops and mirrored flips)."""
+    targets, flow-pretrained encoder with its first stage fixed and its second at 0.3x the
+    learning rate, crops and mirrored flips)."""
     from ..data.augment import AugmentConfig
     from .config import OptimConfig, SplitConfig, TrainConfig
 
     xvo = cfg.model != "plain-cnn"
     return TrainConfig(
         name=f"demo-{cfg.model}", out=str(run), model=cfg.model, data=[SplitConfig(root=str(root), seqs=seqs)],
-        init_encoder="builtin" if xvo else None,
+        init_encoder="builtin" if xvo else None, freeze=["encoder.stage1"] if xvo else [],
         augment=AugmentConfig(crop_prob=0.7, crop_min=0.7, crop_max=1.0, flip_prob=0.5),
         optim=OptimConfig(name="adamw", lr=cfg.lr, schedule="cosine", warmup_steps=30, grad_clip=5.0,
                           weight_decay=1e-4, encoder_lr_scale=0.3 if xvo else 1.0),

@@ -161,14 +161,32 @@ def _lr_at(cfg: TrainConfig, epoch: int, step: int, progress: float = 0.0) -> fl
     return o.lr * (o.lr_decay**epoch) * warm
 
 
+def freeze(model: torch.nn.Module, prefixes: list[str]) -> list[str]:
+    """Fix the parameters whose names start with one of ``prefixes``; returns their names."""
+    names = [n for n, _ in model.named_parameters()]
+    unknown = [p for p in prefixes if not any(n == p or n.startswith(p + ".") for n in names)]
+    if unknown:
+        raise InputError(f"freeze: no parameter of the model starts with {unknown} "
+                         f"(top-level modules: {sorted({n.split('.')[0] for n in names})})")
+    frozen = []
+    for n, p in model.named_parameters():
+        if any(n == q or n.startswith(q + ".") for q in prefixes):
+            p.requires_grad_(False)
+            frozen.append(n)
+    return frozen
+
+
 def _optimizer(cfg: TrainConfig, model: torch.nn.Module) -> torch.optim.Optimizer:
-    """One parameter group per learning-rate factor (``lr_scale``: the encoder's may differ)."""
+    """One parameter group per learning-rate factor (``lr_scale``: the encoder's may differ);
+    frozen parameters are left out."""
     o = cfg.optim
     enc = getattr(model, "encoder", None)
     enc_ids = {id(p) for p in enc.parameters()} if enc is not None else set()
-    groups = [{"params": [p for p in model.parameters() if id(p) not in enc_ids], "lr_scale": 1.0}]
-    if enc_ids:
-        groups.append({"params": list(enc.parameters()), "lr_scale": o.encoder_lr_scale})
+    groups = [{"params": [p for p in model.parameters() if id(p) not in enc_ids and p.requires_grad],
+               "lr_scale": 1.0}]
+    enc_params = [p for p in enc.parameters() if p.requires_grad] if enc is not None else []
+    if enc_params:
+        groups.append({"params": enc_params, "lr_scale": o.encoder_lr_scale})
     if o.name == "sgd":
         return torch.optim.SGD(groups, lr=o.lr, momentum=o.momentum, nesterov=o.nesterov and o.momentum > 0,
                                weight_decay=o.weight_decay)
@@ -279,6 +297,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
             load_encoder_init(model, cfg.init_encoder)
         if model.head.standardize:
             _set_pose_statistics(model, ds, cfg, cfg.augment.flip_prob)
+    if cfg.freeze:
+        freeze(model, cfg.freeze)
     model.to(device)
     optim = _optimizer(cfg, model)
     state: dict[str, Any] = {}
@@ -305,7 +325,9 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
     amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(cfg.amp)
     scaler = torch.amp.GradScaler("cuda", enabled=cfg.amp == "fp16" and device.type == "cuda")
     logger = _Logger(run, main)
-    start = cfg.collapse_start_step if cfg.collapse_start_step is not None else max(100, min(1000, total_steps // 5))
+    start = cfg.collapse_start_step
+    if start is None:  # a fifth of the run; a time-budgeted run has no known length: step 100
+        start = 100 if cfg.time_budget_s is not None else max(100, min(1000, total_steps // 5))
     monitor = HealthMonitor(model, threshold=cfg.collapse_threshold, start_step=start)
     budget = cfg.time_budget_s
     trained_s = float(state.get("trained_s", 0.0)) if resumed else 0.0
@@ -388,7 +410,10 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
                 window, t_window, n_window = {}, time.perf_counter(), 0
                 if monitor.collapse is not None and not warned:
                     warned = True
-                    bar.write(monitor.warning()) if progress else print(monitor.warning(), flush=True)
+                    if progress:
+                        bar.write(monitor.warning())
+                    else:
+                        print(monitor.warning(), flush=True)
             trained_s = time.perf_counter() - t_start
             if main and cfg.keep_every_s > 0 and trained_s >= next_keep:
                 next_keep += cfg.keep_every_s
