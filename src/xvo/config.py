@@ -132,8 +132,13 @@ def load_config(cls: type[T], path: str | Path | None = None, overrides: list[st
         path = Path(path)
         if not path.is_file():
             raise InputError("no such config file", path)
+        from .fileio import read_text
+
+        text = read_text(path, "YAML config")
         try:
-            data = yaml.safe_load(path.read_text()) or {}
+            data = yaml.safe_load(text) or {}
+        except RecursionError:
+            raise InputError("YAML nested too deeply", path) from None
         except yaml.YAMLError as e:
             mark = getattr(e, "problem_mark", None)
             raise InputError(f"invalid YAML: {e}", path, None if mark is None else mark.line + 1) from None

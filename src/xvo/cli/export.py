@@ -27,14 +27,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import sys
+    from pathlib import Path
 
-    from ..errors import XvoError
-    from ..model.checkpoint import load_model
+    from ..errors import InputError, XvoError
+    from ..fileio import check_out_dir
     from ..model.export import check_onnx, export_onnx
+    from ._model import load_model_checked
 
     if args.opset < 17:
         raise XvoError(f"--opset {args.opset}: need 17 or newer (grid_sample, layer norm)")
-    model = load_model(args.model).float()
+    out = Path(args.out)
+    if out.is_dir():
+        raise InputError("--out must be a file name (e.g. model.onnx), but a folder is there", out)
+    check_out_dir(out.parent, "--out's folder")
+    model = load_model_checked(args.model).float()
     path = export_onnx(model, args.out, opset=args.opset)
     print(f"wrote {path}")
     if not args.no_check:

@@ -96,7 +96,8 @@ def pseudo_label(model, root: str | Path, seqs: list[str] | None = None, rule: L
             raise InputError("field 'teacher' must be a string (remove the pseudo/ folder to start over)", marker)
     if done_by is not None and done_by != teacher_id:
         raise InputError(f"pseudo-labels of another teacher ({done_by}) are there; remove {root / 'pseudo'} first", marker)
-    write_json_atomic(marker, {"teacher": teacher_id, "source": teacher_source})
+    if done_by is None:
+        write_json_atomic(marker, {"teacher": teacher_id, "source": teacher_source})
     source = teacher_source or "the teacher"
 
     entropies: dict[str, np.ndarray] = {}
