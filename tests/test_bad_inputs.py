@@ -858,10 +858,13 @@ def _run_cases() -> list:
         return argv(ws, frames(ws), ckpt, "--batch", "0"), ["--batch"]
 
     def gt_checked_first(ws, ckpt):
-        return argv(ws, frames(ws), ckpt, "--gt", str(ws.p("nothere.txt"))), ["nothere.txt"]
+        def nothing_predicted():  # a missing --gt is found before the whole prediction runs
+            assert not list(ws.out.glob("*.txt")), sorted(ws.out.iterdir())
+        return argv(ws, frames(ws), ckpt, "--gt", str(ws.p("nothere.txt"))), ["nothere.txt"], nothing_predicted
 
     return [out_is_file, device_foo, pytest.param(no_sidecar, marks=NEEDS_RUN),
-            pytest.param(nan_weights, marks=NEEDS_RUN), pytest.param(batch_zero, marks=NEEDS_RUN), gt_checked_first]
+            pytest.param(nan_weights, marks=NEEDS_RUN), pytest.param(batch_zero, marks=NEEDS_RUN),
+            pytest.param(gt_checked_first, marks=NEEDS_RUN)]
 
 
 def _params(cases: list) -> list:
@@ -944,8 +947,10 @@ def test_evaluate_bad_input(case, tmp_path, capsys):
 @pytest.mark.parametrize("case", _params(_run_cases()))
 def test_run_bad_input(case, tmp_path, capsys, checkpoint):
     ws = Workspace(tmp_path)
-    argv, expect = case(ws, checkpoint)
+    argv, expect, *post = case(ws, checkpoint)
     check_rejected(ws, argv, expect, capsys)
+    for check in post:
+        check()
 
 
 # --------------------------------------------------------------------------- unreadable files
