@@ -1,10 +1,13 @@
-"""Benchmark ``xvo.eval`` against a straightforward kitti-odom-eval-style implementation.
+"""Benchmark ``xvo.eval`` against a straightforward kitti-odom-eval / evo-style implementation.
 
 All of KITTI 00-10 (ground truth from ../shared/data) against a perturbed ground truth
-(noisy relative poses, re-integrated), with both protocols. The reference below loops over
-segments (and over frames to find each segment's end) in Python, the way kitti-odom-eval
-does, with one 4x4 inverse per pose; tests/eval also use it to cross-check the vectorised
-metrics on a real sequence.
+(noisy relative poses, re-integrated), with both protocols, every metric: t_rel, r_rel, the
+ATE and RPE (translation, rotation) statistics (rmse, mean, median, std, min, max, sse)
+and the scale error. The reference below reads the same files with ``numpy.loadtxt`` and
+loops in Python: over segments (and over frames to find each segment's end) the way
+kitti-odom-eval does, over frames and frame pairs the way evo does (one 4x4 inverse per
+pose, the rotation angle of each RPE error through scipy's ``Rotation``, as evo). tests/eval
+also use it to cross-check the vectorised metrics.
 
     .venv/bin/python benchmarks/evaluate.py [--data ../shared/data] [--repeat 5]
 """
@@ -70,23 +73,38 @@ def ref_sequence_errors(gt: np.ndarray, pred: np.ndarray) -> list[tuple[int, flo
     return errors
 
 
-def ref_ate(gt: np.ndarray, pred: np.ndarray) -> float:
+def ref_read(path: Path) -> np.ndarray:
+    """A KITTI file through numpy.loadtxt -> (N, 4, 4)."""
+    rows = np.loadtxt(path)
+    T = np.tile(np.eye(4), (len(rows), 1, 1))
+    T[:, :3, :] = rows.reshape(-1, 3, 4)
+    return T
+
+
+def ref_statistics(errors: list[float]) -> dict[str, float]:
+    e = np.array(errors)
+    return {"rmse": math.sqrt(float(np.mean(e**2))), "mean": float(np.mean(e)), "median": float(np.median(e)),
+            "std": float(np.std(e)), "min": float(np.min(e)), "max": float(np.max(e)), "sse": float(np.sum(e**2))}
+
+
+def ref_ate(gt: np.ndarray, pred: np.ndarray) -> dict[str, float]:
     g0, p0 = np.linalg.inv(gt[0]), np.linalg.inv(pred[0])
-    sq = 0.0
+    errs = []
     for i in range(len(gt)):
         d = (p0 @ pred[i])[:3, 3] - (g0 @ gt[i])[:3, 3]
-        sq += float(d @ d)
-    return math.sqrt(sq / len(gt))
+        errs.append(math.sqrt(float(d @ d)))
+    return ref_statistics(errs)
 
 
-def ref_rpe(gt: np.ndarray, pred: np.ndarray) -> tuple[float, float]:
-    t_sum = r_sum = 0.0
+def ref_rpe(gt: np.ndarray, pred: np.ndarray) -> tuple[dict[str, float], dict[str, float]]:
+    from scipy.spatial.transform import Rotation
+
+    t_errs, r_errs = [], []
     for i in range(len(gt) - 1):
         E = np.linalg.inv(np.linalg.inv(gt[i]) @ gt[i + 1]) @ (np.linalg.inv(pred[i]) @ pred[i + 1])
-        t_sum += ref_translation_error(E)
-        r_sum += ref_rotation_error(E)
-    n = len(gt) - 1
-    return t_sum / n, math.degrees(r_sum / n)
+        t_errs.append(ref_translation_error(E))
+        r_errs.append(math.degrees(Rotation.from_matrix(E[:3, :3]).magnitude()))
+    return ref_statistics(t_errs), ref_statistics(r_errs)
 
 
 def ref_scale_error(gt: np.ndarray, pred: np.ndarray, eps: float = 1e-4) -> float | None:
@@ -110,8 +128,10 @@ def ref_evaluate(gts: dict[str, np.ndarray], preds: dict[str, np.ndarray], proto
         if errs:
             row["t_rel"] = sum(e[2] for e in errs) / len(errs) * 100
             row["r_rel"] = sum(e[1] for e in errs) / len(errs) * 180 / math.pi * 100
-        row["ate"] = ref_ate(gts[s], preds[s])
-        row["rpe_t"], row["rpe_r"] = ref_rpe(gts[s], preds[s])
+        row["ate_stats"] = ref_ate(gts[s], preds[s])
+        row["ate"] = row["ate_stats"]["rmse"]
+        row["rpe_t_stats"], row["rpe_r_stats"] = ref_rpe(gts[s], preds[s])
+        row["rpe_t"], row["rpe_r"] = row["rpe_t_stats"]["mean"], row["rpe_r_stats"]["mean"]
         row["scale_error"] = ref_scale_error(gts[s], preds[s])
         seqs[s] = row
     if protocol == "devkit":
@@ -142,10 +162,13 @@ def perturb(gt: np.ndarray, seed: int = 0) -> np.ndarray:
 
 
 def max_difference(ours: dict, ref: dict) -> float:
+    """Largest absolute difference of any figure but the sse (a sum over thousands of pairs)."""
     worst = 0.0
     for s, row in ref["sequences"].items():
         for k, v in row.items():
-            if v is not None:
+            if isinstance(v, dict):
+                worst = max([worst, *(abs(ours["sequences"][s][k][q] - x) for q, x in v.items() if q != "sse")])
+            elif v is not None:
                 worst = max(worst, abs(ours["sequences"][s][k] - v))
     for k, v in ref["mean"].items():
         worst = max(worst, abs(ours["mean"][k] - v))
@@ -161,13 +184,21 @@ def best_of(fn, repeat: int) -> float:
     return min(times)
 
 
+def ref_from_files(gt_dir: Path, pred_dir: Path, protocol: str) -> dict:
+    """The reference from the files: numpy.loadtxt, then :func:`ref_evaluate`."""
+    gts = {s: ref_read(gt_dir / f"{s}.txt") for s in KITTI_SEQS}
+    preds = {s: ref_read(pred_dir / f"{s}.txt") for s in KITTI_SEQS}
+    return ref_evaluate(gts, preds, protocol)
+
+
 def main(argv: list[str] | None = None) -> int:
     from xvo.eval import evaluate
-    from xvo.trajectory import read_kitti, write_kitti
+    from xvo.trajectory import orthonormalize, read_kitti, write_kitti
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
     ap.add_argument("--repeat", type=int, default=5, help="timed runs of the vectorised version (best kept)")
+    ap.add_argument("--ref-repeat", type=int, default=1, help="timed runs of the reference (best kept)")
     args = ap.parse_args(argv)
     kitti = args.data / "trajectories" / "kitti"
     if not kitti.is_dir():
@@ -183,23 +214,33 @@ def main(argv: list[str] | None = None) -> int:
         for s, p in preds.items():
             write_kitti(pred_dir / f"{s}.txt", p)
         for protocol in ("xvo", "devkit"):
-            ours = evaluate(gts, preds, protocol=protocol)
+            ours = evaluate(kitti, pred_dir, protocol=protocol)
             t_arrays = best_of(lambda p=protocol: evaluate(gts, preds, protocol=p), args.repeat)
             t_files = best_of(lambda p=protocol: evaluate(kitti, pred_dir, protocol=p), args.repeat)
-            t0 = time.perf_counter()
-            ref = ref_evaluate(gts, preds, protocol)
-            t_ref = time.perf_counter() - t0
+            ref = None
+
+            def reference(p=protocol):
+                nonlocal ref
+                ref = ref_from_files(kitti, pred_dir, p)
+
+            t_ref = best_of(reference, args.ref_repeat)
             diff = max_difference(ours, ref)
+            # the same reference on the orthonormalised rotations xvo evaluates: rounding only
+            same_in = ref_evaluate({s: orthonormalize(g) for s, g in gts.items()},
+                                   {s: orthonormalize(p) for s, p in preds.items()}, protocol)
+            diff_same = max_difference(ours, same_in)
             cli = [str(Path(sys.executable).with_name("xvo")), "evaluate", "--gt", str(kitti),
                    "--pred", str(pred_dir), "--protocol", protocol]
             t_cli = best_of(lambda c=cli: subprocess.run(c, check=True, capture_output=True), 3)
             m = ours["mean"]
             print(
                 f"{protocol:6s}: t_rel {m['t_rel']:.4f} %  r_rel {m['r_rel']:.4f} deg/100m  ate {m['ate']:.3f} m  "
-                f"se {m['scale_error']:.4f}\n"
+                f"rpe_r {m['rpe_r']:.5f} deg  se {m['scale_error']:.4f}\n"
                 f"        xvo.eval on arrays {t_arrays:.3f} s, from files (read + evaluate) {t_files:.3f} s; "
-                f"reference loop {t_ref:.2f} s -> {t_ref / t_arrays:.0f}x (arrays), "
-                f"{t_ref / t_files:.0f}x (files); max |difference| {diff:.2e}\n"
+                f"reference from files (loadtxt + loops) {t_ref:.2f} s -> {t_ref / t_files:.0f}x (files), "
+                f"{t_ref / t_arrays:.0f}x (arrays)\n"
+                f"        max |difference| {diff:.2e} (raw file rotations in the reference), "
+                f"{diff_same:.2e} (orthonormalised in both)\n"
                 f"        `xvo evaluate` on the two directories (process start to exit) {t_cli:.2f} s"
             )
     return 0

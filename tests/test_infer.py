@@ -1,4 +1,4 @@
-"""Inference over frame streams (`xvo run`) and the demo pipeline (`xvo demo`)."""
+"""Inference over frame streams and `xvo run` (the demo pipeline is tested in tests/train/test_learning.py)."""
 
 from __future__ import annotations
 
@@ -13,8 +13,15 @@ import torch
 from xvo.cli import main
 from xvo.errors import InputError
 from xvo.geometry import relative_poses
-from xvo.infer import image_folder_frames, predict_frames, read_frames, write_prediction
-from xvo.layout import write_image
+from xvo.infer import (
+    folder_times,
+    image_folder_frames,
+    plot_prediction,
+    predict_frames,
+    read_frames,
+    write_prediction,
+)
+from xvo.layout import write_image, write_poses, write_times
 from xvo.model import XVO, model_config
 from xvo.trajectory import read_kitti, read_tum
 
@@ -69,8 +76,10 @@ def test_image_folder_checks(tmp_path):
     with pytest.raises(InputError, match="need at least two"):
         image_folder_frames(tmp_path)
     write_image(tmp_path / "b.png", np.zeros((12, 10, 3), np.uint8))
+    with pytest.raises(InputError, match="mixes 2 kinds of images"):
+        image_folder_frames(tmp_path)
     with pytest.raises(InputError, match="differs from the first frame"):
-        list(read_frames(image_folder_frames(tmp_path)))
+        list(read_frames([tmp_path / "a.png", tmp_path / "b.png"]))
 
 
 def test_run_cli_on_an_image_folder_and_a_video(checkpoint, tmp_path, capsys):
@@ -81,8 +90,9 @@ def test_run_cli_on_an_image_folder_and_a_video(checkpoint, tmp_path, capsys):
     for k, f in enumerate(frames):
         write_image(folder / f"{k:04d}.png", f)
     assert main(["run", str(folder), "--model", str(checkpoint), "--out", str(tmp_path / "o1"), "--no-plot"]) == 0
-    assert read_kitti(tmp_path / "o1" / "trajectory.txt").shape == (8, 4, 4)
-    assert "path length" in capsys.readouterr().out
+    assert read_kitti(tmp_path / "o1" / "frames.txt").shape == (8, 4, 4)  # named after the folder
+    out = capsys.readouterr().out
+    assert "path length" in out and "times from 10 fps (no times.txt)" in out
 
     video = tmp_path / "clip.mp4"
     with av.open(str(video), "w") as c:
@@ -95,9 +105,9 @@ def test_run_cli_on_an_image_folder_and_a_video(checkpoint, tmp_path, capsys):
             c.mux(p)
     out = tmp_path / "o2"
     assert main(["run", str(video), "--model", str(checkpoint), "--out", str(out), "--fps", "10", "--no-plot"]) == 0
-    T = read_kitti(out / "trajectory.txt")
+    T = read_kitti(out / "clip.txt")  # named after the video
     assert len(T) == 8  # 16 frames at 20 fps -> 0.8 s -> 8 frames at 10 fps
-    t, _ = read_tum(out / "trajectory.tum")
+    t, _ = read_tum(out / "clip.tum")
     np.testing.assert_allclose(np.diff(t), 0.1, atol=1e-6)
 
 
@@ -112,19 +122,132 @@ def test_run_cli_errors_are_one_line(tmp_path, args, message):
     assert len(out.stderr.strip().splitlines()) == 1
 
 
-@pytest.mark.slow
-def test_demo_runs_the_whole_pipeline(tmp_path):
-    out = tmp_path / "demo"
-    args = ["demo", "--out", str(out), "--train-sequences", "1", "--frames", "10", "--scale", "0.1",
-            "--steps", "2", "--batch", "2", "--device", "cpu"]
-    assert main(args) == 0
-    metrics = json.loads((out / "eval" / "metrics.json").read_text())
-    assert metrics["sequences"]["01"]["frames"] == 10 and metrics["sequences"]["01"]["ate"] > 0
-    assert read_kitti(out / "prediction" / "01.txt").shape == (10, 4, 4)
-    assert (out / "eval" / "01.png").is_file() and (out / "prediction" / "01.png").is_file()
-    # a rerun reuses the data and resumes the finished training: no step is trained again
-    log = out / "teacher" / "log.jsonl"
-    steps_before = [json.loads(r)["step"] for r in log.read_text().splitlines() if "loss/total" in r]
-    assert main(args) == 0
-    steps_after = [json.loads(r)["step"] for r in log.read_text().splitlines() if "loss/total" in r]
-    assert steps_before == steps_after == [2]  # logged every 20 steps and at the last
+# ----------------------------------------------------------------------------- issue 12
+
+
+@pytest.fixture
+def dataset(tmp_path):
+    """A dataset root in the common layout: sequences 00, 01 (6 frames each) with poses."""
+    root = tmp_path / "data"
+    for k, seq in enumerate(["00", "01"]):
+        for i, f in enumerate(_frames(6, 48, 64, seed=k)):
+            write_image(root / "sequences" / seq / "image_2" / f"{i:06d}.png", f)
+        write_times(root / "sequences" / seq / "times.txt", np.arange(6) * 0.1)
+        T = np.tile(np.eye(4), (6, 1, 1))
+        T[:, 2, 3] = np.arange(6) * 0.8
+        write_poses(root, seq, T)
+    return root
+
+
+def test_run_writes_seq_txt_that_evaluate_finds(checkpoint, dataset, tmp_path, capsys):
+    """Defect 5: `run` wrote trajectory.* whatever the input, so `evaluate --pred R` found no <seq>.txt;
+    and a dataset root's sequences could not be run at once."""
+    runs = tmp_path / "runs"
+    assert main(["run", str(dataset), "--seqs", "00", "01", "--model", str(checkpoint), "--out", str(runs),
+                 "--no-plot"]) == 0
+    assert {"00.txt", "00.tum", "00_uncertainty.csv", "01.txt", "01.tum"} <= {p.name for p in runs.iterdir()}
+    t, _ = read_tum(runs / "01.tum")
+    np.testing.assert_allclose(t, np.arange(6) * 0.1, atol=1e-9)  # the sequence's times
+    capsys.readouterr()
+    assert main(["evaluate", "--gt", str(dataset / "poses"), "--pred", str(runs), "--out", str(tmp_path / "ev")]) == 0
+    m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    assert list(m["sequences"]) == ["00", "01"] and m["mean"]["frames"] == 12
+    # a single sequence folder is named after its sequence
+    assert main(["run", str(dataset / "sequences" / "01"), "--model", str(checkpoint), "--out", str(tmp_path / "one"),
+                 "--no-plot"]) == 0
+    assert (tmp_path / "one" / "01.txt").is_file()
+    assert main(["run", str(dataset), "--seqs", "07", "--model", str(checkpoint), "--out", str(runs)]) == 2
+    assert "no sequence '07'" in capsys.readouterr().err
+
+
+def test_run_gt_writes_metrics_json_with_align(checkpoint, dataset, tmp_path, capsys):
+    out = tmp_path / "runs"
+    assert main(["run", str(dataset), "--model", str(checkpoint), "--out", str(out), "--gt", str(dataset / "poses"),
+                 "--align", "sim3", "--plot-format", "svg"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["align"] == "sim3" and list(m["sequences"]) == ["00", "01"]  # named after the sequences, not "run"
+    assert m["inputs"]["name"] == "tiny" and m["inputs"]["sequences"]["00"]["matched"] == 6
+    assert (out / "metrics.md").is_file() and (out / "00.svg").is_file() and (out / "eval" / "summary.svg").is_file()
+    assert "align: sim3" in capsys.readouterr().out
+    # one sequence against one ground-truth file
+    single = tmp_path / "single"
+    assert main(["run", str(dataset / "sequences" / "00"), "--model", str(checkpoint), "--out", str(single),
+                 "--gt", str(dataset / "poses" / "00.txt"), "--no-plot"]) == 0
+    assert list(json.loads((single / "metrics.json").read_text())["sequences"]) == ["00"]
+
+
+def test_image_folder_reads_times_txt_and_honours_fps(tmp_path):
+    """Defect 6: image folders got made-up 10 Hz times; --fps and a times.txt beside them were ignored."""
+    seq = tmp_path / "06"
+    folder = seq / "image_0"
+    for i in (12, 13, 14):
+        write_image(folder / f"{i:06d}.png", np.zeros((8, 8, 3), np.uint8))
+    files = image_folder_frames(folder)
+    t, where = folder_times(folder, files)
+    assert "no times.txt" in where
+    np.testing.assert_allclose(t, [0.0, 0.1, 0.2])
+    np.testing.assert_allclose(folder_times(folder, files, fps=25)[0], [0.0, 0.04, 0.08])
+    write_times(seq / "times.txt", np.arange(20) * 0.1036)  # the whole sequence's times, beside image_0/
+    t, where = folder_times(folder, files)
+    np.testing.assert_allclose(t, [12 * 0.1036, 13 * 0.1036, 14 * 0.1036], atol=1e-6)
+    assert "by frame number" in where
+    write_times(folder / "times.txt", [5.0, 5.1, 5.3])  # one per frame, in the folder: taken as they are
+    np.testing.assert_allclose(folder_times(folder, files)[0], [5.0, 5.1, 5.3])
+    np.testing.assert_allclose(folder_times(folder, files, fps=5)[0], [0.0, 0.2, 0.4])  # an explicit --fps wins
+    write_times(folder / "times.txt", [1.0, 2.0])
+    with pytest.raises(InputError, match="times.txt has 2 lines for 3 frames"):
+        folder_times(folder, [folder / "a.png", folder / "b.png", folder / "c.png"])
+
+
+def test_image_folder_mixing_kinds_is_an_error_unless_glob(tmp_path, checkpoint, capsys):
+    folder = tmp_path / "mixed"
+    for i in range(3):
+        write_image(folder / f"cam-{i:02d}-color.png", np.full((48, 64, 3), 40 * i, np.uint8))
+    for i in range(2):
+        cv2 = pytest.importorskip("cv2")
+        cv2.imwrite(str(folder / f"cam-{i:02d}.png"), np.full((48, 64), 60 * i, np.uint8))  # grey
+    with pytest.raises(InputError, match=r"mixes 2 kinds of images: 3 x 'cam-#-color.png' \(64x48 colour"):
+        image_folder_frames(folder)
+    assert [p.name for p in image_folder_frames(folder, glob="*-color.png")] == [
+        "cam-00-color.png", "cam-01-color.png", "cam-02-color.png"]
+    assert len(image_folder_frames(folder, glob="cam-??.png")) == 2
+    assert main(["run", str(folder), "--model", str(checkpoint), "--out", str(tmp_path / "o"), "--no-plot"]) == 2
+    assert "--glob" in capsys.readouterr().err
+    assert main(["run", str(folder), "--glob", "*-color.png", "--fps", "5", "--model", str(checkpoint),
+                 "--out", str(tmp_path / "o"), "--no-plot"]) == 0
+    t, _ = read_tum(tmp_path / "o" / "mixed.tum")
+    np.testing.assert_allclose(t, [0.0, 0.2, 0.4])
+
+
+def test_real_kitti06_folder_of_grey_and_colour_frames(shared_data):
+    folder = shared_data / "real" / "kitti06"
+    if not folder.is_dir():
+        pytest.skip(f"real data folder not found: {folder}")
+    with pytest.raises(InputError, match="mixes 2 kinds of images"):
+        image_folder_frames(folder)
+    files = image_folder_frames(folder, glob="*-color.png")
+    assert [p.name for p in files] == ["kitti06-12-color.png", "kitti06-13-color.png", "kitti06-14-color.png"]
+    t, where = folder_times(folder, files)  # times.txt of sequence 06, indexed by frame number
+    assert "by frame number" in where and np.all(np.diff(t) > 0.09) and np.all(np.diff(t) < 0.11)
+
+
+def test_colour_bars_have_no_offset_notation(checkpoint, tmp_path, monkeypatch):
+    """Defect 7: the entropy colour bar read like '1e-6-2.228e-2' (offset notation)."""
+    import matplotlib.figure
+
+    pred = predict_frames(XVO.from_pretrained(checkpoint), _frames())
+    pred.entropy = -2.228e-2 + np.linspace(0, 3e-6, len(pred.entropy))  # a tiny spread around a large value
+    seen = {}
+    real_savefig = matplotlib.figure.Figure.savefig
+
+    def savefig(fig, *a, **k):
+        fig.canvas.draw()
+        seen["offsets"] = [ax.yaxis.get_offset_text().get_text() for ax in fig.axes]
+        seen["labels"] = [t.get_text() for t in fig.axes[-1].get_yticklabels()]
+        return real_savefig(fig, *a, **k)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", savefig)
+    plot_prediction(pred, tmp_path / "p.png")
+    assert seen["offsets"] and all(o == "" for o in seen["offsets"]), seen
+    plot_prediction(pred, tmp_path / "p.pdf", fmt="pdf")
+    assert (tmp_path / "p.pdf").read_bytes()[:4] == b"%PDF"

@@ -174,7 +174,12 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 def detect_format(path: str | Path) -> Format:
     """'kitti' or 'tum' from the column count of the first data line."""
     path = Path(path)
-    lines, fields = _numeric_lines(_read_text(path), path)
+    text = _read_text(path)
+    first = next(((i, ln.strip()) for i, ln in enumerate(text.splitlines(), 1)
+                  if ln.strip() and not ln.strip().startswith("#")), None)  # the first data line decides
+    if first is None:
+        raise InputError("empty file: no poses", path)
+    lines, fields = [first[0]], [first[1].replace(",", " ").split()]
     n = len(fields[0])
     if n == 12:
         return "kitti"
