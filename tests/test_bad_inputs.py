@@ -826,7 +826,18 @@ def _evaluate_cases() -> list:
     def tum_duplicate(ws):
         return argv(ws, _tum(ws, "gt.tum", [0.0, 0.1, 0.1, 0.3]), _tum(ws, "pred.tum", [0.0, 0.1, 0.2, 0.3])), ["gt.tum:3"]
 
-    return [gt_binary, out_is_file, pytest.param(pred_huge, marks=NEEDS_EVAL),
+    def seqs_traversal(ws):
+        # --seqs ../victim/x: reading gt/../victim/x.txt is the user's business, but the per-sequence
+        # outputs (plots) must not land in OUT/../victim
+        zs = [0.0, 1.0, 2.0, 3.0]
+        for d in ("gt", "pred"):
+            _kitti_traj(ws, f"{d}/a.txt", zs)
+        _kitti_traj(ws, "victim/x.txt", zs)
+        a = argv(ws, ws.p("gt"), ws.p("pred")) + ["--seqs", "../victim/x", "--plot"]
+        return a, ["../victim/x", "missing from ground truth"]
+
+    return [gt_binary, out_is_file, seqs_traversal,
+            pytest.param(pred_huge, marks=NEEDS_EVAL),
             pytest.param(tum_unsorted, marks=NEEDS_TUM), pytest.param(tum_duplicate, marks=NEEDS_TUM)]
 
 
@@ -862,7 +873,15 @@ def _run_cases() -> list:
             assert not list(ws.out.glob("*.txt")), sorted(ws.out.iterdir())
         return argv(ws, frames(ws), ckpt, "--gt", str(ws.p("nothere.txt"))), ["nothere.txt"], nothing_predicted
 
-    return [out_is_file, device_foo, pytest.param(no_sidecar, marks=NEEDS_RUN),
+    def name_traversal(ws, ckpt):
+        return argv(ws, frames(ws), ckpt, "--name", "../victim/x"), ["--name", "../victim/x"]
+
+    def seqs_traversal(ws, ckpt):
+        frames(ws)
+        return argv(ws, ws.p("data"), ckpt, "--seqs", "../../victim"), ["../../victim"]
+
+    return [out_is_file, device_foo, pytest.param(name_traversal, marks=NEEDS_RUN), seqs_traversal,
+            pytest.param(no_sidecar, marks=NEEDS_RUN),
             pytest.param(nan_weights, marks=NEEDS_RUN), pytest.param(batch_zero, marks=NEEDS_RUN),
             pytest.param(gt_checked_first, marks=NEEDS_RUN)]
 
