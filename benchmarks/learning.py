@@ -119,9 +119,8 @@ ROWS = {
     "xvo-end-to-end": ("small", {**COMMON, **PRETRAINED, "freeze": []}),
     "xvo-tanh-head": ("small-paper", {**COMMON, **PRETRAINED}),
     "xvo-scratch": ("small", COMMON),
-    "xvo-layernorm": ("small", {**COMMON, **PRETRAINED, "model_overrides": ["head.norm=layer"]}),
-    "xvo-layernorm-lr5e-4": ("small", {**COMMON, **PRETRAINED, "model_overrides": ["head.norm=layer"],
-                                       "optim": {**PRETRAINED["optim"], "lr": 5e-4}}),
+    "xvo-frozen-encoder": ("small", {**COMMON, **PRETRAINED, "freeze": ["encoder"]}),
+    "xvo-vit": ("small", {**COMMON, **PRETRAINED, "model_overrides": ["transformer.kind=vit"]}),
     "small-paper": ("small-paper", {"optim": {"name": "adamw", "lr": 3e-4, "lr_decay": 1.0, "grad_clip": 5.0},
                                     "batch_size": 8, "augment": {"crop_prob": 0.7}}),
 }

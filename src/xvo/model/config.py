@@ -40,12 +40,20 @@ class EncoderConfig:
     """Max displacement of the stage-1 correlation ((2 md + 1)^2 = 81 channels)."""
     md2: int = 2
     """Max displacement of the stage-2 correlations (25 channels each)."""
+    stages: int = 2
+    """2: MaskFlownet (the paper). 1: MaskFlownet-S, the first stage alone: the map is the 1/4
+    flow estimator's dense features and the refined stage-1 flow (30 % cheaper; ``small``)."""
 
 
 @dataclass
 class TransformerConfig:
+    kind: Literal["vit", "conv"] = "vit"
+    """``vit``: the paper's patch embedding + self-attention blocks. ``conv``: a convolutional
+    token encoder (3x3 conv + BatchNorm + ReLU blocks, then average pooling to the token grid):
+    the same (B, N, width) tokens for the head and the decoders, and what learns pose within a
+    CPU budget (docs/benchmarks.md, "Learning benchmark")."""
     patch: tuple[int, int] = (12, 16)
-    """Patch size (rows, cols) on the encoder map."""
+    """Patch size (rows, cols) on the encoder map (``vit``); the token grid is map / patch."""
     width: int = 256
     depth: int = 4
     heads: int = 4
@@ -163,6 +171,8 @@ class ModelConfig:
         if len(set(self.aux)) != len(self.aux):
             raise InputError(f"model.aux: repeated task in {self.aux}")
         self.aux = [t for t in AUX_TASKS if t in self.aux]  # canonical order
+        if self.encoder.stages not in (1, 2):
+            raise InputError(f"model.encoder.stages: 1 or 2, got {self.encoder.stages}")
         if len(self.encoder.pyramid) != 6:
             raise InputError(f"model.encoder.pyramid: expected 6 levels, got {self.encoder.pyramid}")
         h, w = self.encoder_size
@@ -202,8 +212,9 @@ def _small() -> ModelConfig:
             dense=[32, 32, 24, 16, 8],
             context=[32, 32, 32, 24, 16, 8],
             upfeat=8,
+            stages=1,
         ),
-        transformer=TransformerConfig(patch=(3, 4), width=64, depth=4, heads=4, mlp=256),
+        transformer=TransformerConfig(kind="conv", patch=(3, 4), width=64, depth=4, heads=4, mlp=256),
         head=HeadConfig(hidden=128, activation="gelu", norm="batch", standardize=True),
         dense=DenseDecoderConfig(channels=[64, 32, 32, 16, 16, 16, 8, 8, 8, 8, 8]),
         audio=AudioDecoderConfig(length=4410, adapter=32, unet=[32, 48, 64], up=[32, 16, 16, 8, 8, 8], heads=2),
@@ -214,6 +225,8 @@ def _small_paper() -> ModelConfig:
     """``small`` with the paper's head exactly (tanh, raw targets): collapses on a CPU budget."""
     cfg = _small()
     cfg.name = "small-paper"
+    cfg.encoder.stages = 2
+    cfg.transformer = TransformerConfig(patch=(3, 4), width=64, depth=4, heads=4, mlp=256)
     cfg.head = HeadConfig(hidden=64)
     return cfg
 

@@ -162,7 +162,8 @@ class Stage1(nn.Module):
         layers[-1].weight.data.mul_(0.1)
 
     def forward(self, im1: torch.Tensor, im2: torch.Tensor):
-        """Frames (B, 3, H, W) -> (pyramids of both frames, flow at 1/4 (B, 2, H/4, W/4), mask logits (B, 1, H/4, W/4))."""
+        """Frames (B, 3, H, W) -> (pyramids of both frames, flow at 1/4 (B, 2, H/4, W/4), mask logits
+        (B, 1, H/4, W/4), the 1/4 estimator's dense features (B, dense_out, H/4, W/4))."""
         p1, p2 = self.pyramid(im1), self.pyramid(im2)
         flow = mask = x = None
         for i, level in enumerate(range(6, 1, -1)):
@@ -180,7 +181,7 @@ class Stage1(nn.Module):
             x, dflow, mask = self.estimators[i](x)
             flow = flow_up + dflow
         flow = flow + self.context(x)
-        return p1, p2, flow, mask
+        return p1, p2, flow, mask, x
 
 
 class Stage2(nn.Module):
@@ -234,17 +235,26 @@ class Stage2(nn.Module):
 
 
 class FlowEncoder(nn.Module):
-    """(B, 6, H, W) frame pair in [0, 1] -> (B, 102, H/4, W/4) for ``paper``."""
+    """(B, 6, H, W) frame pair in [0, 1] -> (B, 102, H/4, W/4) for ``paper``.
+
+    ``cfg.stages == 1`` (MaskFlownet-S): [1/4 estimator features | refined stage-1 flow]. Either
+    way the map ends with the stage-1 flow (2 channels, pixels of the 1/4 grid)."""
 
     def __init__(self, cfg: EncoderConfig):
         super().__init__()
         self.stage1 = Stage1(cfg)
-        self.stage2 = Stage2(cfg)
-        self.out_channels = self.stage2.out_channels
+        self.stages = cfg.stages
+        if cfg.stages == 2:
+            self.stage2 = Stage2(cfg)
+            self.out_channels = self.stage2.out_channels
+        else:
+            self.out_channels = self.stage1.estimators[-1].out_channels + 2
 
     def forward(self, pair: torch.Tensor) -> torch.Tensor:
         im1, im2 = pair[:, :3], pair[:, 3:]
-        p1, p2, flow, mask = self.stage1(im1, im2)
+        p1, p2, flow, mask, feats = self.stage1(im1, im2)
+        if self.stages == 1:
+            return torch.cat((feats, flow), 1)
         return self.stage2(im1, im2, p1, p2, flow, mask)
 
 

@@ -1,5 +1,12 @@
-"""ViT-style token encoder on the flow-encoder map: patch embedding, learned positions,
-pre-norm self-attention blocks, final LayerNorm, no class token."""
+"""Token encoders on the flow-encoder map, (B, C, h, w) -> (B, N, D) tokens on the token grid.
+
+- :class:`TokenEncoder` (``kind: vit``, the paper): patch embedding, learned positions,
+  pre-norm self-attention blocks, final LayerNorm, no class token.
+- :class:`ConvTokenEncoder` (``kind: conv``): 3x3 conv + BatchNorm + ReLU blocks (the second of
+  each pair with stride 2 while the map is larger than the grid), average-pooled to the grid.
+  BatchNorm removes what all pairs share and keeps what differs: it learns pose on a CPU
+  budget where the ViT path, from the same flow-pretrained encoder, stays at the mean step.
+"""
 
 from __future__ import annotations
 
@@ -58,4 +65,25 @@ class TokenEncoder(nn.Module):
         return self.norm(self.blocks(x))
 
 
-__all__ = ["Attention", "Block", "TokenEncoder"]
+class ConvTokenEncoder(nn.Module):
+    """(B, C, h, w) encoder map -> (B, N, D) tokens, N = grid rows x cols in row-major order."""
+
+    def __init__(self, cfg: TransformerConfig, in_channels: int, grid: tuple[int, int], map_size: tuple[int, int]):
+        super().__init__()
+        self.grid = grid
+        layers, c, (h, w) = [], in_channels, map_size
+        widths = [cfg.width // 2, cfg.width, cfg.width, cfg.width][: max(2, cfg.depth)]
+        for k, ch in enumerate(widths):
+            stride = 2 if k % 2 == 1 and h // 2 >= grid[0] and w // 2 >= grid[1] else 1
+            layers += [nn.Conv2d(c, ch, 3, stride, 1, bias=False), nn.BatchNorm2d(ch), nn.ReLU(inplace=True)]
+            h, w, c = (h + stride - 1) // stride, (w + stride - 1) // stride, ch
+        self.body = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(grid))
+        for m in self.body.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.body(x).flatten(2).transpose(1, 2)
+
+
+__all__ = ["Attention", "Block", "ConvTokenEncoder", "TokenEncoder"]

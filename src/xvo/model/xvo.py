@@ -23,7 +23,7 @@ from .config import ModelConfig
 from .decoders import AudioDecoder, DenseDecoder
 from .encoder import FlowEncoder
 from .heads import VOHead
-from .transformer import TokenEncoder
+from .transformer import ConvTokenEncoder, TokenEncoder
 
 
 @dataclass
@@ -102,7 +102,11 @@ class XVO(nn.Module):
         self.config = config
         grid = config.token_grid
         self.encoder = FlowEncoder(config.encoder)
-        self.transformer = TokenEncoder(config.transformer, self.encoder.out_channels, grid)
+        if config.transformer.kind == "conv":
+            self.transformer = ConvTokenEncoder(config.transformer, self.encoder.out_channels, grid,
+                                                config.encoder_size)
+        else:
+            self.transformer = TokenEncoder(config.transformer, self.encoder.out_channels, grid)
         width, n_tokens = config.transformer.width, grid[0] * grid[1]
         self.head = VOHead(config.head, n_tokens * width)
         self.decoders = nn.ModuleDict()
@@ -210,7 +214,8 @@ class XVO(nn.Module):
             return sum(p.numel() for p in m.parameters())
 
         counts = {"encoder": n(self.encoder), "encoder.stage1": n(self.encoder.stage1),
-                  "encoder.stage2": n(self.encoder.stage2), "transformer": n(self.transformer), "head": n(self.head)}
+                  "encoder.stage2": n(self.encoder.stage2) if self.encoder.stages == 2 else 0,
+                  "transformer": n(self.transformer), "head": n(self.head)}
         counts["teacher"] = counts["encoder"] + counts["transformer"] + counts["head"]
         for task, dec in self.decoders.items():
             counts[f"decoder.{task}"] = n(dec)

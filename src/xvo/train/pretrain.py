@@ -64,8 +64,11 @@ def builtin_encoder_path(model_config) -> Path:
     """The shipped flow-pretrained encoder for ``model_config``'s encoder (an error if none fits)."""
     from ..model.config import model_config as preset
 
+    def key(enc) -> dict:  # a one-stage encoder loads the first stage of a two-stage file
+        return {k: v for k, v in dataclasses.asdict(enc).items() if k != "stages"}
+
     for name, file in BUILTIN.items():
-        if dataclasses.asdict(preset(name).encoder) == dataclasses.asdict(model_config.encoder):
+        if key(preset(name).encoder) == key(model_config.encoder):
             path = WEIGHTS_DIR / file
             if not path.is_file():
                 raise InputError(f"the built-in {name} encoder weights are missing from the installation; "
@@ -95,16 +98,18 @@ def load_encoder(model, path: str | Path) -> None:
         detail = (f"missing {missing[:5]}{' ...' if len(missing) > 5 else ''}; " if missing else "") + \
                  (f"shape differs {bad[:5]}" if bad else "")
         raise InputError(f"encoder weights do not fit this model's encoder: {detail}", path)
-    model.encoder.load_state_dict(enc)
+    # A one-stage encoder takes the first stage of a two-stage file; nothing else is left out.
+    model.encoder.load_state_dict({k: v for k, v in enc.items() if k in own})
 
 
 def flow_outputs(encoder, pair: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(B, 6, H, W) -> stage-1 flow and stage-1 + stage-2 flow, each (B, 2, H/4, W/4).
 
-    The encoder map ends with [..., stage-2 residual flow, stage-1 flow] (2 channels each)."""
+    The encoder map ends with [..., stage-2 residual flow, stage-1 flow] (2 channels each); a
+    one-stage encoder has the stage-1 flow only (returned twice)."""
     m = encoder(pair)
     s1 = m[:, -2:]
-    return s1, s1 + m[:, -4:-2]
+    return (s1, s1) if encoder.stages == 1 else (s1, s1 + m[:, -4:-2])
 
 
 def _epe(flow: torch.Tensor, label: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -131,7 +136,7 @@ def pretrain_encoder(cfg: PretrainConfig, progress: bool = True) -> dict[str, An
     from ..data.augment import AugmentConfig
     from ..data.dataset import ConcatPairs, SequenceDataset, make_loader
     from ..fileio import atomic_path, write_text_atomic
-    from ..model import XVO, model_config
+    from ..model import model_config
     from .targets import model_input
 
     t0 = time.perf_counter()
@@ -139,7 +144,10 @@ def pretrain_encoder(cfg: PretrainConfig, progress: bool = True) -> dict[str, An
     t_data = time.perf_counter() - t0
     mcfg = model_config(cfg.preset)
     torch.manual_seed(cfg.seed)
-    encoder = XVO(mcfg).encoder
+    # Both stages are trained (the paper's MaskFlownet); a one-stage model loads the first.
+    from ..model.encoder import FlowEncoder
+
+    encoder = FlowEncoder(dataclasses.replace(mcfg.encoder, stages=2))
     aug = AugmentConfig(crop_prob=0.7, crop_min=0.7, crop_max=1.0, flip_prob=0.5)
     parts = [SequenceDataset(Path(cfg.data) / p, size=tuple(mcfg.input_size), augment=aug, audio_len=0,
                              labels=["flow"], label_size=mcfg.encoder_size, seed=cfg.seed, uint8_images=True)

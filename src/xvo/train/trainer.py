@@ -277,6 +277,9 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
     run = Path(cfg.run_dir)
     run.mkdir(parents=True, exist_ok=True)
     model = build_model(cfg)
+    if cfg.batch_size < 2 and any(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) for m in model.modules()):
+        raise InputError(f"batch_size {cfg.batch_size}: model {model.config.name!r} has BatchNorm layers, "
+                         "which need at least 2 pairs a batch")
     ds = build_dataset(cfg.data, model.config, cfg, train=True)
     if _labelled_pairs(ds) == 0:
         raise InputError("no pair of the training data has a pose label (ground-truth poses or kept pseudo-labels)")
