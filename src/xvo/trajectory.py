@@ -26,7 +26,7 @@ import numpy as np
 
 from .errors import InputError
 from .fileio import atomic_path
-from .geometry import orthonormality_error, quaternion_to_rotation, rotation_to_quaternion
+from .geometry import quaternion_to_rotation, rotation_to_quaternion
 
 ORTHONORMAL_TOL = 1e-3
 """Largest |R^T R - I| accepted: files store 6-9 significant digits, errors near 1e-6."""
@@ -75,12 +75,13 @@ def _data_line_numbers(text: str) -> list[int]:
     return [i for i, line in enumerate(text.splitlines(), 1) if line.strip() and not line.strip().startswith("#")]
 
 
-def _parse_table(path: Path, ncols: int, what: str) -> tuple[np.ndarray, _LazyLines]:
+def _parse_table(path: Path, ncols: int, what: str, text: str | None = None) -> tuple[np.ndarray, _LazyLines]:
     """Parse into an (N, ncols) float64 table; every problem names its line.
 
     The common case (a well-formed file) goes through NumPy's C parser; only a file
-    that fails it is parsed line by line, to say which line is wrong."""
-    text = _read_text(path)
+    that fails it is parsed line by line, to say which line is wrong. ``text``: the
+    file's text if already read."""
+    text = _read_text(path) if text is None else text
     table = None
     if "," not in text:
         try:
@@ -127,9 +128,20 @@ def _parse_table_slowly(text: str, path: Path, ncols: int, what: str) -> np.ndar
         raise
 
 
+def _orthonormality(R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(max |R^T R - I|, det R) of rotations (N, 3, 3), elementwise (no per-matrix LAPACK call)."""
+    c = [R[:, :, k] for k in range(3)]  # columns (N, 3)
+    err = np.zeros(len(R))
+    for a in range(3):
+        for b in range(a, 3):
+            d = (c[a] * c[b]).sum(1) - (1.0 if a == b else 0.0)
+            np.maximum(err, np.abs(d), out=err)
+    det = (c[0] * np.cross(c[1], c[2])).sum(1)
+    return err, det
+
+
 def _check_rotations(R: np.ndarray, path: Path, line_numbers: _LazyLines) -> None:
-    err = orthonormality_error(R)
-    det = np.linalg.det(R)
+    err, det = _orthonormality(R)
     bad = (err > ORTHONORMAL_TOL) | (det <= 0)
     if bad.any():
         i = int(np.argmax(bad))
@@ -141,10 +153,10 @@ def _check_rotations(R: np.ndarray, path: Path, line_numbers: _LazyLines) -> Non
         )
 
 
-def read_kitti(path: str | Path) -> np.ndarray:
+def read_kitti(path: str | Path, _text: str | None = None) -> np.ndarray:
     """Read a KITTI pose file -> (N, 4, 4) float64 camera-to-world poses."""
     path = Path(path)
-    table, lines = _parse_table(path, 12, "a row-major 3x4 pose")
+    table, lines = _parse_table(path, 12, "a row-major 3x4 pose", _text)
     n = len(table)
     T = np.zeros((n, 4, 4))
     T[:, :3, :] = table.reshape(n, 3, 4)
@@ -153,10 +165,10 @@ def read_kitti(path: str | Path) -> np.ndarray:
     return T
 
 
-def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+def read_tum(path: str | Path, _text: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Read a TUM file -> timestamps (N,), poses (N, 4, 4) float64."""
     path = Path(path)
-    table, lines = _parse_table(path, 8, "timestamp tx ty tz qx qy qz qw")
+    table, lines = _parse_table(path, 8, "timestamp tx ty tz qx qy qz qw", _text)
     q = table[:, 4:8]
     qn = np.linalg.norm(q, axis=1)
     bad = np.abs(qn - 1.0) > 1e-2
@@ -171,23 +183,28 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return table[:, 0].copy(), T
 
 
+def _detect(text: str, path: Path) -> Format:
+    pos, ln = 0, 0
+    while pos <= len(text):  # the first data line decides; no need to split the whole file
+        end = text.find("\n", pos)
+        end = len(text) if end < 0 else end
+        ln += 1
+        stripped = text[pos:end].strip()
+        if stripped and not stripped.startswith("#"):
+            n = len(stripped.replace(",", " ").split())
+            if n == 12:
+                return "kitti"
+            if n == 8:
+                return "tum"
+            raise InputError(f"cannot tell the format: {n} numbers (KITTI has 12, TUM has 8)", path, ln)
+        pos = end + 1
+    raise InputError("empty file: no poses", path)
+
+
 def detect_format(path: str | Path) -> Format:
     """'kitti' or 'tum' from the column count of the first data line."""
     path = Path(path)
-    text = _read_text(path)
-    first = next(((i, ln.strip()) for i, ln in enumerate(text.splitlines(), 1)
-                  if ln.strip() and not ln.strip().startswith("#")), None)  # the first data line decides
-    if first is None:
-        raise InputError("empty file: no poses", path)
-    lines, fields = [first[0]], [first[1].replace(",", " ").split()]
-    n = len(fields[0])
-    if n == 12:
-        return "kitti"
-    if n == 8:
-        return "tum"
-    raise InputError(
-        f"cannot tell the format: {n} numbers (KITTI has 12, TUM has 8)", path, lines[0]
-    )
+    return _detect(_read_text(path), path)
 
 
 def read_times(path: str | Path) -> np.ndarray:
@@ -207,12 +224,14 @@ def read_trajectory(
     ``times``: a times file giving a KITTI trajectory one timestamp per pose (for TUM it
     replaces the file's own timestamps); its line count must equal the pose count."""
     path = Path(path)
+    text = None
     if fmt == "auto":
-        fmt = detect_format(path)
+        text = _read_text(path)
+        fmt = _detect(text, path)
     if fmt == "kitti":
-        traj = Trajectory(read_kitti(path), None, str(path))
+        traj = Trajectory(read_kitti(path, text), None, str(path))
     elif fmt == "tum":
-        t, T = read_tum(path)
+        t, T = read_tum(path, text)
         traj = Trajectory(T, t, str(path))
     else:
         raise InputError(f"unknown trajectory format {fmt!r} (expected kitti or tum)")
@@ -228,11 +247,33 @@ def orthonormalize(poses: np.ndarray) -> np.ndarray:
     """Poses (N, 4, 4) with each rotation replaced by the exact rotation of its unit quaternion.
 
     A rotation read from a KITTI file is orthonormal to its 6-9 printed digits only; its
-    unit quaternion (Shepperd's method, as a TUM file stores it) gives the nearest exact
-    rotation to first order. Poses that are exact rotations already change only by rounding
+    unit quaternion (Shepperd's method, as a TUM file stores it: the same as
+    ``quaternion_to_rotation(rotation_to_quaternion(R))``, computed elementwise) gives the
+    nearest exact rotation to first order. Exact rotations change only by rounding
     (~1e-16), so a KITTI and a TUM copy of a trajectory give the same metrics."""
     out = np.array(poses, dtype=np.float64, copy=True)
-    out[:, :3, :3] = quaternion_to_rotation(rotation_to_quaternion(out[:, :3, :3]))
+    R = out[:, :3, :3]
+    m00, m11, m22 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]
+    tr = m00 + m11 + m22
+    k = np.stack([tr, m00, m11, m22], 1).argmax(1)
+    d21, d02, d10 = R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]
+    s01, s02, s12 = R[:, 0, 1] + R[:, 1, 0], R[:, 0, 2] + R[:, 2, 0], R[:, 1, 2] + R[:, 2, 1]
+    # 4 q_c q for the largest component c, as (x, y, z, w); only the direction matters
+    x = np.select([k == 0, k == 1, k == 2], [d21, 1 + m00 - m11 - m22, s01], s02)
+    y = np.select([k == 0, k == 1, k == 2], [d02, s01, 1 - m00 + m11 - m22], s12)
+    z = np.select([k == 0, k == 1, k == 2], [d10, s02, s12], 1 - m00 - m11 + m22)
+    w = np.select([k == 0, k == 1, k == 2], [1 + tr, d21, d02], d10)
+    norm = np.sqrt(x * x + y * y + z * z + w * w)
+    x, y, z, w = x / norm, y / norm, z / norm, w / norm
+    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    R[:, 0, 1] = 2 * (x * y - z * w)
+    R[:, 0, 2] = 2 * (x * z + y * w)
+    R[:, 1, 0] = 2 * (x * y + z * w)
+    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    R[:, 1, 2] = 2 * (y * z - x * w)
+    R[:, 2, 0] = 2 * (x * z - y * w)
+    R[:, 2, 1] = 2 * (y * z + x * w)
+    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
     return out
 
 
