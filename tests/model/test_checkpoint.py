@@ -51,7 +51,7 @@ def test_loading_into_other_model_is_an_error_never_partial(tmp_path, small_teac
         load_weights(other, path)
     msg = str(e.value)
     assert "transformer.depth" in msg and "head.hidden" in msg
-    assert "unexpected" in msg and "transformer.blocks.3" in msg and "shape mismatch" in msg
+    assert "unexpected" in msg and "transformer." in msg and "shape mismatch" in msg
     assert all(torch.equal(before[k], v) for k, v in other.state_dict().items())  # untouched
 
 

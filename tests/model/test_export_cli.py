@@ -39,7 +39,7 @@ def test_model_summary_json(capsys):
     assert s["aux"] == ["audio", "seg"]
     assert set(s["parameters"]) >= {"encoder", "transformer", "head", "teacher", "decoder.audio", "decoder.seg", "total"}
     shapes = dict((k, v) for k, v in s["shapes"])
-    assert shapes["encoder (output)"] == [1, 74, 24, 40] and shapes["transformer (tokens)"] == [1, 80, 64]
+    assert shapes["encoder (output)"] == [1, 218, 24, 40] and shapes["transformer (tokens)"] == [1, 80, 64]
 
 
 def test_model_summary_table_and_errors(capsys):

@@ -2,14 +2,15 @@
 
 1. renders synthetic driving sequences (KITTI-like camera, exact poses; the speed changes
    within and between drives: stops, accelerations, turns),
-2. trains the ``small`` teacher on them for a fixed time, starting from the flow-pretrained
-   encoder shipped with xvo,
+2. trains a pose network on them for a fixed time: the ``plain-cnn`` peer by default (what
+   learns motion on a CPU budget), or ``--model small`` (the XVO small teacher, from the
+   flow-pretrained encoder shipped with xvo),
 3. predicts a long held-out drive's trajectory with per-frame uncertainty,
 4. evaluates it (no alignment: metric scale), plots it, and prints a verdict against the
    constant-motion baseline (the training mean step for every pair).
 
 Every step is resumable: rerunning the command reuses what is already there. Defaults take
-about 15 minutes on 2 CPU cores; ``--quick`` about 3.
+about 15 minutes on 2 CPU cores; ``--quick`` under 3.
 """
 
 from __future__ import annotations
@@ -23,18 +24,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     d = DemoConfig()
     p = sub.add_parser(
         "demo",
-        help="synthesise data, train a small teacher, predict, evaluate against a baseline (no data needed)",
+        help="synthesise data, train a pose network, predict, evaluate against a baseline (no data needed)",
         description=__doc__.split("\n\n")[0] if __doc__ else None,
     )
     p.add_argument("--out", default=d.out, help=f"output folder (default {d.out})")
-    p.add_argument("--quick", action="store_true", help="CI size: fewer, shorter drives and a 75 s budget (~3 min)")
+    p.add_argument("--quick", action="store_true",
+                   help="CI size: fewer, shorter drives and 160 training steps (~3 min)")
     p.add_argument("--train-sequences", type=int, default=None, help=f"training drives (default {d.train_sequences})")
     p.add_argument("--frames", type=int, default=None, help=f"frames per training drive (default {d.frames})")
     p.add_argument("--test-frames", type=int, default=None, help=f"frames of the held-out drive (default {d.test_frames})")
     p.add_argument("--scale", type=float, default=None, help=f"resolution scale of the kitti preset (default {d.scale})")
     p.add_argument("--budget", type=float, default=None, help=f"training seconds (default {d.budget_s:.0f})")
     p.add_argument("--batch", type=int, default=None, help=f"batch size (default {d.batch_size})")
-    p.add_argument("--model", default=None, help="model preset: small (default), small-paper or plain-cnn")
+    p.add_argument("--model", default=None, help="model preset: plain-cnn (default), small or small-paper")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--device", default=None, help="auto (default), cpu or cuda")
     p.set_defaults(func=run)
@@ -49,7 +51,10 @@ def run(args: argparse.Namespace) -> int:
              "seed": args.seed, "device": args.device, "out": args.out}
     given = {k: v for k, v in given.items() if v is not None}
     cfg = DemoConfig.quick(**given) if args.quick else DemoConfig(**given)
-    if cfg.train_sequences < 1 or cfg.frames < 2 or cfg.test_frames < 10 or cfg.budget_s <= 0 or cfg.batch_size < 1:
+    if args.budget is not None and args.quick:
+        cfg.steps = None  # an explicit budget replaces the quick variant's step count
+    if (cfg.train_sequences < 1 or cfg.frames < 2 or cfg.test_frames < 10 or cfg.batch_size < 1
+            or (cfg.budget_s is not None and cfg.budget_s <= 0)):
         raise InputError("demo needs --train-sequences >= 1, --frames >= 2, --test-frames >= 10, "
                          "--budget > 0 and --batch >= 1")
     run_demo(cfg)

@@ -175,6 +175,10 @@ class ModelConfig:
             raise InputError(f"model.encoder.stages: 1 or 2, got {self.encoder.stages}")
         if len(self.encoder.pyramid) != 6:
             raise InputError(f"model.encoder.pyramid: expected 6 levels, got {self.encoder.pyramid}")
+        if self.architecture == "plain-cnn":  # no encoder map, tokens or decoders to fit
+            if self.aux:
+                raise InputError("model.aux: the plain-cnn peer has no auxiliary decoders")
+            return
         h, w = self.encoder_size
         ph, pw = self.transformer.patch
         if h % ph or w % pw:
@@ -192,8 +196,6 @@ class ModelConfig:
             )
         if self.audio.length < 1:
             raise InputError("model.audio.length must be positive")
-        if self.architecture == "plain-cnn" and self.aux:
-            raise InputError("model.aux: the plain-cnn peer has no auxiliary decoders")
 
     def with_aux(self, aux: list[str] | tuple[str, ...]) -> ModelConfig:
         return dataclasses.replace(self, aux=list(aux))

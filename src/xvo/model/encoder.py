@@ -237,8 +237,9 @@ class Stage2(nn.Module):
 class FlowEncoder(nn.Module):
     """(B, 6, H, W) frame pair in [0, 1] -> (B, 102, H/4, W/4) for ``paper``.
 
-    ``cfg.stages == 1`` (MaskFlownet-S): [1/4 estimator features | refined stage-1 flow]. Either
-    way the map ends with the stage-1 flow (2 channels, pixels of the 1/4 grid)."""
+    ``cfg.stages == 1`` (MaskFlownet-S): [1/4 estimator features | occlusion-mask logits |
+    refined stage-1 flow]. Either way the map ends with the stage-1 flow (2 channels, pixels of
+    the 1/4 grid)."""
 
     def __init__(self, cfg: EncoderConfig):
         super().__init__()
@@ -248,13 +249,13 @@ class FlowEncoder(nn.Module):
             self.stage2 = Stage2(cfg)
             self.out_channels = self.stage2.out_channels
         else:
-            self.out_channels = self.stage1.estimators[-1].out_channels + 2
+            self.out_channels = self.stage1.estimators[-1].out_channels + 3
 
     def forward(self, pair: torch.Tensor) -> torch.Tensor:
         im1, im2 = pair[:, :3], pair[:, 3:]
         p1, p2, flow, mask, feats = self.stage1(im1, im2)
         if self.stages == 1:
-            return torch.cat((feats, flow), 1)
+            return torch.cat((feats, mask, flow), 1)
         return self.stage2(im1, im2, p1, p2, flow, mask)
 
 

@@ -36,10 +36,12 @@ def model_summary(config: ModelConfig, batch: int = 1) -> dict[str, Any]:
     for i, level in enumerate(enc.stage1.pyramid.levels):
         hooks.append(level.register_forward_hook(record(f"encoder.stage1.pyramid.level{i + 1}")))
     hooks.append(enc.stage1.register_forward_hook(record("encoder.stage1.flow (1/4)", lambda o: o[2])))
-    for i, level in enumerate(enc.stage2.pyramid.levels):
-        hooks.append(level.register_forward_hook(record(f"encoder.stage2.pyramid.level{i + 1}")))
+    if enc.stages == 2:
+        for i, level in enumerate(enc.stage2.pyramid.levels):
+            hooks.append(level.register_forward_hook(record(f"encoder.stage2.pyramid.level{i + 1}")))
     hooks.append(enc.register_forward_hook(record("encoder (output)")))
-    hooks.append(model.transformer.embed.register_forward_hook(record("transformer.patch_embed")))
+    if hasattr(model.transformer, "embed"):  # the ViT; the conv token encoder has no patch embedding
+        hooks.append(model.transformer.embed.register_forward_hook(record("transformer.patch_embed")))
     hooks.append(model.transformer.register_forward_hook(record("transformer (tokens)")))
     hooks.append(model.head.register_forward_hook(record("head.pose / head.fisher")))
     for task, dec in model.decoders.items():

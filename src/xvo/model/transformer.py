@@ -2,8 +2,8 @@
 
 - :class:`TokenEncoder` (``kind: vit``, the paper): patch embedding, learned positions,
   pre-norm self-attention blocks, final LayerNorm, no class token.
-- :class:`ConvTokenEncoder` (``kind: conv``): 3x3 conv + BatchNorm + ReLU blocks (the second of
-  each pair with stride 2 while the map is larger than the grid), average-pooled to the grid.
+- :class:`ConvTokenEncoder` (``kind: conv``): 3x3 conv + BatchNorm + ReLU blocks, average-pooled
+  over each patch to the token grid.
   BatchNorm removes what all pairs share and keeps what differs: it learns pose on a CPU
   budget where the ViT path, from the same flow-pretrained encoder, stays at the mean step.
 """
@@ -66,18 +66,20 @@ class TokenEncoder(nn.Module):
 
 
 class ConvTokenEncoder(nn.Module):
-    """(B, C, h, w) encoder map -> (B, N, D) tokens, N = grid rows x cols in row-major order."""
+    """(B, C, h, w) encoder map -> (B, N, D) tokens, N = grid rows x cols in row-major order.
 
-    def __init__(self, cfg: TransformerConfig, in_channels: int, grid: tuple[int, int], map_size: tuple[int, int]):
+    ``depth`` 3x3 conv + BatchNorm + ReLU blocks at the map's resolution, then average pooling
+    over each patch (the ViT's patch size: exact, and exportable to ONNX)."""
+
+    def __init__(self, cfg: TransformerConfig, in_channels: int, grid: tuple[int, int]):
         super().__init__()
         self.grid = grid
-        layers, c, (h, w) = [], in_channels, map_size
-        widths = [cfg.width // 2, cfg.width, cfg.width, cfg.width][: max(2, cfg.depth)]
-        for k, ch in enumerate(widths):
-            stride = 2 if k % 2 == 1 and h // 2 >= grid[0] and w // 2 >= grid[1] else 1
-            layers += [nn.Conv2d(c, ch, 3, stride, 1, bias=False), nn.BatchNorm2d(ch), nn.ReLU(inplace=True)]
-            h, w, c = (h + stride - 1) // stride, (w + stride - 1) // stride, ch
-        self.body = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(grid))
+        layers, c = [], in_channels
+        for k in range(max(2, cfg.depth)):
+            ch = cfg.width // 2 if k == 0 else cfg.width
+            layers += [nn.Conv2d(c, ch, 3, 1, 1, bias=False), nn.BatchNorm2d(ch), nn.ReLU(inplace=True)]
+            c = ch
+        self.body = nn.Sequential(*layers, nn.AvgPool2d(tuple(cfg.patch)))
         for m in self.body.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, nonlinearity="relu")

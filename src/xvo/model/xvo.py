@@ -103,8 +103,7 @@ class XVO(nn.Module):
         grid = config.token_grid
         self.encoder = FlowEncoder(config.encoder)
         if config.transformer.kind == "conv":
-            self.transformer = ConvTokenEncoder(config.transformer, self.encoder.out_channels, grid,
-                                                config.encoder_size)
+            self.transformer = ConvTokenEncoder(config.transformer, self.encoder.out_channels, grid)
         else:
             self.transformer = TokenEncoder(config.transformer, self.encoder.out_channels, grid)
         width, n_tokens = config.transformer.width, grid[0] * grid[1]

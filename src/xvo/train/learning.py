@@ -149,26 +149,36 @@ __all__ = ["SequenceJob", "constant_prediction", "mean_motion", "pair_errors", "
 @dataclass
 class DemoConfig:
     """``xvo demo``: procedural drives (speed changing within and between them) of the kitti
-    preset, the ``small`` teacher from the shipped flow-pretrained encoder, one long held-out
-    drive. ``quick()`` is the CI-sized variant (about 3 minutes on 2 cores)."""
+    preset, a pose network trained on them for a fixed time, one long held-out drive.
+    ``quick()`` is the CI-sized variant (about 3 minutes on 2 cores).
+
+    The default model is the ``plain-cnn`` peer: on this CPU budget it is the one that learns
+    motion that carries to held-out drives; ``model="small"`` trains the XVO ``small`` teacher
+    from the shipped flow-pretrained encoder, which does not yet (docs/benchmarks.md,
+    "Learning benchmark")."""
 
     out: str = "out/demo"
     train_sequences: int = 64
     frames: int = 40
     test_frames: int = 240
     scale: float = 0.26
-    budget_s: float = 600.0
+    budget_s: float | None = 600.0
+    """Training seconds (None: ``steps`` decides)."""
+    steps: int | None = None
+    """Training steps (the quick variant: the same work on any machine, so CI is deterministic)."""
     batch_size: int = 32
     lr: float = 2e-3
-    model: str = "small"
+    model: str = "plain-cnn"
+    input_size: tuple[int, int] | None = None
+    """Network input (rows, cols); None: the preset's (96 x 160)."""
     seed: int = 0
     device: str = "auto"
     workers: int = 2
 
     @classmethod
     def quick(cls, **kw) -> DemoConfig:
-        return cls(**{"train_sequences": 24, "frames": 24, "test_frames": 100, "scale": 0.2, "budget_s": 75.0,
-                      **kw})
+        return cls(**{"train_sequences": 32, "frames": 24, "test_frames": 100, "scale": 0.2, "budget_s": None,
+                      "steps": 160, **kw})
 
 
 def train_config_for(cfg: DemoConfig, root: Path, seqs: list[str], run: Path):
@@ -181,11 +191,12 @@ def train_config_for(cfg: DemoConfig, root: Path, seqs: list[str], run: Path):
     xvo = cfg.model != "plain-cnn"
     return TrainConfig(
         name=f"demo-{cfg.model}", out=str(run), model=cfg.model, data=[SplitConfig(root=str(root), seqs=seqs)],
+        model_overrides=[f"input_size=[{cfg.input_size[0]},{cfg.input_size[1]}]"] if cfg.input_size else [],
         init_encoder="builtin" if xvo else None, freeze=["encoder.stage1"] if xvo else [],
         augment=AugmentConfig(crop_prob=0.7, crop_min=0.7, crop_max=1.0, flip_prob=0.5),
         optim=OptimConfig(name="adamw", lr=cfg.lr, schedule="cosine", warmup_steps=30, grad_clip=5.0,
                           weight_decay=1e-4, encoder_lr_scale=0.3 if xvo else 1.0),
-        epochs=100_000, time_budget_s=cfg.budget_s, batch_size=cfg.batch_size, workers=cfg.workers,
+        epochs=100_000, time_budget_s=cfg.budget_s, max_steps=cfg.steps, batch_size=cfg.batch_size, workers=cfg.workers,
         seed=cfg.seed, device=cfg.device, log_every=10, ckpt_every=100, unc_start_step=100)
 
 
@@ -218,8 +229,9 @@ def run_demo(cfg: DemoConfig, say=print) -> dict:
     t = time.perf_counter()
     run = out / "teacher"
     tcfg = train_config_for(cfg, data, train_seqs, run)
-    say(f"[2/4] training the {cfg.model} teacher for {cfg.budget_s:.0f} s on {len(train_seqs)} drives "
-        f"(flow-pretrained encoder, resumable: rerun to continue)")
+    length = f"{cfg.budget_s:.0f} s" if cfg.budget_s else f"{cfg.steps} steps"
+    say(f"[2/4] training the {cfg.model} model for {length} on {len(train_seqs)} drives "
+        f"({'flow-pretrained encoder, ' if cfg.model != 'plain-cnn' else ''}resumable: rerun to continue)")
     trained = train(tcfg)
     times["train_s"] = time.perf_counter() - t
     if trained.health and trained.health.get("collapse"):
