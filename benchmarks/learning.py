@@ -227,7 +227,7 @@ def plot_curves(results: dict, path: Path) -> None:
                 ax.plot([p["trained_s"] for p in pts], [p[k] for p in pts], marker="o", label=row)
         const = next(iter(results["rows"].values()))["eval"]["held-out"]["constant"][k]
         ax.axhline(const, color="k", ls="--", lw=1, label="constant motion")
-        ax.set_xlabel("training time (s, 2 cores)")
+        ax.set_xlabel("training time (s, one core per model)")
         ax.set_ylabel(label)
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)

@@ -178,7 +178,7 @@ class DemoConfig:
     @classmethod
     def quick(cls, **kw) -> DemoConfig:
         return cls(**{"train_sequences": 32, "frames": 24, "test_frames": 100, "scale": 0.2, "budget_s": None,
-                      "steps": 160, **kw})
+                      "steps": 140, **kw})
 
 
 def train_config_for(cfg: DemoConfig, root: Path, seqs: list[str], run: Path):
