@@ -341,7 +341,10 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
     first_loss = last_loss = math.nan
     window: dict[str, list[float]] = {}
     t_window, n_window = time.perf_counter(), 0
-    bar = tqdm(total=total_steps, initial=global_step, unit="step", disable=not (progress and main), desc=cfg.name)
+    # A time-budgeted run's step count is not known in advance: the bar counts steps and time.
+    bar_total = total_steps if (budget is None or cfg.max_steps is not None) else None
+    bar = tqdm(total=bar_total, initial=global_step, unit="step", disable=not (progress and main),
+               desc=cfg.name if budget is None else f"{cfg.name} ({budget:.0f} s)")
     val_result = None
     warned = False
     done = global_step >= total_steps or (budget is not None and trained_s >= budget)
