@@ -232,9 +232,11 @@ def procedural_path(frames: int, st: SceneSettings, rng: np.random.Generator) ->
         if wait > 0:
             wait -= dt
             continue
-        v_allowed = float(targets(k * dt))
-        if v_allowed <= 0.0 and v == 0.0:
-            continue
+        # Towards the wanted speed with bounded acceleration and braking (no jumps) ...
+        target = float(targets(k * dt))
+        v = max(v - a_dec * dt, target) if v > target else min(v + a_acc * dt, target)
+        # ... under the braking curves of curve speed limits and stop lines ahead.
+        v_allowed = v_cruise * 10.0
         for t0, t1, vl in limits:
             if s_now <= t1:
                 d = max(t0 - s_now, 0.0)
@@ -247,7 +249,7 @@ def procedural_path(frames: int, st: SceneSettings, rng: np.random.Generator) ->
                 stop_list.pop(0)
                 continue
             v_allowed = min(v_allowed, math.sqrt(2 * a_dec * d))
-        v = min(v + a_acc * dt, v_allowed)
+        v = min(v, v_allowed)
         s_now += v * dt
     s_frames = s_track[::sub][:frames]
 
