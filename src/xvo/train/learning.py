@@ -24,14 +24,19 @@ Per-pair figures of predicted relative poses against the ground truth (both (N, 
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ..geometry import euler_to_rotation, make_pose, relative_poses, rotation_to_euler
+from ..geometry import (
+    euler_to_rotation,
+    integrate_relative,
+    make_pose,
+    relative_poses,
+    rotation_to_euler,
+)
 
 
 def pair_errors(pred_rel: np.ndarray, gt_rel: np.ndarray) -> dict[str, float]:
@@ -133,10 +138,6 @@ def write_json(path: str | Path, data: dict) -> None:
     from ..fileio import write_text_atomic
 
     write_text_atomic(Path(path), json.dumps(data, indent=2, allow_nan=False) + "\n")
-
-
-def finite(x: float) -> float | None:
-    return x if math.isfinite(x) else None
 
 
 __all__ = ["SequenceJob", "constant_prediction", "mean_motion", "pair_errors", "procedural_jobs",
@@ -254,7 +255,7 @@ def run_demo(cfg: DemoConfig, say=print) -> dict:
     gt_rel = relative_poses(gt)
     const = constant_prediction(train_rel, len(gt_rel))
     model_err, const_err = pair_errors(pred.relative, gt_rel), pair_errors(const, gt_rel)
-    const_metrics = evaluate_detailed({test_seq: gt}, {test_seq: _integrate(const)}, align="none",
+    const_metrics = evaluate_detailed({test_seq: gt}, {test_seq: integrate_relative(const)}, align="none",
                                       protocol="xvo").metrics["mean"]
     times["evaluate_s"] = time.perf_counter() - t
     say(format_table(result.metrics))
@@ -278,9 +279,3 @@ def run_demo(cfg: DemoConfig, say=print) -> dict:
     say("times: " + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in times.items()))
     say(f"trajectory {paths['kitti']}, uncertainty {paths['uncertainty']}, plots {paths['plot']} and {out / 'eval'}")
     return summary
-
-
-def _integrate(rel: np.ndarray) -> np.ndarray:
-    from ..geometry import integrate_relative
-
-    return integrate_relative(rel)

@@ -197,14 +197,14 @@ def pose_statistics(ds) -> tuple[np.ndarray, np.ndarray]:
     """Mean and std (6,) of the pose labels (translation m, Euler deg) of every labelled pair.
 
     Ground truth where a sequence has it, else its kept pseudo-labels (what the loss will see)."""
-    from ..geometry import relative_poses, rotation_to_euler
+    from ..geometry import invert_pose, rotation_to_euler
 
     rows = []
     for p in getattr(ds, "datasets", [ds]):
         for s in p.seqs:
             if s.info.poses is not None:
                 T = s.info.poses
-                rel = np.linalg.inv(T[: -p.stride]) @ T[p.stride :] if p.stride > 1 else relative_poses(T)
+                rel = invert_pose(T[: -p.stride]) @ T[p.stride :]  # the dataset's pair labels
                 rows.append(np.concatenate([rel[:, :3, 3], rotation_to_euler(rel[:, :3, :3], degrees=True)], 1))
             elif s.pseudo_labels is not None and s.pseudo:
                 rows.append(s.pseudo_labels.pose[sorted(s.pseudo.values())])
@@ -219,7 +219,7 @@ def pose_statistics(ds) -> tuple[np.ndarray, np.ndarray]:
 STD_FLOOR = np.array([0.01, 0.01, 0.01, 0.01, 0.01, 0.01])
 
 
-def _set_pose_statistics(model, ds, cfg: TrainConfig, flip: bool) -> None:
+def _set_pose_statistics(model, ds, flip: float) -> None:
     mean, std = pose_statistics(ds)
     std = np.maximum(std, STD_FLOOR)
     if flip:  # mirrored pairs negate tx, yaw and roll: their mean tends to 0
@@ -299,7 +299,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
         elif cfg.init_encoder:
             load_encoder_init(model, cfg.init_encoder)
         if model.head.standardize:
-            _set_pose_statistics(model, ds, cfg, cfg.augment.flip_prob)
+            _set_pose_statistics(model, ds, cfg.augment.flip_prob)
     if cfg.freeze:
         freeze(model, cfg.freeze)
     model.to(device)
