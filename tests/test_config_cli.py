@@ -40,6 +40,34 @@ def test_int_is_accepted_for_float():
     assert apply_overrides(Outer(), ["lr=1"]).lr == 1.0
 
 
+NUMBERS = [("5e-4", 5e-4), ("1E3", 1e3), (".5", 0.5), ("1_000", 1000.0), ("-2e-3", -2e-3),
+           ("1.0e3", 1e3), ("+1.5E-2", 1.5e-2), ("3", 3.0)]
+
+
+@pytest.mark.parametrize("text, value", NUMBERS)
+def test_float_forms_parse_in_overrides_and_files(tmp_path, text, value):
+    # YAML 1.1 reads several of these as strings; a float field must still take them
+    assert apply_overrides(Outer(), [f"lr={text}"]).lr == value
+    p = tmp_path / "c.yaml"
+    p.write_text(f"lr: {text}\n")
+    cfg = load_config(Outer, p)
+    assert cfg.lr == value and isinstance(cfg.lr, float)
+
+
+@pytest.mark.parametrize("text, value", [("1_000", 1000), ("-12", -12), ("+7", 7)])
+def test_int_forms_parse_in_overrides_and_files(tmp_path, text, value):
+    assert apply_overrides(Outer(), [f"inner.width={text}"]).inner.width == value
+    p = tmp_path / "c.yaml"
+    p.write_text(f"inner:\n  width: {text}\n")
+    assert load_config(Outer, p).inner.width == value
+
+
+@pytest.mark.parametrize("text", ["fast", "1e", "e3", "1.2.3", "nan?", "''"])
+def test_non_numbers_are_still_rejected(text):
+    with pytest.raises(InputError, match="expected a number"):
+        apply_overrides(Outer(), [f"lr={text}"])
+
+
 @pytest.mark.parametrize(
     "override, message",
     [

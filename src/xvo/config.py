@@ -12,6 +12,7 @@ Opt(lr=0.0005, tasks=['audio', 'seg'])
 from __future__ import annotations
 
 import dataclasses
+import re
 import types
 import typing
 from pathlib import Path
@@ -22,6 +23,11 @@ import yaml
 from .errors import InputError
 
 T = TypeVar("T")
+
+# YAML 1.1 (PyYAML) reads 5e-4, 1E3 and -2e-3 as strings (its floats need a dot and a signed
+# exponent), so number fields also take strings written as decimal literals.
+_FLOAT = re.compile(r"[-+]?(?:\d[\d_]*\.?[\d_]*|\.\d[\d_]*)(?:[eE][-+]?\d+)?")
+_INT = re.compile(r"[-+]?\d[\d_]*")
 
 
 def _coerce(value: Any, tp: Any, where: str) -> Any:
@@ -70,10 +76,14 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
             return value
         raise InputError(f"{where}: expected true or false, got {value!r}")
     if tp is float:
+        if isinstance(value, str) and _FLOAT.fullmatch(value.strip()):
+            return float(value.strip().replace("_", ""))
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise InputError(f"{where}: expected a number, got {value!r}")
         return float(value)
     if tp is int:
+        if isinstance(value, str) and _INT.fullmatch(value.strip()):
+            return int(value.strip().replace("_", ""))
         if isinstance(value, bool) or not isinstance(value, int):
             raise InputError(f"{where}: expected an integer, got {value!r}")
         return value
