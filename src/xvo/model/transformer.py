@@ -68,24 +68,42 @@ class TokenEncoder(nn.Module):
 class ConvTokenEncoder(nn.Module):
     """(B, C, h, w) encoder map -> (B, N, D) tokens, N = grid rows x cols in row-major order.
 
-    ``depth`` 3x3 conv + BatchNorm + ReLU blocks at the map's resolution, then average pooling
-    over each patch (the ViT's patch size: exact, and exportable to ONNX)."""
+    While both patch sides are even, a stride-2 stage (two 3x3 conv + BatchNorm + ReLU blocks,
+    the first with stride 2) halves the map; what is left of the patch is average-pooled (exact,
+    and exportable to ONNX). A patch with an odd side gets ``depth`` stride-1 blocks instead.
+    Stride-2 stages widen the receptive field to the whole image (a global motion pattern: the
+    focus of expansion, a rotation) at a fraction of the stride-1 cost."""
 
     def __init__(self, cfg: TransformerConfig, in_channels: int, grid: tuple[int, int]):
         super().__init__()
         self.grid = grid
+        (ph, pw), downs = cfg.patch, 0
+        while ph % 2 == 0 and pw % 2 == 0:
+            ph, pw, downs = ph // 2, pw // 2, downs + 1
         layers, c = [], in_channels
-        for k in range(max(2, cfg.depth)):
-            ch = cfg.width // 2 if k == 0 else cfg.width
-            layers += [nn.Conv2d(c, ch, 3, 1, 1, bias=False), nn.BatchNorm2d(ch), nn.ReLU(inplace=True)]
-            c = ch
-        self.body = nn.Sequential(*layers, nn.AvgPool2d(tuple(cfg.patch)))
+        if downs:
+            for k in range(downs):
+                ch = max(8, cfg.width >> (downs - 1 - k))
+                layers += _conv_bn_relu(c, ch, 2) + _conv_bn_relu(ch, ch, 1)
+                c = ch
+        else:
+            for k in range(max(2, cfg.depth)):
+                ch = cfg.width // 2 if k == 0 else cfg.width
+                layers += _conv_bn_relu(c, ch, 1)
+                c = ch
+        if (ph, pw) != (1, 1):
+            layers.append(nn.AvgPool2d((ph, pw)))
+        self.body = nn.Sequential(*layers)
         for m in self.body.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.body(x).flatten(2).transpose(1, 2)
+
+
+def _conv_bn_relu(cin: int, cout: int, stride: int) -> list[nn.Module]:
+    return [nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True)]
 
 
 __all__ = ["Attention", "Block", "ConvTokenEncoder", "TokenEncoder"]
