@@ -1,9 +1,8 @@
 """Issue 9: the network reads motion from pixels, and a run whose output ignores its input is flagged.
 
-The learning test trains the small teacher (``xvo demo --quick``: rendered drives whose
-speed changes, the shipped flow-pretrained encoder, 75 s of training) and requires its
-held-out per-pair errors to be well below the constant-motion baseline's: a model that
-ignores its input cannot pass it.
+The learning test trains the demo's model (``xvo demo --quick``: rendered drives whose speed
+changes within and between them, 140 steps) and requires its held-out per-pair errors to be
+well below the constant-motion baseline's: a model that ignores its input cannot pass it.
 """
 
 from __future__ import annotations
@@ -201,3 +200,47 @@ def test_builtin_small_encoder_is_shipped_and_computes_flow(tmp_path):
     with torch.no_grad():
         _, flow = flow_outputs(net.encoder, x)
     assert _epe(flow, y, v) < 0.6 * _epe(torch.zeros_like(y), y, v)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_pyramid_epe_is_zero_on_the_label_pyramid_and_trains_every_level(dtype):
+    """Each coarse level is scored against the label averaged over its cells and rescaled to its
+    own pixels: the label's own pyramid scores ~0, and every level gets a gradient."""
+    import torch.nn.functional as F
+
+    from xvo.train.pretrain import pyramid_epe
+
+    g = torch.Generator().manual_seed(0)
+    label = torch.randn(2, 2, 24, 40, generator=g, dtype=dtype)
+    valid = torch.ones(2, 24, 40, dtype=torch.bool)
+    sizes = [(1, 2), (3, 5), (6, 10), (12, 20)]
+    exact = [F.adaptive_avg_pool2d(label, s) * torch.tensor([s[1] / 40, s[0] / 24], dtype=dtype).view(1, 2, 1, 1)
+             for s in sizes]
+    assert float(pyramid_epe(exact, label, valid)) < 2e-3  # the EPE floor is sqrt(1e-6)
+    flows = [torch.zeros(2, 2, *s, dtype=dtype, requires_grad=True) for s in sizes]
+    loss = pyramid_epe(flows, label, valid)
+    assert float(loss) > 0.1
+    loss.backward()
+    assert all(float(f.grad.abs().sum()) > 0 for f in flows)
+    # Invalid pixels do not count: garbage there changes nothing.
+    valid[:, :, 20:] = False
+    noisy = label.clone()
+    noisy[..., 20:] = 1e3
+    assert torch.allclose(pyramid_epe(flows, label, valid), pyramid_epe(flows, noisy, valid))
+
+
+def test_two_stage_model_starts_from_a_one_stage_encoder_file(tmp_path):
+    from safetensors.torch import save_file
+
+    from xvo.model import XVO, model_config
+    from xvo.train.pretrain import load_encoder
+
+    one = XVO(model_config("small"))
+    path = tmp_path / "enc.safetensors"
+    save_file({f"encoder.{k}": v.contiguous() for k, v in one.encoder.state_dict().items()}, str(path))
+    two = XVO(model_config("small", overrides=["encoder.stages=2"]))
+    before = {k: v.clone() for k, v in two.encoder.state_dict().items() if k.startswith("stage2.")}
+    load_encoder(two, path)
+    state = two.encoder.state_dict()
+    assert all(torch.equal(v, state[k]) for k, v in one.encoder.state_dict().items())
+    assert all(torch.equal(v, state[k]) for k, v in before.items())

@@ -161,9 +161,12 @@ class Stage1(nn.Module):
         init_msra(self.context)
         layers[-1].weight.data.mul_(0.1)
 
-    def forward(self, im1: torch.Tensor, im2: torch.Tensor):
+    def forward(self, im1: torch.Tensor, im2: torch.Tensor, level_flows: list | None = None):
         """Frames (B, 3, H, W) -> (pyramids of both frames, flow at 1/4 (B, 2, H/4, W/4), mask logits
-        (B, 1, H/4, W/4), the 1/4 estimator's dense features (B, dense_out, H/4, W/4))."""
+        (B, 1, H/4, W/4), the 1/4 estimator's dense features (B, dense_out, H/4, W/4)).
+
+        ``level_flows``, when given, receives the flow of every level, 1/64 to 1/4 (before the
+        context network), each in its own level's pixels: flow pre-training supervises them all."""
         p1, p2 = self.pyramid(im1), self.pyramid(im2)
         flow = mask = x = None
         for i, level in enumerate(range(6, 1, -1)):
@@ -173,6 +176,8 @@ class Stage1(nn.Module):
                 x = correlation(c1, c2, self.md)
                 x, dflow, mask = self.estimators[i](x)
                 flow = dflow
+                if level_flows is not None:
+                    level_flows.append(flow)
                 continue
             up = self.upfeats[i - 1](x, size)
             flow_up, mask_up = resize_flow(flow, size), _upsample(mask, size)
@@ -180,6 +185,8 @@ class Stage1(nn.Module):
             x = torch.cat((correlation(c1, warped, self.md), c1, up, flow_up), 1)
             x, dflow, mask = self.estimators[i](x)
             flow = flow_up + dflow
+            if level_flows is not None:
+                level_flows.append(flow)
         flow = flow + self.context(x)
         return p1, p2, flow, mask, x
 
@@ -251,9 +258,10 @@ class FlowEncoder(nn.Module):
         else:
             self.out_channels = self.stage1.estimators[-1].out_channels + 3
 
-    def forward(self, pair: torch.Tensor) -> torch.Tensor:
+    def forward(self, pair: torch.Tensor, level_flows: list | None = None) -> torch.Tensor:
+        """(B, 6, H, W) -> the encoder map; ``level_flows`` receives stage 1's per-level flows."""
         im1, im2 = pair[:, :3], pair[:, 3:]
-        p1, p2, flow, mask, feats = self.stage1(im1, im2)
+        p1, p2, flow, mask, feats = self.stage1(im1, im2, level_flows)
         if self.stages == 1:
             return torch.cat((feats, mask, flow), 1)
         return self.stage2(im1, im2, p1, p2, flow, mask)

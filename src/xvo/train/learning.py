@@ -161,7 +161,8 @@ class DemoConfig:
     out: str = "out/demo"
     train_sequences: int = 64
     frames: int = 40
-    test_frames: int = 240
+    test_frames: int = 320
+    """Frames of the held-out drive: long enough (over 100 m) for t_rel / r_rel."""
     scale: float = 0.26
     budget_s: float | None = 600.0
     """Training seconds (None: ``steps`` decides)."""

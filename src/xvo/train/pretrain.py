@@ -7,7 +7,7 @@ within a CPU budget (it regresses the mean step). This module trains the encoder
 optical flow first, with the synthetic world's exact flow as the label (it plays
 FlyingChairs' role):
 
-    loss = EPE(stage-1 flow) + EPE(stage-1 flow + stage-2 residual)
+    loss = EPE(stage-1 flow) + EPE(stage-1 flow + stage-2 residual) + mean over coarse levels of EPE
 
 both at the encoder's 1/4 grid, in pixels of that grid, over the pixels whose flow is valid
 (visible in both frames). The data is rendered by the command itself: procedural drives of
@@ -49,15 +49,17 @@ class PretrainConfig:
     out: str = "small-flow-encoder.safetensors"
     data: str = "out/pretrain-data"
     """Dataset root of the rendered flow data (rendered there when missing; reused)."""
-    sequences_per_preset: int = 16
+    sequences_per_preset: int = 48
     frames: int = 24
-    steps: int = 300
+    steps: int = 600
     batch_size: int = 32
     lr: float = 2e-3
     weight_decay: float = 1e-4
     seed: int = 0
     workers: int = 2
     time_budget_s: float | None = None
+    coarse_weight: float = 1.0
+    """Weight of the coarse levels' EPE (1/64 ... 1/8, the mean over levels) in the loss."""
 
 
 def builtin_encoder_path(model_config) -> Path:
@@ -92,22 +94,26 @@ def load_encoder(model, path: str | Path) -> None:
         raise InputError(f"not a readable safetensors file: {e}", path) from None
     enc = {k[len("encoder."):]: v for k, v in tensors.items() if k.startswith("encoder.")}
     own = model.encoder.state_dict()
-    missing = sorted(set(own) - set(enc))
+    # A two-stage model may start from a one-stage file: its stage 2 keeps its initialisation.
+    fresh = [k for k in own if k.startswith("stage2.") and k not in enc] if not any(
+        k.startswith("stage2.") for k in enc) else []
+    missing = sorted(set(own) - set(enc) - set(fresh))
     bad = sorted(k for k in own if k in enc and tuple(enc[k].shape) != tuple(own[k].shape))
     if missing or bad:
         detail = (f"missing {missing[:5]}{' ...' if len(missing) > 5 else ''}; " if missing else "") + \
                  (f"shape differs {bad[:5]}" if bad else "")
         raise InputError(f"encoder weights do not fit this model's encoder: {detail}", path)
     # A one-stage encoder takes the first stage of a two-stage file; nothing else is left out.
-    model.encoder.load_state_dict({k: v for k, v in enc.items() if k in own})
+    model.encoder.load_state_dict({k: v for k, v in enc.items() if k in own}, strict=not fresh)
 
 
-def flow_outputs(encoder, pair: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def flow_outputs(encoder, pair: torch.Tensor, level_flows: list | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """(B, 6, H, W) -> stage-1 flow and stage-1 + stage-2 flow, each (B, 2, H/4, W/4).
 
     The encoder map ends with [..., stage-2 residual flow, stage-1 flow] (2 channels each); a
-    one-stage encoder has the stage-1 flow only (returned twice)."""
-    m = encoder(pair)
+    one-stage encoder has the stage-1 flow only (returned twice). ``level_flows`` receives the
+    coarser levels' flows (see :meth:`~xvo.model.encoder.Stage1.forward`)."""
+    m = encoder(pair, level_flows)
     s1 = m[:, -2:]
     return (s1, s1) if encoder.stages == 1 else (s1, s1 + m[:, -4:-2])
 
@@ -116,6 +122,27 @@ def _epe(flow: torch.Tensor, label: torch.Tensor, valid: torch.Tensor) -> torch.
     err = (flow - label).pow(2).sum(1).add(1e-6).sqrt()
     v = valid.to(err.dtype)
     return (err * v).sum() / v.sum().clamp_min(1.0)
+
+
+def pyramid_epe(flows: list[torch.Tensor], label: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Mean EPE of coarse levels' flows (B, 2, h_l, w_l) against the 1/4 label (B, 2, h, w).
+
+    The label is averaged over the valid pixels of each coarse cell and rescaled to that
+    level's pixels (PWC-Net's multi-scale loss, each level in its own pixels): without it the
+    coarse levels learn only through the fine one, and the coarse-to-fine search starts from
+    noise."""
+    import torch.nn.functional as F
+
+    v = valid[:, None].to(label.dtype)
+    total = label.new_zeros(())
+    for f in flows:
+        size = tuple(f.shape[-2:])
+        vs = F.adaptive_avg_pool2d(v, size)
+        lab = F.adaptive_avg_pool2d(label * v, size) / vs.clamp_min(1e-6)
+        scale = torch.tensor([size[1] / label.shape[-1], size[0] / label.shape[-2]], dtype=label.dtype,
+                             device=label.device).view(1, 2, 1, 1)
+        total = total + _epe(f, lab * scale, vs[:, 0] > 0.5)
+    return total / max(1, len(flows))
 
 
 def render_pretrain_data(cfg: PretrainConfig, progress: bool = True) -> list[str]:
@@ -144,10 +171,10 @@ def pretrain_encoder(cfg: PretrainConfig, progress: bool = True) -> dict[str, An
     t_data = time.perf_counter() - t0
     mcfg = model_config(cfg.preset)
     torch.manual_seed(cfg.seed)
-    # Both stages are trained (the paper's MaskFlownet); a one-stage model loads the first.
+    # The stages the preset uses (the paper's MaskFlownet: two; ``small``: one, 30 % cheaper).
     from ..model.encoder import FlowEncoder
 
-    encoder = FlowEncoder(dataclasses.replace(mcfg.encoder, stages=2))
+    encoder = FlowEncoder(mcfg.encoder)
     aug = AugmentConfig(crop_prob=0.7, crop_min=0.7, crop_max=1.0, flip_prob=0.5)
     parts = [SequenceDataset(Path(cfg.data) / p, size=tuple(mcfg.input_size), augment=aug, audio_len=0,
                              labels=["flow"], label_size=mcfg.encoder_size, seed=cfg.seed, uint8_images=True)
@@ -165,9 +192,10 @@ def pretrain_encoder(cfg: PretrainConfig, progress: bool = True) -> dict[str, An
             x = model_input(batch)
             y = batch["flow"].float()
             v = batch["flow_mask"] & batch["flow_valid"][:, None, None]
-            f1, f2 = flow_outputs(encoder, x)
+            coarse: list[torch.Tensor] = []
+            f1, f2 = flow_outputs(encoder, x, coarse)
             e1, e2 = _epe(f1, y, v), _epe(f2, y, v)
-            loss = e1 + e2
+            loss = e1 + e2 + cfg.coarse_weight * pyramid_epe(coarse[:-1], y, v)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(encoder.parameters(), 10.0)
