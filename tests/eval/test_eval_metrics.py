@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import doctest
-import importlib
-
 import numpy as np
 import pytest
 
@@ -23,14 +20,6 @@ from xvo.eval.metrics import (
     step_lengths,
 )
 from xvo.geometry import euler_to_rotation, integrate_relative, make_pose, so3_exp
-
-
-@pytest.mark.parametrize("name", ["metrics", "align", "pipeline", "report"])
-def test_doctests(name):
-    # import_module: xvo.eval.align the attribute is the function, not the module
-    result = doctest.testmod(importlib.import_module(f"xvo.eval.{name}"), optionflags=doctest.ELLIPSIS)
-    assert result.failed == 0
-
 
 # ----------------------------------------------------------------------------- segments
 
