@@ -83,3 +83,15 @@ def test_corrupt_sidecar_and_weights(tmp_path, small_teacher):
     path.write_bytes(b"\0" * 20)
     with pytest.raises(InputError, match="safetensors"):
         XVO.from_pretrained(path)
+
+
+def test_checkpoint_files_get_ordinary_permissions(tmp_path, small_teacher):
+    """Regression: safetensors' save_file reset the atomic writer's mode to 0600, so other users
+    could not read a shared model."""
+    import os
+
+    umask = os.umask(0)
+    os.umask(umask)
+    path = small_teacher.save(tmp_path / "t.safetensors")
+    for p in (path, path.with_suffix(".json")):
+        assert p.stat().st_mode & 0o777 == 0o666 & ~umask, p
