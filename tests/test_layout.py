@@ -88,6 +88,25 @@ def test_png_compression_out_of_range_is_refused(tmp_path):
         layout.write_depth(tmp_path / "d.png", np.ones((2, 2)), png_compression=10)
 
 
+@pytest.mark.parametrize(
+    "write, data",
+    [
+        (layout.write_image, np.zeros((2, 2, 3), np.uint8)),
+        (layout.write_depth, np.ones((2, 2))),
+        (layout.write_flow, np.zeros((2, 2, 2))),
+        (layout.write_mask, np.zeros((2, 2), np.uint8)),
+    ],
+)
+def test_failed_encode_is_an_error_not_a_crash_later(tmp_path, monkeypatch, write, data):
+    """Regression: three writers ignored cv2.imencode's ok flag (and wrote from buf=None)."""
+    import cv2
+
+    monkeypatch.setattr(cv2, "imencode", lambda *a, **k: (False, None))
+    with pytest.raises(OSError, match=r"x\.png: OpenCV could not encode"):
+        write(tmp_path / "x.png", data)
+    assert list(tmp_path.iterdir()) == []  # nothing half-written
+
+
 def test_mask_and_audio_round_trip(tmp_path):
     m = np.array([[0, 1], [2, 255]], np.uint8)
     layout.write_mask(tmp_path / "m.png", m)

@@ -166,6 +166,16 @@ def _png_params(compression: int | None, png_filter: int | None = None) -> list[
     return params
 
 
+def _write_encoded(path: str | Path, ext: str, img: np.ndarray, params: list[int]) -> None:
+    """Encode ``img`` (OpenCV channel order) as ``ext`` and write it atomically; a failed encode
+    (cv2.imencode returns ok=False rather than raising) is an OSError naming the file."""
+    ok, buf = _cv2().imencode(ext, img, params)
+    if not ok:
+        raise OSError(f"{path}: OpenCV could not encode a {img.dtype} {img.shape} image as {ext}")
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(buf.tobytes())
+
+
 def write_image(path: str | Path, rgb: np.ndarray, jpeg_quality: int = 95) -> None:
     """Write an RGB uint8 image (H, W, 3) as PNG or JPEG (by extension), atomically."""
     cv2 = _cv2()
@@ -174,11 +184,7 @@ def write_image(path: str | Path, rgb: np.ndarray, jpeg_quality: int = 95) -> No
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ValueError(f"expected uint8 (H, W, 3) RGB, got {rgb.dtype} {rgb.shape}")
     params = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality] if path.suffix.lower() in (".jpg", ".jpeg") else []
-    ok, buf = cv2.imencode(path.suffix, rgb[:, :, ::-1], params)
-    if not ok:
-        raise OSError(f"could not encode {path}")
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(buf.tobytes())
+    _write_encoded(path, path.suffix, rgb[:, :, ::-1], params)
 
 
 def _imread(path: Path, flags: int) -> np.ndarray:
@@ -204,13 +210,10 @@ def write_depth(path: str | Path, depth_m: np.ndarray, png_compression: int | No
     """Depth in metres (H, W) -> KITTI uint16 PNG (metres * 256; 0 = invalid, incl. NaN/inf/<=0).
     ``png_compression`` (zlib 0-9) and ``png_filter`` (cv2.IMWRITE_PNG_FILTER_*), here and in
     :func:`write_flow` / :func:`write_mask`, trade file size for speed; None: OpenCV's default."""
-    cv2 = _cv2()
     d = np.asarray(depth_m, dtype=np.float64)
     valid = np.isfinite(d) & (d > 0)
     q = np.where(valid, np.clip(np.round(d * DEPTH_SCALE), 1, 65535), 0).astype(np.uint16)
-    ok, buf = cv2.imencode(".png", q, _png_params(png_compression, png_filter))
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(buf.tobytes())
+    _write_encoded(path, ".png", q, _png_params(png_compression, png_filter))
 
 
 def read_depth(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
@@ -226,7 +229,6 @@ def read_depth(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 def write_flow(path: str | Path, flow: np.ndarray, valid: np.ndarray | None = None,
                png_compression: int | None = None, png_filter: int | None = None) -> None:
     """Flow (H, W, 2) in pixels (u right, v down) -> KITTI flow PNG (uint16 RGB, B = valid)."""
-    cv2 = _cv2()
     f = np.asarray(flow, dtype=np.float64)
     ok_px = np.isfinite(f).all(-1)
     if valid is not None:
@@ -234,9 +236,7 @@ def write_flow(path: str | Path, flow: np.ndarray, valid: np.ndarray | None = No
     enc = np.clip(np.round(np.nan_to_num(f) * FLOW_SCALE + FLOW_OFFSET), 0, 65535).astype(np.uint16)
     rgb = np.dstack([enc[..., 0], enc[..., 1], ok_px.astype(np.uint16)])
     rgb[~ok_px, :2] = 0
-    ok, buf = cv2.imencode(".png", rgb[:, :, ::-1], _png_params(png_compression, png_filter))
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(buf.tobytes())
+    _write_encoded(path, ".png", rgb[:, :, ::-1], _png_params(png_compression, png_filter))
 
 
 def read_flow(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
@@ -255,13 +255,10 @@ def read_flow(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 def write_mask(path: str | Path, mask: np.ndarray, png_compression: int | None = None,
                png_filter: int | None = None) -> None:
     """Class-id mask (H, W) uint8 (0 bg, 1 vehicle, 2 pedestrian, 255 unknown) -> PNG."""
-    cv2 = _cv2()
     m = np.asarray(mask)
     if m.ndim != 2:
         raise ValueError(f"mask must be (H, W), got {m.shape}")
-    ok, buf = cv2.imencode(".png", m.astype(np.uint8), _png_params(png_compression, png_filter))
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(buf.tobytes())
+    _write_encoded(path, ".png", m.astype(np.uint8), _png_params(png_compression, png_filter))
 
 
 def read_mask(path: str | Path) -> np.ndarray:
