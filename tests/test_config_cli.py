@@ -96,10 +96,24 @@ def test_bad_yaml_names_the_file(tmp_path):
 
 
 def test_cli_help_lists_commands_and_is_fast():
+    import pkgutil
+
+    import xvo.cli
+
     parser = build_parser()
     assert parser.prog == "xvo"
     out = subprocess.run([sys.executable, "-m", "xvo", "--help"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and "COMMAND" in out.stdout
+    # every subcommand module is listed, each on a line of its own
+    commands = {m.name.replace("_", "-") for m in pkgutil.iter_modules(xvo.cli.__path__) if not m.name.startswith("_")}
+    listed = {line.split()[0] for line in out.stdout.splitlines() if line.startswith("    ") and line.split()}
+    assert len(commands) >= 10 and commands <= listed, sorted(commands - listed)
+    # fast: wall-clock bounds are flaky on a loaded machine, so check the cause instead: parsing
+    # the help imports none of the heavy libraries (torch alone takes seconds to import)
+    probe = ("import sys\nfrom xvo.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+             "print(sorted(m for m in ('torch', 'cv2', 'matplotlib', 'scipy', 'av') if m in sys.modules), file=sys.stderr)")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stderr.strip() == "[]", out.stderr
 
 
 def test_cli_without_command_exits_2():

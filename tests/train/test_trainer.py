@@ -58,9 +58,14 @@ def test_a_killed_run_resumes_from_its_last_checkpoint(tiny_dataset, tmp_path):
 
 def test_resume_false_starts_over(tiny_dataset, tmp_path):
     out = tmp_path / "run"
-    train(_cfg(tiny_dataset, out, max_steps=2), progress=False)
+    train(_cfg(tiny_dataset, out, max_steps=4), progress=False)
+    # a resumed run would begin at step 4 (>= its budget of 2) and train nothing
     res = train(_cfg(tiny_dataset, out, max_steps=2, resume=False), progress=False)
-    assert res.steps == 2
+    assert res.steps == 2 and np.isfinite(res.first_loss)
+    assert torch.load(out / "last_state.pt", weights_only=True)["global_step"] == 2
+    assert json.loads((out / "model.json").read_text())["training"]["global_step"] == 2
+    steps = [r["step"] for r in _log(out) if "loss/total" in r]
+    assert steps[-2:] == [1, 2]
 
 
 def test_student_starts_from_the_teacher(tiny_dataset, tmp_path):

@@ -6,7 +6,7 @@ import argparse
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from ..train.pretrain import PretrainConfig
+    from ..train.config import PretrainConfig  # not train.pretrain: that imports torch
 
     d = PretrainConfig()
     p = sub.add_parser(

@@ -97,8 +97,11 @@ class TrainConfig:
     ``trained_s`` in its sidecar: learning curves against time."""
     val_every: int = 1
     """Validate every this many epochs (when ``val`` is set)."""
-    resume: bool = True
-    """Continue from ``out/last`` when it exists."""
+    resume: bool | Literal["force"] = True
+    """Continue from ``out/last/`` when it exists. A resume whose settings differ from the
+    checkpoint's in what changes the run (anything but the keys of
+    :data:`xvo.train.trainer.RESUME_MAY_DIFFER`) is refused, listing the keys; ``force``
+    continues anyway with the new settings; ``false`` starts over."""
 
     def __post_init__(self) -> None:
         if self.batch_size < 1:
@@ -109,3 +112,23 @@ class TrainConfig:
     @property
     def run_dir(self) -> str:
         return self.out or f"runs/{self.name}"
+
+
+@dataclass
+class PretrainConfig:
+    """``xvo pretrain-encoder``'s settings (see :mod:`xvo.train.pretrain`)."""
+
+    preset: str = "small"
+    """Model preset whose encoder is trained."""
+    out: str = "small-flow-encoder.safetensors"
+    data: str = "out/pretrain-data"
+    """Dataset root of the rendered flow data (rendered there when missing; reused)."""
+    sequences_per_preset: int = 16
+    frames: int = 24
+    steps: int = 300
+    batch_size: int = 32
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    seed: int = 0
+    workers: int = 2
+    time_budget_s: float | None = None

@@ -25,13 +25,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from ..errors import InputError
+from .config import PretrainConfig  # torch-free, so `xvo --help` does not import torch
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 BUILTIN = {"small": "small-flow-encoder.safetensors"}
@@ -40,24 +40,6 @@ BUILTIN = {"small": "small-flow-encoder.safetensors"}
 # input). Not ``youtube``: at its frame rate and speeds a tenth of its pixels move more than 40
 # pixels of the 1/4 grid between frames, beyond what the 1/4-resolution encoder can match.
 PRETRAIN_PRESETS = (("kitti", 0.26), ("nuscenes", 0.12), ("argoverse2", 0.1))
-
-
-@dataclass
-class PretrainConfig:
-    preset: str = "small"
-    """Model preset whose encoder is trained."""
-    out: str = "small-flow-encoder.safetensors"
-    data: str = "out/pretrain-data"
-    """Dataset root of the rendered flow data (rendered there when missing; reused)."""
-    sequences_per_preset: int = 16
-    frames: int = 24
-    steps: int = 300
-    batch_size: int = 32
-    lr: float = 2e-3
-    weight_decay: float = 1e-4
-    seed: int = 0
-    workers: int = 2
-    time_budget_s: float | None = None
 
 
 def builtin_encoder_path(model_config) -> Path:
