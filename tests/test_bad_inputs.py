@@ -9,8 +9,8 @@ the contract of docs/robustness.md:
 - nothing is deleted or changed that the command did not create: every file and folder that
   existed before (sentinels beside and inside ``--out``, the inputs) is still there, unchanged.
 
-Cases whose fix lies in a module another engineer is rewriting are marked ``xfail(strict=True)``
-with the module named: they start failing (XPASS) as soon as the fix lands, so the mark must go.
+A case waiting for a fix may be marked ``xfail(strict=True)`` with the module named: it starts
+failing (XPASS) as soon as the fix lands, so the mark must go.
 """
 
 from __future__ import annotations
@@ -786,11 +786,7 @@ def _train_cases() -> list:
     return [config_binary, config_list, config_bad_yaml, config_missing, config_folder]
 
 
-# --------------------------------------------------------------------------- evaluate and run (owned elsewhere)
-
-NEEDS_EVAL = pytest.mark.xfail(strict=True, reason="needs the change listed for src/xvo/eval/report.py (eval owner)")
-NEEDS_TUM = pytest.mark.xfail(strict=True, reason="needs the change listed for src/xvo/trajectory.py (owner)")
-NEEDS_RUN = pytest.mark.xfail(strict=True, reason="needs the change listed for src/xvo/cli/run.py (owner)")
+# --------------------------------------------------------------------------- evaluate and run
 
 
 def _kitti_traj(ws: Workspace, name: str, zs: list[float]) -> Path:
@@ -836,9 +832,7 @@ def _evaluate_cases() -> list:
         a = argv(ws, ws.p("gt"), ws.p("pred")) + ["--seqs", "../victim/x", "--plot"]
         return a, ["../victim/x", "missing from ground truth"]
 
-    return [gt_binary, out_is_file, seqs_traversal,
-            pytest.param(pred_huge, marks=NEEDS_EVAL),
-            pytest.param(tum_unsorted, marks=NEEDS_TUM), pytest.param(tum_duplicate, marks=NEEDS_TUM)]
+    return [gt_binary, out_is_file, seqs_traversal, pred_huge, tum_unsorted, tum_duplicate]
 
 
 def _run_cases() -> list:
@@ -880,10 +874,8 @@ def _run_cases() -> list:
         frames(ws)
         return argv(ws, ws.p("data"), ckpt, "--seqs", "../../victim"), ["../../victim"]
 
-    return [out_is_file, device_foo, pytest.param(name_traversal, marks=NEEDS_RUN), seqs_traversal,
-            pytest.param(no_sidecar, marks=NEEDS_RUN),
-            pytest.param(nan_weights, marks=NEEDS_RUN), pytest.param(batch_zero, marks=NEEDS_RUN),
-            pytest.param(gt_checked_first, marks=NEEDS_RUN)]
+    return [out_is_file, device_foo, name_traversal, seqs_traversal, no_sidecar, nan_weights, batch_zero,
+            gt_checked_first]
 
 
 def _params(cases: list) -> list:

@@ -67,6 +67,9 @@ def predict_frames(model, frames: Iterable[np.ndarray], batch_size: int = 8, pro
     """Predict the trajectory of a stream of uint8 (H, W, 3) RGB frames of one size."""
     from tqdm import tqdm
 
+    if batch_size < 1:  # 0 would never flush: the whole video would become one batch
+        raise InputError(f"batch size must be at least 1, got {batch_size}")
+
     rel, fisher, entropy, spread = [], [], [], []
     batch: list[tuple[np.ndarray, np.ndarray]] = []
     bar = tqdm(total=None if total is None else max(total - 1, 0), unit="pair", disable=not progress,

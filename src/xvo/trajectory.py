@@ -166,7 +166,7 @@ def read_kitti(path: str | Path, _text: str | None = None) -> np.ndarray:
 
 
 def read_tum(path: str | Path, _text: str | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Read a TUM file -> timestamps (N,), poses (N, 4, 4) float64."""
+    """Read a TUM file -> timestamps (N,), poses (N, 4, 4) float64; timestamps must strictly increase."""
     path = Path(path)
     table, lines = _parse_table(path, 8, "timestamp tx ty tz qx qy qz qw", _text)
     q = table[:, 4:8]
@@ -175,6 +175,13 @@ def read_tum(path: str | Path, _text: str | None = None) -> tuple[np.ndarray, np
     if bad.any():
         i = int(np.argmax(bad))
         raise InputError(f"quaternion is not unit length (|q| = {qn[i]:.4f})", path, lines[i])
+    # Association assumes strictly increasing stamps: an unsorted or repeated one would pair wrongly.
+    bad_t = np.nonzero(np.diff(table[:, 0]) <= 0)[0]
+    if bad_t.size:
+        i = int(bad_t[0]) + 1
+        a, b = float(table[i - 1, 0]), float(table[i, 0])
+        what = "duplicate" if a == b else "decreasing"
+        raise InputError(f"timestamps not strictly increasing ({what}: {a!r} then {b!r})", path, lines[i])
     n = len(table)
     T = np.zeros((n, 4, 4))
     T[:, :3, :3] = quaternion_to_rotation(q)

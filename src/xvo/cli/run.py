@@ -63,30 +63,35 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from ..errors import InputError
+    from ..fileio import check_out_dir
     from ..infer import (
         folder_times,
         image_folder_frames,
-        predict_frames,
         read_frames,
         sequence_frames,
         write_prediction,
     )
+    from ..layout import check_name
 
     src = Path(args.input)
-    out = Path(args.out)
+    out = check_out_dir(args.out)
+    if args.batch < 1:
+        raise InputError(f"--batch must be at least 1, got {args.batch}")
     if not src.exists():
         raise InputError("no such file or folder", src)
     if args.seqs and not _is_dataset_root(src):
         raise InputError("--seqs needs a dataset root (a folder with sequences/)", src)
-    if args.name and _is_dataset_root(src):
-        raise InputError("--name names a single input; a dataset root's outputs are named after its sequences", src)
+    if args.name is not None:
+        check_name(args.name, "--name")  # it becomes OUT/NAME.*: one file name, never a path
+        if _is_dataset_root(src):
+            raise InputError("--name names a single input; a dataset root's outputs are named after its sequences", src)
     if args.glob and (src.is_file() or _is_dataset_root(src) or _is_sequence_folder(src)):
         raise InputError("--glob filters the files of an image folder", src)
 
-    from ..model import XVO
     from ..train.trainer import resolve_device
+    from ._model import load_model_checked
 
-    model = XVO.from_pretrained(args.model).to(resolve_device(args.device)).eval()  # a bad checkpoint fails first
+    model = load_model_checked(args.model, resolve_device(args.device))  # a bad checkpoint fails first
     # (name, frame files, times) of every sequence to predict; a video is decoded first
     jobs: list[tuple[str, list[Path], np.ndarray | None]] = []
     if _is_dataset_root(src):
@@ -109,16 +114,15 @@ def run(args: argparse.Namespace) -> int:
         fps = 10.0 if args.fps is None else args.fps
         res = ingest_video(src, out / "frames", seq="video", options=IngestOptions(fps=fps, max_side=args.max_side))
         jobs.append((args.name or src.stem, *sequence_frames(out / "frames", res.seq)))
+    # a missing or broken --gt is found before the (long) prediction, not after it
+    gt_poses = _read_gt(Path(args.gt), [name for name, _, _ in jobs]) if args.gt else {}
 
     preds = {}
     for name, files, times in jobs:
-        pred = predict_frames(model, read_frames(files), batch_size=args.batch, progress=True, total=len(files),
-                              times=times)
-        gt_poses = None
-        if args.gt and not args.no_plot:
-            gt_poses = _gt_for_plot(Path(args.gt), name, len(pred))
-        paths = write_prediction(pred, out, name=name, gt=gt_poses, plot=not args.no_plot,
-                                 plot_format=args.plot_format)
+        pred = _predict_checked(model, args, name, read_frames(files), len(files), times)
+        gt = gt_poses.get(name)
+        paths = write_prediction(pred, out, name=name, gt=gt if gt is not None and len(gt) == len(pred) else None,
+                                 plot=not args.no_plot, plot_format=args.plot_format)
         length = float(np.linalg.norm(pred.relative[:, :3, 3], axis=1).sum())
         print(f"{name}: {len(pred)} frames, path length {length:.1f} m, "
               f"median rotation entropy {float(np.median(pred.entropy)):.3f} nats")
@@ -130,17 +134,49 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _gt_for_plot(gt: Path, name: str, n: int):
-    """Ground-truth poses to draw beside the prediction, where they pair by order; else None."""
+def _predict_checked(model, args: argparse.Namespace, name: str, frames, n: int, times):
+    """predict_frames, with non-finite outputs (NaN weights slip through as an overflow) an
+    error naming the checkpoint instead of a LinAlgError or a trajectory of NaN."""
+    import numpy as np
+
+    from ..errors import InputError
+    from ..infer import predict_frames
+    from ..train.label import torch_linalg_error
+
+    try:
+        pred = predict_frames(model, frames, batch_size=args.batch, progress=True, total=n, times=times)
+    except (np.linalg.LinAlgError, torch_linalg_error()) as e:
+        raise InputError(f"the model gives non-finite outputs on {name} ({type(e).__name__}); "
+                         "check the checkpoint's weights", args.model) from None
+    k = len(pred.relative)
+    for key, arr in (("pose", pred.relative), ("fisher", pred.fisher), ("entropy", pred.entropy)):
+        bad = np.nonzero(~np.isfinite(np.asarray(arr).reshape(k, -1)).all(1))[0]
+        if bad.size:
+            raise InputError(f"the model gives a non-finite {key} on {name}, pair {int(bad[0])} ({bad.size} of {k} "
+                             "pairs); check the checkpoint's weights", args.model)
+    return pred
+
+
+def _read_gt(gt: Path, names: list[str]) -> dict:
+    """name -> ground-truth poses of every output name, read (and so checked) up front: a file
+    (one input) or a folder of NAME.txt / NAME.tum."""
     from ..errors import InputError
     from ..trajectory import read_trajectory
 
-    path = gt / f"{name}.txt" if gt.is_dir() else gt
-    try:
-        poses = read_trajectory(path).poses
-    except InputError:
-        return None  # the evaluation below reports the problem
-    return poses if len(poses) == n else None
+    if gt.is_file():
+        if len(names) > 1:
+            raise InputError(f"--gt is a single trajectory file but {len(names)} sequences are predicted; "
+                             "give a folder of <seq>.txt", gt)
+        return {names[0]: read_trajectory(gt).poses}
+    if not gt.is_dir():
+        raise InputError("--gt: no such file or folder", gt)
+    poses = {}
+    for name in names:
+        path = next((p for p in (gt / f"{name}.txt", gt / f"{name}.tum") if p.is_file()), None)
+        if path is None:
+            raise InputError(f"--gt: no ground truth {name}.txt (or {name}.tum) for {name!r} in this folder", gt)
+        poses[name] = read_trajectory(path).poses
+    return poses
 
 
 def _evaluate(args: argparse.Namespace, out: Path, preds: dict) -> None:

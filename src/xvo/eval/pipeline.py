@@ -38,6 +38,7 @@ Undefined values are ``None``. Several methods against one ground truth:
 
 from __future__ import annotations
 
+import math
 import os
 import re
 from collections.abc import Mapping, Sequence
@@ -326,6 +327,28 @@ def summarise(results: Sequence[SequenceResult], protocol: str) -> dict[str, Any
     return mean
 
 
+def _non_finite(row: dict[str, Any], prefix: str = "") -> list[str]:
+    """Keys of ``row`` (nested: ``ate_stats.rmse``) whose value is a NaN or infinite number."""
+    bad = []
+    for k, v in row.items():
+        if isinstance(v, dict):
+            bad += _non_finite(v, f"{prefix}{k}.")
+        elif isinstance(v, float) and not math.isfinite(v):
+            bad.append(f"{prefix}{k} = {v}")
+    return bad
+
+
+def _check_finite_metrics(row: dict[str, Any], *sides: tuple[np.ndarray, str]) -> None:
+    """Finite poses can still overflow the metrics (positions of 1e300 m): refuse, naming the
+    side with the larger positions, rather than write Infinity (not JSON) into metrics.json."""
+    bad = _non_finite(row)
+    if not bad:
+        return
+    size, name = max((float(np.abs(T[:, :3, 3]).max()), name) for T, name in sides)
+    raise InputError(f"the metrics overflow ({', '.join(bad[:3])}): positions up to {size:.3g} m cannot be "
+                     "evaluated; check the file's units and values", name)
+
+
 def _check_choice(value: str, choices: tuple[str, ...], what: str) -> None:
     if value not in choices:
         raise InputError(f"unknown {what} {value!r} (expected one of: {', '.join(choices)})")
@@ -369,8 +392,10 @@ def evaluate_detailed(
         G, g_name = _trajectory(g_item, seq, "ground truth", fmt, _times_file(gt_times, seq, single))
         P, p_name = _trajectory(p_item, seq, "prediction", fmt, _times_file(pred_times, seq, single))
         g_poses, p_poses, stamps, how = _pair(G, P, g_name, p_name, max_diff, offset)
-        out.sequences[seq] = evaluate_sequence(orthonormalize(g_poses), orthonormalize(p_poses), align, seq,
-                                               rpe, stamps)
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # an overflow is checked below
+            out.sequences[seq] = evaluate_sequence(orthonormalize(g_poses), orthonormalize(p_poses), align, seq,
+                                                   rpe, stamps)
+        _check_finite_metrics(out.sequences[seq].metrics, (g_poses, g_name), (p_poses, p_name))
         inputs[seq] = {"gt": g_name, "pred": p_name, "gt_poses": len(G), "pred_poses": len(P),
                        "matched": len(g_poses), "associated_by": how}
     out.metrics = {

@@ -17,12 +17,13 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import math
 from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
-from ..fileio import write_json_atomic, write_text_atomic
+from ..fileio import write_text_atomic
 from .metrics import STAT_KEYS
 from .pipeline import METRIC_KEYS, STATS_KEYS
 
@@ -209,7 +210,11 @@ def write_metrics(out_dir: str | Path, metrics: dict[str, Any], stat: str | None
     if out.exists() and not out.is_dir():
         raise InputError("output path exists and is not a directory", out)
     paths = [out / f"metrics.{ext}" for ext in ("json", "csv", "md", "tex")]
-    write_json_atomic(paths[0], metrics)
+    try:  # NaN / Infinity are not JSON: undefined values are null, non-finite ones an error
+        text = json.dumps(metrics, indent=2, allow_nan=False) + "\n"
+    except ValueError:
+        raise InputError("a metric is NaN or infinite: metrics.json would not be valid JSON", paths[0]) from None
+    write_text_atomic(paths[0], text)
     write_text_atomic(paths[1], format_csv(metrics))
     write_text_atomic(paths[2], format_markdown(metrics, stat))
     write_text_atomic(paths[3], format_latex(metrics, stat))

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
-import json
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +17,7 @@ import torch
 
 from .. import __version__
 from ..errors import InputError, MissingFileError
-from ..fileio import atomic_path, write_json_atomic
+from ..fileio import atomic_path, read_json, write_json_atomic
 from .config import ModelConfig, config_from_dict
 
 FORMAT = "xvo-checkpoint/1"
@@ -62,15 +61,15 @@ def save_model(model: torch.nn.Module, path: str | Path, training: dict[str, Any
 
 
 def read_sidecar(path: str | Path) -> dict[str, Any]:
+    """The sidecar (``.json``) of checkpoint ``path``, checked to be an xvo sidecar."""
     weights, sidecar = checkpoint_paths(path)
-    for f in (weights, sidecar):
-        if not f.is_file():
-            raise MissingFileError(f"{f}: checkpoint file not found; {HOW_TO_GET}")
-    try:
-        meta = json.loads(sidecar.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError(f"invalid JSON: {e.msg}", sidecar, e.lineno) from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT or "config" not in meta:
+    if not weights.is_file():
+        raise MissingFileError(f"{weights}: checkpoint file not found; {HOW_TO_GET}")
+    if not sidecar.is_file():  # the weights alone cannot be used: the sidecar holds the model configuration
+        raise MissingFileError(f"{sidecar}: the checkpoint's sidecar (model configuration) is missing although the "
+                               f"weights {weights.name} are there; copy the .json written beside them too")
+    meta = read_json(sidecar, "checkpoint sidecar (.json)", expect=dict)
+    if meta.get("format") != FORMAT or "config" not in meta:
         raise InputError(f"not an xvo checkpoint sidecar (expected format {FORMAT!r} and a 'config')", sidecar)
     return meta
 
@@ -123,8 +122,21 @@ def load_weights(model: torch.nn.Module, path: str | Path, map_location: str | t
                 more = f" (+{len(items) - 8} more)" if len(items) > 8 else ""
                 parts.append(f"{len(items)} {name}: {', '.join(items[:8])}{more}")
         raise InputError("checkpoint does not fit this model: " + "; ".join(parts), weights)
+    check_finite_weights(state, weights)
     model.load_state_dict(state, strict=not allow_missing)
     return meta
+
+
+def check_finite_weights(state: dict[str, torch.Tensor] | torch.nn.Module, weights: str | Path) -> None:
+    """:class:`InputError` naming ``weights`` when a tensor of ``state`` (a state dict or a model)
+    holds NaN or infinity: such a model predicts NaN, which fails far from its cause."""
+    if isinstance(state, torch.nn.Module):
+        state = state.state_dict()
+    bad = [name for name, t in state.items() if t.is_floating_point() and not bool(torch.isfinite(t).all())]
+    if bad:
+        more = f" (+{len(bad) - 3} more)" if len(bad) > 3 else ""
+        raise InputError(f"the weights hold NaN or infinite values in {', '.join(bad[:3])}{more}; "
+                         "this checkpoint cannot be used (retrain, or take an earlier checkpoint)", weights)
 
 
 def load_model(path: str | Path, config: ModelConfig | None = None,
@@ -149,4 +161,5 @@ def load_model(path: str | Path, config: ModelConfig | None = None,
     return model.to(map_location).eval()
 
 
-__all__ = ["checkpoint_paths", "config_diff", "load_model", "load_weights", "read_sidecar", "save_model"]
+__all__ = ["check_finite_weights", "checkpoint_paths", "config_diff", "load_model", "load_weights", "read_sidecar",
+           "save_model"]
