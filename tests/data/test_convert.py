@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import random
+import re
 from pathlib import Path
 
 import numpy as np
@@ -60,6 +61,20 @@ def test_kitti_read_in_place_and_view(tmp_path):
     assert view.num_frames == 4 and view.frame_path(0).is_symlink() and view.meta["resolution"] == [30, 20]
     assert view.meta["complete"] and not view.meta["audio"]
     assert convert_kitti(tmp_path / "kitti", tmp_path / "view") == []  # complete: skipped
+
+
+def test_kitti_library_errors_name_the_parameters(tmp_path, capsys):
+    """A Python caller is told about convert_kitti's parameters; the words serve the CLI too."""
+    write_kitti(tmp_path / "kitti")
+    cases = [(dict(out=tmp_path / "kitti"), "out must differ from dataroot"),
+             (dict(seqs=["../x"]), "seqs: sequence name '../x'"),
+             (dict(camera="../image_2"), "camera: camera folder '../image_2'")]
+    for kw, msg in cases:
+        with pytest.raises(InputError, match=re.escape(msg)) as e:
+            convert_kitti(**(dict(dataroot=tmp_path / "kitti", out=tmp_path / "view") | kw))
+        assert "--" not in str(e.value)
+    assert main(["convert", "kitti", "--dataroot", str(tmp_path / "kitti"), "--out", str(tmp_path / "kitti")]) == 2
+    assert "out must differ from dataroot" in capsys.readouterr().err
 
 
 def test_kitti_pose_count_mismatch(tmp_path, capsys):

@@ -216,6 +216,24 @@ def test_cli_max_side_zero_keeps_size_and_no_audio_flag(tmp_path, make_video):
     assert main(["ingest", str(src), "--out", str(tmp_path / "o"), "--fps", "0"]) == 2
 
 
+@pytest.mark.parametrize("kw, message", [
+    (dict(fps=0), "fps must be a positive number, got 0"),
+    (dict(fps=float("nan")), "fps must be a positive number"),
+    (dict(max_side=-1), "max_side must be >= 0"),
+    (dict(jpeg_quality=0), "jpeg_quality must be in 1..100"),
+])
+def test_library_errors_name_the_parameters(kw, message):
+    """A Python caller is told about IngestOptions' fields, not about the CLI's flags."""
+    with pytest.raises(InputError, match=message) as e:
+        IngestOptions(**kw)
+    assert "--" not in str(e.value)
+
+
+def test_cli_errors_name_the_flags(tmp_path, capsys):
+    assert main(["ingest", str(tmp_path), "--out", str(tmp_path / "o"), "--fps", "0", "--quiet"]) == 2
+    assert "--fps must be positive, got 0" in capsys.readouterr().err
+
+
 def test_audio_on_the_video_clock(tmp_path, make_video):
     """A tone starting at 0.5 s starts at sample 22050 of audio.wav (encoder delay compensated)."""
     src = make_video(tmp_path / "onset.mp4", n=20, fps=20, audio_channels=2, onset=0.5)

@@ -86,10 +86,10 @@ def test_cli_trajectory_folder(tmp_path):
 
 @pytest.mark.parametrize("argv,msg", [
     (["--preset", "carla", "--frames", "3"], "unknown preset"),
-    (["--preset", "kitti", "--frames", "1"], "at least 2"),
+    (["--preset", "kitti", "--frames", "1"], "--frames must be at least 2"),
     (["--preset", "kitti"], "--frames is required"),
-    (["--preset", "kitti", "--frames", "3", "--scale", "0"], "scale"),
-    (["--preset", "kitti", "--frames", "3", "--sequences", "0"], "at least 1"),
+    (["--preset", "kitti", "--frames", "3", "--scale", "0"], "--scale must be in [0.01, 4], got 0"),
+    (["--preset", "kitti", "--frames", "3", "--sequences", "0"], "--sequences must be at least 1"),
     (["--preset", "kitti", "--trajectory", "/nonexistent/x.txt"], "no such trajectory"),
 ])
 def test_cli_bad_arguments_exit_2_with_one_line(tmp_path, capsys, argv, msg):
@@ -97,6 +97,18 @@ def test_cli_bad_arguments_exit_2_with_one_line(tmp_path, capsys, argv, msg):
     assert rc == 2
     err = capsys.readouterr().err.strip()
     assert msg in err and "\n" not in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("kw, msg", [
+    (dict(frames=1), "frames must be at least 2, got 1"),
+    (dict(scale=0.0), "scale must be in [0.01, 4], got 0.0"),
+])
+def test_library_errors_name_the_parameters(tmp_path, kw, msg):
+    """A Python caller is told about generate()'s parameters, not about the CLI's flags."""
+    args = dict(preset="kitti", sequences=1, frames=3, scale=0.05, seed=0, out=tmp_path / "o") | kw
+    with pytest.raises(InputError) as e:
+        generate(**args, show_progress=False)
+    assert msg in str(e.value) and "--" not in str(e.value)
 
 
 def test_parallel_workers_write_the_same_dataset(tmp_path):

@@ -69,3 +69,12 @@ def test_labels_of_another_teacher_are_not_mixed(teacher, unlabelled):
 def test_bad_fraction(teacher, unlabelled):
     with pytest.raises(InputError, match="keep fraction"):
         pseudo_label(teacher, unlabelled, rule="fraction", fraction=0.0, progress=False)
+
+
+@pytest.mark.parametrize("kw, msg", [(dict(tau=float("nan")), "tau must be a finite number of nats"),
+                                     (dict(batch_size=0), "batch_size must be at least 1, got 0")])
+def test_library_errors_name_the_parameters(teacher, unlabelled, kw, msg):
+    """A Python caller is told about pseudo_label's parameters; the CLI checks --tau / --batch itself."""
+    with pytest.raises(InputError, match=msg) as e:
+        pseudo_label(teacher, unlabelled, progress=False, **kw)
+    assert "--" not in str(e.value)

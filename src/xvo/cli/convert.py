@@ -52,10 +52,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     a.set_defaults(func=run_argoverse2)
 
 
+def _check_names(names: list[str] | None, what: str) -> None:
+    """Flag values that become folder names, checked here so the error names the flag (the
+    library checks them again, naming its parameter)."""
+    from ..layout import check_name
+
+    for name in names or ():
+        check_name(name, what)
+
+
 def run_kitti(args: argparse.Namespace) -> int:
     from ..data.convert.kitti import check_kitti, convert_kitti
 
+    _check_names(args.seqs, "--seqs: sequence name")
     if args.out:
+        _check_names([args.camera], "--camera: camera folder")
         written = convert_kitti(args.dataroot, args.out, args.seqs, camera=args.camera, poses_dir=args.poses,
                                 mode=args.link, overwrite=args.overwrite)
         print(f"wrote {len(written)} KITTI sequence(s) to {args.out}: {' '.join(written) or '(all complete already)'}")
@@ -81,6 +92,7 @@ def run_argoverse2(args: argparse.Namespace) -> int:
 
     if args.fps <= 0:
         raise InputError(f"--fps must be positive, got {args.fps}")
+    _check_names(args.logs, "--logs: log id")
     written = convert_argoverse2(args.dataroot, args.out, args.split, args.logs, camera=args.camera, fps=args.fps,
                                  mode=args.link, overwrite=args.overwrite, progress=not args.quiet)
     print(f"wrote {len(written)} Argoverse 2 log(s) to {args.out}")

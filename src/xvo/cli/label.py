@@ -24,6 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import math
+
     from ..errors import InputError
     from ..model.checkpoint import checkpoint_paths
     from ..train.label import pseudo_label, teacher_fingerprint
@@ -32,6 +34,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.batch < 1:
         raise InputError(f"--batch must be at least 1, got {args.batch}")
+    if args.tau is not None and not math.isfinite(args.tau):
+        raise InputError(f"--tau must be a finite number of nats, got {args.tau}")
     if args.keep is not None and not 0.0 < args.keep <= 1.0:
         raise InputError(f"--keep must lie in (0, 1], got {args.keep}")
     device = resolve_device(args.device)

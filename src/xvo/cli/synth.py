@@ -88,12 +88,14 @@ def run(args: argparse.Namespace) -> int:
     from ..fileio import check_out_dir
     from ..layout import check_name
     from ..synth import generate
-    from ..synth.generate import load_trajectory, plan
+    from ..synth.generate import SCALE_RANGE, load_trajectory, plan
 
     if args.frames is None and args.trajectory is None:
         raise InputError("--frames is required without --trajectory")
     if args.frames is not None and args.frames < 2:
         raise InputError(f"--frames must be at least 2, got {args.frames}")
+    if not SCALE_RANGE[0] <= args.scale <= SCALE_RANGE[1]:
+        raise InputError(f"--scale must be in [{SCALE_RANGE[0]:g}, {SCALE_RANGE[1]:g}], got {args.scale}")
     if args.sequences is not None and args.sequences < 1:
         raise InputError(f"--sequences must be at least 1, got {args.sequences}")
     if args.workers < 1:

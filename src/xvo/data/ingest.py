@@ -70,6 +70,19 @@ class IngestOptions:
     jpeg_quality: int = 95
     audio: bool = True  # False: never write audio.wav (meta says audio: false)
 
+    def __post_init__(self) -> None:
+        # named as the fields (the CLI's flags are the same words: --fps, --max-side, ...)
+        try:
+            fps_ok = as_fraction(self.fps) > 0
+        except (TypeError, ValueError, OverflowError):  # NaN, inf, not a number
+            fps_ok = False
+        if not fps_ok:
+            raise InputError(f"fps must be a positive number, got {self.fps}")
+        if self.max_side is not None and self.max_side < 0:
+            raise InputError(f"max_side must be >= 0 (0 or None: the source size), got {self.max_side}")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise InputError(f"jpeg_quality must be in 1..100, got {self.jpeg_quality}")
+
 
 @dataclass
 class IngestResult:
@@ -285,9 +298,7 @@ def remove_stale_scratch(tmp_parent: Path, seq: str) -> list[Path]:
 def _decode_into(source: Path, paths: SequencePaths, options: IngestOptions) -> dict[str, Any]:
     import av
 
-    fps = as_fraction(options.fps)
-    if fps <= 0:
-        raise InputError(f"--fps must be positive, got {options.fps}")
+    fps = as_fraction(options.fps)  # > 0: checked by IngestOptions
     try:
         container = av.open(str(source), metadata_errors="ignore")
     except (av.error.FFmpegError, UnicodeDecodeError) as e:

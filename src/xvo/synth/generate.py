@@ -54,6 +54,7 @@ from .presets import SceneSettings, draw_settings, get_preset
 from .world import CLASS_PEDESTRIAN, World, build_world
 
 PRODUCER = "xvo synth"
+SCALE_RANGE = (0.01, 4.0)  # resolution scales of a preset that render in reasonable time and memory
 
 
 @dataclass
@@ -84,7 +85,7 @@ def load_trajectory(path: str | Path, frames: int | None = None) -> np.ndarray:
     poses = read_trajectory(path).poses
     if frames is not None:
         if frames > len(poses):
-            raise InputError(f"--frames {frames} but the trajectory has only {len(poses)} poses", path)
+            raise InputError(f"{frames} frames asked for, but the trajectory has only {len(poses)} poses", path)
         poses = poses[:frames]
     if len(poses) < 2:
         raise InputError("a trajectory needs at least 2 poses", path)
@@ -319,7 +320,7 @@ def plan(sequences: int | None, trajectory: str | Path | None) -> list[tuple[str
                 raise InputError("no *.txt trajectory files in the folder", tp)
             if sequences is not None:
                 if sequences > len(files):
-                    raise InputError(f"--sequences {sequences} but only {len(files)} trajectory files", tp)
+                    raise InputError(f"{sequences} sequences asked for, but only {len(files)} trajectory files", tp)
                 files = files[:sequences]
             return [(f.stem, f) for f in files]
         if not tp.is_file():
@@ -340,9 +341,9 @@ def generate(preset: str, sequences: int | None, frames: int | None, scale: floa
     to :func:`generate_sequence` (device, sensor, exact, audio, time_of_day, weather)."""
     get_preset(preset)  # fail early on a bad name
     if trajectory is None and (frames is None or frames < 2):
-        raise InputError(f"--frames must be at least 2, got {frames}")
-    if not (0.01 <= scale <= 4.0):
-        raise InputError(f"--scale must be in [0.01, 4], got {scale}")
+        raise InputError(f"frames must be at least 2, got {frames}")
+    if not (SCALE_RANGE[0] <= scale <= SCALE_RANGE[1]):
+        raise InputError(f"scale must be in [{SCALE_RANGE[0]:g}, {SCALE_RANGE[1]:g}], got {scale}")
     jobs = plan(sequences, trajectory)
     lengths = [len(load_trajectory(traj, frames)) if traj is not None else frames for _, traj in jobs]
     from tqdm import tqdm

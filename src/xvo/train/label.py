@@ -82,9 +82,9 @@ def pseudo_label(model, root: str | Path, seqs: list[str] | None = None, rule: L
         raise InputError(f"keep fraction must lie in (0, 1], got {fraction}")
     tau = TAU_U if tau is None else float(tau)
     if not math.isfinite(tau):
-        raise InputError(f"--tau must be a finite number of nats, got {tau}")
+        raise InputError(f"tau must be a finite number of nats, got {tau}")
     if batch_size < 1:
-        raise InputError(f"--batch must be at least 1, got {batch_size}")
+        raise InputError(f"batch_size must be at least 1, got {batch_size}")
     names = seqs or list_sequences(root)
     for seq in names:
         read_sequence(root, seq)  # names and sequences checked before anything is written

@@ -119,7 +119,7 @@ def _sensor_row(cols: dict[str, np.ndarray], sensor: str, path: Path) -> int:
 def list_logs(dataroot: str | Path, split: str) -> list[str]:
     d = Path(dataroot) / split
     if not d.is_dir():
-        raise MissingFileError(f"{d}: no such Argoverse 2 split folder (--dataroot holds train/, val/, test/)")
+        raise MissingFileError(f"{d}: no such Argoverse 2 split folder (the dataroot holds train/, val/, test/)")
     return sorted(p.name for p in d.iterdir() if p.is_dir() and (p / "sensors").is_dir() and name_problem(p.name) is None)
 
 
@@ -176,7 +176,7 @@ def convert_argoverse2(dataroot: str | Path, out: str | Path, split: str = "test
         raise InputError(f"unknown camera {camera!r}; choose from {', '.join(CAMERAS)}")
     out = check_out_dir(out)
     available = list_logs(dataroot, split)
-    names = [check_name(n, "--logs: log id") for n in logs] if logs else available
+    names = [check_name(n, "logs: log id") for n in logs] if logs else available
     missing = sorted(set(names) - set(available))
     if missing:
         raise InputError(f"no such log(s) {missing[:10]} in split {split}", Path(dataroot) / split)

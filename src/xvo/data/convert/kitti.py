@@ -31,7 +31,7 @@ PRODUCER = "xvo convert kitti"
 
 
 def _names(root: Path, seqs: Sequence[str] | None) -> list[str]:
-    names = [check_name(s, "--seqs: sequence name") for s in seqs] if seqs else list_sequences(root)
+    names = [check_name(s, "seqs: sequence name") for s in seqs] if seqs else list_sequences(root)
     missing = [s for s in names if not (root / "sequences" / s).is_dir()]
     if missing:
         raise InputError(f"no such KITTI sequence(s) {missing}", root / "sequences")
@@ -52,8 +52,8 @@ def convert_kitti(dataroot: str | Path, out: str | Path, seqs: Sequence[str] | N
     ``mode`` (symlink, hardlink or copy), plus meta.json. Returns the sequences written."""
     root, out = Path(dataroot), check_out_dir(out)
     if root.resolve() == out.resolve():
-        raise InputError("--out must differ from --dataroot (KITTI is read in place; no conversion needed)", out)
-    check_name(camera, "--camera: camera folder")
+        raise InputError("out must differ from dataroot (KITTI is read in place; no conversion needed)", out)
+    check_name(camera, "camera: camera folder")
     pdir = Path(poses_dir) if poses_dir else root / "poses"
     names = _names(root, seqs)
     written = []

@@ -133,7 +133,7 @@ class NuScenesTables:
         self.dataroot = Path(dataroot)
         self.version_dir = self.dataroot / version
         if not self.version_dir.is_dir():
-            raise MissingFileError(f"{self.version_dir}: no such nuScenes version folder (--dataroot holds "
+            raise MissingFileError(f"{self.version_dir}: no such nuScenes version folder (the dataroot holds "
                                    f"samples/, sweeps/ and {version}/)")
         self.version = version
         t = {name: load_table(self.version_dir, name) for name in TABLES}
