@@ -139,31 +139,55 @@ def load_config(cls: type[T], path: str | Path | None = None, overrides: list[st
     """Defaults of ``cls``, updated by the YAML file at ``path``, then by ``overrides``."""
     cfg = cls()
     if path is not None:
-        path = Path(path)
-        if not path.is_file():
-            raise InputError("no such config file", path)
-        from .fileio import read_text
-
-        text = read_text(path, "YAML config")
-        try:
-            data = yaml.safe_load(text) or {}
-        except RecursionError:
-            raise InputError("YAML nested too deeply", path) from None
-        except yaml.YAMLError as e:
-            mark = getattr(e, "problem_mark", None)
-            raise InputError(f"invalid YAML: {e}", path, None if mark is None else mark.line + 1) from None
-        if not isinstance(data, dict):
-            raise InputError("expected a mapping at the top level", path)
-        merged = _deep_update(to_dict(cfg), data)
+        merged = deep_update(to_dict(cfg), read_yaml(path))
         cfg = from_dict(cls, merged, where=str(path))
     return apply_overrides(cfg, overrides or [])
 
 
-def _deep_update(base: dict[str, Any], new: dict[str, Any]) -> dict[str, Any]:
+def read_yaml(path: str | Path, what: str = "config") -> dict[str, Any]:
+    """The top-level mapping of the YAML file ``path`` (empty file: ``{}``).
+
+    A missing or unreadable file, invalid YAML or another top level is an :class:`InputError`
+    of one line naming the file (and the line of a syntax error)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"no such {what} file", path)
+    from .fileio import read_text
+
+    text = read_text(path, f"YAML {what}")
+    try:
+        data = yaml.safe_load(text) or {}
+    except RecursionError:
+        raise InputError("YAML nested too deeply", path) from None
+    except yaml.YAMLError as e:
+        message, line = _yaml_problem(e)
+        raise InputError(message, path, line) from None
+    if not isinstance(data, dict):
+        raise InputError("expected a mapping at the top level", path)
+    return data
+
+
+def _yaml_problem(e: yaml.YAMLError) -> tuple[str, int | None]:
+    """(one-line message, 1-based line) of a YAML error; str(e) spans several lines."""
+    mark = getattr(e, "problem_mark", None)
+    problem = getattr(e, "problem", None)
+    if problem is None:
+        return "invalid YAML: " + " ".join(str(e).split()), None
+    context = getattr(e, "context", None)
+    where = "" if mark is None else f", column {mark.column + 1}"
+    return f"invalid YAML: {problem}{f' ({context})' if context else ''}{where}", None if mark is None else mark.line + 1
+
+
+def deep_update(base: dict[str, Any], new: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``new`` merged in, recursively for mappings (neither is modified).
+
+    >>> deep_update({"optim": {"lr": 1, "name": "sgd"}, "seed": 0}, {"optim": {"lr": 2}})
+    {'optim': {'lr': 2, 'name': 'sgd'}, 'seed': 0}
+    """
     out = dict(base)
     for k, v in new.items():
         if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _deep_update(out[k], v)
+            out[k] = deep_update(out[k], v)
         else:
             out[k] = v
     return out

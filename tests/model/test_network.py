@@ -113,6 +113,29 @@ def test_config_yaml_with_base(tmp_path):
         model_config("huge")
 
 
+@pytest.mark.parametrize("text, match", [
+    ("base: small\naux: [depth\n", r"m\.yaml:3: invalid YAML: expected ',' or '\]'"),
+    ("base: small\n  transformer: {depth: 2}\n", r"m\.yaml:2: invalid YAML: mapping values are not allowed"),
+    ("- small\n", r"m\.yaml: expected a mapping at the top level"),
+    ("transformer:\n  width: 5e-4\n", r"m\.yaml\.transformer\.width: expected an integer"),
+])
+def test_malformed_model_yaml_is_one_line_naming_the_file(tmp_path, text, match):
+    p = tmp_path / "m.yaml"
+    p.write_text(text)
+    with pytest.raises(InputError, match=match) as e:
+        model_config(p)
+    assert "\n" not in str(e.value)
+    with pytest.raises(InputError, match="no such model config file"):
+        model_config(tmp_path / "missing.yaml")
+
+
+def test_model_yaml_numbers_in_every_form(tmp_path):
+    p = tmp_path / "m.yaml"
+    p.write_text("base: small\nloss:\n  lambda_u: 1E-1\n  rho: 1_025e-3\ntransformer:\n  mlp: 1_024\n")
+    cfg = model_config(p)
+    assert (cfg.loss.lambda_u, cfg.loss.rho, cfg.transformer.mlp) == (0.1, 1.025, 1024)
+
+
 def test_dense_decoder_custom_out_size():
     net = XVO(model_config("small", aux=["flow"], overrides=["dense.out_size=[48,80]"])).eval()
     with torch.no_grad():

@@ -256,18 +256,14 @@ def model_config(
     if key in PRESETS:
         cfg = PRESETS[key]()
     elif key.endswith((".yaml", ".yml")):
-        import yaml
+        from ..config import deep_update, read_yaml
 
         path = Path(key)
-        if not path.is_file():
-            raise InputError("no such model config file", path)
-        data = yaml.safe_load(path.read_text()) or {}
-        if not isinstance(data, dict):
-            raise InputError("expected a mapping at the top level", path)
+        data = read_yaml(path, "model config")  # one-line InputError for a missing or malformed file
         base = data.pop("base", "paper")
         if base not in PRESETS:
             raise InputError(f"base: unknown preset {base!r}; known: {sorted(PRESETS)}", path)
-        merged = _merge(dataclasses.asdict(PRESETS[base]()), data)
+        merged = deep_update(dataclasses.asdict(PRESETS[base]()), data)
         cfg = from_dict(ModelConfig, merged, where=str(path))
     else:
         raise InputError(f"unknown model config {key!r}: use one of {sorted(PRESETS)} or a .yaml file")
@@ -276,13 +272,6 @@ def model_config(
     if overrides:
         cfg = apply_overrides(cfg, overrides)
     return cfg
-
-
-def _merge(base: dict, new: dict) -> dict:
-    out = dict(base)
-    for k, v in new.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
 
 
 def config_from_dict(data: dict) -> ModelConfig:
