@@ -57,6 +57,8 @@ import numpy as np
 import torch
 from torch.autograd.function import once_differentiable
 
+from .constants import RHO, TAU_U  # the paper's values, defined torch-free for the CLI's help
+
 __all__ = [
     "RHO",
     "TAU_U",
@@ -74,11 +76,6 @@ __all__ = [
     "sample",
 ]
 
-TAU_U = -5.668
-"""The paper's entropy threshold for pseudo-labels (nats, uniform distribution = 0)."""
-
-RHO = 1.025
-"""Over-regularisation of log c in the loss (method.md section 3; caps the concentration)."""
 
 # (geometric panel ratio, Gauss-Legendre points per panel): quadrature error in log c below
 # 1e-7 (float32) and 1e-15 relative (float64) over 0 <= s <= 1e4.

@@ -6,6 +6,8 @@ import argparse
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from ..constants import TAU_U
+
     p = sub.add_parser(
         "label",
         help="pseudo-label unlabelled video with a teacher (entropy filter)",
@@ -16,7 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, help="dataset root to label")
     p.add_argument("--seqs", nargs="*", help="sequences (default: all)")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--tau", type=float, default=None, help="keep pairs with entropy below this (default -5.668 nats)")
+    g.add_argument("--tau", type=float, default=None, help=f"keep pairs with entropy below this (default {TAU_U} nats)")
     g.add_argument("--keep", type=float, default=None, metavar="Q", help="keep the most confident fraction Q instead")
     p.add_argument("--batch", type=int, default=8, help="frame pairs per forward pass (default 8)")
     p.add_argument("--device", default="auto")

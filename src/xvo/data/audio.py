@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..layout import pcm_to_float
+from ..layout import AUDIO_RATE, pcm_to_float
 
-DEFAULT_AUDIO_LEN = 4410  # 0.1 s at 44.1 kHz: one pair at 10 fps
+DEFAULT_AUDIO_LEN = AUDIO_RATE // 10  # 0.1 s: one pair at 10 fps
 
 
 def fit_length(x: np.ndarray, length: int) -> np.ndarray:

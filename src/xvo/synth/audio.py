@@ -16,7 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-RATE = 44100
+from ..layout import AUDIO_RATE
+
+RATE = AUDIO_RATE  # audio.wav of the common layout
 IDLE_RPM = 800.0
 GEARS = (0.0, 4.5, 8.5, 13.0, 19.0)  # lower speed bound (m/s) of gears 1-5
 SHIFT_RPM = (2600.0, 2700.0, 2800.0, 2900.0)  # rpm at the top of gears 1-4

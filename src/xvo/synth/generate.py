@@ -35,6 +35,7 @@ from .. import __version__
 from ..errors import InputError
 from ..fileio import atomic_path
 from ..layout import (
+    AUDIO_RATE,
     SequencePaths,
     frame_name,
     read_meta,
@@ -287,7 +288,7 @@ def generate_sequence(preset: str, frames: int | None, scale: float = 0.25, seed
         "source": "synthetic", "producer": PRODUCER, "version": __version__, "preset": preset,
         "seed": int(seed), "frames": n, "fps": st.fps, "width": st.width, "height": st.height,
         "intrinsics": {"fx": st.K[0, 0], "fy": st.K[1, 1], "cx": st.K[0, 2], "cy": st.K[1, 2]},
-        "K": np.asarray(st.K).tolist(), "audio": bool(audio), "audio_rate": 44100,
+        "K": np.asarray(st.K).tolist(), "audio": bool(audio), "audio_rate": AUDIO_RATE,
         "time_of_day": st.time_of_day, "weather": st.weather, "camera_height": st.camera_height,
         "mount_deg": {"pitch": st.pitch_deg, "roll": st.roll_deg, "yaw": st.yaw_deg},
         "path": scene.path.source,
