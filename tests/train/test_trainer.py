@@ -47,7 +47,7 @@ def test_a_killed_run_resumes_from_its_last_checkpoint(tiny_dataset, tmp_path):
     out = tmp_path / "run"
     first = train(_cfg(tiny_dataset, out, max_steps=4), progress=False)
     assert first.steps == 4
-    state = torch.load(out / "last_state.pt", weights_only=True)
+    state = torch.load(out / "last" / "state.pt", weights_only=True)
     assert state["global_step"] == 4
     # the same command with a larger budget continues at step 5, it does not start over
     second = train(_cfg(tiny_dataset, out, max_steps=7), progress=False)
@@ -62,7 +62,7 @@ def test_resume_false_starts_over(tiny_dataset, tmp_path):
     # a resumed run would begin at step 4 (>= its budget of 2) and train nothing
     res = train(_cfg(tiny_dataset, out, max_steps=2, resume=False), progress=False)
     assert res.steps == 2 and np.isfinite(res.first_loss)
-    assert torch.load(out / "last_state.pt", weights_only=True)["global_step"] == 2
+    assert torch.load(out / "last" / "state.pt", weights_only=True)["global_step"] == 2
     assert json.loads((out / "model.json").read_text())["training"]["global_step"] == 2
     steps = [r["step"] for r in _log(out) if "loss/total" in r]
     assert steps[-2:] == [1, 2]

@@ -29,6 +29,11 @@ def run(args: argparse.Namespace) -> int:
     result = train(cfg, progress=not args.no_progress)
     if os.environ.get("RANK", "0") != "0":
         return 0  # under torchrun only rank 0 reports
-    print(f"trained {result.steps} steps ({result.epochs} epochs); loss {result.first_loss:.4f} -> "
+    epochs = f"{result.epochs} epochs" + (f" + {result.epoch_steps} steps" if result.epoch_steps else "")
+    if result.trained_steps == 0:  # a rerun of a finished run: nothing trained, no losses to report
+        print(f"the run is already complete ({result.steps} steps, {epochs}); model: {result.model_path} "
+              "(raise epochs, max_steps or time_budget_s to train on)")
+        return 0
+    print(f"trained {result.steps} steps ({epochs}); loss {result.first_loss:.4f} -> "
           f"{result.last_loss:.4f}; model: {result.model_path}")
     return 0

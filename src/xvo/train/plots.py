@@ -12,12 +12,11 @@ def plot_training_log(log: str | Path, out: str | Path) -> Path | None:
     """Write a PNG of the loss terms against the step (and validation metrics where logged).
 
     Returns the figure's path, or None when the log holds no training record yet."""
-    import matplotlib
+    # a Figure on its own Agg canvas, not pyplot: a notebook's backend and figures stay as they are
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    records = [json.loads(line) for line in Path(log).read_text().splitlines() if line.strip()]
+    records = _records(Path(log))
     train = [r for r in records if "loss/total" in r]
     val = [r for r in records if any(k.startswith("val/") for k in r)]
     if not train:
@@ -25,7 +24,9 @@ def plot_training_log(log: str | Path, out: str | Path) -> Path | None:
     terms = sorted({k for r in train for k in r if k.startswith("loss/")})
     val_keys = [k for k in ("val/t_rel", "val/ate", "val/scale_error") if any(k in r for r in val)]
     ncols = 2 if val_keys else 1
-    fig, axes = plt.subplots(1, ncols, figsize=(6.5 * ncols, 4.2), squeeze=False)
+    fig = Figure(figsize=(6.5 * ncols, 4.2))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, ncols, squeeze=False)
     ax = axes[0, 0]
     steps = [r["step"] for r in train]
     for k in terms:
@@ -49,5 +50,17 @@ def plot_training_log(log: str | Path, out: str | Path) -> Path | None:
     out = Path(out)
     with atomic_path(out) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    return out
+
+
+def _records(log: Path) -> list[dict]:
+    """The JSON records of ``log``; a torn line (a run killed while writing it) is skipped."""
+    out = []
+    for line in log.read_text(errors="replace").splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(rec, dict) and isinstance(rec.get("step"), int | float):
+            out.append(rec)
     return out

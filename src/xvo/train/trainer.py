@@ -2,16 +2,20 @@
 
 A run folder holds everything a run needs to continue after being killed::
 
-    <out>/config.yaml           the resolved configuration
-    <out>/last.safetensors      weights (+ last.json sidecar) of the latest checkpoint
-    <out>/last_state.pt         optimiser state, epoch and step (tensors and numbers only)
+    <out>/config.yaml           the resolved configuration (written once the resume checks pass)
+    <out>/last/                 the resume point, one folder renamed into place as a whole:
+        model.safetensors       weights (+ model.json sidecar)
+        state.pt                optimiser state, epoch and step (tensors and numbers only)
+        manifest.json           written last: step, configuration, SHA-256 of every file
     <out>/model.safetensors     the final model (+ model.json)
-    <out>/best.safetensors      best validation t_rel (when ``val`` is set)
+    <out>/best.safetensors      best validation t_rel, else ATE (when ``val`` is set; score in best_score.json)
     <out>/log.jsonl             one JSON line per logging step / validation
     <out>/tb/                   TensorBoard events (when tensorboard is installed)
     <out>/training.png          loss terms and validation figures against the step
 
-Checkpoints are written atomically; rerunning the same command resumes from ``last``.
+Rerunning the same command resumes from ``last/`` (verified against its manifest; a changed
+configuration is refused unless ``resume: force``). A kill at any moment leaves either the new
+resume point or the previous complete one.
 Distributed: ``torchrun --nproc-per-node N -m xvo train ...`` (one process per GPU); each
 rank reads its share of every epoch's pairs, rank 0 logs and saves.
 """
@@ -19,9 +23,13 @@ rank reads its share of every epoch's pairs, rank 0 logs and saves.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import os
+import pickle
+import secrets
+import shutil
 import time
 from contextlib import nullcontext
 from dataclasses import dataclass
@@ -32,7 +40,7 @@ import numpy as np
 import torch
 
 from ..errors import InputError
-from ..fileio import atomic_path, write_text_atomic
+from ..fileio import atomic_path, read_json, write_json_atomic, write_text_atomic
 from .config import SplitConfig, TrainConfig
 from .monitor import HealthMonitor
 from .targets import loss_targets, model_input
@@ -49,6 +57,10 @@ class TrainResult:
     health: dict[str, Any] | None = None
     """``collapse``: the figures when the predictions stopped depending on the input (or None);
     ``last``: the newest health figures."""
+    epoch_steps: int = 0
+    """Steps into an epoch that was not finished (``epochs`` counts complete epochs only)."""
+    trained_steps: int = 0
+    """Steps trained by this call: 0 when the run was already complete."""
 
 
 # --------------------------------------------------------------------------- set-up helpers
@@ -124,18 +136,26 @@ def _labelled_pairs(ds) -> int:
     return n
 
 
+_TB_NOTICE_SHOWN = False
+
+
 class _Logger:
     def __init__(self, run_dir: Path, enabled: bool):
+        global _TB_NOTICE_SHOWN
         self.enabled = enabled
         self.path = run_dir / "log.jsonl"
         self.tb = None
         if enabled:
             try:
                 from torch.utils.tensorboard import SummaryWriter
-
+            except ImportError:  # tensorboard is optional, but say so: a silent gap looks like a bug
+                if not _TB_NOTICE_SHOWN:
+                    _TB_NOTICE_SHOWN = True
+                    print("TensorBoard logging is off (tensorboard is not installed); to turn it on: "
+                          "pip install 'xvo[tensorboard]'. log.jsonl and training.png are written anyway.",
+                          flush=True)
+            else:
                 self.tb = SummaryWriter(str(run_dir / "tb"))
-            except Exception:  # tensorboard is optional
-                self.tb = None
 
     def log(self, record: dict[str, Any], step: int) -> None:
         if not self.enabled:
@@ -239,16 +259,211 @@ def load_encoder_init(model, spec: str) -> Path:
     return path
 
 
+# --------------------------------------------------------------------------- the resume point
+
+RESUME_DIR = "last"
+RESUME_FORMAT = "xvo-resume/1"
+_RESUME_FILES = ("model.safetensors", "model.json", "state.pt")
+_STATE_KEYS = ("optimizer", "epoch", "step_in_epoch", "global_step")
+
+RESUME_MAY_DIFFER: tuple[str, ...] = (
+    "out", "name", "resume", "device", "workers", "log_every", "ckpt_every", "keep_every_s", "val_every",
+    "epochs", "max_steps", "time_budget_s", "collapse_threshold", "collapse_start_step", "max_bad_steps",
+)
+"""Keys a resumed run may change: where it runs, what it logs and how long it goes on. Every
+other key changes what is trained (a resume with one changed is refused unless ``resume: force``).
+With ``optim.schedule: cosine`` a changed length rescales the rest of the decay."""
+
+
+@dataclass
+class _ResumePoint:
+    folder: Path
+    weights: Path
+    state: Path
+    step: int
+    config: dict[str, Any] | None
+    """The configuration the checkpoint was trained with (None: unknown, an old run folder)."""
+    world: int = 1
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def _save(model, optim, run: Path, epoch: int, step_in_epoch: int, global_step: int, cfg: TrainConfig,
-          name: str = "last", extra: dict[str, Any] | None = None, trained_s: float = 0.0) -> None:
+          trained_s: float = 0.0, world: int = 1) -> Path:
+    """Write the resume point atomically as a whole: weights and optimiser state go into a fresh
+    folder whose manifest (written last) holds the step, the configuration and every file's
+    SHA-256; the folder then replaces ``last/``. A kill before the swap leaves the previous
+    ``last/`` untouched; a kill between its two renames leaves both folders complete (the newer
+    is taken on resume, :func:`_find_resume_point`)."""
     info = {"name": cfg.name, "epoch": epoch, "step_in_epoch": step_in_epoch, "global_step": global_step,
-            "data": [dataclasses.asdict(s) for s in cfg.data], **(extra or {})}
-    model.save(run / f"{name}.safetensors", training=info)
-    if name == "last":
-        state = {"optimizer": optim.state_dict(), "epoch": epoch, "step_in_epoch": step_in_epoch,
-                 "global_step": global_step, "trained_s": float(trained_s)}
-        with atomic_path(run / "last_state.pt") as tmp:
-            torch.save(state, tmp)
+            "data": [dataclasses.asdict(s) for s in cfg.data]}
+    tmp = run / f".{RESUME_DIR}.{os.getpid()}-{secrets.token_hex(4)}.part"  # mkdir: the umask's modes, unlike mkdtemp
+    tmp.mkdir()
+    model.save(tmp / "model.safetensors", training=info)
+    state = {"optimizer": optim.state_dict(), "epoch": epoch, "step_in_epoch": step_in_epoch,
+             "global_step": global_step, "trained_s": float(trained_s)}
+    _write_state(state, tmp / "state.pt")
+    write_json_atomic(tmp / "manifest.json", {
+        "format": RESUME_FORMAT, "global_step": global_step, "epoch": epoch, "step_in_epoch": step_in_epoch,
+        "world_size": world, "config": dataclasses.asdict(cfg),
+        "files": {name: _sha256(tmp / name) for name in _RESUME_FILES}})
+    final = run / RESUME_DIR
+    old = tmp.with_suffix(".old")
+    if final.exists():
+        os.rename(final, old)
+    os.rename(tmp, final)
+    # what killed saves left (incomplete .part folders, a superseded .old) and an old run
+    # folder's pair of files: all written by this trainer, now replaced by last/
+    for p in run.glob(f".{RESUME_DIR}.*"):
+        shutil.rmtree(p, ignore_errors=True)
+    for name in ("last.safetensors", "last.json", "last_state.pt"):
+        (run / name).unlink(missing_ok=True)
+    return final
+
+
+def _write_state(state: dict[str, Any], path: Path) -> None:
+    torch.save(state, path)
+
+
+def _verify(folder: Path) -> _ResumePoint | str:
+    """The resume point in ``folder``, or why it cannot be used."""
+    manifest = folder / "manifest.json"
+    if not manifest.is_file():
+        return "no manifest.json (the save did not finish)"
+    try:
+        m = read_json(manifest, "resume manifest", expect=dict)
+    except InputError as e:
+        return str(e)
+    files = m.get("files")
+    if m.get("format") != RESUME_FORMAT or not isinstance(files, dict) or not isinstance(m.get("global_step"), int):
+        return f"{manifest}: not a resume manifest of xvo train (expected format {RESUME_FORMAT!r})"
+    for name in _RESUME_FILES:
+        f = folder / name
+        if not f.is_file():
+            return f"{f}: missing"
+        if files.get(name) != _sha256(f):
+            return f"{f}: its SHA-256 differs from the manifest's (truncated or replaced)"
+    config = m.get("config") if isinstance(m.get("config"), dict) else None
+    return _ResumePoint(folder, folder / "model.safetensors", folder / "state.pt", m["global_step"], config,
+                        int(m.get("world_size", 1)))
+
+
+def _find_resume_point(run: Path) -> _ResumePoint | None:
+    """The newest complete, verified resume point of ``run`` (None: there is none to resume).
+
+    Candidates: ``last/``, the folders a killed save left (a ``.last.*.part`` with its manifest,
+    a ``.last.*.old``), and an old run folder's ``last.safetensors`` + ``last_state.pt``. When
+    none verifies but some exist, an :class:`InputError` says why the first cannot be used."""
+    found: list[_ResumePoint] = []
+    problems: list[str] = []
+    for folder in [run / RESUME_DIR, *sorted(run.glob(f".{RESUME_DIR}.*"))]:
+        if not folder.is_dir() or (folder.suffix == ".part" and not (folder / "manifest.json").is_file()):
+            continue  # a save killed before its manifest: never a resume point, removed by the next save
+        got = _verify(folder)
+        if isinstance(got, _ResumePoint):
+            found.append(got)
+        else:
+            problems.append(got)
+    legacy = run / "last.safetensors", run / "last_state.pt"
+    if not found and legacy[0].is_file() and legacy[1].is_file():
+        found.append(_legacy_point(run, *legacy))
+    if found:
+        return max(found, key=lambda r: r.step)
+    if problems:
+        raise InputError(f"the resume point is incomplete or damaged ({problems[0]}) and no earlier complete "
+                         "checkpoint is left; start over with resume=false (or use another out)", run / RESUME_DIR)
+    return None
+
+
+def _legacy_point(run: Path, weights: Path, state_file: Path) -> _ResumePoint:
+    """An old run folder's two files, written one after the other: usable only when their steps agree."""
+    from ..model.checkpoint import read_sidecar
+
+    step = read_sidecar(weights).get("training", {}).get("global_step")
+    state = _load_state(state_file, "cpu")
+    if step != state["global_step"]:
+        raise InputError(f"the weights are of step {step} but the optimiser state of step {state['global_step']}: "
+                         "a kill between the two writes; start over with resume=false (or use another out)",
+                         state_file)
+    config = None
+    if (run / "config.yaml").is_file():
+        import yaml
+
+        from ..fileio import read_text
+
+        try:
+            loaded = yaml.safe_load(read_text(run / "config.yaml", "config.yaml"))
+            config = loaded if isinstance(loaded, dict) else None
+        except (InputError, yaml.YAMLError):
+            config = None
+    return _ResumePoint(run, weights, state_file, int(step), config)
+
+
+def _load_state(path: Path, device: torch.device | str) -> dict[str, Any]:
+    """The training state of ``path``; a truncated or foreign file is an :class:`InputError` naming it."""
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except (OSError, EOFError, pickle.UnpicklingError, RuntimeError, ValueError) as e:
+        why = (str(e).strip().splitlines() or [type(e).__name__])[0][:160]
+        raise InputError(f"cannot read the training state ({why}): truncated, or not written by xvo train; "
+                         "start over with resume=false (or use another out)", path) from None
+    missing = [k for k in _STATE_KEYS if k not in state] if isinstance(state, dict) else list(_STATE_KEYS)
+    if missing:
+        raise InputError(f"not a training state of xvo train (missing {', '.join(missing)})", path)
+    return state
+
+
+def _nested(d: dict[str, Any], key: str) -> Any:
+    for part in key.split("."):
+        d = d.get(part) if isinstance(d, dict) else None  # type: ignore[assignment]
+    return d
+
+
+def _resume_changes(point: _ResumePoint, cfg: TrainConfig, world: int) -> list[str]:
+    """``key (old -> new)`` for every setting that differs from the checkpoint's and changes the run."""
+    from ..model.checkpoint import config_diff
+
+    changes = []
+    if point.config is not None:
+        new = dataclasses.asdict(cfg)
+        for key in config_diff(point.config, new):
+            if key.split(".")[0] not in RESUME_MAY_DIFFER:
+                a, b = repr(_nested(point.config, key)), repr(_nested(new, key))
+                changes.append(f"{key} ({a[:40]} -> {b[:40]})")
+    if point.world != world:
+        changes.append(f"processes ({point.world} -> {world}, the global batch)")
+    return changes
+
+
+def _trim_log(path: Path, last_step: int) -> None:
+    """Keep the records of ``log.jsonl`` up to the resume point's step: a killed run may have
+    logged steps past its checkpoint (the resumed run logs them again) and may have left a torn
+    last line (new records must not be appended onto it)."""
+    if not path.is_file():
+        return
+    keep, dropped = [], 0
+    data = path.read_bytes()
+    for line in data.split(b"\n"):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            dropped += 1
+            continue
+        if isinstance(rec, dict) and isinstance(rec.get("step"), int | float) and rec["step"] <= last_step:
+            keep.append(line)
+        else:
+            dropped += 1
+    if dropped or (data and not data.endswith(b"\n")):
+        with atomic_path(path) as tmp:
+            tmp.write_bytes(b"".join(line + b"\n" for line in keep))
 
 
 # --------------------------------------------------------------------------- the loop
@@ -283,16 +498,19 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
     ds = build_dataset(cfg.data, model.config, cfg, train=True)
     if _labelled_pairs(ds) == 0:
         raise InputError("no pair of the training data has a pose label (ground-truth poses or kept pseudo-labels)")
-    if main:
-        write_text_atomic(run / "config.yaml", yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False))
 
     start_epoch, start_step, global_step = 0, 0, 0
-    state_file = run / "last_state.pt"
-    resumed = cfg.resume and state_file.is_file() and (run / "last.safetensors").is_file()
-    if resumed:
+    point = _find_resume_point(run) if cfg.resume else None
+    resumed = point is not None
+    if point is not None:
         from ..model.checkpoint import load_weights
 
-        load_weights(model, run / "last.safetensors")  # a changed model config is a clear error
+        changes = _resume_changes(point, cfg, world)
+        if changes and cfg.resume != "force":
+            raise InputError(f"the configuration differs from the checkpoint's (step {point.step}) in what changes "
+                             f"the run: {'; '.join(changes)}; to continue with the new settings set resume=force, "
+                             "to start over resume=false (or use another out)", point.folder)
+        load_weights(model, point.weights)  # a changed model config is a clear error
     else:
         if cfg.init:
             load_init(model, cfg.init)
@@ -305,10 +523,21 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
     model.to(device)
     optim = _optimizer(cfg, model)
     state: dict[str, Any] = {}
-    if resumed:
-        state = torch.load(state_file, map_location=device, weights_only=True)
-        optim.load_state_dict(state["optimizer"])
+    if point is not None:
+        state = _load_state(point.state, device)
+        same_optim = point.config is None or _nested(point.config, "optim.name") == cfg.optim.name
+        if same_optim:
+            try:
+                optim.load_state_dict(state["optimizer"])
+            except (ValueError, KeyError, TypeError) as e:  # other parameters (a forced change of freeze)
+                raise InputError(f"the optimiser state does not fit this model's parameters ({e}); start over "
+                                 "with resume=false (or use another out)", point.state) from None
+        elif main:  # resume=force with another optimiser: its state would not fit
+            print(f"resume: optimiser changed to {cfg.optim.name}; it starts with a fresh state", flush=True)
         start_epoch, start_step, global_step = state["epoch"], state["step_in_epoch"], state["global_step"]
+    if main:  # only now: a refused or failed resume leaves the run's record as it was
+        write_text_atomic(run / "config.yaml", yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False))
+        _trim_log(run / "log.jsonl", global_step)
 
     net = model
     if distributed:
@@ -348,6 +577,9 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
     val_result = None
     warned = False
     done = global_step >= total_steps or (budget is not None and trained_s >= budget)
+    was_complete, start_global = done, global_step
+    # complete epochs: a resume point's epoch counts them (mid-epoch it is the unfinished one)
+    epochs_done, epoch_steps = start_epoch, start_step
     epoch = start_epoch
     for epoch in range(start_epoch, cfg.epochs):
         if done:
@@ -431,6 +663,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
                 done = True
                 break
         epoch_finished = not done or step_in_epoch + 1 == steps_per_epoch
+        epochs_done, epoch_steps = (epoch + 1, 0) if epoch_finished else (epoch, step_in_epoch + 1)
         trained_s = time.perf_counter() - t_start
         if main:
             if epoch_finished:
@@ -447,13 +680,16 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
     monitor.close()
     final = run / "model.safetensors"
     health = {"collapse": monitor.collapse, "last": _last_health(logger.path) if main else {}}
-    if main:
-        model.save(final, training={"name": cfg.name, "global_step": global_step, "epochs": epoch + 1,
-                                    "data": [dataclasses.asdict(s) for s in cfg.data],
+    if was_complete:  # a rerun of a finished run trains nothing: report the run as it was
+        first_loss, last_loss = _logged_losses(logger.path)
+    if main and not (was_complete and final.is_file()):
+        model.save(final, training={"name": cfg.name, "global_step": global_step, "epochs": epochs_done,
+                                    "epoch_steps": epoch_steps, "data": [dataclasses.asdict(s) for s in cfg.data],
                                     "final_loss": last_loss, "health": health})
-        summary = {"name": cfg.name, "steps": global_step, "epochs": epoch + 1, "trained_s": trained_s,
-                   "first_loss": _finite_or_none(first_loss), "last_loss": _finite_or_none(last_loss),
-                   "model": str(final), "health": health, "collapsed": monitor.collapse is not None}
+        summary = {"name": cfg.name, "steps": global_step, "epochs": epochs_done, "epoch_steps": epoch_steps,
+                   "trained_s": trained_s, "first_loss": _finite_or_none(first_loss),
+                   "last_loss": _finite_or_none(last_loss), "model": str(final), "health": health,
+                   "collapsed": monitor.collapse is not None}
         write_text_atomic(run / "summary.json", json.dumps(summary, indent=2) + "\n")
         from .plots import plot_training_log
 
@@ -461,21 +697,38 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
             plot_training_log(logger.path, run / "training.png")
     if distributed:
         torch.distributed.destroy_process_group()
-    return TrainResult(final, global_step, epoch + 1, last_loss, first_loss, val_result, health)
+    return TrainResult(final, global_step, epochs_done, last_loss, first_loss, val_result, health,
+                       epoch_steps=epoch_steps, trained_steps=global_step - start_global)
 
 
 def _finite_or_none(x: float) -> float | None:
     return x if math.isfinite(x) else None
 
 
+def _logged_losses(log: Path) -> tuple[float, float]:
+    """First and last ``loss/total`` of a log.jsonl (NaN where there is none)."""
+    losses = []
+    if log.is_file():
+        for line in log.read_text(errors="replace").splitlines():
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(rec, dict) and isinstance(rec.get("loss/total"), int | float):
+                losses.append(float(rec["loss/total"]))
+    return (losses[0], losses[-1]) if losses else (math.nan, math.nan)
+
+
 def _last_health(log: Path) -> dict[str, float]:
     """The newest health/* figures of a log.jsonl (empty when none)."""
     if not log.is_file():
         return {}
-    for line in reversed(log.read_text().splitlines()):
+    for line in reversed(log.read_text(errors="replace").splitlines()):
         try:
             rec = json.loads(line)
         except json.JSONDecodeError:
+            continue
+        if not isinstance(rec, dict):
             continue
         h = {k: v for k, v in rec.items() if k.startswith("health/")}
         if h:
