@@ -231,16 +231,17 @@ def plot_prediction(pred: TrajectoryPrediction, path: str | Path, gt: np.ndarray
                     fmt: str = "png") -> None:
     """Top-down path (x-z: the camera's y axis is up) coloured by entropy, and entropy and step
     length against frame. Tick labels and the colour bar use plain numbers, never an offset."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # a Figure on its own Agg canvas, not pyplot: a notebook's backend and figures stay as they are
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
     from matplotlib.ticker import ScalarFormatter
 
     if fmt not in ("png", "pdf", "svg"):
         raise InputError(f"unknown figure format {fmt!r} (expected png, pdf or svg)")
 
-    fig, axes = plt.subplots(1, 2, figsize=(12, 5), gridspec_kw={"width_ratios": [1.2, 1]})
+    fig = Figure(figsize=(12, 5))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.2, 1]})
     ax = axes[0]
     p = pred.poses[:, :3, 3]
     if gt is not None:
@@ -275,4 +276,3 @@ def plot_prediction(pred: TrajectoryPrediction, path: str | Path, gt: np.ndarray
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=150, format=fmt)
-    plt.close(fig)
