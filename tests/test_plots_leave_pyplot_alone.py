@@ -26,7 +26,7 @@ print(matplotlib.get_backend(), "matplotlib.pyplot" in sys.modules)
 
 
 def test_plotting_keeps_the_callers_backend(tmp_path):
-    r = subprocess.run([sys.executable, "-c", PROBE, str(tmp_path)], capture_output=True, text=True, timeout=120)
+    r = subprocess.run([sys.executable, "-c", PROBE, str(tmp_path)], capture_output=True, text=True, timeout=600)  # imports torch: slow on a busy machine
     assert r.returncode == 0, r.stderr
     assert r.stdout.split() == ["svg", "False"]
     assert (tmp_path / "p.png").stat().st_size > 1000 and (tmp_path / "t.png").stat().st_size > 1000
