@@ -240,13 +240,22 @@ def generate_sequence(preset: str, frames: int | None, scale: float = 0.25, seed
         return sp.dir
     # An interrupted sequence (our meta.json, not complete) is redone from scratch; anything
     # else already there is not ours to delete.
+    ours = False
     if sp.dir.exists():
         meta = read_meta(sp.meta) if sp.meta.is_file() else {}
-        if meta.get("producer") != PRODUCER and any(sp.dir.iterdir()):
+        ours = meta.get("producer") == PRODUCER
+        if not ours and any(sp.dir.iterdir()):
             raise InputError(f"sequence {seq_name} exists and was not written by xvo synth; "
                              "refusing to overwrite it (use another --out)", sp.dir)
+    if sp.poses.exists() or sp.poses.is_symlink():
+        # only the pose file of our own interrupted sequence may go; one beside an empty or
+        # missing folder belongs to someone else (another run, the user's own data)
+        if not ours:
+            raise InputError(f"sequence {seq_name}: a pose file is there that xvo synth did not write; refusing "
+                             "to overwrite it (use another --out)", sp.poses)
+        sp.poses.unlink()  # before the folder: a kill in between leaves our folder, never a stray pose file
+    if sp.dir.exists():
         shutil.rmtree(sp.dir)
-    sp.poses.unlink(missing_ok=True)
     sp.dir.mkdir(parents=True)
     write_meta(sp.meta, {"producer": PRODUCER, "version": __version__, "generation": params, "complete": False})
     with _torch_threads(threads if device == "cpu" else None):
