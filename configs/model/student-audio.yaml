@@ -1,4 +1,4 @@
-# The paper's best student: the teacher network plus the audio decoder (method.md section 4).
+# The paper's best student: the teacher network plus the audio decoder (docs/method.md).
 base: paper
 aux: [audio]
 audio:

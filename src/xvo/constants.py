@@ -11,5 +11,5 @@ TAU_U = -5.668
 entropy of an isotropic matrix-Fisher with singular values 20.56, about 9 degrees per axis."""
 
 RHO = 1.025
-"""Over-regularisation of log c in the rotation loss (docs/method.md, "Losses"): rho > 1 caps
-the concentration a confident prediction can reach."""
+"""Over-regularisation of log c in the rotation loss: rho > 1 caps the concentration a
+confident prediction can reach (docs/fisher.md, "The loss" and "The threshold tau_u")."""

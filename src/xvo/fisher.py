@@ -2,13 +2,13 @@
 
 p(R | A) = exp(tr(A^T R)) / c(A), a density with respect to the NORMALISED Haar measure
 on SO(3) (total mass 1), so c(0) = 1 and the uniform distribution has entropy 0
-(../shared/spec/matrix-fisher.md). With the proper SVD A = U diag(s) V^T (U, V in SO(3),
+(docs/fisher.md). With the proper SVD A = U diag(s) V^T (U, V in SO(3),
 s1 >= s2 >= |s3|) the mode is U V^T and c depends on s only.
 
 How log c is computed
 ---------------------
 With Lambda = s1 + s3, a = s2 - s3, b = s2 + s3 (all >= 0 for proper s) the exact
-one-dimensional integral of the spec (index k = 1) reads
+one-dimensional integral of c (docs/fisher.md) reads
 
     log c = s1 + s2 + s3 + log Z,    Z = 1/2 int_0^2 g(t) dt,
     g(t)  = i0e(a t / 2) * i0e(b (2 - t) / 2) * exp(-Lambda t),      0 < g <= 1,

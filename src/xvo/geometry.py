@@ -2,7 +2,7 @@
 
 Every function accepts either a NumPy array or a torch tensor and returns the same kind,
 so the evaluation code (NumPy) and the model (torch) share one implementation.
-Conventions (../shared/spec/method.md section 1):
+Conventions (docs/method.md, "The task"):
 
 - camera frame x right, y down, z forward (KITTI camera); poses are camera-to-world 4x4;
 - relative pose T_rel = inv(T_{i-1}) @ T_i, integration T_i = T_{i-1} @ T_rel;

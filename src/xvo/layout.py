@@ -1,4 +1,4 @@
-"""The common on-disk sequence layout (../shared/spec/layout.md): the one reader and writer.
+"""The common on-disk sequence layout (docs/layout.md): the one reader and writer.
 
 Every producer (``xvo synth``, ``xvo convert``, ``xvo ingest``, pseudo-labelling) writes
 through this module and every consumer (datasets, training, evaluation) reads through it::
@@ -391,7 +391,7 @@ def read_audio(path: str | Path) -> tuple[np.ndarray, int]:
 
 
 def audio_window(times: np.ndarray, i: int, rate: int = AUDIO_RATE) -> tuple[int, int]:
-    """Sample range [start, stop) of pair (i, i+1): round(times * rate) (layout.md)."""
+    """Sample range [start, stop) of pair (i, i+1): round(times * rate) (docs/layout.md)."""
     return int(round(times[i] * rate)), int(round(times[i + 1] * rate))
 
 

@@ -1,4 +1,4 @@
-"""The small teacher must be able to fit 8 fixed pairs: the training loss of method.md section 3
+"""The small teacher must be able to fit 8 fixed pairs: the training loss (docs/method.md)
 (VO MSE + lambda_u * matrix-Fisher NLL) is optimised; its regression part, the VO MSE, must drop
 by >= 90 % within 200 steps (the NLL has no zero floor: it goes negative as the Fisher
 concentrates, so a relative drop of the total would be meaningless).

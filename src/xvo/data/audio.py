@@ -1,8 +1,9 @@
-"""Per-pair stereo audio windows of a fixed length L (the audio label of method.md §5).
+"""Per-pair stereo audio windows of a fixed length L (the audio label of docs/layout.md).
 
 The window of pair (i, j) is samples ``[round(t_i * 44100), round(t_j * 44100))`` of the
-sequence's ``audio.wav`` (layout.md). Parts of the window before the first or after the last
-sample of the file are zero-padded. The window is then brought to exactly ``L`` samples:
+sequence's ``audio.wav`` (docs/layout.md, "Audio of a frame pair"). Parts of the window before
+the first or after the last sample of the file are zero-padded. The window is then brought to
+exactly ``L`` samples:
 
 - lengths within 10 % of ``L`` (frame-timing jitter, e.g. 4410 vs 4411 at 10 fps) are linearly
   interpolated onto ``L`` evenly spaced instants spanning the window;

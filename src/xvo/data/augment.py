@@ -1,4 +1,4 @@
-"""Training augmentation of method.md §4, applied identically to both frames and every label.
+"""Training augmentation of the paper (docs/method.md), the same on both frames and every label.
 
 With probability ``crop_prob`` a window of ``k H x k W`` (k ~ U(crop_min, crop_max), position
 uniform) is cut from the frames and resized to the input size, which simulates other camera

@@ -1,4 +1,4 @@
-"""Trajectory error metrics (../shared/spec/evaluation.md), vectorised NumPy.
+"""Trajectory error metrics (docs/evaluation.md, "How each figure is computed"), in NumPy.
 
 All functions take absolute camera-to-world poses ``(N, 4, 4)`` as given (no re-basing,
 no alignment: :func:`xvo.eval.evaluate` does both first) and return plain floats, or

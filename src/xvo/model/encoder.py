@@ -1,4 +1,4 @@
-"""MaskFlownet-style two-stage flow encoder cut at 1/4 resolution (method.md section 2).
+"""MaskFlownet-style two-stage flow encoder cut at 1/4 resolution (docs/method.md, docs/model.md).
 
 Stage 1: a 6-level feature pyramid shared by both frames; coarse to fine (1/64 ... 1/4), the
 frame-2 features are warped by the up-sampled flow, modulated by the occlusion mask and a

@@ -1,4 +1,5 @@
-"""Training losses of method.md section 3, with per-sample / per-pixel masks for missing labels.
+"""Training losses (docs/method.md, "The losses"), with per-sample / per-pixel masks for missing
+labels.
 
 L = L_vo + lambda_u L_unc + lambda_a L_audio + lambda_s L_seg + lambda_f L_flow + lambda_d L_depth
 

@@ -86,7 +86,7 @@ class PairPrediction:
 
 
 class XVO(nn.Module):
-    """Two-frame pose network of method.md section 2; ``config.aux`` adds the auxiliary decoders."""
+    """Two-frame pose network (docs/method.md, "The network"); ``config.aux`` adds the decoders."""
 
     def __new__(cls, config: ModelConfig | None = None, *args, **kwargs):
         # XVO(config) builds the architecture the config names (the peer is a subclass).

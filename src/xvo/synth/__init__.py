@@ -1,6 +1,6 @@
 """The synthetic driving world (``xvo synth``): procedural road scenes rendered by analytic ray
 casting in torch, with exact depth, forward flow, moving-object masks, poses and engine/road
-audio, written in the common layout (layout.md).
+audio, written in the common layout (docs/layout.md).
 
 Quick use (4 tiny frames in well under a second of rendering)::
 

@@ -7,7 +7,7 @@
 - rain on the roof in rain, and occasional ambient events (horns, birds, a distant siren).
 
 The loudness grows monotonically with steady speed; a standing car only idles (near silent).
-The length is ``round(frames / fps * 44100)`` samples, sample 0 at time 0 (layout.md).
+The length is ``round(frames / fps * 44100)`` samples, sample 0 at time 0 (docs/layout.md).
 """
 
 from __future__ import annotations

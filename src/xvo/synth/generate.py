@@ -1,4 +1,4 @@
-"""Generate synthetic sequences in the common layout (layout.md), resumably.
+"""Generate synthetic sequences in the common layout (docs/layout.md), resumably.
 
 Per sequence, written through :mod:`xvo.layout`: ``image_2/`` RGB frames, ``depth/`` (KITTI
 uint16 PNG, metres), ``mask/`` (1 vehicle, 2 pedestrian: moving objects only; parked cars are

@@ -68,7 +68,8 @@ class TrainConfig:
     data: list[SplitConfig] = field(default_factory=list)
     val: list[SplitConfig] = field(default_factory=list)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
-    """method.md section 4: crop probability 0.7, k ~ U(0.7, 1); optional mirrored flips."""
+    """The paper's augmentation (docs/method.md): crop probability 0.7, k ~ U(0.7, 1); optional
+    mirrored flips."""
     optim: OptimConfig = field(default_factory=OptimConfig)
     epochs: int = 15
     max_steps: int | None = None

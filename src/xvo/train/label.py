@@ -1,12 +1,12 @@
-"""Pseudo-labelling (method.md section 4, steps 2-3): run the teacher on unlabelled video, keep the
-confident pairs.
+"""Pseudo-labelling (docs/method.md, "Cross-modal self-training", steps 2-3): run the teacher
+on unlabelled video, keep the confident pairs.
 
 Every pair (i, i+1) of every sequence gets the teacher's [R|t], its matrix-Fisher parameter
 A and the entropy H of that distribution, written to ``<root>/pseudo/<seq>/labels.npz``
 (:mod:`xvo.data.pseudo`). The filter marks which rows the student may use:
 
 - ``entropy``: keep H < tau (the paper's tau_u = -5.668 nats, meaningful for rho = 1.025 and
-  an accurate log-normaliser, see matrix-fisher.md section 3);
+  an accurate log-normaliser, see docs/fisher.md, "The threshold tau_u");
 - ``fraction``: keep the most confident q of all pairs of the pool (a threshold that does not
   depend on rho or on how far the teacher trained).
 

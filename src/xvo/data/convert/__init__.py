@@ -1,4 +1,4 @@
-"""Converters of public driving datasets into the common layout (layout.md).
+"""Converters of public driving datasets into the common layout (docs/layout.md).
 
 - :mod:`.kitti`: KITTI odometry is already the layout: validated in place, or exposed as a view.
 - :mod:`.nuscenes`: nuScenes CAM_FRONT key frames and sweeps from the devkit's JSON tables.
