@@ -28,8 +28,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     k.add_argument("--seqs", nargs="+", help="sequences (default: all)")
     k.add_argument("--camera", default="image_2", help="camera folder taken as image_2 (default image_2)")
     k.add_argument("--poses", help="folder of <seq>.txt ground truth (default DATAROOT/poses)")
-    k.add_argument("--link", choices=("symlink", "hardlink", "copy"), default="symlink")
-    k.add_argument("--overwrite", action="store_true")
+    k.add_argument("--link", choices=("symlink", "hardlink", "copy"), default="symlink",
+                   help="how images reach --out (default symlink: no copy)")
+    k.add_argument("--overwrite", action="store_true", help="rewrite a view that is already there")
     k.set_defaults(func=run_kitti)
 
     n = sub.add_parser("nuscenes", help="nuScenes CAM_FRONT key frames and sweeps",

@@ -37,7 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--budget", type=float, default=None, help=f"training seconds (default {d.budget_s:.0f})")
     p.add_argument("--batch", type=int, default=None, help=f"batch size (default {d.batch_size})")
     p.add_argument("--model", default=None, help="model preset: plain-cnn (default), small or small-paper")
-    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--seed", type=int, default=None, help=f"seed of the drives and the training (default {d.seed})")
     p.add_argument("--device", default=None, help="auto (default), cpu or cuda")
     p.set_defaults(func=run)
 

@@ -21,17 +21,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--tau", type=float, default=None, help=f"keep pairs with entropy below this (default {TAU_U} nats)")
     g.add_argument("--keep", type=float, default=None, metavar="Q", help="keep the most confident fraction Q instead")
     p.add_argument("--batch", type=int, default=8, help="frame pairs per forward pass (default 8)")
-    p.add_argument("--device", default="auto")
+    p.add_argument("--device", default="auto", help="auto (default: a GPU when there is one), cpu, cuda or cuda:N")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     import math
 
+    from ..device import resolve_device
     from ..errors import InputError
     from ..model.checkpoint import checkpoint_paths
     from ..train.label import pseudo_label, teacher_fingerprint
-    from ..train.trainer import resolve_device
     from ._model import load_model_checked
 
     if args.batch < 1:
@@ -46,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     rule = "fraction" if args.keep is not None else "entropy"
     s = pseudo_label(model, args.data, seqs=args.seqs, rule=rule, tau=args.tau,
                      fraction=args.keep if args.keep is not None else 0.3, batch_size=args.batch,
-                     teacher_id=teacher_fingerprint(weights), teacher_source=str(weights))
+                     progress=not args.quiet, teacher_id=teacher_fingerprint(weights), teacher_source=str(weights))
     print(f"labelled {s.pairs} pairs in {s.sequences} sequences; kept {s.kept} ({100 * s.kept_fraction:.1f} %) "
           f"with entropy {'<' if rule == 'entropy' else '<='} {s.threshold:.4f}")
     return 0

@@ -27,7 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batch", type=int, default=d.batch_size, help=f"batch size (default {d.batch_size})")
     p.add_argument("--lr", type=float, default=d.lr, help=f"peak learning rate, one-cycle (default {d.lr})")
     p.add_argument("--budget", type=float, default=None, help="stop after this many seconds of training")
-    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--seed", type=int, default=d.seed, help=f"seed of the rendered drives and the training (default {d.seed})")
     p.add_argument("--workers", type=int, default=d.workers, help="rendering and loading processes")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)

@@ -44,10 +44,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gt-times", metavar="PATH", help="times file for a KITTI --gt (associates by timestamp)")
     p.add_argument("--align", choices=(*ALIGN_MODES, *ALIGN_ALIASES), default="none",
                    help="alignment for the evaluation with --gt (default none; see xvo evaluate --help)")
-    p.add_argument("--batch", type=int, default=8)
-    p.add_argument("--device", default="auto")
-    p.add_argument("--no-plot", action="store_true")
-    p.add_argument("--plot-format", choices=("png", "pdf", "svg"), default="png")
+    p.add_argument("--batch", type=int, default=8, help="frame pairs per forward pass (default 8)")
+    p.add_argument("--device", default="auto", help="auto (default: a GPU when there is one), cpu, cuda or cuda:N")
+    p.add_argument("--no-plot", action="store_true", help="do not draw NAME.png (nor the evaluation figures)")
+    p.add_argument("--plot-format", choices=("png", "pdf", "svg"), default="png",
+                   help="file format of the figures (default png)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
@@ -88,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     if args.glob and (src.is_file() or _is_dataset_root(src) or _is_sequence_folder(src)):
         raise InputError("--glob filters the files of an image folder", src)
 
-    from ..train.trainer import resolve_device
+    from ..device import resolve_device
     from ._model import load_model_checked
 
     model = load_model_checked(args.model, resolve_device(args.device))  # a bad checkpoint fails first
@@ -144,7 +146,7 @@ def _predict_checked(model, args: argparse.Namespace, name: str, frames, n: int,
     from ..train.label import torch_linalg_error
 
     try:
-        pred = predict_frames(model, frames, batch_size=args.batch, progress=True, total=n, times=times)
+        pred = predict_frames(model, frames, batch_size=args.batch, progress=not args.quiet, total=n, times=times)
     except (np.linalg.LinAlgError, torch_linalg_error()) as e:
         raise InputError(f"the model gives non-finite outputs on {name} ({type(e).__name__}); "
                          "check the checkpoint's weights", args.model) from None

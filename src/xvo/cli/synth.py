@@ -18,7 +18,7 @@ def register(subparsers) -> None:
     p.add_argument("--frames", type=int, default=None,
                    help="frames per sequence (required without --trajectory; with it: the first F poses)")
     p.add_argument("--scale", type=float, default=0.25, help="resolution scale of the preset (default 0.25)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the worlds and drives (default 0; same seed, same data)")
     p.add_argument("--out", required=True, help="dataset root to write (sequences/, poses/)")
     p.add_argument("--trajectory", default=None,
                    help="KITTI/TUM trajectory file, or a folder of them, to drive along (written back exactly)")
@@ -26,8 +26,10 @@ def register(subparsers) -> None:
     p.add_argument("--no-sensor", action="store_true", help="no sensor effects (noise, blur, exposure, ...)")
     p.add_argument("--no-audio", action="store_true", help="do not write audio.wav")
     p.add_argument("--exact", action="store_true", help="also write float32 .npy depth and flow")
-    p.add_argument("--time-of-day", choices=("day", "dusk", "night"), default=None)
-    p.add_argument("--weather", choices=("clear", "overcast", "rain", "fog"), default=None)
+    p.add_argument("--time-of-day", choices=("day", "dusk", "night"), default=None,
+                   help="lighting of every sequence (default: drawn per sequence from the preset's mix)")
+    p.add_argument("--weather", choices=("clear", "overcast", "rain", "fog"), default=None,
+                   help="weather of every sequence (default: drawn per sequence from the preset's mix)")
     p.add_argument("--workers", type=int, default=1,
                    help="sequences rendered in parallel processes (default 1; up to the CPU cores)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

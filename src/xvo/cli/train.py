@@ -14,7 +14,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--config", help="experiment YAML (see configs/)")
     p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides, e.g. optim.lr=5e-4 epochs=3")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--out", help="run folder (default: the config's out, else runs/<name>); the same as out=DIR")
+    p.add_argument("--quiet", "--no-progress", dest="quiet", action="store_true",
+                   help="no progress bar (--no-progress: its older spelling)")
     p.set_defaults(func=run)
 
 
@@ -22,11 +24,14 @@ def run(args: argparse.Namespace) -> int:
     import os
 
     from ..config import load_config
+    from ..fileio import check_out_dir
     from ..train.config import TrainConfig
     from ..train.trainer import train
 
     cfg = load_config(TrainConfig, args.config, args.overrides)
-    result = train(cfg, progress=not args.no_progress)
+    if args.out is not None:
+        cfg.out = str(check_out_dir(args.out))
+    result = train(cfg, progress=not args.quiet)
     if os.environ.get("RANK", "0") != "0":
         return 0  # under torchrun only rank 0 reports
     epochs = f"{result.epochs} epochs" + (f" + {result.epoch_steps} steps" if result.epoch_steps else "")
