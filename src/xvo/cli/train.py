@@ -12,7 +12,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Train per a YAML experiment (configs/*.yaml). Rerunning resumes from <out>/last. "
         "Multi-GPU: torchrun --nproc-per-node N -m xvo train --config C.",
     )
-    p.add_argument("--config", help="experiment YAML (see configs/)")
+    p.add_argument("--config", help="experiment YAML file, or the name of a shipped one (e.g. teacher_kitti; "
+                   "see configs/)")
     p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides, e.g. optim.lr=5e-4 epochs=3")
     p.add_argument("--out", help="run folder (default: the config's out, else runs/<name>); the same as out=DIR")
     p.add_argument("--quiet", "--no-progress", dest="quiet", action="store_true",
@@ -25,10 +26,10 @@ def run(args: argparse.Namespace) -> int:
 
     from ..config import load_config
     from ..fileio import check_out_dir
-    from ..train.config import TrainConfig
+    from ..train.config import TrainConfig, experiment_path
     from ..train.trainer import train
 
-    cfg = load_config(TrainConfig, args.config, args.overrides)
+    cfg = load_config(TrainConfig, experiment_path(args.config) if args.config else None, args.overrides)
     if args.out is not None:
         cfg.out = str(check_out_dir(args.out))
     result = train(cfg, progress=not args.quiet)

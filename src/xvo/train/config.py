@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal
 
 from ..data.augment import AugmentConfig
@@ -135,3 +136,26 @@ class PretrainConfig:
     time_budget_s: float | None = None
     coarse_weight: float = 1.0
     """Weight of the coarse levels' EPE (1/64 ... 1/8, the mean over levels) in the loss."""
+
+
+SHIPPED_CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+"""The experiments shipped with xvo (``xvo/configs``: in a checkout, a link to the repository's ``configs/``)."""
+
+
+def experiment_path(name: str | Path) -> Path:
+    """The YAML file of ``xvo train --config NAME``: ``name`` itself when it is a file or a path,
+    else the shipped experiment of that name (``teacher_kitti`` -> ``xvo/configs/teacher_kitti.yaml``).
+
+    >>> experiment_path("teacher_kitti").name
+    'teacher_kitti.yaml'
+    >>> experiment_path("runs/x/config.yaml").as_posix()
+    'runs/x/config.yaml'
+    """
+    path = Path(name)
+    if path.is_file() or path.suffix in (".yaml", ".yml") or len(path.parts) != 1:
+        return path  # a path: a missing one is reported by the reader, naming it
+    shipped = SHIPPED_CONFIGS / f"{path}.yaml"
+    if shipped.is_file():
+        return shipped
+    names = sorted(p.stem for p in SHIPPED_CONFIGS.glob("*.yaml"))
+    raise InputError(f"no such config file, nor a shipped config of that name (shipped: {', '.join(names)})", path)
