@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Literal
 
 from ..config import apply_overrides, from_dict, load_config
+from ..constants import RHO
 from ..errors import InputError
 
 AUX_TASKS = ("audio", "seg", "flow", "depth")
@@ -112,7 +113,7 @@ class LossConfig:
     vo_reduction: Literal["mean", "sum"] = "mean"
     """``mean`` averages the six squared errors (released code); ``sum`` is the paper's norm."""
     lambda_u: float = 0.1
-    rho: float = 1.025
+    rho: float = RHO
     lambda_a: float = 0.01
     lambda_s: float = 0.01
     lambda_f: float = 0.01
