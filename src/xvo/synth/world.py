@@ -22,7 +22,7 @@ import numpy as np
 from .paths import CARRIAGEWAY, LANES, PARKING, SIDEWALK, CameraPath, Road
 
 BOX, CYLINDER, SPHERE = 0, 1, 2
-# Materials (see render.shade).
+# Materials (see materials.MATERIALS).
 (M_FACADE, M_CAR, M_GLASS, M_TYRE, M_SKIN, M_SHIRT, M_TROUSERS, M_POLE, M_LAMP, M_TRUNK,
  M_FOLIAGE, M_BUS) = range(1, 13)
 CLASS_STATIC, CLASS_VEHICLE, CLASS_PEDESTRIAN = 0, 1, 2
