@@ -127,6 +127,34 @@ def read_json(path: str | Path, what: str = "JSON file", expect: type | None = N
     return obj
 
 
+def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
+    """The JSON objects of ``path``, one a line (a run's ``log.jsonl``).
+
+    A line that is not a JSON object is skipped (a torn last line: a run killed while writing
+    it; a blank line); undecodable bytes read as U+FFFD. A missing file holds no records.
+
+    >>> import tempfile, pathlib
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "log.jsonl"
+    >>> _ = p.write_text('{"step": 1}\\n[2]\\n\\n{"step": 2, "lo')
+    >>> read_jsonl(p)
+    [{'step': 1}]
+    >>> read_jsonl(p.with_name("missing.jsonl"))
+    []
+    """
+    path = Path(path)
+    if not path.is_file():
+        return []
+    records = []
+    for line in path.read_text(errors="replace").splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(rec, dict):
+            records.append(rec)
+    return records
+
+
 def _json_type(obj: Any) -> str:
     return {dict: "an object", list: "an array", str: "a string", bool: "a boolean", type(None): "null",
             int: "a number", float: "a number"}.get(type(obj), type(obj).__name__)

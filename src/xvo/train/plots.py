@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
-from ..fileio import atomic_path
+from ..fileio import atomic_path, read_jsonl
 
 
 def plot_training_log(log: str | Path, out: str | Path) -> Path | None:
@@ -16,7 +15,7 @@ def plot_training_log(log: str | Path, out: str | Path) -> Path | None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    records = _records(Path(log))
+    records = [r for r in read_jsonl(log) if isinstance(r.get("step"), int | float)]  # a torn line is skipped
     train = [r for r in records if "loss/total" in r]
     val = [r for r in records if any(k.startswith("val/") for k in r)]
     if not train:
@@ -50,17 +49,4 @@ def plot_training_log(log: str | Path, out: str | Path) -> Path | None:
     out = Path(out)
     with atomic_path(out) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
-    return out
-
-
-def _records(log: Path) -> list[dict]:
-    """The JSON records of ``log``; a torn line (a run killed while writing it) is skipped."""
-    out = []
-    for line in log.read_text(errors="replace").splitlines():
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(rec, dict) and isinstance(rec.get("step"), int | float):
-            out.append(rec)
     return out
