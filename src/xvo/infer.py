@@ -137,8 +137,8 @@ def image_folder_frames(folder: str | Path, glob: str | None = None) -> list[Pat
     if len(kinds) > 1:
         desc = "; ".join(f"{len(v)} x {k[0]!r} ({k[1]}x{k[2]} {k[3]}, e.g. {v[0].name})" for k, v in kinds.items())
         example = next(iter(kinds))[0].replace("#", "*")
-        raise InputError(f"the folder mixes {len(kinds)} kinds of images: {desc}; choose one with --glob "
-                         f"(e.g. --glob '{example}')", folder)
+        raise InputError(f"the folder mixes {len(kinds)} kinds of images: {desc}; choose one with a glob pattern "
+                         f"(glob=, or --glob on the command line, e.g. '{example}')", folder)
     return files
 
 
@@ -157,7 +157,7 @@ def folder_times(folder: str | Path, files: list[Path], fps: float | None = None
     n = len(files)
     if fps is not None:
         if not fps > 0:
-            raise InputError(f"--fps must be > 0, got {fps}")
+            raise InputError(f"fps (--fps) must be > 0, got {fps}")
         return np.arange(n) / float(fps), f"{fps:g} fps"
     folder = Path(folder)
     for cand in (folder / "times.txt", folder.parent / "times.txt"):

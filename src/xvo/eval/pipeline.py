@@ -453,7 +453,7 @@ def method_names(preds: Sequence[Source], names: Sequence[str] | None = None) ->
                  for i, p in enumerate(preds)]
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
-        raise InputError(f"method name {', '.join(dup)} given twice: name the predictions apart (--names ...)")
+        raise InputError(f"method name {', '.join(dup)} given twice: name the predictions apart (names=, or --names on the command line)")
     return names
 
 
