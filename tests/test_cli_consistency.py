@@ -10,8 +10,8 @@ import pytest
 
 from xvo.cli import build_parser, main
 
-# Commands that draw a progress bar. (xvo demo draws some too, but its pipeline has no switch yet.)
-PROGRESS = ["train", "run", "label", "synth", "ingest", "pretrain-encoder", "convert nuscenes", "convert argoverse2"]
+# Commands that draw a progress bar.
+PROGRESS = ["train", "run", "label", "synth", "ingest", "pretrain-encoder", "convert nuscenes", "convert argoverse2", "demo"]
 # Commands that write files, all into --out. (xvo label writes DATA/pseudo/, where training reads it.)
 WRITES = ["train", "run", "synth", "ingest", "pretrain-encoder", "evaluate", "export", "demo",
           "convert kitti", "convert nuscenes", "convert argoverse2"]

@@ -135,7 +135,7 @@ def test_issue9_quick_demo_reads_motion_from_pixels(tmp_path):
 
     The issue's target (< 0.5x translation, < 0.4x yaw) is at the edge of this size: measured
     0.50x / 0.43x at 160 steps (docs/benchmarks.md); this test holds a line it reliably reaches."""
-    s = run_demo(DemoConfig.quick(out=str(tmp_path / "demo"), device="cpu"), say=lambda *_: None)
+    s = run_demo(DemoConfig.quick(out=str(tmp_path / "demo"), device="cpu"), say=lambda *_: None, progress=False)
     m, c = s["model"], s["constant"]
     assert m["trans_err"] < 0.8 * c["trans_err"], s
     assert m["yaw_err"] < 0.6 * c["yaw_err"], s

@@ -39,6 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", default=None, help="model preset: plain-cnn (default), small or small-paper")
     p.add_argument("--seed", type=int, default=None, help=f"seed of the drives and the training (default {d.seed})")
     p.add_argument("--device", default=None, help="auto (default), cpu or cuda")
+    p.add_argument("--quiet", action="store_true", help="no progress bars (the stage lines and the verdict still print)")
     p.set_defaults(func=run)
 
 
@@ -57,5 +58,5 @@ def run(args: argparse.Namespace) -> int:
             or (cfg.budget_s is not None and cfg.budget_s <= 0)):
         raise InputError("demo needs --train-sequences >= 1, --frames >= 2, --test-frames >= 10, "
                          "--budget > 0 and --batch >= 1")
-    run_demo(cfg)
+    run_demo(cfg, progress=not args.quiet)
     return 0

@@ -202,19 +202,21 @@ def train_config_for(cfg: DemoConfig, root: Path, seqs: list[str], run: Path):
         seed=cfg.seed, device=cfg.device, log_every=10, ckpt_every=100, unc_start_step=100)
 
 
-def run_demo(cfg: DemoConfig, say=print) -> dict:
+def run_demo(cfg: DemoConfig, say=print, progress: bool = True) -> dict:
     """Render, train, predict the held-out drive, evaluate, compare with the constant baseline.
 
-    Returns (and writes to ``<out>/verdict.json``) the figures and the verdict."""
+    Returns (and writes to ``<out>/verdict.json``) the figures and the verdict; ``progress=False``
+    draws no progress bars (``say`` still reports the stages)."""
     import time
 
+    from ..device import resolve_device
     from ..eval import evaluate_detailed
     from ..eval.plots import plot_evaluation
     from ..eval.report import format_table, write_metrics
     from ..infer import predict_sequence, write_prediction
     from ..layout import read_sequence
     from ..model import XVO
-    from .trainer import resolve_device, train
+    from .trainer import train
 
     out = Path(cfg.out)
     data = out / "data"
@@ -224,8 +226,8 @@ def run_demo(cfg: DemoConfig, say=print) -> dict:
     test_jobs = procedural_jobs("test", 1, cfg.test_frames, cfg.seed + 1)
     say(f"[1/4] rendering {len(train_jobs)} training drives of {cfg.frames} frames and one held-out drive "
         f"of {cfg.test_frames} frames into {data}")
-    train_seqs = render_jobs(train_jobs, data, cfg.scale, workers=cfg.workers)
-    (test_seq,) = render_jobs(test_jobs, data, cfg.scale, workers=1)
+    train_seqs = render_jobs(train_jobs, data, cfg.scale, workers=cfg.workers, progress=progress)
+    (test_seq,) = render_jobs(test_jobs, data, cfg.scale, workers=1, progress=progress)
     times["render_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -234,7 +236,7 @@ def run_demo(cfg: DemoConfig, say=print) -> dict:
     length = f"{cfg.budget_s:.0f} s" if cfg.budget_s else f"{cfg.steps} steps"
     say(f"[2/4] training the {cfg.model} model for {length} on {len(train_seqs)} drives "
         f"({'flow-pretrained encoder, ' if cfg.model != 'plain-cnn' else ''}resumable: rerun to continue)")
-    trained = train(tcfg)
+    trained = train(tcfg, progress=progress)
     times["train_s"] = time.perf_counter() - t
     if trained.health and trained.health.get("collapse"):
         say("      the health monitor flagged a collapse (see the warning above)")
@@ -242,7 +244,7 @@ def run_demo(cfg: DemoConfig, say=print) -> dict:
     t = time.perf_counter()
     say(f"[3/4] predicting held-out drive {test_seq}")
     model = XVO.from_pretrained(trained.model_path).to(resolve_device(cfg.device)).eval()
-    pred = predict_sequence(model, data, test_seq, progress=True)
+    pred = predict_sequence(model, data, test_seq, progress=progress)
     gt = read_sequence(data, test_seq).poses
     paths = write_prediction(pred, out / "prediction", name=test_seq, gt=gt)
     times["predict_s"] = time.perf_counter() - t

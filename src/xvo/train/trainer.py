@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..device import resolve_device  # train/learning.py still imports it from here
+from ..device import resolve_device
 from ..errors import InputError
 from ..fileio import atomic_path, read_json, read_jsonl, write_json_atomic, write_text_atomic
 from .config import SplitConfig, TrainConfig
