@@ -10,7 +10,6 @@ from xvo.model.config import AudioDecoderConfig, LossConfig
 
 
 def test_loss_defaults_are_the_papers():
-    # AudioDecoderConfig.length spells 0.1 s at the layout rate out (the model layer reads no I/O module)
     assert LossConfig().rho == RHO
     assert AudioDecoderConfig().length == DEFAULT_AUDIO_LEN == AUDIO_RATE // 10
 

@@ -13,3 +13,6 @@ entropy of an isotropic matrix-Fisher with singular values 20.56, about 9 degree
 RHO = 1.025
 """Over-regularisation of log c in the rotation loss: rho > 1 caps the concentration a
 confident prediction can reach (docs/fisher.md, "The loss" and "The threshold tau_u")."""
+
+AUDIO_RATE = 44100
+"""Sample rate (Hz) of every sequence's audio.wav; a pair's window is 0.1 s of it (4,410 samples)."""

@@ -26,11 +26,11 @@ from typing import Any
 
 import numpy as np
 
+from .constants import AUDIO_RATE
 from .errors import InputError, MissingFileError
 from .fileio import atomic_path, read_json, read_text, write_json_atomic, write_text_atomic
 from .trajectory import read_kitti, write_kitti
 
-AUDIO_RATE = 44100
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
 MASK_BACKGROUND, MASK_VEHICLE, MASK_PEDESTRIAN, MASK_UNKNOWN = 0, 1, 2, 255
 DEPTH_SCALE = 256.0

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Literal
 
 from ..config import apply_overrides, from_dict, load_config
-from ..constants import RHO
+from ..constants import AUDIO_RATE, RHO
 from ..errors import InputError
 
 AUX_TASKS = ("audio", "seg", "flow", "depth")
@@ -94,7 +94,7 @@ class DenseDecoderConfig:
 
 @dataclass
 class AudioDecoderConfig:
-    length: int = 4410
+    length: int = AUDIO_RATE // 10
     """L: samples per channel of the pair window (0.1 s at 44.1 kHz)."""
     adapter: int = 128
     """Channels of the lean token adapter (1x1 conv on the 80-token sequence)."""
