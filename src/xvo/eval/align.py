@@ -33,6 +33,7 @@ from typing import Literal
 import numpy as np
 
 from ..geometry import integrate_relative
+from .metrics import affine_inverse
 
 AlignMode = Literal["none", "scale-origin", "scale-umeyama", "se3", "sim3", "step-scale"]
 ALIGN_MODES: tuple[str, ...] = ("none", "scale-origin", "scale-umeyama", "se3", "sim3", "step-scale")
@@ -93,11 +94,12 @@ def step_scale(gt: np.ndarray, pred: np.ndarray) -> np.ndarray:
     """Rescale each predicted relative translation to the ground-truth step length, re-integrate.
 
     A predicted step of zero length has no direction to scale and stays zero. Relative
-    poses use the general inverse: with rotations stored to 6-9 digits, R^T differs from
-    R^-1 by ~1e-6 and the transpose would make the re-integrated orientations drift
+    poses use the general inverse (:func:`~xvo.eval.metrics.affine_inverse`, the one the
+    metrics use): with rotations stored to 6-9 digits, R^T differs from R^-1 by ~1e-6 and
+    the transpose would make the re-integrated orientations drift
     (0.2 m over KITTI 00), whereas inv(T_i) T_{i+1} telescopes back to the input."""
-    rel_p = np.linalg.inv(pred[:-1]) @ pred[1:]
-    rel_g = np.linalg.inv(gt[:-1]) @ gt[1:]
+    rel_p = affine_inverse(pred[:-1]) @ pred[1:]
+    rel_g = affine_inverse(gt[:-1]) @ gt[1:]
     g = np.linalg.norm(rel_g[:, :3, 3], axis=1)
     p = np.linalg.norm(rel_p[:, :3, 3], axis=1)
     factor = np.divide(g, p, out=np.zeros_like(p), where=p > 0)
