@@ -128,8 +128,16 @@ def _parse_table_slowly(text: str, path: Path, ncols: int, what: str) -> np.ndar
         raise
 
 
-def _orthonormality(R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(max |R^T R - I|, det R) of rotations (N, 3, 3), elementwise (no per-matrix LAPACK call)."""
+def rotation_defects(R: np.ndarray, tol: float = ORTHONORMAL_TOL) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rotation check: (bad, err, det) of matrices (N, 3, 3), each (N,).
+
+    err = max |R^T R - I| and det = det R, elementwise (no per-matrix LAPACK call);
+    bad = err > tol or det <= 0 (not a proper rotation to the digits a file stores).
+
+    >>> bad, err, det = rotation_defects(np.stack([np.eye(3), np.diag([1.0, 1.0, -1.0])]))
+    >>> bad.tolist(), err.tolist(), det.tolist()
+    ([False, True], [0.0, 0.0], [1.0, -1.0])
+    """
     c = [R[:, :, k] for k in range(3)]  # columns (N, 3)
     err = np.zeros(len(R))
     for a in range(3):
@@ -137,12 +145,11 @@ def _orthonormality(R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             d = (c[a] * c[b]).sum(1) - (1.0 if a == b else 0.0)
             np.maximum(err, np.abs(d), out=err)
     det = (c[0] * np.cross(c[1], c[2])).sum(1)
-    return err, det
+    return (err > tol) | (det <= 0), err, det
 
 
 def _check_rotations(R: np.ndarray, path: Path, line_numbers: _LazyLines) -> None:
-    err, det = _orthonormality(R)
-    bad = (err > ORTHONORMAL_TOL) | (det <= 0)
+    bad, err, det = rotation_defects(R)
     if bad.any():
         i = int(np.argmax(bad))
         raise InputError(

@@ -50,8 +50,7 @@ import numpy as np
 
 from .. import __version__
 from ..errors import InputError
-from ..geometry import orthonormality_error
-from ..trajectory import ORTHONORMAL_TOL, Trajectory, orthonormalize, read_times, read_trajectory
+from ..trajectory import Trajectory, orthonormalize, read_times, read_trajectory, rotation_defects
 from .align import ALIGN_MODES, canonical_mode
 from .align import align as align_poses
 from .associate import MAX_DIFF_S, associate
@@ -251,9 +250,7 @@ def _poses(item: Any, seq: str, role: str) -> tuple[np.ndarray, str]:
     finite = np.isfinite(T).reshape(len(T), -1).all(1)
     if not finite.all():
         raise InputError(f"{what}: NaN or infinite value in pose {int(np.argmin(finite))}")
-    R = T[:, :3, :3]
-    det = (R[:, 0] * np.cross(R[:, 1], R[:, 2])).sum(1)
-    bad = (orthonormality_error(R) > ORTHONORMAL_TOL) | (det <= 0)
+    bad = rotation_defects(T[:, :3, :3])[0]
     if bad.any():
         raise InputError(f"{what}: rotation of pose {int(np.argmax(bad))} is not orthonormal")
     return T, what
