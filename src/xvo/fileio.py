@@ -60,6 +60,16 @@ def write_json_atomic(path: str | Path, obj: Any) -> None:
     write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
 
 
+def save_figure_atomic(fig: Any, path: str | Path, fmt: str = "png", dpi: int = 150) -> Path:
+    """Write a matplotlib ``Figure`` (already on a canvas) to ``path`` as ``fmt``, atomically.
+
+    The one way every plot is written: a killed job leaves the previous figure or none."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format=fmt, dpi=dpi)
+    return path
+
+
 # --------------------------------------------------------------------------- checked reads
 
 

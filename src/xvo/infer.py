@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .fileio import atomic_path
+from .fileio import atomic_path, save_figure_atomic
 from .geometry import integrate_relative, rebase
 from .layout import IMAGE_EXTS, read_image, read_sequence, read_times
 from .trajectory import write_kitti, write_tum
@@ -274,5 +274,4 @@ def plot_prediction(pred: TrajectoryPrediction, path: str | Path, gt: np.ndarray
             if hasattr(f, "set_useOffset"):
                 f.set_useOffset(False)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=150, format=fmt)
+    save_figure_atomic(fig, path, fmt, dpi=150)

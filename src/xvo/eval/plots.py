@@ -23,7 +23,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from ..errors import InputError
-from ..fileio import atomic_path
+from ..fileio import save_figure_atomic
 from .metrics import SegmentErrors
 from .pipeline import Comparison, Evaluation, SequenceResult
 
@@ -52,9 +52,7 @@ def _save(fig: Figure, path: Path, fmt: str) -> Path:
     if fmt not in PLOT_FORMATS:
         raise InputError(f"unknown figure format {fmt!r} (expected one of: {', '.join(PLOT_FORMATS)})")
     FigureCanvasAgg(fig)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format=fmt, dpi=150)
-    return path
+    return save_figure_atomic(fig, path, fmt, dpi=150)
 
 
 def _plain(ax) -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..fileio import atomic_path, read_jsonl
+from ..fileio import read_jsonl, save_figure_atomic
 
 
 def plot_training_log(log: str | Path, out: str | Path) -> Path | None:
@@ -46,7 +46,4 @@ def plot_training_log(log: str | Path, out: str | Path) -> Path | None:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
-    out = Path(out)
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    return out
+    return save_figure_atomic(fig, out, "png", dpi=110)
