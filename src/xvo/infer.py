@@ -20,6 +20,7 @@ import re
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -28,6 +29,9 @@ from .fileio import atomic_path, save_figure_atomic
 from .geometry import integrate_relative, rebase
 from .layout import IMAGE_EXTS, read_image, read_sequence, read_times
 from .trajectory import write_kitti, write_tum
+
+if TYPE_CHECKING:
+    from .model import XVO
 
 DEFAULT_FPS = 10.0
 """Frame rate assumed for an image folder without times.txt and without --fps."""
@@ -62,7 +66,7 @@ def _pairs(frames: Iterable[np.ndarray]) -> Iterator[tuple[np.ndarray, np.ndarra
         prev = f
 
 
-def predict_frames(model, frames: Iterable[np.ndarray], batch_size: int = 8, progress: bool = False,
+def predict_frames(model: XVO, frames: Iterable[np.ndarray], batch_size: int = 8, progress: bool = False,
                    total: int | None = None, times: np.ndarray | None = None) -> TrajectoryPrediction:
     """Predict the trajectory of a stream of uint8 (H, W, 3) RGB frames of one size."""
     from tqdm import tqdm
@@ -198,7 +202,7 @@ def sequence_frames(root: str | Path, seq: str) -> tuple[list[Path], np.ndarray]
     return [info.frame_path(i) for i in range(info.num_frames)], info.times
 
 
-def predict_sequence(model, root: str | Path, seq: str, batch_size: int = 8, progress: bool = False) -> TrajectoryPrediction:
+def predict_sequence(model: XVO, root: str | Path, seq: str, batch_size: int = 8, progress: bool = False) -> TrajectoryPrediction:
     """Predict sequence ``seq`` of a dataset in the common layout."""
     files, times = sequence_frames(root, seq)
     return predict_frames(model, read_frames(files), batch_size, progress, total=len(files), times=times)

@@ -12,7 +12,11 @@ def __getattr__(name: str):
         from . import losses
 
         return getattr(losses, name)
-    if name in ("save_model", "load_model", "load_weights"):
+    if name == "load_model":
+        from .xvo import load_model
+
+        return load_model
+    if name in ("save_model", "load_weights"):
         from . import checkpoint
 
         return getattr(checkpoint, name)

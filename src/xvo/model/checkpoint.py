@@ -18,7 +18,6 @@ import torch
 from .. import __version__
 from ..errors import InputError, MissingFileError
 from ..fileio import atomic_path, read_json, write_json_atomic
-from .config import ModelConfig, config_from_dict
 
 FORMAT = "xvo-checkpoint/1"
 HOW_TO_GET = ("train one with `xvo train` (the teacher needs only labelled data) or download the "
@@ -139,27 +138,4 @@ def check_finite_weights(state: dict[str, torch.Tensor] | torch.nn.Module, weigh
                          "this checkpoint cannot be used (retrain, or take an earlier checkpoint)", weights)
 
 
-def load_model(path: str | Path, config: ModelConfig | None = None,
-               map_location: str | torch.device = "cpu") -> torch.nn.Module:
-    """Build the model of the checkpoint's configuration and load its weights.
-
-    ``config``: the configuration the caller expects; if the checkpoint's differs, an
-    :class:`InputError` lists the differing keys.
-    """
-    from .xvo import XVO
-
-    meta = read_sidecar(path)
-    weights, sidecar = checkpoint_paths(path)
-    stored = config_from_dict(meta["config"])
-    if config is not None:
-        keys = config_diff(dataclasses.asdict(stored), dataclasses.asdict(config))
-        if keys:
-            raise InputError(f"checkpoint configuration differs from the requested one in: {', '.join(keys)}", sidecar)
-    model = XVO(stored)
-    load_weights(model, weights, map_location=map_location)
-    model.checkpoint_info = meta  # provenance and training info for callers
-    return model.to(map_location).eval()
-
-
-__all__ = ["check_finite_weights", "checkpoint_paths", "config_diff", "load_model", "load_weights", "read_sidecar",
-           "save_model"]
+__all__ = ["check_finite_weights", "checkpoint_paths", "config_diff", "load_weights", "read_sidecar", "save_model"]

@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,7 +20,9 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from .config import ModelConfig
+from ..errors import InputError
+from .checkpoint import checkpoint_paths, config_diff, load_weights, read_sidecar, save_model
+from .config import ModelConfig, config_from_dict
 from .decoders import AudioDecoder, DenseDecoder
 from .encoder import FlowEncoder
 from .heads import VOHead
@@ -197,14 +200,20 @@ class XVO(nn.Module):
         With ``config`` given, a checkpoint of another configuration is an error listing the
         differing keys.
         """
-        from .checkpoint import load_model
-
-        return load_model(path, config=config, map_location=map_location)
+        meta = read_sidecar(path)
+        weights, sidecar = checkpoint_paths(path)
+        stored = config_from_dict(meta["config"])
+        if config is not None:
+            keys = config_diff(dataclasses.asdict(stored), dataclasses.asdict(config))
+            if keys:
+                raise InputError(f"checkpoint configuration differs from the requested one in: {', '.join(keys)}",
+                                 sidecar)
+        model = cls(stored)
+        load_weights(model, weights, map_location=map_location)
+        return model.to(map_location).eval()
 
     def save(self, path: str | Path, training: dict[str, Any] | None = None) -> Path:
         """Write ``path`` (.safetensors) and its ``.json`` sidecar atomically; returns the weights path."""
-        from .checkpoint import save_model
-
         return save_model(self, path, training=training)
 
     def parameter_counts(self) -> dict[str, int]:
@@ -246,4 +255,10 @@ def _resize(frames: np.ndarray, h: int, w: int) -> np.ndarray:
     return np.stack([cv2.resize(f, (w, h), interpolation=interp) for f in frames])
 
 
-__all__ = ["PairPrediction", "XVO", "XVOOutput"]
+def load_model(path: str | Path, config: ModelConfig | None = None,
+               map_location: str | torch.device = "cpu") -> XVO:
+    """:meth:`XVO.from_pretrained` as a function: the checkpoint's model, weights loaded, in eval mode."""
+    return XVO.from_pretrained(path, config=config, map_location=map_location)
+
+
+__all__ = ["PairPrediction", "XVO", "XVOOutput", "load_model"]

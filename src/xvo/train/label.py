@@ -24,12 +24,15 @@ import hashlib
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
 from ..errors import InputError
 from ..fileio import read_json, write_json_atomic
+
+if TYPE_CHECKING:
+    from ..model import XVO
 
 
 def teacher_fingerprint(weights: str | Path) -> str:
@@ -60,7 +63,7 @@ class LabelSummary:
         return self.kept / self.pairs if self.pairs else 0.0
 
 
-def pseudo_label(model, root: str | Path, seqs: list[str] | None = None, rule: Literal["entropy", "fraction"] = "entropy",
+def pseudo_label(model: XVO, root: str | Path, seqs: list[str] | None = None, rule: Literal["entropy", "fraction"] = "entropy",
                  tau: float | None = None, fraction: float = 0.3, batch_size: int = 8, teacher_id: str = "",
                  progress: bool = True, teacher_source: str = "") -> LabelSummary:
     """Label every pair of ``root``'s sequences with ``model`` and apply the filter.

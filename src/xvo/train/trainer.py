@@ -34,7 +34,7 @@ import time
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -45,6 +45,9 @@ from ..fileio import atomic_path, read_json, read_jsonl, write_json_atomic, writ
 from .config import SplitConfig, TrainConfig
 from .monitor import HealthMonitor
 from .targets import loss_targets, model_input
+
+if TYPE_CHECKING:
+    from ..model import XVO
 
 
 @dataclass
@@ -74,13 +77,13 @@ def _dist_env() -> tuple[int, int, int]:
     return world, rank, local
 
 
-def build_model(cfg: TrainConfig):
+def build_model(cfg: TrainConfig) -> XVO:
     from ..model import XVO, model_config
 
     return XVO(model_config(cfg.model, aux=cfg.aux, overrides=cfg.model_overrides))
 
 
-def load_init(model, path: str | Path) -> list[str]:
+def load_init(model: XVO, path: str | Path) -> list[str]:
     """Load a checkpoint into ``model``, allowing only decoders the checkpoint lacks (a teacher
     initialising a student). Returns the names of the freshly initialised tensors."""
     from safetensors import safe_open
@@ -228,7 +231,7 @@ def pose_statistics(ds) -> tuple[np.ndarray, np.ndarray]:
 STD_FLOOR = np.array([0.01, 0.01, 0.01, 0.01, 0.01, 0.01])
 
 
-def _set_pose_statistics(model, ds, flip: float) -> None:
+def _set_pose_statistics(model: XVO, ds, flip: float) -> None:
     mean, std = pose_statistics(ds)
     std = np.maximum(std, STD_FLOOR)
     if flip:  # mirrored pairs negate tx, yaw and roll: their mean tends to 0
@@ -239,7 +242,7 @@ def _set_pose_statistics(model, ds, flip: float) -> None:
     model.head.set_pose_statistics(torch.from_numpy(mean), torch.from_numpy(std))
 
 
-def load_encoder_init(model, spec: str) -> Path:
+def load_encoder_init(model: XVO, spec: str) -> Path:
     """Load flow-encoder weights (``builtin`` or a file of ``xvo pretrain-encoder``) into ``model``."""
     from .pretrain import builtin_encoder_path, load_encoder
 
@@ -283,7 +286,7 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _save(model, optim, run: Path, epoch: int, step_in_epoch: int, global_step: int, cfg: TrainConfig,
+def _save(model: XVO, optim, run: Path, epoch: int, step_in_epoch: int, global_step: int, cfg: TrainConfig,
           trained_s: float = 0.0, world: int = 1) -> Path:
     """Write the resume point atomically as a whole: weights and optimiser state go into a fresh
     folder whose manifest (written last) holds the step, the configuration and every file's
@@ -523,7 +526,7 @@ class _Start:
     trained_s: float = 0.0
 
 
-def _restore(cfg: TrainConfig, proc: _Process, run: Path, model, ds) -> tuple[torch.optim.Optimizer, _Start]:
+def _restore(cfg: TrainConfig, proc: _Process, run: Path, model: XVO, ds) -> tuple[torch.optim.Optimizer, _Start]:
     """Resume from the run's resume point (weights, optimiser state, counters) or start afresh
     (``init`` / ``init_encoder``, the pose statistics); freeze, move to the device and build the
     optimiser. A resume whose configuration changes the run is refused unless ``resume: force``."""
@@ -577,7 +580,7 @@ class _Loop:
     progress bar, the logger and the health monitor. :meth:`run_epochs` trains,
     :meth:`finish` saves the final model and returns the :class:`TrainResult`."""
 
-    def __init__(self, cfg: TrainConfig, proc: _Process, run: Path, model, optim: torch.optim.Optimizer, ds,
+    def __init__(self, cfg: TrainConfig, proc: _Process, run: Path, model: XVO, optim: torch.optim.Optimizer, ds,
                  start: _Start, progress: bool):
         from tqdm import tqdm
 
@@ -820,7 +823,7 @@ def _float_output(out):
 
 
 @torch.no_grad()
-def validate(model, splits: list[SplitConfig], run: Path, epoch: int, logger: _Logger | None = None,
+def validate(model: XVO, splits: list[SplitConfig], run: Path, epoch: int, logger: _Logger | None = None,
              step: int = 0) -> dict[str, Any]:
     """Predict every validation sequence, evaluate it against its ground truth (no alignment)."""
     from ..eval import evaluate
