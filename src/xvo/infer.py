@@ -25,8 +25,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .errors import InputError
-from .fileio import atomic_path, save_figure_atomic
-from .geometry import integrate_relative, rebase
+from .fileio import atomic_path
+from .geometry import integrate_relative
 from .layout import IMAGE_EXTS, read_image, read_sequence, read_times
 from .trajectory import write_kitti, write_tum
 
@@ -227,55 +227,17 @@ def write_prediction(pred: TrajectoryPrediction, out_dir: str | Path, name: str 
         tmp.write_text("\n".join(rows) + "\n")
     if plot:
         paths["plot"] = out / f"{name}.{plot_format}"
+        from .eval.plots import plot_prediction
+
         plot_prediction(pred, paths["plot"], gt=gt, title=name, fmt=plot_format)
     return paths
 
 
-def plot_prediction(pred: TrajectoryPrediction, path: str | Path, gt: np.ndarray | None = None, title: str = "",
-                    fmt: str = "png") -> None:
-    """Top-down path (x-z: the camera's y axis is up) coloured by entropy, and entropy and step
-    length against frame. Tick labels and the colour bar use plain numbers, never an offset."""
-    # a Figure on its own Agg canvas, not pyplot: a notebook's backend and figures stay as they are
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-    from matplotlib.ticker import ScalarFormatter
+def __getattr__(name: str):
+    # plot_prediction lives with the other plots (xvo.eval.plots); imported on first use, so
+    # ``import xvo.infer`` stays free of matplotlib and ``from xvo.infer import plot_prediction`` works
+    if name == "plot_prediction":
+        from .eval.plots import plot_prediction
 
-    if fmt not in ("png", "pdf", "svg"):
-        raise InputError(f"unknown figure format {fmt!r} (expected png, pdf or svg)")
-
-    fig = Figure(figsize=(12, 5))
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.2, 1]})
-    ax = axes[0]
-    p = pred.poses[:, :3, 3]
-    if gt is not None:
-        g = rebase(gt)[:, :3, 3]  # the prediction starts at the identity
-        ax.plot(g[:, 0], g[:, 2], "k--", lw=1.2, label="ground truth")
-    ax.plot(p[:, 0], p[:, 2], color="0.6", lw=0.8)
-    sc = ax.scatter(p[1:, 0], p[1:, 2], c=pred.entropy, s=8, cmap="viridis_r", label="prediction")
-    cbar = fig.colorbar(sc, ax=ax, label="rotation entropy (nats)")
-    plain = ScalarFormatter(useOffset=False)
-    plain.set_scientific(False)
-    cbar.formatter = plain
-    cbar.update_ticks()
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("z (m)")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.legend(loc="best")
-    ax.set_title(title or "trajectory")
-    ax2 = axes[1]
-    k = np.arange(1, len(pred))
-    ax2.plot(k, pred.entropy, label="entropy (nats)")
-    ax2.set_xlabel("frame")
-    ax2.set_ylabel("entropy (nats)")
-    ax3 = ax2.twinx()
-    ax3.plot(k, np.linalg.norm(pred.relative[:, :3, 3], axis=1), color="tab:orange", lw=0.8)
-    ax3.set_ylabel("step length (m)", color="tab:orange")
-    ax2.set_title("uncertainty and speed")
-    for a in (ax, ax2, ax3):
-        for axis in (a.xaxis, a.yaxis):
-            f = axis.get_major_formatter()
-            if hasattr(f, "set_useOffset"):
-                f.set_useOffset(False)
-    fig.tight_layout()
-    save_figure_atomic(fig, path, fmt, dpi=150)
+        return plot_prediction
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -8,6 +8,9 @@ One method (:class:`Evaluation`) or several overlaid (:class:`Comparison`):
 - ``summary.<fmt>``: t_rel, r_rel and ATE RMSE per sequence (a bar per method), and the
   pooled errors against segment length.
 
+:func:`plot_prediction` draws what ``xvo run`` predicted (no ground truth needed): the path
+coloured by rotation entropy, and entropy and step length against frame.
+
 The top-down view leaves out the camera's up axis: y for KITTI cameras (x right, y down,
 z forward), so the view is x-z; pass ``up="z"`` for z-up worlds. It does not guess from
 the data: a straight path has no "flattest" axis. Formats: png (150 dpi), pdf, svg.
@@ -17,6 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -24,8 +28,12 @@ from matplotlib.figure import Figure
 
 from ..errors import InputError
 from ..fileio import save_figure_atomic
+from ..geometry import rebase
 from .metrics import SegmentErrors
 from .pipeline import Comparison, Evaluation, SequenceResult
+
+if TYPE_CHECKING:
+    from ..infer import TrajectoryPrediction
 
 _AXES = "xyz"
 PLOT_FORMATS: tuple[str, ...] = ("png", "pdf", "svg")
@@ -227,3 +235,50 @@ def plot_comparison(
                              fmt, up) for s in seqs]
     written.append(plot_summary(out / f"summary.{fmt}", comparison, fmt))
     return written
+
+
+def plot_prediction(pred: TrajectoryPrediction, path: str | Path, gt: np.ndarray | None = None, title: str = "",
+                    fmt: str = "png") -> None:
+    """Top-down path (x-z: the camera's y axis is up) coloured by entropy, and entropy and step
+    length against frame. Tick labels and the colour bar use plain numbers, never an offset."""
+    from matplotlib.ticker import ScalarFormatter
+
+    if fmt not in ("png", "pdf", "svg"):
+        raise InputError(f"unknown figure format {fmt!r} (expected png, pdf or svg)")
+
+    fig = Figure(figsize=(12, 5))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.2, 1]})
+    ax = axes[0]
+    p = pred.poses[:, :3, 3]
+    if gt is not None:
+        g = rebase(gt)[:, :3, 3]  # the prediction starts at the identity
+        ax.plot(g[:, 0], g[:, 2], "k--", lw=1.2, label="ground truth")
+    ax.plot(p[:, 0], p[:, 2], color="0.6", lw=0.8)
+    sc = ax.scatter(p[1:, 0], p[1:, 2], c=pred.entropy, s=8, cmap="viridis_r", label="prediction")
+    cbar = fig.colorbar(sc, ax=ax, label="rotation entropy (nats)")
+    plain = ScalarFormatter(useOffset=False)
+    plain.set_scientific(False)
+    cbar.formatter = plain
+    cbar.update_ticks()
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("z (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(loc="best")
+    ax.set_title(title or "trajectory")
+    ax2 = axes[1]
+    k = np.arange(1, len(pred))
+    ax2.plot(k, pred.entropy, label="entropy (nats)")
+    ax2.set_xlabel("frame")
+    ax2.set_ylabel("entropy (nats)")
+    ax3 = ax2.twinx()
+    ax3.plot(k, np.linalg.norm(pred.relative[:, :3, 3], axis=1), color="tab:orange", lw=0.8)
+    ax3.set_ylabel("step length (m)", color="tab:orange")
+    ax2.set_title("uncertainty and speed")
+    for a in (ax, ax2, ax3):
+        for axis in (a.xaxis, a.yaxis):
+            f = axis.get_major_formatter()
+            if hasattr(f, "set_useOffset"):
+                f.set_useOffset(False)
+    fig.tight_layout()
+    save_figure_atomic(fig, path, fmt, dpi=150)
