@@ -133,8 +133,8 @@ def test_issue9_quick_demo_reads_motion_from_pixels(tmp_path):
     trainer, data loader, inference and evaluation) beats the constant-motion baseline on a
     held-out drive. A model that ignores its input scores ~1.0x the baseline on both figures.
 
-    The issue's target (< 0.5x translation, < 0.4x yaw) is at the edge of this size: measured
-    0.50x / 0.43x at 160 steps (docs/benchmarks.md); this test holds a line it reliably reaches."""
+    The issue's target (< 0.5x translation, < 0.4x yaw) is beyond this size: measured 0.63x /
+    0.56x (200 steps: 0.47x / 0.53x; docs/benchmarks.md); this test holds a line it reaches."""
     s = run_demo(DemoConfig.quick(out=str(tmp_path / "demo"), device="cpu"), say=lambda *_: None, progress=False)
     m, c = s["model"], s["constant"]
     assert m["trans_err"] < 0.8 * c["trans_err"], s
