@@ -175,3 +175,13 @@ def test_torchrun_two_processes_on_cpu(tiny_dataset, tmp_path):
     steps = [r["step"] for r in _log(tmp_path / "run") if "loss/total" in r]
     assert steps == [1, 2, 3, 4, 5, 6]
     assert XVO.from_pretrained(tmp_path / "run" / "model.safetensors").config.input_size == (48, 80)
+
+
+def test_missing_dataset_leaves_no_empty_run_folder(tmp_path):
+    """Regression (issue 13 review): train() made runs/<name>/ before checking the data."""
+    from xvo.errors import MissingFileError
+
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(MissingFileError, match="not a dataset root"):
+        train(_cfg(tmp_path / "empty", tmp_path / "run", max_steps=1), progress=False)
+    assert not (tmp_path / "run").exists()

@@ -459,8 +459,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
     model."""
     proc = _init_process(cfg)
     run = Path(cfg.run_dir)
-    run.mkdir(parents=True, exist_ok=True)
     model, ds = _build(cfg)
+    run.mkdir(parents=True, exist_ok=True)  # after the data checks: a bad dataset leaves no empty run folder
     optim, start = _restore(cfg, proc, run, model, ds)
     if proc.main:  # only now: a refused or failed resume leaves the run's record as it was
         _record_start(cfg, run, start.global_step)
