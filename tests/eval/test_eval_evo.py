@@ -1,7 +1,7 @@
 """Agreement with evo (``evo_ape`` / ``evo_rpe``, same settings) on ORB-SLAM2 KITTI 00, to 1e-4.
 
-evo is not a dependency of xvo: this module skips where it is not installed
-(``pip install evo``), and where ../shared/data is absent."""
+evo is not a dependency of xvo, only of its ``dev`` extra (so CI runs this module); it skips
+where evo is not installed (``pip install evo``) and where ../shared/data is absent."""
 
 from __future__ import annotations
 
