@@ -161,7 +161,7 @@ class Stage1(nn.Module):
         init_msra(self.context)
         layers[-1].weight.data.mul_(0.1)
 
-    def forward(self, im1: torch.Tensor, im2: torch.Tensor, level_flows: list | None = None):
+    def forward(self, im1: torch.Tensor, im2: torch.Tensor, level_flows: list[torch.Tensor] | None = None):
         """Frames (B, 3, H, W) -> (pyramids of both frames, flow at 1/4 (B, 2, H/4, W/4), mask logits
         (B, 1, H/4, W/4), the 1/4 estimator's dense features (B, dense_out, H/4, W/4)).
 
@@ -258,7 +258,7 @@ class FlowEncoder(nn.Module):
         else:
             self.out_channels = self.stage1.estimators[-1].out_channels + 3
 
-    def forward(self, pair: torch.Tensor, level_flows: list | None = None) -> torch.Tensor:
+    def forward(self, pair: torch.Tensor, level_flows: list[torch.Tensor] | None = None) -> torch.Tensor:
         """(B, 6, H, W) -> the encoder map; ``level_flows`` receives stage 1's per-level flows."""
         im1, im2 = pair[:, :3], pair[:, 3:]
         p1, p2, flow, mask, feats = self.stage1(im1, im2, level_flows)

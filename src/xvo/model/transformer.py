@@ -2,8 +2,8 @@
 
 - :class:`TokenEncoder` (``kind: vit``, the paper): patch embedding, learned positions,
   pre-norm self-attention blocks, final LayerNorm, no class token.
-- :class:`ConvTokenEncoder` (``kind: conv``): 3x3 conv + BatchNorm + ReLU blocks, average-pooled
-  over each patch to the token grid.
+- :class:`ConvTokenEncoder` (``kind: conv``): 3x3 conv + BatchNorm + ReLU blocks (stride-2
+  stages while the patch halves evenly), then average pooling of what is left of the patch.
   BatchNorm removes what all pairs share and keeps what differs: it learns pose on a CPU
   budget where the ViT path, from the same flow-pretrained encoder, stays at the mean step.
 """

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 
 from ..errors import InputError
 from .config import PretrainConfig  # torch-free, so `xvo --help` does not import torch
@@ -75,9 +76,9 @@ def load_encoder(model, path: str | Path) -> None:
     enc = {k[len("encoder."):]: v for k, v in tensors.items() if k.startswith("encoder.")}
     own = model.encoder.state_dict()
     # A two-stage model may start from a one-stage file: its stage 2 keeps its initialisation.
-    fresh = [k for k in own if k.startswith("stage2.") and k not in enc] if not any(
-        k.startswith("stage2.") for k in enc) else []
-    missing = sorted(set(own) - set(enc) - set(fresh))
+    one_stage_file = not any(k.startswith("stage2.") for k in enc)
+    fresh = {k for k in own if k.startswith("stage2.")} if one_stage_file else set()
+    missing = sorted(set(own) - set(enc) - fresh)
     bad = sorted(k for k in own if k in enc and tuple(enc[k].shape) != tuple(own[k].shape))
     if missing or bad:
         detail = (f"missing {missing[:5]}{' ...' if len(missing) > 5 else ''}; " if missing else "") + \
@@ -87,7 +88,7 @@ def load_encoder(model, path: str | Path) -> None:
     model.encoder.load_state_dict({k: v for k, v in enc.items() if k in own}, strict=not fresh)
 
 
-def flow_outputs(encoder, pair: torch.Tensor, level_flows: list | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def flow_outputs(encoder, pair: torch.Tensor, level_flows: list[torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """(B, 6, H, W) -> stage-1 flow and stage-1 + stage-2 flow, each (B, 2, H/4, W/4).
 
     The encoder map ends with [..., stage-2 residual flow, stage-1 flow] (2 channels each); a
@@ -111,8 +112,6 @@ def pyramid_epe(flows: list[torch.Tensor], label: torch.Tensor, valid: torch.Ten
     level's pixels (PWC-Net's multi-scale loss, each level in its own pixels): without it the
     coarse levels learn only through the fine one, and the coarse-to-fine search starts from
     noise."""
-    import torch.nn.functional as F
-
     v = valid[:, None].to(label.dtype)
     total = label.new_zeros(())
     for f in flows:
