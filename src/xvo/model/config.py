@@ -44,6 +44,15 @@ class EncoderConfig:
     stages: int = 2
     """2: MaskFlownet (the paper). 1: MaskFlownet-S, the first stage alone: the map is the 1/4
     flow estimator's dense features and the refined stage-1 flow (30 % cheaper; ``small``)."""
+    variant: Literal["xvo", "maskflownet"] = "xvo"
+    """``xvo``: this project's encoder (flows in pixels of their level, (dx, dy), warping by
+    grid sampling, a stage 2 that refines on the warped frame). ``maskflownet``: the function
+    of the authors' released encoder, so that their checkpoints import exactly (deformable
+    warping, MaskFlownet's up-sampling and flow units, the released stage 2 and its quirks;
+    docs/model.md, "Released checkpoints"). Needs ``stages: 2``."""
+    flow_scale: float = 20.0
+    """``maskflownet`` only: a flow value f means f * flow_scale / stride pixels of its level
+    (MaskFlownet's 20 x flow_multiplier; the KITTI weights use multiplier 1)."""
 
 
 @dataclass
@@ -60,6 +69,8 @@ class TransformerConfig:
     heads: int = 4
     mlp: int = 1024
     dropout: float = 0.0
+    norm_eps: float = 1e-5
+    """Epsilon of the blocks' and the final LayerNorms (the released timm ViT uses 1e-6)."""
 
 
 @dataclass
@@ -176,6 +187,10 @@ class ModelConfig:
             raise InputError(f"model.encoder.stages: 1 or 2, got {self.encoder.stages}")
         if len(self.encoder.pyramid) != 6:
             raise InputError(f"model.encoder.pyramid: expected 6 levels, got {self.encoder.pyramid}")
+        if self.encoder.variant not in ("xvo", "maskflownet"):
+            raise InputError(f"model.encoder.variant: 'xvo' or 'maskflownet', got {self.encoder.variant!r}")
+        if self.encoder.variant == "maskflownet" and self.encoder.stages != 2:
+            raise InputError("model.encoder.variant: maskflownet is the released two-stage encoder; it needs stages: 2")
         if self.architecture == "plain-cnn":  # no encoder map, tokens or decoders to fit
             if self.aux:
                 raise InputError("model.aux: the plain-cnn peer has no auxiliary decoders")
@@ -234,6 +249,15 @@ def _small_paper() -> ModelConfig:
     return cfg
 
 
+def _released() -> ModelConfig:
+    """The authors' released teacher, function for function: ``xvo import xvo-official`` writes it."""
+    cfg = _paper()
+    cfg.name = "released"
+    cfg.encoder.variant = "maskflownet"
+    cfg.transformer.norm_eps = 1e-6
+    return cfg
+
+
 def _plain_cnn() -> ModelConfig:
     cfg = _small()  # input size and (unused) token grid of ``small``
     cfg.name, cfg.architecture = "plain-cnn", "plain-cnn"
@@ -241,7 +265,8 @@ def _plain_cnn() -> ModelConfig:
     return cfg
 
 
-PRESETS = {"paper": _paper, "small": _small, "small-paper": _small_paper, "plain-cnn": _plain_cnn}
+PRESETS = {"paper": _paper, "released": _released, "small": _small, "small-paper": _small_paper,
+           "plain-cnn": _plain_cnn}
 
 
 def model_config(

@@ -80,7 +80,7 @@ class Pyramid(nn.Module):
 class DenseEstimator(nn.Module):
     """DenseNet-style block: every conv sees the concatenation of the input and all previous outputs."""
 
-    def __init__(self, cin: int, growth: list[int]):
+    def __init__(self, cin: int, growth: list[int], mask: bool = True):
         super().__init__()
         self.convs = nn.ModuleList()
         c = cin
@@ -89,16 +89,18 @@ class DenseEstimator(nn.Module):
             c += g
         self.out_channels = c
         self.flow = nn.Conv2d(c, 2, 3, padding=1)
-        self.mask = nn.Conv2d(c, 1, 3, padding=1)
+        self.mask = nn.Conv2d(c, 1, 3, padding=1) if mask else None
         init_msra(self)
         for head in (self.flow, self.mask):  # start from ~zero flow and an open (0.5) mask
-            head.weight.data.mul_(0.1)
+            if head is not None:
+                head.weight.data.mul_(0.1)
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(B, cin, h, w) -> features (B, out_channels, h, w), flow (B, 2, h, w), mask logits (B, 1, h, w)."""
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """(B, cin, h, w) -> features (B, out_channels, h, w), flow (B, 2, h, w), mask logits
+        (B, 1, h, w) (``None`` for an estimator built with ``mask=False``)."""
         for c in self.convs:
             x = torch.cat((c(x), x), 1)
-        return x, self.flow(x), self.mask(x)
+        return x, self.flow(x), None if self.mask is None else self.mask(x)
 
 
 class OcclusionWarp(nn.Module):
@@ -250,10 +252,17 @@ class FlowEncoder(nn.Module):
 
     def __init__(self, cfg: EncoderConfig):
         super().__init__()
-        self.stage1 = Stage1(cfg)
+        self.variant = cfg.variant
+        if cfg.variant == "maskflownet":
+            from .maskflownet import ReleasedStage1, ReleasedStage2
+
+            self.stage1, self.stage2 = ReleasedStage1(cfg), ReleasedStage2(cfg)
+        else:
+            self.stage1 = Stage1(cfg)
+            if cfg.stages == 2:
+                self.stage2 = Stage2(cfg)
         self.stages = cfg.stages
         if cfg.stages == 2:
-            self.stage2 = Stage2(cfg)
             self.out_channels = self.stage2.out_channels
         else:
             self.out_channels = self.stage1.estimators[-1].out_channels + 3
@@ -261,6 +270,8 @@ class FlowEncoder(nn.Module):
     def forward(self, pair: torch.Tensor, level_flows: list[torch.Tensor] | None = None) -> torch.Tensor:
         """(B, 6, H, W) -> the encoder map; ``level_flows`` receives stage 1's per-level flows."""
         im1, im2 = pair[:, :3], pair[:, 3:]
+        if self.variant == "maskflownet":
+            return self.stage2(im1, im2, *self.stage1(im1, im2))
         p1, p2, flow, mask, feats = self.stage1(im1, im2, level_flows)
         if self.stages == 1:
             return torch.cat((feats, mask, flow), 1)

@@ -36,11 +36,11 @@ class Attention(nn.Module):
 class Block(nn.Module):
     """Pre-norm transformer block: x + Attn(LN(x)), then x + MLP(LN(x)) with GELU."""
 
-    def __init__(self, width: int, heads: int, mlp: int, dropout: float = 0.0):
+    def __init__(self, width: int, heads: int, mlp: int, dropout: float = 0.0, eps: float = 1e-5):
         super().__init__()
-        self.norm1 = nn.LayerNorm(width)
+        self.norm1 = nn.LayerNorm(width, eps=eps)
         self.attn = Attention(width, heads, dropout)
-        self.norm2 = nn.LayerNorm(width)
+        self.norm2 = nn.LayerNorm(width, eps=eps)
         self.mlp = nn.Sequential(nn.Linear(width, mlp), nn.GELU(), nn.Dropout(dropout), nn.Linear(mlp, width))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -57,8 +57,9 @@ class TokenEncoder(nn.Module):
         self.embed = nn.Conv2d(in_channels, cfg.width, kernel_size=cfg.patch, stride=cfg.patch)
         self.pos = nn.Parameter(torch.zeros(1, grid[0] * grid[1], cfg.width))
         nn.init.trunc_normal_(self.pos, std=0.02)
-        self.blocks = nn.Sequential(*[Block(cfg.width, cfg.heads, cfg.mlp, cfg.dropout) for _ in range(cfg.depth)])
-        self.norm = nn.LayerNorm(cfg.width)
+        self.blocks = nn.Sequential(*[Block(cfg.width, cfg.heads, cfg.mlp, cfg.dropout, cfg.norm_eps)
+                                      for _ in range(cfg.depth)])
+        self.norm = nn.LayerNorm(cfg.width, eps=cfg.norm_eps)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = self.embed(x).flatten(2).transpose(1, 2) + self.pos

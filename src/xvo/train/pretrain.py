@@ -145,10 +145,13 @@ def pretrain_encoder(cfg: PretrainConfig, progress: bool = True) -> dict[str, An
     from ..model import model_config
     from .targets import model_input
 
+    mcfg = model_config(cfg.preset)
+    if mcfg.encoder.variant == "maskflownet":  # its map holds MaskFlownet-unit (dy, dx) flows
+        raise InputError(f"preset {cfg.preset!r} uses the released MaskFlownet encoder: start it from MaskFlownet's "
+                         "own weights (`xvo import maskflownet`), not from flow pre-training")
     t0 = time.perf_counter()
     render_pretrain_data(cfg, progress)
     t_data = time.perf_counter() - t0
-    mcfg = model_config(cfg.preset)
     torch.manual_seed(cfg.seed)
     # The stages the preset uses (the paper's MaskFlownet: two; ``small``: one, 30 % cheaper).
     from ..model.encoder import FlowEncoder

@@ -1,0 +1,153 @@
+"""Reading PyTorch pickle checkpoints (``torch.save`` files) without running anything in them.
+
+A ``torch.save`` file is a pickle, and unpickling can call any function the file names
+(``os.system`` included). ``torch.load(weights_only=True)`` is safe but refuses the released
+XVO checkpoints, which pickle a whole ``StepLR`` scheduler object. :func:`load_checkpoint`
+uses a restricted unpickler instead:
+
+- tensors, storages and plain containers are rebuilt with the few torch and standard-library
+  functions that do only that (:data:`REBUILDERS`);
+- objects of training-state classes (``torch.optim.*`` optimisers and schedulers, NumPy
+  scalars) become inert :class:`Opaque` records: their class is never imported or called;
+- any other global (``os.system``, ``builtins.eval``, ``subprocess.Popen``, ...) makes the load
+  fail with :class:`UnsafeCheckpointError`, before anything of it has run.
+"""
+
+from __future__ import annotations
+
+import _compat_pickle
+import collections
+import pickle
+import types
+from pathlib import Path
+from typing import Any
+
+from ..errors import InputError
+
+REBUILDERS: frozenset[str] = frozenset({
+    "torch._utils._rebuild_tensor", "torch._utils._rebuild_tensor_v2", "torch._utils._rebuild_tensor_v3",
+    "torch._utils._rebuild_parameter", "torch._utils._rebuild_parameter_with_state",
+    "torch.Size", "torch.device", "torch.serialization._get_layout",
+    "collections.OrderedDict", "collections.defaultdict",
+    "builtins.dict", "builtins.list", "builtins.set", "builtins.frozenset", "builtins.tuple", "builtins.complex",
+    "builtins.bytearray", "_codecs.encode",
+})
+"""Globals a checkpoint may call: they build tensors and containers and do nothing else."""
+
+INERT_MODULES: tuple[str, ...] = ("torch.optim", "numpy")
+"""Modules whose classes and functions a checkpoint may name as data: they load as :class:`Opaque`."""
+
+_TORCH_DTYPES = {"float32", "float64", "float16", "bfloat16", "int64", "int32", "int16", "int8", "uint8", "bool",
+                 "strided", "contiguous_format", "preserve_format"}
+
+
+class UnsafeCheckpointError(InputError):
+    """The file names a global outside the allow-list: it is refused, nothing of it ran."""
+
+
+class Opaque:
+    """Stands for an object of a class the checkpoint names (e.g. a pickled ``StepLR``).
+
+    Its class was neither imported nor called; the pickled arguments and state are kept as
+    data in ``args`` and ``state``."""
+
+    qualname = "?"
+
+    def __new__(cls, *args: Any, **kwargs: Any) -> Opaque:
+        obj = object.__new__(cls)
+        obj.args, obj.state, obj.items = args, None, []
+        return obj
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        pass
+
+    def __setstate__(self, state: Any) -> None:
+        self.state = state
+
+    def append(self, item: Any) -> None:
+        self.items.append(item)
+
+    def extend(self, items: Any) -> None:
+        self.items.extend(items)
+
+    def __setitem__(self, key: Any, value: Any) -> None:
+        self.items.append((key, value))
+
+    def __repr__(self) -> str:
+        return f"<opaque {self.qualname}>"
+
+
+def _opaque_type(qualname: str) -> type:
+    return type(qualname.rsplit(".", 1)[-1], (Opaque,), {"qualname": qualname})
+
+
+class RestrictedUnpickler(pickle.Unpickler):
+    """``pickle.Unpickler`` that resolves only :data:`REBUILDERS`, torch dtypes and inert names."""
+
+    def find_class(self, module: str, name: str) -> Any:
+        # Python 2 names (``__builtin__.dict``: protocol 2, torch's default) as pickle maps them
+        module, name = _compat_pickle.NAME_MAPPING.get((module, name), (module, name))
+        module = _compat_pickle.IMPORT_MAPPING.get(module, module)
+        qualname = f"{module}.{name}"
+        if qualname in REBUILDERS or (module == "torch" and name in _TORCH_DTYPES):
+            import importlib
+
+            return getattr(importlib.import_module(module), name)
+        if any(module == m or module.startswith(m + ".") for m in INERT_MODULES):
+            return _opaque_type(qualname)
+        raise UnsafeCheckpointError(
+            f"refused: the file asks to run {qualname!r}, which a checkpoint has no reason to call "
+            "(nothing of it was executed); if the file is yours and trusted, re-save its state dict with "
+            "torch.save(checkpoint['model_state_dict'], ...) or as safetensors")
+
+
+def _load(file: Any, **kwargs: Any) -> Any:
+    return RestrictedUnpickler(file, **kwargs).load()
+
+
+restricted_pickle = types.ModuleType("xvo_restricted_pickle")
+"""A ``pickle``-like module for ``torch.load(pickle_module=...)``."""
+restricted_pickle.Unpickler = RestrictedUnpickler  # type: ignore[attr-defined]
+restricted_pickle.load = _load  # type: ignore[attr-defined]
+restricted_pickle.__name__ = "xvo_restricted_pickle"
+
+
+def load_checkpoint(path: str | Path, map_location: str = "cpu") -> Any:
+    """The object in a ``torch.save`` file, rebuilt by :class:`RestrictedUnpickler`.
+
+    Raises :class:`UnsafeCheckpointError` for a file that names a global outside the allow-list,
+    :class:`~xvo.errors.InputError` for a missing or unreadable file.
+    """
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("checkpoint file not found", path)
+    try:
+        return torch.load(str(path), map_location=map_location, pickle_module=restricted_pickle, weights_only=False)
+    except UnsafeCheckpointError as e:
+        raise UnsafeCheckpointError(str(e), path) from None
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, AttributeError, TypeError) as e:
+        raise InputError(f"not a readable PyTorch checkpoint ({type(e).__name__}: {e})", path) from None
+
+
+def plain_state_dict(obj: Any, where: str | Path) -> dict[str, Any]:
+    """``obj`` as a flat {name: tensor} dict: a state dict, or a training checkpoint's
+    ``model_state_dict`` / ``state_dict``; a ``module.`` prefix (DataParallel) is removed."""
+    import torch
+
+    if isinstance(obj, dict):
+        for key in ("model_state_dict", "state_dict", "model"):
+            if key in obj and isinstance(obj[key], dict):
+                obj = obj[key]
+                break
+    if not isinstance(obj, dict) or not obj or not all(isinstance(v, torch.Tensor) for v in obj.values()):
+        raise InputError("expected a state dict (name -> tensor), or a checkpoint dict with 'model_state_dict'", where)
+    state = collections.OrderedDict(obj)
+    if all(k.startswith("module.") for k in state):
+        state = collections.OrderedDict((k[len("module."):], v) for k, v in state.items())
+    return state
+
+
+__all__ = ["INERT_MODULES", "Opaque", "REBUILDERS", "RestrictedUnpickler", "UnsafeCheckpointError",
+           "load_checkpoint", "plain_state_dict", "restricted_pickle"]
