@@ -13,7 +13,7 @@ from xvo.cli import build_parser, main
 # Commands that draw a progress bar.
 PROGRESS = ["train", "run", "label", "synth", "ingest", "pretrain-encoder", "convert nuscenes", "convert argoverse2", "demo"]
 # Commands that write files, all into --out. (xvo label writes DATA/pseudo/, where training reads it.)
-WRITES = ["train", "run", "synth", "ingest", "pretrain-encoder", "evaluate", "export", "demo",
+WRITES = ["train", "run", "synth", "ingest", "pretrain-encoder", "evaluate", "export", "import", "demo",
           "convert kitti", "convert nuscenes", "convert argoverse2"]
 
 
