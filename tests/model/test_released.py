@@ -26,6 +26,12 @@ from xvo.model.safeload import Opaque, UnsafeCheckpointError, load_checkpoint
 from .released_fixture import random_state, read_shapes, write_training_checkpoint
 
 
+NARROW = ["input_size=[192,256]", "encoder.md1=1", "encoder.md2=1", "encoder.pyramid=[8,8,8,8,8,8]",
+          "encoder.dense=[8,8,8,8,8]", "encoder.context=[8,8,8,8,8,8]", "encoder.upfeat=4",
+          "transformer.width=32", "transformer.mlp=64", "head.hidden=16"]
+"""The released network's graph with narrow channels: quick to run and to export."""
+
+
 @pytest.fixture(scope="module")
 def teacher_state():
     return random_state(read_shapes("teacher_state.tsv"))
@@ -184,11 +190,8 @@ def test_the_released_network_exports_to_onnx(tmp_path):
     from xvo.model import model_config
     from xvo.model.export import check_onnx, export_onnx
 
-    narrow = ["input_size=[192,256]", "encoder.md1=1", "encoder.md2=1", "encoder.pyramid=[8,8,8,8,8,8]",
-              "encoder.dense=[8,8,8,8,8]", "encoder.context=[8,8,8,8,8,8]", "encoder.upfeat=4",
-              "transformer.width=32", "transformer.mlp=64", "head.hidden=16"]
     torch.manual_seed(0)
-    model = XVO(model_config("released", overrides=narrow)).eval()
+    model = XVO(model_config("released", overrides=NARROW)).eval()
     path = export_onnx(model, tmp_path / "released.onnx")
     assert check_onnx(model, path, batch=1) < 1e-4
 
@@ -201,3 +204,24 @@ def test_import_bad_inputs_are_one_line_errors(tmp_path, capsys):
     assert "not a readable PyTorch checkpoint" in capsys.readouterr().err
     assert main(["import", "xvo-official", str(tmp_path / "junk.pt"), "--out", str(tmp_path / "m.onnx")]) == 2
     assert ".safetensors" in capsys.readouterr().err
+
+
+def test_released_trajectories_take_the_rotation_from_the_fisher_mode():
+    # the released test code integrates U V^T of A, not the regressed Euler angles
+    from xvo import fisher as mf
+    from xvo.geometry import euler_to_rotation
+    from xvo.model import model_config
+
+    torch.manual_seed(0)
+    model = XVO(model_config("released", overrides=NARROW)).eval()
+    with torch.no_grad():
+        model.head.fisher.weight.mul_(300.0)  # a concentrated A, so its mode is well defined
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (3, 40, 60, 3), dtype=np.uint8)
+    pred = model.predict_pairs(frames[:2], frames[1:])
+    want = mf.mode(torch.from_numpy(pred.fisher)).numpy()
+    np.testing.assert_allclose(pred.pose[:, :3, :3], want, atol=1e-9)
+    np.testing.assert_allclose(euler_to_rotation(pred.euler, degrees=True), want, atol=1e-9)
+    with torch.no_grad():
+        raw = model(model.prepare(frames[:2], frames[1:]))
+    assert np.abs(pred.euler - raw.euler.double().numpy()).max() > 1e-3  # not the regressed angles

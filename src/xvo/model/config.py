@@ -149,6 +149,10 @@ class ModelConfig:
     """Auxiliary tasks, any subset of ``audio``, ``seg``, ``flow``, ``depth`` (empty: teacher)."""
     euler_unit: Literal["deg", "rad"] = "deg"
     """Unit the network regresses Euler angles in (outputs are always reported in degrees)."""
+    rotation: Literal["euler", "fisher-mode"] = "euler"
+    """Where a prediction's rotation comes from: the regressed Euler angles, or the mode of the
+    matrix-Fisher distribution (U V^T of A's proper SVD), which the released code's test path
+    uses for its trajectories (preset ``released``). The reported Euler angles follow it."""
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     transformer: TransformerConfig = field(default_factory=TransformerConfig)
     head: HeadConfig = field(default_factory=HeadConfig)
@@ -187,6 +191,8 @@ class ModelConfig:
             raise InputError(f"model.encoder.stages: 1 or 2, got {self.encoder.stages}")
         if len(self.encoder.pyramid) != 6:
             raise InputError(f"model.encoder.pyramid: expected 6 levels, got {self.encoder.pyramid}")
+        if self.rotation not in ("euler", "fisher-mode"):
+            raise InputError(f"model.rotation: 'euler' or 'fisher-mode', got {self.rotation!r}")
         if self.encoder.variant not in ("xvo", "maskflownet"):
             raise InputError(f"model.encoder.variant: 'xvo' or 'maskflownet', got {self.encoder.variant!r}")
         if self.encoder.variant == "maskflownet" and self.encoder.stages != 2:
@@ -255,6 +261,7 @@ def _released() -> ModelConfig:
     cfg.name = "released"
     cfg.encoder.variant = "maskflownet"
     cfg.transformer.norm_eps = 1e-6
+    cfg.rotation = "fisher-mode"
     return cfg
 
 

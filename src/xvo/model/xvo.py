@@ -160,7 +160,7 @@ class XVO(nn.Module):
     def predict_pairs(self, img1: Any, img2: Any, aux: bool = False, batch_size: int = 8) -> PairPrediction:
         """Relative pose and uncertainty for N frame pairs (uint8 (N, H, W, 3) arrays or lists of frames)."""
         from .. import fisher as mf
-        from ..geometry import euler_to_rotation, make_pose
+        from ..geometry import euler_to_rotation, make_pose, rotation_to_euler
 
         was_training = self.training
         self.eval()
@@ -181,7 +181,12 @@ class XVO(nn.Module):
         cat = {k: np.concatenate(v) for k, v in parts.items()}
         pose6 = cat.pop("pose6")
         t, e = pose6[:, :3], pose6[:, 3:]
-        pose = make_pose(euler_to_rotation(e, degrees=True), t)
+        if self.config.rotation == "fisher-mode":  # the released code's test path
+            R = mf.mode(torch.from_numpy(cat["fisher"])).numpy()
+            e = rotation_to_euler(R, degrees=True)
+        else:
+            R = euler_to_rotation(e, degrees=True)
+        pose = make_pose(R, t)
         aux_out = {k: cat[k] for k in self.config.aux if k in cat}
         return PairPrediction(pose, t, e, cat["fisher"], cat["entropy"], cat["spread"], aux_out)
 
