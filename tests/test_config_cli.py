@@ -105,7 +105,9 @@ def test_cli_help_lists_commands_and_is_fast():
     out = subprocess.run([sys.executable, "-m", "xvo", "--help"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and "COMMAND" in out.stdout
     # every subcommand module is listed, each on a line of its own
-    commands = {m.name.replace("_", "-") for m in pkgutil.iter_modules(xvo.cli.__path__) if not m.name.startswith("_")}
+    keyword_named = {"importer": "import"}  # `import` is a Python keyword: its module is importer.py
+    commands = {keyword_named.get(m.name, m.name).replace("_", "-")
+                for m in pkgutil.iter_modules(xvo.cli.__path__) if not m.name.startswith("_")}
     listed = {line.split()[0] for line in out.stdout.splitlines() if line.startswith("    ") and line.split()}
     assert len(commands) >= 10 and commands <= listed, sorted(commands - listed)
     # fast: wall-clock bounds are flaky on a loaded machine, so check the cause instead: parsing
