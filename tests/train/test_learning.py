@@ -129,16 +129,15 @@ def test_standardised_head_starts_at_the_training_mean_step(tiny_dataset, tmp_pa
 
 @pytest.mark.slow
 def test_issue9_quick_demo_reads_motion_from_pixels(tmp_path):
-    """The CI learning test: `xvo demo --quick` (140 steps of the plain-CNN peer through the
-    trainer, data loader, inference and evaluation) beats the constant-motion baseline on a
-    held-out drive. A model that ignores its input scores ~1.0x the baseline on both figures.
-
-    The issue's target (< 0.5x translation, < 0.4x yaw) is beyond this size: measured 0.63x /
-    0.56x (200 steps: 0.47x / 0.53x; docs/benchmarks.md); this test holds a line it reaches."""
+    """The CI learning test: `xvo demo --quick` (500 steps of the plain-CNN peer at 64 x 112 on
+    48 short drives, through the trainer, data loader, inference and evaluation) beats the
+    constant-motion baseline on a held-out drive by the issue's margins. A model that ignores
+    its input scores ~1.0x the baseline on both figures. Measured: 0.42x / 0.30x
+    (docs/benchmarks.md, "The demo")."""
     s = run_demo(DemoConfig.quick(out=str(tmp_path / "demo"), device="cpu"), say=lambda *_: None, progress=False)
     m, c = s["model"], s["constant"]
-    assert m["trans_err"] < 0.8 * c["trans_err"], s
-    assert m["yaw_err"] < 0.6 * c["yaw_err"], s
+    assert m["trans_err"] < 0.5 * c["trans_err"], s
+    assert m["yaw_err"] < 0.4 * c["yaw_err"], s
     assert not s["collapsed"]
     assert (tmp_path / "demo" / "prediction" / "test00.png").is_file()
     assert (tmp_path / "demo" / "eval" / "metrics.json").is_file()

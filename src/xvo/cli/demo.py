@@ -10,7 +10,7 @@
    constant-motion baseline (the training mean step for every pair).
 
 Every step is resumable: rerunning the command reuses what is already there. Defaults take
-about 15 minutes on 2 CPU cores; ``--quick`` under 3.
+about 15 minutes on 2 CPU cores; ``--quick`` about 3-5.
 """
 
 from __future__ import annotations

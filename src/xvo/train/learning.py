@@ -151,7 +151,7 @@ __all__ = ["SequenceJob", "constant_prediction", "mean_motion", "pair_errors", "
 class DemoConfig:
     """``xvo demo``: procedural drives (speed changing within and between them) of the kitti
     preset, a pose network trained on them for a fixed time, one long held-out drive.
-    ``quick()`` is the CI-sized variant (about 3 minutes on 2 cores).
+    ``quick()`` is the CI-sized variant (48 short drives, 500 steps at 64 x 112).
 
     The default model is the ``plain-cnn`` peer: on this CPU budget it is the one that learns
     motion that carries to held-out drives; ``model="small"`` trains the XVO ``small`` teacher
@@ -170,6 +170,8 @@ class DemoConfig:
     """Training steps (the quick variant: the same work on any machine, so CI is deterministic)."""
     batch_size: int = 32
     lr: float = 2e-3
+    crop_prob: float = 0.7
+    """Probability of the paper's random-crop augmentation (simulated intrinsics)."""
     model: str = "plain-cnn"
     input_size: tuple[int, int] | None = None
     """Network input (rows, cols); None: the preset's (96 x 160)."""
@@ -179,8 +181,10 @@ class DemoConfig:
 
     @classmethod
     def quick(cls, **kw) -> DemoConfig:
-        return cls(**{"train_sequences": 32, "frames": 24, "test_frames": 100, "scale": 0.2, "budget_s": None,
-                      "steps": 140, **kw})
+        # 64 x 112 input: half the pixels of 96 x 160, so 500 steps fit the CI budget; 48 short
+        # drives (more speeds and turns) matter more than resolution here (docs/benchmarks.md)
+        return cls(**{"train_sequences": 48, "frames": 24, "test_frames": 100, "scale": 0.2, "budget_s": None,
+                      "steps": 500, "input_size": (64, 112), **kw})
 
 
 def train_config_for(cfg: DemoConfig, root: Path, seqs: list[str], run: Path):
@@ -195,7 +199,7 @@ def train_config_for(cfg: DemoConfig, root: Path, seqs: list[str], run: Path):
         name=f"demo-{cfg.model}", out=str(run), model=cfg.model, data=[SplitConfig(root=str(root), seqs=seqs)],
         model_overrides=[f"input_size=[{cfg.input_size[0]},{cfg.input_size[1]}]"] if cfg.input_size else [],
         init_encoder="builtin" if xvo else None, freeze=["encoder.stage1"] if xvo else [],
-        augment=AugmentConfig(crop_prob=0.7, crop_min=0.7, crop_max=1.0, flip_prob=0.5),
+        augment=AugmentConfig(crop_prob=cfg.crop_prob, crop_min=0.7, crop_max=1.0, flip_prob=0.5),
         optim=OptimConfig(name="adamw", lr=cfg.lr, schedule="cosine", warmup_steps=30, grad_clip=5.0,
                           weight_decay=1e-4, encoder_lr_scale=0.3 if xvo else 1.0),
         epochs=100_000, time_budget_s=cfg.budget_s, max_steps=cfg.steps, batch_size=cfg.batch_size, workers=cfg.workers,
