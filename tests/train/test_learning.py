@@ -1,7 +1,7 @@
 """Issue 9: the network reads motion from pixels, and a run whose output ignores its input is flagged.
 
 The learning test trains the demo's model (``xvo demo --quick``: rendered drives whose speed
-changes within and between them, 140 steps) and requires its held-out per-pair errors to be
+changes within and between them, 500 steps at 64 x 112) and requires its held-out per-pair errors to be
 well below the constant-motion baseline's: a model that ignores its input cannot pass it.
 """
 
