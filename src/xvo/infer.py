@@ -58,39 +58,45 @@ class TrajectoryPrediction:
         return len(self.poses)
 
 
-def _pairs(frames: Iterable[np.ndarray]) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-    prev = None
-    for f in frames:
-        if prev is not None:
-            yield prev, f
-        prev = f
-
-
 def predict_frames(model: XVO, frames: Iterable[np.ndarray], batch_size: int = 8, progress: bool = False,
-                   total: int | None = None, times: np.ndarray | None = None) -> TrajectoryPrediction:
-    """Predict the trajectory of a stream of uint8 (H, W, 3) RGB frames of one size."""
+                   total: int | None = None, times: np.ndarray | None = None,
+                   precision: str = "auto") -> TrajectoryPrediction:
+    """Predict the trajectory of a stream of uint8 (H, W, 3) RGB frames of one size.
+
+    Frames go through the network ``batch_size`` at a time (each frame's stage-1 features are
+    computed once and shared by its two pairs: :class:`xvo.stream.PairStream`); ``precision``
+    as :func:`xvo.stream.resolve_precision`."""
     from tqdm import tqdm
+
+    from .stream import PairStream
 
     if batch_size < 1:  # 0 would never flush: the whole video would become one batch
         raise InputError(f"batch size must be at least 1, got {batch_size}")
 
+    stream = PairStream(model, precision)
     rel, fisher, entropy, spread = [], [], [], []
-    batch: list[tuple[np.ndarray, np.ndarray]] = []
+    batch: list[np.ndarray] = []
     bar = tqdm(total=None if total is None else max(total - 1, 0), unit="pair", disable=not progress,
                desc="predict")
 
     def flush() -> None:
-        p = model.predict_pairs([a for a, _ in batch], [b for _, b in batch], batch_size=len(batch))
+        p = stream.push(np.stack(batch))
+        batch.clear()
+        if p is None:
+            return
         rel.append(p.pose)
         fisher.append(p.fisher)
         entropy.append(p.entropy)
         spread.append(p.spread)
-        bar.update(len(batch))
-        batch.clear()
+        bar.update(len(p))
 
-    for pair in _pairs(frames):
-        batch.append(pair)
-        if len(batch) == batch_size:
+    for f in frames:
+        f = np.asarray(f)
+        if batch and f.shape != batch[0].shape:
+            raise InputError(f"frame shape {f.shape} differs from the previous frame's {batch[0].shape}")
+        batch.append(f)
+        # batch_size pairs a push; the first push (no previous frame) takes one frame more
+        if len(batch) == batch_size + (not stream.has_previous):
             flush()
     if batch:
         flush()

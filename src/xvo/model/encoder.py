@@ -168,6 +168,14 @@ class Stage1(nn.Module):
         ``level_flows``, when given, receives the flow of every level, 1/64 to 1/4 (before the
         context network), each in its own level's pixels: flow pre-training supervises them all."""
         p1, p2 = self.pyramid(im1), self.pyramid(im2)
+        return (p1, p2, *self.flow_from_pyramids(p1, p2, level_flows))
+
+    def flow_from_pyramids(self, p1: list[torch.Tensor], p2: list[torch.Tensor],
+                           level_flows: list[torch.Tensor] | None = None):
+        """:meth:`forward` from the frames' pyramids (each as :meth:`Pyramid.forward` returns them):
+        (flow at 1/4, mask logits, the 1/4 estimator's features). A frame sequence computes each
+        frame's pyramid once and pairs them up (frame t is the second image of pair t-1 and the
+        first of pair t: ``xvo.stream``)."""
         flow = mask = x = None
         for i, level in enumerate(range(6, 1, -1)):
             c1, c2 = p1[level - 1], p2[level - 1]
@@ -188,7 +196,7 @@ class Stage1(nn.Module):
             if level_flows is not None:
                 level_flows.append(flow)
         flow = flow + self.context(x)
-        return p1, p2, flow, mask, x
+        return flow, mask, x
 
 
 class Stage2(nn.Module):
@@ -262,6 +270,21 @@ class FlowEncoder(nn.Module):
         """(B, 6, H, W) -> the encoder map; ``level_flows`` receives stage 1's per-level flows."""
         im1, im2 = pair[:, :3], pair[:, 3:]
         p1, p2, flow, mask, feats = self.stage1(im1, im2, level_flows)
+        return self._finish(im1, im2, p1, p2, flow, mask, feats)
+
+    def frame_pyramid(self, frames: torch.Tensor) -> list[torch.Tensor]:
+        """(F, 3, H, W) frames in [0, 1] -> their stage-1 feature pyramids, [level 1 (F, c1, H/2, W/2),
+        ..., level 6 (F, c6, H/64, W/64)]: the part of the encoder that sees one frame alone."""
+        return self.stage1.pyramid(frames)
+
+    def forward_pyramids(self, im1: torch.Tensor, im2: torch.Tensor, p1: list[torch.Tensor], p2: list[torch.Tensor],
+                         level_flows: list[torch.Tensor] | None = None) -> torch.Tensor:
+        """:meth:`forward` of the pairs (im1, im2), each (B, 3, H, W), given their :meth:`frame_pyramid`
+        outputs ``p1`` and ``p2`` (batch B each): the encoder map."""
+        flow, mask, feats = self.stage1.flow_from_pyramids(p1, p2, level_flows)
+        return self._finish(im1, im2, p1, p2, flow, mask, feats)
+
+    def _finish(self, im1, im2, p1, p2, flow, mask, feats) -> torch.Tensor:
         if self.stages == 1:
             return torch.cat((feats, mask, flow), 1)
         return self.stage2(im1, im2, p1, p2, flow, mask)

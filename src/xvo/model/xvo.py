@@ -127,7 +127,9 @@ class XVO(nn.Module):
         h, w = self.config.input_size
         if pair.dim() != 4 or pair.shape[1] != 6 or tuple(pair.shape[-2:]) != (h, w):
             raise ValueError(f"XVO: expected input (B, 6, {h}, {w}), got {tuple(pair.shape)}")
-        tokens = self.features(pair)
+        return self._outputs(self.features(pair), aux)
+
+    def _outputs(self, tokens: torch.Tensor, aux: bool) -> XVOOutput:
         pose, fisher = self.head(tokens)
         out = XVOOutput(pose=pose, fisher=fisher, euler_unit=self.config.euler_unit,
                         pose_scale=self.head.pose_std if self.head.standardize else None)
@@ -139,6 +141,48 @@ class XVO(nn.Module):
     def features(self, pair: torch.Tensor) -> torch.Tensor:
         """(B, 6, H, W) -> (B, N, D) tokens: what the head and the decoders read."""
         return self.transformer(self.encoder(pair))
+
+    # ------------------------------------------------------------------ per-frame features
+    @property
+    def reuses_frame_features(self) -> bool:
+        """Whether a frame sequence can compute each frame's stage-1 pyramid once
+        (:meth:`frame_pyramid` + :meth:`forward_pyramids`); False for architectures without the
+        flow encoder (the plain-CNN peer), which see each pair as a whole."""
+        return isinstance(getattr(self, "encoder", None), FlowEncoder) and type(self).features is XVO.features
+
+    def frame_pyramid(self, frames: torch.Tensor) -> list[torch.Tensor]:
+        """(F, 3, H, W) frames in [0, 1] at ``config.input_size`` -> their stage-1 feature pyramids
+        (six tensors, level 1 (F, c1, H/2, W/2) ... level 6 (F, c6, H/64, W/64))."""
+        h, w = self.config.input_size
+        if frames.dim() != 4 or frames.shape[1] != 3 or tuple(frames.shape[-2:]) != (h, w):
+            raise ValueError(f"XVO.frame_pyramid: expected frames (F, 3, {h}, {w}), got {tuple(frames.shape)}")
+        return self.encoder.frame_pyramid(frames)
+
+    def forward_pyramids(self, im1: torch.Tensor, im2: torch.Tensor, p1: list[torch.Tensor], p2: list[torch.Tensor],
+                         aux: bool = True) -> XVOOutput:
+        """:meth:`forward` of the pairs (im1[b], im2[b]), each (B, 3, H, W), from their
+        :meth:`frame_pyramid` outputs: equal to ``self(torch.cat((im1, im2), 1))``."""
+        return self._outputs(self.transformer(self.encoder.forward_pyramids(im1, im2, p1, p2)), aux)
+
+    def prepare_frames(self, frames: Any) -> torch.Tensor:
+        """uint8 frames (H, W, 3) or (N, H, W, 3), any size -> (N, 3, h, w) float input in [0, 1],
+        resized as :meth:`prepare` resizes them."""
+        a = _as_frames(frames)
+        h, w = self.config.input_size
+        p = next(self.parameters())
+        return torch.from_numpy(_resize(a, h, w)).to(p.device).permute(0, 3, 1, 2).to(p.dtype).div_(255.0)
+
+    def pair_arrays(self, out: XVOOutput, aux: bool = False) -> dict[str, np.ndarray]:
+        """Network outputs -> float64 arrays: ``pose6`` (B, 6) translation + Euler degrees, ``fisher``
+        (B, 3, 3), ``entropy`` (B,) nats, ``spread`` (B, 3) degrees, and the auxiliary outputs."""
+        from .. import fisher as mf
+
+        A = out.fisher.double()
+        items = {"pose6": torch.cat((out.translation, out.euler), 1).double(), "fisher": A,
+                 "entropy": mf.entropy(A), "spread": mf.axis_spread(A, degrees=True)}
+        if aux:
+            items.update({t: getattr(out, t).float() for t in self.config.aux})
+        return {k: v.cpu().numpy() for k, v in items.items()}
 
     # ------------------------------------------------------------------ inference
     def prepare(self, img1: Any, img2: Any) -> torch.Tensor:
@@ -159,9 +203,6 @@ class XVO(nn.Module):
     @torch.no_grad()
     def predict_pairs(self, img1: Any, img2: Any, aux: bool = False, batch_size: int = 8) -> PairPrediction:
         """Relative pose and uncertainty for N frame pairs (uint8 (N, H, W, 3) arrays or lists of frames)."""
-        from .. import fisher as mf
-        from ..geometry import euler_to_rotation, make_pose
-
         was_training = self.training
         self.eval()
         try:
@@ -169,21 +210,11 @@ class XVO(nn.Module):
             parts: dict[str, list[np.ndarray]] = {}
             for s in range(0, len(a), batch_size):
                 out = self(self.prepare(a[s : s + batch_size], b[s : s + batch_size]), aux=aux)
-                A = out.fisher.double()
-                items = {"pose6": torch.cat((out.translation, out.euler), 1).double(), "fisher": A,
-                         "entropy": mf.entropy(A), "spread": mf.axis_spread(A, degrees=True)}
-                if aux:
-                    items.update({t: getattr(out, t).float() for t in self.config.aux})
-                for k, v in items.items():
-                    parts.setdefault(k, []).append(v.cpu().numpy())
+                for k, v in self.pair_arrays(out, aux).items():
+                    parts.setdefault(k, []).append(v)
         finally:
             self.train(was_training)
-        cat = {k: np.concatenate(v) for k, v in parts.items()}
-        pose6 = cat.pop("pose6")
-        t, e = pose6[:, :3], pose6[:, 3:]
-        pose = make_pose(euler_to_rotation(e, degrees=True), t)
-        aux_out = {k: cat[k] for k in self.config.aux if k in cat}
-        return PairPrediction(pose, t, e, cat["fisher"], cat["entropy"], cat["spread"], aux_out)
+        return pair_prediction({k: np.concatenate(v) for k, v in parts.items()}, self.config.aux)
 
     def predict_pair(self, img1: np.ndarray, img2: np.ndarray, aux: bool = False) -> PairPrediction:
         """Relative pose of frame 2 w.r.t. frame 1 for two uint8 (H, W, 3) RGB frames of any size."""
@@ -231,6 +262,17 @@ class XVO(nn.Module):
         return counts
 
 
+def pair_prediction(arrays: dict[str, np.ndarray], aux_tasks: list[str] | tuple[str, ...] = ()) -> PairPrediction:
+    """:meth:`XVO.pair_arrays` output (batch N) -> a :class:`PairPrediction` of N pairs."""
+    from ..geometry import euler_to_rotation, make_pose
+
+    pose6 = arrays["pose6"]
+    t, e = pose6[:, :3], pose6[:, 3:]
+    pose = make_pose(euler_to_rotation(e, degrees=True), t)
+    aux_out = {k: arrays[k] for k in aux_tasks if k in arrays}
+    return PairPrediction(pose, t, e, arrays["fisher"], arrays["entropy"], arrays["spread"], aux_out)
+
+
 def _as_frames(x: Any) -> np.ndarray:
     """uint8 (H, W, 3), (N, H, W, 3) or a list of (H, W, 3) -> (N, H, W, 3) uint8."""
     if isinstance(x, (list, tuple)):
@@ -261,4 +303,4 @@ def load_model(path: str | Path, config: ModelConfig | None = None,
     return XVO.from_pretrained(path, config=config, map_location=map_location)
 
 
-__all__ = ["PairPrediction", "XVO", "XVOOutput", "load_model"]
+__all__ = ["PairPrediction", "XVO", "XVOOutput", "load_model", "pair_prediction"]

@@ -1,0 +1,266 @@
+"""Frame-stream inference: each frame's stage-1 features computed once, and a live odometry object.
+
+Frame t is the second image of pair t-1 and the first of pair t, so the part of the flow
+encoder that sees one frame alone (the stage-1 feature pyramid, about a fifth of the
+network's cost) is computed once per frame and carried over to the next pair:
+a sequence of N frames computes N pyramids, not 2 (N - 1). :class:`PairStream` does this
+for batches of frames (``xvo.infer.predict_frames``, ``xvo run``, ``xvo label``);
+:class:`Odometry` is fed one frame at a time for live use and keeps constant memory (the
+previous frame's tensors and the current pose, nothing per frame).
+
+>>> import numpy as np
+>>> from xvo.model import XVO, model_config
+>>> net = XVO(model_config("small", overrides=["input_size=[48,80]"])).eval()
+>>> odo = Odometry(net)
+>>> rng = np.random.default_rng(0)
+>>> first = odo.push(rng.integers(0, 256, (60, 100, 3), dtype=np.uint8), t=0.0)
+>>> first.relative is None, first.pose.shape
+(True, (4, 4))
+>>> step = odo.push(rng.integers(0, 256, (60, 100, 3), dtype=np.uint8), t=0.1)
+>>> step.index, step.relative.shape, step.fisher.shape, step.entropy <= 0
+(1, (4, 4), (3, 3), True)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import queue
+import threading
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, TypeVar
+
+import numpy as np
+
+from .errors import InputError
+
+if TYPE_CHECKING:
+    import torch
+
+    from .model import XVO, PairPrediction
+
+T = TypeVar("T")
+
+PRECISIONS = ("auto", "float32", "bf16")
+
+
+def resolve_precision(precision: str, device: Any) -> str:
+    """``auto`` -> the precision the default path runs in on ``device``: ``float32`` everywhere.
+
+    bf16 autocast is faster on this project's CPUs (2x at batch 1, docs/benchmarks.md) but moves
+    the pose of the ``paper`` teacher by more than the 1e-3 m / 1e-2 deg kept as the accuracy
+    bound, so it is opt-in (``precision="bf16"``, ``xvo run --precision bf16``)."""
+    if precision not in PRECISIONS:
+        raise InputError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    return "float32" if precision == "auto" else precision
+
+
+def inference_context(device: Any, precision: str) -> contextlib.AbstractContextManager:
+    """``torch.inference_mode`` plus bf16 autocast when ``precision == "bf16"``."""
+    import torch
+
+    stack = contextlib.ExitStack()
+    stack.enter_context(torch.inference_mode())
+    if precision == "bf16":
+        stack.enter_context(torch.autocast(torch.device(device).type, dtype=torch.bfloat16))
+    return stack
+
+
+class PairStream:
+    """Consecutive-pair inference over a stream of uint8 RGB frames of one size.
+
+    Each :meth:`push` of K frames predicts the K pairs (previous frame, frames[0]), (frames[0],
+    frames[1]), ... (K - 1 pairs on the first push), computing the K frames' stage-1 pyramids
+    in one batch and reusing the previous frame's. Models without the flow encoder (the
+    plain-CNN peer) run on whole pairs instead. Outputs equal ``model.predict_pairs`` on the
+    same pairs (to float32 rounding: batching changes the order of sums)."""
+
+    def __init__(self, model: XVO, precision: str = "auto"):
+        p = next(model.parameters())
+        self.model = model
+        self.device = p.device
+        self.precision = resolve_precision(precision, p.device)
+        self.reuse = model.reuses_frame_features
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the previous frame: the next push starts a new sequence."""
+        self._prev_image: torch.Tensor | None = None
+        self._prev_pyramid: list[torch.Tensor] | None = None
+        self._shape: tuple[int, ...] | None = None
+
+    @property
+    def has_previous(self) -> bool:
+        return self._prev_image is not None
+
+    def push(self, frames: Any) -> PairPrediction | None:
+        """uint8 frames (K, H, W, 3) or one (H, W, 3) -> a :class:`~xvo.model.PairPrediction` of the
+        pairs they end, or ``None`` when there is none yet (the first frame of a sequence)."""
+        import torch
+
+        from .model.xvo import _as_frames, pair_prediction
+
+        try:
+            a = _as_frames(frames)
+        except ValueError as e:
+            raise InputError(str(e)) from None
+        if self._shape is None:
+            self._shape = a.shape[1:]
+        elif a.shape[1:] != self._shape:
+            raise InputError(f"frame size {a.shape[2]}x{a.shape[1]} differs from the stream's first frame's "
+                             f"{self._shape[1]}x{self._shape[0]}")
+        model = self.model
+        was_training = model.training
+        model.eval()
+        try:
+            x = model.prepare_frames(a)  # (K, 3, h, w): each frame resized once
+            with inference_context(self.device, self.precision):
+                if self.reuse:
+                    pyr = model.frame_pyramid(x)
+                    if self._prev_image is not None:
+                        x = torch.cat((self._prev_image, x))
+                        pyr = [torch.cat((q, p)) for q, p in zip(self._prev_pyramid, pyr, strict=True)]
+                    out = None
+                    if len(x) >= 2:
+                        out = model.forward_pyramids(x[:-1], x[1:], [p[:-1] for p in pyr], [p[1:] for p in pyr],
+                                                     aux=False)
+                    # copies, not views: a view would keep the whole batch's storage alive
+                    self._prev_pyramid = [p[-1:].clone() for p in pyr]
+                else:
+                    if self._prev_image is not None:
+                        x = torch.cat((self._prev_image, x))
+                    out = model(torch.cat((x[:-1], x[1:]), 1), aux=False) if len(x) >= 2 else None
+                self._prev_image = x[-1:].clone()
+                arrays = None if out is None else model.pair_arrays(out)
+        finally:
+            model.train(was_training)
+        return None if arrays is None else pair_prediction(arrays)
+
+
+@dataclass
+class OdometryStep:
+    """What :meth:`Odometry.push` returns for one frame. Pair fields are ``None`` on the first frame."""
+
+    index: int
+    """Frame number in the stream (0 for the first)."""
+    time: float | None
+    """The frame's time (s) as pushed."""
+    pose: np.ndarray
+    """(4, 4) camera-to-world of this frame, the first frame being the identity (the accumulated trajectory)."""
+    relative: np.ndarray | None
+    """(4, 4) T_rel of the pair (previous frame, this frame)."""
+    translation: np.ndarray | None
+    """(3,) metres of that pair."""
+    euler: np.ndarray | None
+    """(3,) degrees (x, y, z), R = Rz @ Ry @ Rx."""
+    fisher: np.ndarray | None
+    """(3, 3) matrix-Fisher A of the pair's rotation."""
+    entropy: float | None
+    """Nats (0 = uniform on SO(3); lower = more confident)."""
+    spread: np.ndarray | None
+    """(3,) per-axis angular spread in degrees."""
+    latency_s: float
+    """Seconds this push took (preprocessing, network, uncertainty, integration)."""
+
+
+class Odometry:
+    """Live visual odometry: push one frame at a time, get the newest relative pose, the current
+    camera pose and the rotation uncertainty.
+
+    Memory is constant: the previous frame's image and stage-1 pyramid and the current pose are
+    all it keeps (collect the returned steps to keep a trajectory). Outputs equal
+    ``xvo.infer.predict_frames`` (and ``xvo run``) on the same frames.
+
+    ``latency`` holds the running statistics of :attr:`OdometryStep.latency_s` (count, mean,
+    max, last) over the pairs, for reporting."""
+
+    def __init__(self, model: XVO, precision: str = "auto"):
+        self._stream = PairStream(model, precision)
+        self.reset()
+
+    @property
+    def precision(self) -> str:
+        return self._stream.precision
+
+    def reset(self) -> None:
+        """Start a new trajectory: the next frame is frame 0, at the identity."""
+        self._stream.reset()
+        self.pose = np.eye(4)
+        self.frames = 0
+        self.latency = {"pairs": 0, "mean_s": 0.0, "max_s": 0.0, "last_s": 0.0}
+        self._last_time: float | None = None
+
+    def push(self, frame: np.ndarray, t: float | None = None) -> OdometryStep:
+        """One uint8 (H, W, 3) RGB frame (any size, the stream's first frame's) at time ``t`` (s)."""
+        frame = np.asarray(frame)
+        if frame.ndim != 3:
+            raise InputError(f"Odometry.push: expected one (H, W, 3) frame, got shape {frame.shape}")
+        if t is not None:
+            t = float(t)
+            if self._last_time is not None and not t > self._last_time:
+                raise InputError(f"Odometry.push: frame times must increase, got {t} after {self._last_time}")
+            self._last_time = t
+        start = time.perf_counter()
+        p = self._stream.push(frame)
+        index = self.frames
+        self.frames += 1
+        if p is None:
+            return OdometryStep(index, t, self.pose.copy(), None, None, None, None, None, None,
+                                time.perf_counter() - start)
+        self.pose = self.pose @ p.pose[0]
+        latency = time.perf_counter() - start
+        s = self.latency
+        s["pairs"] += 1
+        s["mean_s"] += (latency - s["mean_s"]) / s["pairs"]
+        s["max_s"] = max(s["max_s"], latency)
+        s["last_s"] = latency
+        return OdometryStep(index, t, self.pose.copy(), p.pose[0], p.translation[0], p.euler[0], p.fisher[0],
+                            float(p.entropy[0]), p.spread[0], latency)
+
+
+def prefetch(items: Iterable[T], depth: int = 4) -> Iterator[T]:
+    """Iterate ``items`` in a background thread, ``depth`` ahead: frame decoding (which releases
+    the GIL) overlaps the network. Exceptions of the producer are raised here, in order."""
+    if depth < 1:
+        yield from items
+        return
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+    done = object()
+
+    def put(entry: tuple) -> bool:  # False once the consumer has stopped
+        while not stop.is_set():
+            try:
+                q.put(entry, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def produce() -> None:
+        try:
+            for item in items:
+                if not put((item, None)):
+                    return
+            put((done, None))
+        except BaseException as e:  # noqa: BLE001 - handed to the consumer
+            put((done, e))
+
+    thread = threading.Thread(target=produce, name="xvo-prefetch", daemon=True)
+    thread.start()
+    try:
+        while True:
+            item, err = q.get()
+            if item is done:
+                if err is not None:
+                    raise err
+                return
+            yield item
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+
+
+__all__ = ["Odometry", "OdometryStep", "PRECISIONS", "PairStream", "inference_context", "prefetch",
+           "resolve_precision"]
