@@ -108,6 +108,35 @@ def predict_frames(model: XVO, frames: Iterable[np.ndarray], batch_size: int = 8
                                 np.concatenate(spread), times)
 
 
+def predict_live(model: XVO, frames: Iterable[np.ndarray], times: np.ndarray | None = None, progress: bool = False,
+                 total: int | None = None, precision: str = "auto") -> tuple[TrajectoryPrediction, dict[str, float]]:
+    """:func:`predict_frames` through :class:`xvo.stream.Odometry`, one frame at a time as a live
+    camera would feed it; returns the prediction and the per-pair latency statistics (``pairs``,
+    ``mean_s``, ``max_s``, ``last_s``). The poses are the odometry's running products."""
+    from tqdm import tqdm
+
+    from .stream import Odometry
+
+    odo = Odometry(model, precision)
+    poses, rel, fisher, entropy, spread = [], [], [], [], []
+    with tqdm(total=None if total is None else max(total - 1, 0), unit="pair", disable=not progress,
+              desc="predict") as bar:
+        for k, f in enumerate(frames):
+            step = odo.push(f, None if times is None else float(times[k]))
+            poses.append(step.pose)
+            if step.relative is not None:
+                rel.append(step.relative)
+                fisher.append(step.fisher)
+                entropy.append(step.entropy)
+                spread.append(step.spread)
+                bar.update(1)
+    if not rel:
+        raise InputError("need at least two frames to predict a motion")
+    pred = TrajectoryPrediction(np.stack(poses), np.stack(rel), np.stack(fisher), np.asarray(entropy),
+                                np.stack(spread), times)
+    return pred, dict(odo.latency)
+
+
 def _name_pattern(path: Path) -> str:
     """The file name with every run of digits as '#': frames of one camera share it."""
     return re.sub(r"\d+", "#", path.stem) + path.suffix.lower()

@@ -44,7 +44,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gt-times", metavar="PATH", help="times file for a KITTI --gt (associates by timestamp)")
     p.add_argument("--align", choices=(*ALIGN_MODES, *ALIGN_ALIASES), default="none",
                    help="alignment for the evaluation with --gt (default none; see xvo evaluate --help)")
-    p.add_argument("--batch", type=int, default=8, help="frame pairs per forward pass (default 8)")
+    p.add_argument("--batch", type=int, default=8,
+                   help="frame pairs per forward pass of an image folder or a sequence (default 8); a video "
+                   "streams one frame at a time through xvo.stream.Odometry, with its latency reported")
+    p.add_argument("--precision", choices=("auto", "float32", "bf16"), default="auto",
+                   help="auto (default: float32, the accurate path), or bf16 autocast (about 2x faster on a CPU, "
+                   "poses within ~1e-2 m / 0.1 deg: docs/inference.md)")
     p.add_argument("--device", default="auto", help="auto (default: a GPU when there is one), cpu, cuda or cuda:N")
     p.add_argument("--no-plot", action="store_true", help="do not draw NAME.png (nor the evaluation figures)")
     p.add_argument("--plot-format", choices=("png", "pdf", "svg"), default="png",
@@ -62,6 +67,8 @@ def _is_sequence_folder(path: Path) -> bool:
 
 
 def run(args: argparse.Namespace) -> int:
+    import time
+
     import numpy as np
 
     from ..errors import InputError
@@ -74,6 +81,7 @@ def run(args: argparse.Namespace) -> int:
         write_prediction,
     )
     from ..layout import check_name
+    from ..stream import prefetch
 
     src = Path(args.input)
     out = check_out_dir(args.out)
@@ -113,15 +121,25 @@ def run(args: argparse.Namespace) -> int:
     else:
         from ..data.ingest import IngestOptions, ingest_video
 
+        t_start = time.perf_counter()
         fps = 10.0 if args.fps is None else args.fps
         res = ingest_video(src, out / "frames", seq="video", options=IngestOptions(fps=fps, max_side=args.max_side))
         jobs.append((args.name or src.stem, *sequence_frames(out / "frames", res.seq)))
+        print(f"decoded {len(jobs[-1][1])} frames of {src} at {fps:g} fps in {time.perf_counter() - t_start:.1f} s")
     # a missing or broken --gt is found before the (long) prediction, not after it
     gt_poses = _read_gt(Path(args.gt), [name for name, _, _ in jobs]) if args.gt else {}
 
     preds = {}
+    live = src.is_file()  # a video streams through the live odometry
     for name, files, times in jobs:
-        pred = _predict_checked(model, args, name, read_frames(files), len(files), times)
+        t0 = time.perf_counter()
+        pred, latency = _predict_checked(model, args, name, prefetch(read_frames(files)), len(files), times, live)
+        wall = time.perf_counter() - t0
+        rate = f"{len(pred) / wall:.2f} frames/s (decoding included)"
+        if latency is not None:
+            rate += (f"; latency per frame {1e3 * latency['mean_s']:.1f} ms mean, {1e3 * latency['max_s']:.1f} ms max "
+                     f"over {latency['pairs']} pairs")
+        print(f"{name}: {rate}")
         gt = gt_poses.get(name)
         paths = write_prediction(pred, out, name=name, gt=gt if gt is not None and len(gt) == len(pred) else None,
                                  plot=not args.no_plot, plot_format=args.plot_format)
@@ -136,17 +154,24 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _predict_checked(model, args: argparse.Namespace, name: str, frames, n: int, times):
-    """predict_frames, with non-finite outputs (NaN weights slip through as an overflow) an
-    error naming the checkpoint instead of a LinAlgError or a trajectory of NaN."""
+def _predict_checked(model, args: argparse.Namespace, name: str, frames, n: int, times, live: bool = False):
+    """predict_frames (``live``: predict_live, and its latency statistics), with non-finite outputs
+    (NaN weights slip through as an overflow) an error naming the checkpoint instead of a
+    LinAlgError or a trajectory of NaN. Returns (prediction, latency or None)."""
     import numpy as np
 
     from ..errors import InputError
-    from ..infer import predict_frames
+    from ..infer import predict_frames, predict_live
     from ..train.label import torch_linalg_error
 
+    latency = None
     try:
-        pred = predict_frames(model, frames, batch_size=args.batch, progress=not args.quiet, total=n, times=times)
+        if live:
+            pred, latency = predict_live(model, frames, times, progress=not args.quiet, total=n,
+                                         precision=args.precision)
+        else:
+            pred = predict_frames(model, frames, batch_size=args.batch, progress=not args.quiet, total=n, times=times,
+                                  precision=args.precision)
     except (np.linalg.LinAlgError, torch_linalg_error()) as e:
         raise InputError(f"the model gives non-finite outputs on {name} ({type(e).__name__}); "
                          "check the checkpoint's weights", args.model) from None
@@ -156,7 +181,7 @@ def _predict_checked(model, args: argparse.Namespace, name: str, frames, n: int,
         if bad.size:
             raise InputError(f"the model gives a non-finite {key} on {name}, pair {int(bad[0])} ({bad.size} of {k} "
                              "pairs); check the checkpoint's weights", args.model)
-    return pred
+    return pred, latency
 
 
 def _read_gt(gt: Path, names: list[str]) -> dict:
