@@ -1,0 +1,79 @@
+"""Frame-feature reuse: a sequence of N frames computes N stage-1 pyramids, not 2 (N - 1),
+with outputs equal to pairwise inference."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from xvo.infer import predict_frames
+from xvo.model import XVO, model_config
+
+
+def _frames(n, h=40, w=64, seed=0):
+    rng = np.random.default_rng(seed)  # independent random frames: every pair's input differs
+    return list(rng.integers(0, 256, (n, h, w, 3), dtype=np.uint8))
+
+
+class PyramidCounter:
+    """Counts the frames that go through the stage-1 pyramid (the batch rows of its calls)."""
+
+    def __init__(self, net: XVO):
+        self.frames = 0
+        self._hook = net.encoder.stage1.pyramid.register_forward_hook(self._count)
+
+    def _count(self, module, inputs, output) -> None:
+        self.frames += inputs[0].shape[0]
+
+    def close(self) -> None:
+        self._hook.remove()
+
+
+@pytest.fixture(scope="module", params=[1, 2], ids=["one-stage", "two-stage"])
+def net(request) -> XVO:
+    torch.manual_seed(0)
+    return XVO(model_config("small", overrides=["input_size=[48,80]", f"encoder.stages={request.param}"])).eval()
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_sequence_computes_each_frame_pyramid_once(net, batch):
+    frames = _frames(7)
+    counter = PyramidCounter(net)
+    try:
+        pred = predict_frames(net, frames, batch_size=batch)
+        assert counter.frames == 7  # N pyramids for N frames
+        counter.frames = 0
+        pairwise = net.predict_pairs(frames[:-1], frames[1:], batch_size=batch)
+        assert counter.frames == 12  # what pairwise inference computes: 2 (N - 1)
+    finally:
+        counter.close()
+    assert np.ptp(pairwise.translation, axis=0).min() > 1e-6  # the pairs' outputs differ: the input matters
+    np.testing.assert_allclose(pred.relative, pairwise.pose, atol=1e-5)
+    np.testing.assert_allclose(pred.fisher, pairwise.fisher, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(pred.entropy, pairwise.entropy, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(pred.spread, pairwise.spread, rtol=1e-4, atol=1e-5)
+
+
+def test_forward_pyramids_equals_forward(net):
+    x = torch.rand(3, 6, 48, 80, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        ref = net(x, aux=False)
+        got = net.forward_pyramids(x[:, :3], x[:, 3:], net.frame_pyramid(x[:, :3]), net.frame_pyramid(x[:, 3:]),
+                                   aux=False)
+    torch.testing.assert_close(got.pose, ref.pose, rtol=0, atol=0)
+    torch.testing.assert_close(got.fisher, ref.fisher, rtol=0, atol=0)
+    with pytest.raises(ValueError, match=r"expected frames \(F, 3, 48, 80\)"):
+        net.frame_pyramid(x)
+
+
+def test_a_model_without_the_flow_encoder_runs_on_whole_pairs():
+    torch.manual_seed(0)
+    peer = XVO(model_config("plain-cnn")).eval()
+    assert not peer.reuses_frame_features
+    frames = _frames(5, 50, 70, seed=3)
+    pred = predict_frames(peer, frames, batch_size=2)
+    pairwise = peer.predict_pairs(frames[:-1], frames[1:])
+    assert np.ptp(pairwise.translation, axis=0).min() > 1e-7
+    np.testing.assert_allclose(pred.relative, pairwise.pose, atol=1e-5)
+    np.testing.assert_allclose(pred.entropy, pairwise.entropy, rtol=1e-4, atol=1e-5)
