@@ -23,7 +23,6 @@ previous frame's tensors and the current pose, nothing per frame).
 
 from __future__ import annotations
 
-import contextlib
 import queue
 import threading
 import time
@@ -42,31 +41,6 @@ if TYPE_CHECKING:
 
 T = TypeVar("T")
 
-PRECISIONS = ("auto", "float32", "bf16")
-
-
-def resolve_precision(precision: str, device: Any) -> str:
-    """``auto`` -> the precision the default path runs in on ``device``: ``float32`` everywhere.
-
-    bf16 autocast is faster on this project's CPUs (2x at batch 1, docs/benchmarks.md) but moves
-    the pose of the ``paper`` teacher by more than the 1e-3 m / 1e-2 deg kept as the accuracy
-    bound, so it is opt-in (``precision="bf16"``, ``xvo run --precision bf16``)."""
-    if precision not in PRECISIONS:
-        raise InputError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
-    return "float32" if precision == "auto" else precision
-
-
-def inference_context(device: Any, precision: str) -> contextlib.AbstractContextManager:
-    """``torch.inference_mode`` plus bf16 autocast when ``precision == "bf16"``."""
-    import torch
-
-    stack = contextlib.ExitStack()
-    stack.enter_context(torch.inference_mode())
-    if precision == "bf16":
-        stack.enter_context(torch.autocast(torch.device(device).type, dtype=torch.bfloat16))
-    return stack
-
-
 class PairStream:
     """Consecutive-pair inference over a stream of uint8 RGB frames of one size.
 
@@ -74,10 +48,15 @@ class PairStream:
     frames[1]), ... (K - 1 pairs on the first push), computing the K frames' stage-1 pyramids
     in one batch and reusing the previous frame's. Models without the flow encoder (the
     plain-CNN peer) run on whole pairs instead. Outputs equal ``model.predict_pairs`` on the
-    same pairs (to float32 rounding: batching changes the order of sums)."""
+    same pairs (to float32 rounding: batching changes the order of sums). On the CPU the
+    activations and, during each push, the convolution weights are channels-last
+    (:mod:`xvo.model.runtime`: measured ~25 % faster, the same outputs)."""
 
     def __init__(self, model: XVO, precision: str = "auto"):
+        from .model.runtime import resolve_precision, use_channels_last
+
         p = next(model.parameters())
+        self.channels_last = use_channels_last(p.device)
         self.model = model
         self.device = p.device
         self.precision = resolve_precision(precision, p.device)
@@ -99,6 +78,7 @@ class PairStream:
         pairs they end, or ``None`` when there is none yet (the first frame of a sequence)."""
         import torch
 
+        from .model.runtime import channels_last_weights, inference_context, to_channels_last
         from .model.xvo import _as_frames, pair_prediction
 
         try:
@@ -115,7 +95,9 @@ class PairStream:
         model.eval()
         try:
             x = model.prepare_frames(a)  # (K, 3, h, w): each frame resized once
-            with inference_context(self.device, self.precision):
+            if self.channels_last:
+                x = to_channels_last(x)
+            with inference_context(self.device, self.precision), channels_last_weights(model, self.channels_last):
                 if self.reuse:
                     pyr = model.frame_pyramid(x)
                     if self._prev_image is not None:
@@ -262,5 +244,4 @@ def prefetch(items: Iterable[T], depth: int = 4) -> Iterator[T]:
         thread.join(timeout=5)
 
 
-__all__ = ["Odometry", "OdometryStep", "PRECISIONS", "PairStream", "inference_context", "prefetch",
-           "resolve_precision"]
+__all__ = ["Odometry", "OdometryStep", "PairStream", "prefetch"]

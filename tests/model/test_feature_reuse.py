@@ -77,3 +77,28 @@ def test_a_model_without_the_flow_encoder_runs_on_whole_pairs():
     assert np.ptp(pairwise.translation, axis=0).min() > 1e-7
     np.testing.assert_allclose(pred.relative, pairwise.pose, atol=1e-5)
     np.testing.assert_allclose(pred.entropy, pairwise.entropy, rtol=1e-4, atol=1e-5)
+
+
+def test_channels_last_path_is_the_same_computation(net):
+    from xvo.model.correlation import correlation
+    from xvo.model.runtime import channels_last_weights, to_channels_last
+
+    g = torch.Generator().manual_seed(2)
+    f1, f2 = torch.randn(2, 8, 9, 13, generator=g), torch.randn(2, 8, 9, 13, generator=g)
+    ref = correlation(f1, f2, 2)
+    got = correlation(to_channels_last(f1), to_channels_last(f2), 2)
+    assert got.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(got, ref, rtol=0, atol=1e-7)
+
+    conv = net.encoder.stage1.pyramid.levels[0][0][0]
+    weight, before = conv.weight, conv.weight.detach().clone()
+    x = torch.rand(2, 6, 48, 80, generator=g)
+    with torch.no_grad():
+        plain = net(x, aux=False).pose
+        with channels_last_weights(net):
+            assert conv.weight.is_contiguous(memory_format=torch.channels_last) and not conv.weight.is_contiguous()
+            fast = net(to_channels_last(x), aux=False).pose
+    assert conv.weight is weight and conv.weight.is_contiguous()  # restored, the same parameter object
+    torch.testing.assert_close(conv.weight.detach(), before, rtol=0, atol=0)
+    torch.testing.assert_close(fast, plain, rtol=1e-5, atol=1e-5)
+    assert (plain[0] - plain[1]).abs().max() > 1e-6

@@ -55,6 +55,10 @@ def _correlation_loop(f1: torch.Tensor, f2: torch.Tensor, md: int) -> torch.Tens
         for dy in range(2 * md + 1)
         for dx in range(2 * md + 1)
     ]
+    if f1.dim() == 4 and f1.is_contiguous(memory_format=torch.channels_last) and not f1.is_contiguous():
+        # channels-last features (the CPU inference path): the cost volume in the same layout, so
+        # that the concatenation and the next convolution need no layout conversion
+        return torch.stack(out, -1).permute(0, 3, 1, 2)
     return torch.stack(out, 1)
 
 

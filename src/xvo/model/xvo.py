@@ -202,16 +202,24 @@ class XVO(nn.Module):
 
     @torch.no_grad()
     def predict_pairs(self, img1: Any, img2: Any, aux: bool = False, batch_size: int = 8) -> PairPrediction:
-        """Relative pose and uncertainty for N frame pairs (uint8 (N, H, W, 3) arrays or lists of frames)."""
+        """Relative pose and uncertainty for N frame pairs (uint8 (N, H, W, 3) arrays or lists of frames).
+
+        Runs the default inference path of :mod:`xvo.model.runtime` (float32, channels-last on
+        the CPU); a frame sequence is cheaper through :func:`xvo.infer.predict_frames`, which
+        computes each frame's features once."""
+        from . import runtime
         was_training = self.training
         self.eval()
         try:
             a, b = _as_frames(img1), _as_frames(img2)
             parts: dict[str, list[np.ndarray]] = {}
-            for s in range(0, len(a), batch_size):
-                out = self(self.prepare(a[s : s + batch_size], b[s : s + batch_size]), aux=aux)
-                for k, v in self.pair_arrays(out, aux).items():
-                    parts.setdefault(k, []).append(v)
+            fast = runtime.use_channels_last(next(self.parameters()).device)
+            with runtime.channels_last_weights(self, fast):
+                for s in range(0, len(a), batch_size):
+                    x = self.prepare(a[s : s + batch_size], b[s : s + batch_size])
+                    out = self(runtime.to_channels_last(x) if fast else x, aux=aux)
+                    for k, v in self.pair_arrays(out, aux).items():
+                        parts.setdefault(k, []).append(v)
         finally:
             self.train(was_training)
         return pair_prediction({k: np.concatenate(v) for k, v in parts.items()}, self.config.aux)
