@@ -88,7 +88,7 @@ def test_channels_last_path_is_the_same_computation(net):
     ref = correlation(f1, f2, 2)
     got = correlation(to_channels_last(f1), to_channels_last(f2), 2)
     assert got.is_contiguous(memory_format=torch.channels_last)
-    torch.testing.assert_close(got, ref, rtol=0, atol=1e-7)
+    torch.testing.assert_close(got, ref, rtol=1e-6, atol=1e-6)  # the channel sums in another order
 
     conv = net.encoder.stage1.pyramid.levels[0][0][0]
     weight, before = conv.weight, conv.weight.detach().clone()
