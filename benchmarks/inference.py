@@ -1,12 +1,30 @@
-"""Teacher inference throughput (pairs/s) at the paper resolution, CPU and (when present) GPU.
+"""Inference speed and accuracy of every backend and precision, CPU or GPU, one JSON line per setting.
 
-Runs the teacher (no auxiliary decoders) on random (B, 6, 384, 640) inputs for batch 1 and 8,
-float32 and bfloat16 autocast, eager and torch.compile; plus the correlation layer alone
-(loop over shifts vs an ``unfold`` formulation). Prints a table and optionally writes JSON.
+Each setting runs the teacher (no auxiliary decoders) over the same sequence of random frames
+at the config's input size and reports pairs/s, the latency of one call (``batch`` pairs) and
+its accuracy against the reference, float32 eager NCHW pairwise inference (what
+``predict_pairs`` ran before issue 15): the largest absolute difference in translation (m),
+Euler angles (deg) and rotation entropy (nats) over the sequence's pairs.
 
-    .venv/bin/python benchmarks/inference.py                      # CPU, all threads
-    .venv/bin/python benchmarks/inference.py --device cuda --json gpu.json
-    .venv/bin/python benchmarks/inference.py --config small --no-compile
+Settings (``--only`` picks some by name):
+
+  eager-nchw        float32, NCHW, each pair on its own (the reference)
+  pairs             the default pair path, ``XVO.predict_pairs`` (channels-last on the CPU)
+  sequence          the default sequence path, ``xvo.stream.PairStream`` (``xvo run``,
+                    ``Odometry``): each frame's stage-1 pyramid once, channels-last on the CPU
+  sequence-bf16     the same under bf16 autocast
+  onnxruntime       the exported ONNX graph (pairs, float32; ``--onnx``)
+  compile           torch.compile of the pair forward (``--compile``: minutes on a CPU)
+  cuda-graph        (CUDA) the pair forward captured once and replayed
+  channels-last     (CUDA) the pair forward on channels-last tensors, float32 / bf16
+
+each at ``--batches`` (pairs per call; 1 = live, one new frame at a time) and, on the CPU, each
+of ``--threads``. Stops starting settings once ``--budget-s`` has passed (a skipped line says so).
+
+    python benchmarks/inference.py                                  # CPU: paper, batch 1 and 8, 1 and 2 threads
+    python benchmarks/inference.py --device cuda                    # GPU (H100: ~2-3 min)
+    python benchmarks/inference.py --ci                             # CI size (small at 48 x 80, seconds)
+    python benchmarks/inference.py --threads 1 --batches 1 --onnx --json out/cpu.jsonl
 """
 
 from __future__ import annotations
@@ -15,118 +33,265 @@ import argparse
 import json
 import platform
 import statistics
+import sys
+import tempfile
 import time
+from pathlib import Path
 
+import numpy as np
 import torch
-import torch.nn.functional as F
 
 from xvo.model import XVO, model_config
-from xvo.model.correlation import correlation
+from xvo.model.runtime import channels_last_weights, inference_context, to_channels_last
+from xvo.model.xvo import pair_prediction
+from xvo.stream import PairStream
 
 
-def _sync(device: str) -> None:
-    if device.startswith("cuda"):
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
         torch.cuda.synchronize()
 
 
-def time_call(fn, device: str, warmup: int, repeats: int) -> float:
-    for _ in range(warmup):
-        fn()
+def _frames(n: int, h: int, w: int, seed: int = 0) -> np.ndarray:
+    """(n, h, w, 3) uint8: a random texture panning right plus noise, so that pairs differ."""
+    rng = np.random.default_rng(seed)
+    base = rng.integers(0, 256, (h, w + 4 * n, 3), dtype=np.uint8)
+    shift = [base[:, 4 * k : 4 * k + w] for k in range(n)]
+    return np.stack(shift) // 2 + rng.integers(0, 128, (n, h, w, 3), dtype=np.uint8)
+
+
+def _pairs_tensor(net: XVO, frames: np.ndarray) -> torch.Tensor:
+    x = net.prepare_frames(frames)
+    return torch.cat((x[:-1], x[1:]), 1)
+
+
+def _arrays(net: XVO, outs: list) -> dict[str, np.ndarray]:
+    parts = [net.pair_arrays(o) for o in outs]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+# ----------------------------------------------------------------------------- runners
+# Each returns a function that predicts every pair of the sequence and returns the pair arrays
+# (pose6, fisher, entropy, spread), plus the number of network calls it makes.
+
+def run_eager(net, frames, batch, device, precision="float32", channels_last=False):
+    pairs = _pairs_tensor(net, frames).to(device)
+    if channels_last:
+        pairs = to_channels_last(pairs)
+
+    def fn():
+        outs = []
+        with inference_context(device, precision), channels_last_weights(net, channels_last):
+            for s in range(0, len(pairs), batch):
+                outs.append(net(pairs[s : s + batch], aux=False))
+        return _arrays(net, outs)
+    return fn
+
+
+def run_pairs(net, frames, batch, device, precision="float32"):
+    a, b = frames[:-1], frames[1:]
+
+    def fn():
+        p = net.predict_pairs(a, b, batch_size=batch)
+        return {"pose6": np.concatenate([p.translation, p.euler], 1), "fisher": p.fisher, "entropy": p.entropy}
+    return fn
+
+
+def run_sequence(net, frames, batch, device, precision="float32"):
+    def fn():
+        stream = PairStream(net, precision)
+        parts = []
+        first = batch + 1  # the first push has no previous frame
+        for s in [0, *range(first, len(frames), batch)]:
+            p = stream.push(frames[s : s + (first if s == 0 else batch)])
+            if p is not None:
+                parts.append(p)
+        return {"pose6": np.concatenate([np.concatenate([p.translation, p.euler], 1) for p in parts]),
+                "fisher": np.concatenate([p.fisher for p in parts]),
+                "entropy": np.concatenate([p.entropy for p in parts])}
+    return fn
+
+
+def run_onnx(net, frames, batch, device, precision="float32", threads=1):
+    import onnxruntime as ort
+
+    from xvo.model.export import export_onnx
+
+    tmp = Path(tempfile.mkdtemp()) / "teacher.onnx"
+    export_onnx(net, tmp, preprocess=False)
+    so = ort.SessionOptions()
+    so.intra_op_num_threads, so.inter_op_num_threads = threads, 1
+    sess = ort.InferenceSession(str(tmp), so, providers=["CPUExecutionProvider"])
+    pairs = _pairs_tensor(net, frames).numpy()
+
+    def fn():
+        t, e, f = [], [], []
+        for s in range(0, len(pairs), batch):
+            tr, eu, fi = sess.run(["translation", "euler", "fisher"], {"pair": pairs[s : s + batch]})[:3]
+            t.append(tr)
+            e.append(eu)
+            f.append(fi)
+        from xvo import fisher as mf
+
+        A = torch.from_numpy(np.concatenate(f)).double()
+        return {"pose6": np.concatenate([np.concatenate(t), np.concatenate(e)], 1).astype(np.float64),
+                "fisher": A.numpy(), "entropy": mf.entropy(A).numpy()}
+    return fn
+
+
+def run_compile(net, frames, batch, device, precision="float32"):
+    compiled = torch.compile(net)
+    pairs = _pairs_tensor(net, frames).to(device)
+
+    def fn():
+        outs = []
+        with inference_context(device, precision):
+            for s in range(0, len(pairs), batch):
+                outs.append(compiled(pairs[s : s + batch], aux=False))
+        return _arrays(net, outs)
+    return fn
+
+
+def run_cuda_graph(net, frames, batch, device, precision="float32"):
+    pairs = _pairs_tensor(net, frames).to(device)
+    static = pairs[:batch].clone()
+    stream = torch.cuda.Stream()
+    stream.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(stream), inference_context(device, precision):
+        for _ in range(2):
+            net(static, aux=False)
+    torch.cuda.current_stream().wait_stream(stream)
+    graph = torch.cuda.CUDAGraph()
+    with inference_context(device, precision), torch.cuda.graph(graph):
+        out = net(static, aux=False)
+
+    def fn():
+        outs = []
+        for s in range(0, len(pairs), batch):
+            chunk = pairs[s : s + batch]
+            static[: len(chunk)].copy_(chunk)
+            graph.replay()
+            keep = type(out)(pose=out.pose[: len(chunk)].clone(), fisher=out.fisher[: len(chunk)].clone(),
+                             euler_unit=out.euler_unit)
+            outs.append(keep)
+        return _arrays(net, outs)
+    return fn
+
+
+# ----------------------------------------------------------------------------- driver
+def accuracy(ref: dict, got: dict) -> dict:
+    d = np.abs(np.asarray(got["pose6"], np.float64) - ref["pose6"])
+    return {"max_abs_translation_m": float(d[:, :3].max()), "max_abs_euler_deg": float(d[:, 3:].max()),
+            "max_abs_entropy_nats": float(np.abs(np.asarray(got["entropy"], np.float64) - ref["entropy"]).max())}
+
+
+def measure(fn, device, repeats: int, pairs: int, calls: int) -> dict:
+    t0 = time.perf_counter()
+    result = fn()  # the first call: warm-up (and compilation, capture, export)
     _sync(device)
+    first = time.perf_counter() - t0
     ts = []
     for _ in range(repeats):
         t = time.perf_counter()
-        fn()
+        result = fn()
         _sync(device)
         ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
+    sec = statistics.median(ts)
+    return {"first_call_s": round(first, 3), "seconds_per_pair": round(sec / pairs, 5),
+            "pairs_per_s": round(pairs / sec, 3), "latency_ms": round(1e3 * sec / calls, 2),
+            "runs": repeats, "spread_s": [round(t, 3) for t in ts]}, result
 
 
-def unfold_correlation(f1: torch.Tensor, f2: torch.Tensor, md: int) -> torch.Tensor:
-    """The formulation we do NOT use: materialises (B, C, D, H, W)."""
-    b, c, h, w = f1.shape
-    d = 2 * md + 1
-    patches = F.unfold(f2, d, padding=md).view(b, c, d * d, h, w)
-    return (f1.unsqueeze(2) * patches).mean(1)
+def settings(device: torch.device, args) -> list[tuple[str, str, object]]:
+    out = [("eager-nchw", "float32", run_eager), ("pairs", "float32", run_pairs),
+           ("sequence", "float32", run_sequence), ("sequence-bf16", "bf16", run_sequence)]
+    if device.type == "cuda":
+        out += [("channels-last", "float32", lambda *a, **k: run_eager(*a, **k, channels_last=True)),
+                ("channels-last-bf16", "bf16", lambda *a, **k: run_eager(*a, **k, channels_last=True)),
+                ("eager-bf16", "bf16", run_eager),
+                ("cuda-graph", "float32", run_cuda_graph), ("cuda-graph-bf16", "bf16", run_cuda_graph)]
+    if args.onnx and device.type == "cpu":
+        out.append(("onnxruntime", "float32", run_onnx))
+    if args.compile:
+        out += [("compile", "float32", run_compile), ("compile-bf16", "bf16", run_compile)]
+    if args.only:
+        out = [s for s in out if s[0] in args.only or s[0] == "eager-nchw"]
+    return out
 
 
-def bench_model(args) -> list[dict]:
-    rows = []
-    cfg = model_config(args.config)
-    net = XVO(cfg).to(args.device).eval()
-    h, w = cfg.input_size
-    variants = [("eager", net)] if "eager" in args.modes else []
-    if args.compile and "compile" in args.modes:
-        try:
-            variants.append(("compile", torch.compile(net)))
-        except Exception as e:  # noqa: BLE001 - report, do not crash the benchmark
-            rows.append({"mode": "compile", "error": f"{type(e).__name__}: {e}"})
-    for mode, model in variants:
-        for batch in args.batches:
-            x = torch.rand(batch, 6, h, w, device=args.device)
-            for precision in args.precisions:
-                def run(model=model, x=x, bf16=precision == "bf16"):
-                    with torch.inference_mode(), torch.autocast(args.device.split(":")[0], dtype=torch.bfloat16,
-                                                                enabled=bf16):
-                        return model(x, aux=False).pose
-                row = {"mode": mode, "batch": batch, "precision": precision}
-                try:
-                    t0 = time.perf_counter()
-                    run()
-                    _sync(args.device)
-                    row["first_call_s"] = round(time.perf_counter() - t0, 2)
-                    sec = time_call(run, args.device, args.warmup, args.repeats)
-                    row.update(seconds=round(sec, 4), pairs_per_s=round(batch / sec, 2))
-                except Exception as e:  # noqa: BLE001
-                    row["error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"
-                rows.append(row)
-                print(row, flush=True)
-    return rows
-
-
-def bench_correlation(args) -> list[dict]:
-    rows = []
-    h, w = model_config(args.config).encoder_size
-    for batch in args.batches:
-        f1 = torch.randn(batch, 32, h, w, device=args.device)
-        f2 = torch.randn(batch, 32, h, w, device=args.device)
-        for name, fn in (("loop", correlation), ("unfold", unfold_correlation)):
-            with torch.inference_mode():
-                sec = time_call(lambda fn=fn, f1=f1, f2=f2: fn(f1, f2, 4), args.device, 1, args.repeats)
-            extra = 4 * batch * 32 * 81 * h * w if name == "unfold" else 4 * batch * 32 * h * w
-            rows.append({"corr": name, "batch": batch, "shape": [batch, 32, h, w], "ms": round(sec * 1e3, 2),
-                         "largest_temporary_MiB": round(extra / 2**20, 1)})
-            print(rows[-1], flush=True)
-    return rows
-
-
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="paper")
+    p.add_argument("--input-size", type=int, nargs=2, metavar=("H", "W"), help="override the config's input size")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    p.add_argument("--batches", type=int, nargs="+", default=[1, 8])
-    p.add_argument("--warmup", type=int, default=1)
-    p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch default)")
-    p.add_argument("--no-compile", dest="compile", action="store_false")
-    p.add_argument("--modes", nargs="+", default=["eager", "compile"], choices=["eager", "compile"])
-    p.add_argument("--precisions", nargs="+", default=["float32", "bf16"], choices=["float32", "bf16"])
-    p.add_argument("--no-correlation", dest="correlation", action="store_false")
-    p.add_argument("--json", help="write the results here")
-    args = p.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    info = {"torch": torch.__version__, "device": args.device, "threads": torch.get_num_threads(),
-            "machine": platform.machine(), "processor": platform.processor(),
-            "gpu": torch.cuda.get_device_name() if args.device.startswith("cuda") else None,
-            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "config": args.config}
-    print(info, flush=True)
-    result = {"info": info, "correlation": bench_correlation(args) if args.correlation else [],
-              "model": bench_model(args)}
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=2)
+    p.add_argument("--batches", type=int, nargs="+", default=[1, 8], help="pairs per call")
+    p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="CPU torch threads (one run each)")
+    p.add_argument("--frames", type=int, default=0, help="sequence length (default: max batch + 2, at least 4)")
+    p.add_argument("--repeats", type=int, default=2, help="timed runs after the first (median)")
+    p.add_argument("--onnx", action="store_true", help="also ONNX Runtime (CPU; exports the graph first)")
+    p.add_argument("--compile", action="store_true", help="also torch.compile (minutes on a CPU)")
+    p.add_argument("--only", nargs="+", metavar="SETTING", help="these settings (and the reference)")
+    p.add_argument("--budget-s", type=float, default=270.0, help="start no setting after this many seconds")
+    p.add_argument("--ci", action="store_true", help="CI size: small config at 48 x 80, batches 1 2, 1 thread, 1 run")
+    p.add_argument("--json", help="also append the lines to this file")
+    args = p.parse_args(argv)
+    if args.ci:
+        args.config, args.input_size, args.batches, args.threads, args.repeats = "small", [48, 80], [1, 2], [1], 1
+    device = torch.device(args.device)
+    overrides = [f"input_size=[{args.input_size[0]},{args.input_size[1]}]"] if args.input_size else None
+    cfg = model_config(args.config, overrides=overrides)
+    torch.manual_seed(0)
+    net = XVO(cfg).to(device).eval()
+    h, w = cfg.input_size
+    n_frames = args.frames or max(4, max(args.batches) + 2)
+    frames = _frames(n_frames, h, w)
+    n_pairs = n_frames - 1
+    start = time.perf_counter()
+    sink = open(args.json, "a") if args.json else None  # noqa: SIM115 - closed below
+
+    def emit(row: dict) -> None:
+        line = json.dumps(row)
+        print(line, flush=True)
+        if sink:
+            sink.write(line + "\n")
+
+    info = {"info": True, "torch": torch.__version__, "device": str(device), "config": cfg.name,
+            "input_size": [h, w], "frames": n_frames, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "machine": platform.machine(), "processor": platform.processor() or platform.uname().machine,
+            "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
+            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "load": list(__import__("os").getloadavg())}
+    emit(info)
+    threads_list = args.threads if device.type == "cpu" else [torch.get_num_threads()]
+    try:
+        for threads in threads_list:
+            torch.set_num_threads(threads)
+            for batch in args.batches:
+                ref = None
+                for name, precision, runner in settings(device, args):
+                    row = {"setting": name, "precision": precision, "batch": batch, "threads": threads,
+                           "device": str(device), "config": cfg.name, "input_size": [h, w], "pairs": n_pairs}
+                    if time.perf_counter() - start > args.budget_s:
+                        emit({**row, "skipped": f"time budget {args.budget_s:g} s spent"})
+                        continue
+                    try:
+                        kw = {"threads": threads} if runner is run_onnx else {}
+                        fn = runner(net, frames, batch, device, precision=precision, **kw)
+                        calls = -(-n_pairs // batch)
+                        timing, result = measure(fn, device, args.repeats, n_pairs, calls)
+                        row.update(timing)
+                        if name == "eager-nchw":
+                            ref = result
+                        if ref is not None:
+                            row.update(accuracy(ref, result))
+                    except Exception as e:  # noqa: BLE001 - one failing backend must not end the run
+                        row["error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"
+                    emit(row)
+    finally:
+        if sink:
+            sink.close()
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -56,7 +56,7 @@ class PairStream:
         from .model.runtime import resolve_precision, use_channels_last
 
         p = next(model.parameters())
-        self.channels_last = use_channels_last(p.device)
+        self.channels_last = use_channels_last(p.device, model.config.input_size)
         self.model = model
         self.device = p.device
         self.precision = resolve_precision(precision, p.device)

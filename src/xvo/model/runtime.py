@@ -2,7 +2,7 @@
 
 Measured on this project's 2-core AVX-512 CPU (no AVX512-BF16 / AMX; docs/benchmarks.md,
 "Model inference"): channels-last activations and weights make the oneDNN convolutions and the
-correlation ~25 % faster at 384 x 640 with the same outputs (1e-7); bf16 autocast is 2.3x
+correlation ~25 % faster at 384 x 640 with the same outputs (1e-7), slower at small inputs; bf16 autocast is 2.3x
 *slower* there (oneDNN emulates bf16) and moves the pose by ~1e-3 m, so the default stays
 float32 and channels-last; ONNX Runtime measured slower than eager PyTorch, torch.compile's
 first call takes minutes. ``precision="bf16"`` stays available for CPUs with native bf16.
@@ -39,9 +39,15 @@ def inference_context(device: Any, precision: str) -> contextlib.AbstractContext
     return stack
 
 
-def use_channels_last(device: Any) -> bool:
-    """Whether the default path runs channels-last on ``device``: on the CPU (measured faster)."""
-    return torch.device(device).type == "cpu"
+CHANNELS_LAST_MIN_PIXELS = 256 * 256
+"""Channels-last pays on the CPU from about this input area: at ``paper``'s 384 x 640 it is ~25 %
+faster, at ``small``'s 96 x 160 ~25 % slower at batch 1 (oneDNN's layout overheads dominate)."""
+
+
+def use_channels_last(device: Any, input_size: tuple[int, int] | list[int]) -> bool:
+    """Whether the default path runs channels-last: on the CPU, for inputs of at least
+    :data:`CHANNELS_LAST_MIN_PIXELS` (measured, docs/benchmarks.md)."""
+    return torch.device(device).type == "cpu" and input_size[0] * input_size[1] >= CHANNELS_LAST_MIN_PIXELS
 
 
 def to_channels_last(x: torch.Tensor) -> torch.Tensor:
@@ -69,5 +75,5 @@ def channels_last_weights(model: nn.Module, enabled: bool = True) -> Iterator[No
             w.data = w.data.contiguous()
 
 
-__all__ = ["PRECISIONS", "channels_last_weights", "inference_context", "resolve_precision", "to_channels_last",
+__all__ = ["CHANNELS_LAST_MIN_PIXELS", "PRECISIONS", "channels_last_weights", "inference_context", "resolve_precision", "to_channels_last",
            "use_channels_last"]

@@ -213,7 +213,7 @@ class XVO(nn.Module):
         try:
             a, b = _as_frames(img1), _as_frames(img2)
             parts: dict[str, list[np.ndarray]] = {}
-            fast = runtime.use_channels_last(next(self.parameters()).device)
+            fast = runtime.use_channels_last(next(self.parameters()).device, self.config.input_size)
             with runtime.channels_last_weights(self, fast):
                 for s in range(0, len(a), batch_size):
                     x = self.prepare(a[s : s + batch_size], b[s : s + batch_size])
