@@ -9,21 +9,37 @@ from xvo.cli import main
 
 @pytest.mark.slow
 def test_export_cli_and_onnx_parity(tmp_path, small_teacher, capsys):
+    """The default graph: uint8 frames of any size in, preprocessing inside, pose, A and entropy out."""
     ort = pytest.importorskip("onnxruntime")
+    from xvo import fisher as mf
+    from xvo.geometry import euler_to_rotation
+    from xvo.model.export import read_metadata
+
     ck = small_teacher.save(tmp_path / "teacher.safetensors")
     out = tmp_path / "teacher.onnx"
     assert main(["export", "--model", str(ck), "--out", str(out)]) == 0
     assert "max abs difference" in capsys.readouterr().out
-    # dynamic batch, independent check against PyTorch to 1e-4
-    x = torch.rand(3, 6, 96, 160, generator=torch.Generator().manual_seed(7))
+    meta = read_metadata(out)
+    assert meta["input_size"] == "96x160" and meta["xvo_version"]
+    assert json.loads(meta["config"])["name"] == "small" and "entropy" in meta["outputs"]
     sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
-    t, e, A = sess.run(["translation", "euler", "fisher"], {"pair": x.numpy()})
-    with torch.no_grad():
-        ref = small_teacher(x)
-    np.testing.assert_allclose(t, ref.translation.numpy(), atol=1e-4)
-    np.testing.assert_allclose(e, ref.euler.numpy(), atol=1e-4)
-    np.testing.assert_allclose(A, ref.fisher.numpy(), atol=1e-4)
-    assert A.shape == (3, 3, 3)
+    rng = np.random.default_rng(7)
+    # at the input size the graph's preprocessing is XVO.prepare's: outputs equal predict_pairs
+    a, b = (rng.integers(0, 256, (3, 96, 160, 3), dtype=np.uint8) for _ in range(2))
+    t, e, pose, A, H = sess.run(["translation", "euler", "pose", "fisher", "entropy"], {"image1": a, "image2": b})
+    ref = small_teacher.predict_pairs(a, b)
+    np.testing.assert_allclose(t, ref.translation, atol=1e-4)
+    np.testing.assert_allclose(e, ref.euler, atol=1e-4)
+    np.testing.assert_allclose(A, ref.fisher, atol=1e-4)
+    np.testing.assert_allclose(pose, ref.pose, atol=1e-4)
+    assert H.dtype == np.float64 and H.shape == (3,) and np.ptp(H) > 0
+    np.testing.assert_allclose(H, mf.entropy(torch.from_numpy(A).double()).numpy(), atol=1e-9)
+    # another frame size (resized in the graph), dynamic batch
+    big = rng.integers(0, 256, (2, 130, 250, 3), dtype=np.uint8)
+    e2, pose2, A2, H2 = sess.run(["euler", "pose", "fisher", "entropy"], {"image1": big, "image2": big[::-1].copy()})
+    assert pose2.shape == (2, 4, 4) and A2.shape == (2, 3, 3)
+    np.testing.assert_allclose(pose2[:, :3, :3], euler_to_rotation(e2.astype(np.float64), degrees=True), atol=1e-5)
+    np.testing.assert_allclose(H2, mf.entropy(torch.from_numpy(A2).double()).numpy(), atol=1e-9)
 
 
 def test_export_missing_checkpoint_exits_2(tmp_path, capsys):

@@ -5,8 +5,12 @@ from __future__ import annotations
 import argparse
 
 EPILOG = """\
-The graph: input `pair` (N, 6, H, W) float32 RGB in [0, 1] at the model's input size (both frames
-on channels; N dynamic); outputs `translation` (N, 3) m, `euler` (N, 3) deg, `fisher` (N, 3, 3).
+The graph (docs/inference.md): inputs `image1`, `image2` uint8 (N, H, W, 3) RGB frames of any
+size (resized inside, bilinear antialiased, and divided by 255); outputs `translation` (N, 3) m,
+`euler` (N, 3) deg, `pose` (N, 4, 4) T_rel, `fisher` (N, 3, 3) and `entropy` (N,) nats. With
+--raw: input `pair` (N, 6, H, W) float32 in [0, 1] at the model's input size, outputs
+translation, euler, fisher. Metadata (xvo_version, config, input_size) in the model's
+metadata_props.
 Example:
   xvo export --model runs/teacher/model.safetensors --out teacher.onnx
 """
@@ -14,12 +18,13 @@ Example:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("export", help="export a model's teacher graph to ONNX",
-                              description="Export the teacher graph (pose + matrix-Fisher A) of a checkpoint "
-                              "to ONNX and check it against PyTorch with onnxruntime.",
+                              description="Export the teacher graph (preprocessing, pose, matrix-Fisher A and its "
+                              "entropy) of a checkpoint to ONNX and check it against PyTorch with onnxruntime.",
                               epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", required=True, metavar="CKPT", help="checkpoint (.safetensors, its .json, or folder)")
     p.add_argument("--out", required=True, metavar="FILE", help="output .onnx file")
-    p.add_argument("--opset", type=int, default=17, help="ONNX opset (>= 17, default 17)")
+    p.add_argument("--raw", action="store_true", help="the bare network: float32 pair input at the input size, no entropy")
+    p.add_argument("--opset", type=int, default=18, help="ONNX opset (>= 18; >= 17 with --raw; default 18)")
     p.add_argument("--no-check", action="store_true", help="skip the onnxruntime parity check")
     p.add_argument("--tolerance", type=float, default=1e-4, help="max abs difference allowed by the check")
     p.set_defaults(func=run)
@@ -34,14 +39,16 @@ def run(args: argparse.Namespace) -> int:
     from ..model.export import check_onnx, export_onnx
     from ._model import load_model_checked
 
-    if args.opset < 17:
-        raise XvoError(f"--opset {args.opset}: need 17 or newer (grid_sample, layer norm)")
+    need = 17 if args.raw else 18
+    if args.opset < need:
+        raise XvoError(f"--opset {args.opset}: need {need} or newer "
+                       f"({'grid_sample, layer norm' if args.raw else 'antialiased Resize'})")
     out = Path(args.out)
     if out.is_dir():
         raise InputError("--out must be a file name (e.g. model.onnx), but a folder is there", out)
     check_out_dir(out.parent, "--out's folder")
     model = load_model_checked(args.model).float()
-    path = export_onnx(model, args.out, opset=args.opset)
+    path = export_onnx(model, args.out, opset=args.opset, preprocess=not args.raw)
     print(f"wrote {path}")
     if not args.no_check:
         try:
