@@ -98,8 +98,10 @@ def run_pairs(net, frames, batch, device, precision="float32"):
 
 
 def run_sequence(net, frames, batch, device, precision="float32"):
+    stream = PairStream(net, precision)  # lives across calls, as a live stream's would
+
     def fn():
-        stream = PairStream(net, precision)
+        stream.reset()
         parts = []
         first = batch + 1  # the first push has no previous frame
         for s in [0, *range(first, len(frames), batch)]:
@@ -109,6 +111,7 @@ def run_sequence(net, frames, batch, device, precision="float32"):
         return {"pose6": np.concatenate([np.concatenate([p.translation, p.euler], 1) for p in parts]),
                 "fisher": np.concatenate([p.fisher for p in parts]),
                 "entropy": np.concatenate([p.entropy for p in parts])}
+    fn.close = stream.close  # the weights' layout back before the next setting
     return fn
 
 
@@ -278,7 +281,10 @@ def main(argv: list[str] | None = None) -> int:
                         kw = {"threads": threads} if runner is run_onnx else {}
                         fn = runner(net, frames, batch, device, precision=precision, **kw)
                         calls = -(-n_pairs // batch)
-                        timing, result = measure(fn, device, args.repeats, n_pairs, calls)
+                        try:
+                            timing, result = measure(fn, device, args.repeats, n_pairs, calls)
+                        finally:
+                            getattr(fn, "close", lambda: None)()
                         row.update(timing)
                         if name == "eager-nchw":
                             ref = result

@@ -90,16 +90,17 @@ def predict_frames(model: XVO, frames: Iterable[np.ndarray], batch_size: int = 8
         spread.append(p.spread)
         bar.update(len(p))
 
-    for f in frames:
-        f = np.asarray(f)
-        if batch and f.shape != batch[0].shape:
-            raise InputError(f"frame shape {f.shape} differs from the previous frame's {batch[0].shape}")
-        batch.append(f)
-        # batch_size pairs a push; the first push (no previous frame) takes one frame more
-        if len(batch) == batch_size + (not stream.has_previous):
+    with stream:
+        for f in frames:
+            f = np.asarray(f)
+            if batch and f.shape != batch[0].shape:
+                raise InputError(f"frame shape {f.shape} differs from the previous frame's {batch[0].shape}")
+            batch.append(f)
+            # batch_size pairs a push; the first push (no previous frame) takes one frame more
+            if len(batch) == batch_size + (not stream.has_previous):
+                flush()
+        if batch:
             flush()
-    if batch:
-        flush()
     bar.close()
     if not rel:
         raise InputError("need at least two frames to predict a motion")
@@ -119,7 +120,7 @@ def predict_live(model: XVO, frames: Iterable[np.ndarray], times: np.ndarray | N
 
     odo = Odometry(model, precision)
     poses, rel, fisher, entropy, spread = [], [], [], [], []
-    with tqdm(total=None if total is None else max(total - 1, 0), unit="pair", disable=not progress,
+    with odo, tqdm(total=None if total is None else max(total - 1, 0), unit="pair", disable=not progress,
               desc="predict") as bar:
         for k, f in enumerate(frames):
             step = odo.push(f, None if times is None else float(times[k]))

@@ -23,6 +23,7 @@ previous frame's tensors and the current pose, nothing per frame).
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import threading
 import time
@@ -48,9 +49,10 @@ class PairStream:
     frames[1]), ... (K - 1 pairs on the first push), computing the K frames' stage-1 pyramids
     in one batch and reusing the previous frame's. Models without the flow encoder (the
     plain-CNN peer) run on whole pairs instead. Outputs equal ``model.predict_pairs`` on the
-    same pairs (to float32 rounding: batching changes the order of sums). On the CPU the
-    activations and, during each push, the convolution weights are channels-last
-    (:mod:`xvo.model.runtime`: measured ~25 % faster, the same outputs)."""
+    same pairs (to float32 rounding: batching changes the order of sums). On the CPU, at
+    large inputs, the activations and the convolution weights are channels-last
+    (:mod:`xvo.model.runtime`: measured ~25 % faster, the same outputs); the weights stay so
+    from the first push until :meth:`close` (or the end of a ``with`` block)."""
 
     def __init__(self, model: XVO, precision: str = "auto"):
         from .model.runtime import resolve_precision, use_channels_last
@@ -61,7 +63,21 @@ class PairStream:
         self.device = p.device
         self.precision = resolve_precision(precision, p.device)
         self.reuse = model.reuses_frame_features
+        self._layout: contextlib.ExitStack | None = None
         self.reset()
+
+    def close(self) -> None:
+        """Give the model back its weight layout (channels-last conversion is kept between pushes:
+        converting the ``paper`` weights costs ~0.1 s). The stream still works after it."""
+        if self._layout is not None:
+            self._layout.close()
+            self._layout = None
+
+    def __enter__(self) -> PairStream:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def reset(self) -> None:
         """Forget the previous frame: the next push starts a new sequence."""
@@ -97,7 +113,10 @@ class PairStream:
             x = model.prepare_frames(a)  # (K, 3, h, w): each frame resized once
             if self.channels_last:
                 x = to_channels_last(x)
-            with inference_context(self.device, self.precision), channels_last_weights(model, self.channels_last):
+            if self.channels_last and self._layout is None:
+                self._layout = contextlib.ExitStack()
+                self._layout.enter_context(channels_last_weights(model))
+            with inference_context(self.device, self.precision):
                 if self.reuse:
                     pyr = model.frame_pyramid(x)
                     if self._prev_image is not None:
@@ -164,6 +183,16 @@ class Odometry:
     @property
     def precision(self) -> str:
         return self._stream.precision
+
+    def close(self) -> None:
+        """Give the model back its weight layout (see :class:`PairStream`); pushing again is allowed."""
+        self._stream.close()
+
+    def __enter__(self) -> Odometry:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def reset(self) -> None:
         """Start a new trajectory: the next frame is frame 0, at the identity."""
