@@ -43,7 +43,6 @@ import torch
 
 from xvo.model import XVO, model_config
 from xvo.model.runtime import channels_last_weights, inference_context, to_channels_last
-from xvo.model.xvo import pair_prediction
 from xvo.stream import PairStream
 
 
