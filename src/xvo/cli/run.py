@@ -104,6 +104,7 @@ def run(args: argparse.Namespace) -> int:
     model = load_model_checked(args.model, resolve_device(args.device))  # a bad checkpoint fails first
     # (name, frame files, times) of every sequence to predict; a video is decoded first
     jobs: list[tuple[str, list[Path], np.ndarray | None]] = []
+    decode_s = 0.0  # a video's decoding, counted in its frame rate
     if _is_dataset_root(src):
         from ..layout import list_sequences
 
@@ -125,7 +126,8 @@ def run(args: argparse.Namespace) -> int:
         fps = 10.0 if args.fps is None else args.fps
         res = ingest_video(src, out / "frames", seq="video", options=IngestOptions(fps=fps, max_side=args.max_side))
         jobs.append((args.name or src.stem, *sequence_frames(out / "frames", res.seq)))
-        print(f"decoded {len(jobs[-1][1])} frames of {src} at {fps:g} fps in {time.perf_counter() - t_start:.1f} s")
+        decode_s = time.perf_counter() - t_start
+        print(f"decoded {len(jobs[-1][1])} frames of {src} at {fps:g} fps in {decode_s:.1f} s")
     # a missing or broken --gt is found before the (long) prediction, not after it
     gt_poses = _read_gt(Path(args.gt), [name for name, _, _ in jobs]) if args.gt else {}
 
@@ -134,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
     for name, files, times in jobs:
         t0 = time.perf_counter()
         pred, latency = _predict_checked(model, args, name, prefetch(read_frames(files)), len(files), times, live)
-        wall = time.perf_counter() - t0
+        wall = time.perf_counter() - t0 + decode_s
         rate = f"{len(pred) / wall:.2f} frames/s (decoding included)"
         if latency is not None:
             rate += (f"; latency per frame {1e3 * latency['mean_s']:.1f} ms mean, {1e3 * latency['max_s']:.1f} ms max "
