@@ -42,6 +42,7 @@ if TYPE_CHECKING:
 
 T = TypeVar("T")
 
+
 class PairStream:
     """Consecutive-pair inference over a stream of uint8 RGB frames of one size.
 
