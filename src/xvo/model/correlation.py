@@ -122,8 +122,9 @@ def resize_flow(flow: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     if (h, w) == tuple(size):
         return flow
     out = F.interpolate(flow, size=size, mode="bilinear", align_corners=False)
-    scale = torch.tensor([size[1] / w, size[0] / h], dtype=flow.dtype, device=flow.device)
-    return out * scale.view(1, 2, 1, 1)
+    # Python-scalar scales, not a host-made tensor: no host-to-device copy inside the forward,
+    # so a CUDA graph can capture it (the same float32 products)
+    return torch.cat((out[:, :1] * (size[1] / w), out[:, 1:] * (size[0] / h)), 1)
 
 
 __all__ = ["base_grid", "correlation", "resize_flow", "warp"]
