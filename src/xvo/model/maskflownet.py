@@ -124,6 +124,10 @@ class ReleasedStage1(Stage1):
         """Frames (B, 3, H, W) -> (frame-1 pyramid, frame-2 pyramid, per-level flows 1/64 ... 1/4
         (the last after the context network), the 1/4 mask logits)."""
         p1, p2 = self.pyramid(im1), self.pyramid(im2)
+        return (p1, p2, *self.flow_from_pyramids(p1, p2))
+
+    def flow_from_pyramids(self, p1: list[torch.Tensor], p2: list[torch.Tensor]):
+        """The frames' pyramids -> (per-level flows 1/64 ... 1/4, the 1/4 mask logits)."""
         flows: list[torch.Tensor] = []
         flow = mask = x = None
         for i, level in enumerate(range(6, 1, -1)):
@@ -144,7 +148,7 @@ class ReleasedStage1(Stage1):
                 mask = level_mask
             flows.append(flow)
         flows[-1] = flow + self.context(x)
-        return p1, p2, flows, mask
+        return flows, mask
 
 
 class ReleasedStage2(nn.Module):
