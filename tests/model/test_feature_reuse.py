@@ -30,10 +30,22 @@ class PyramidCounter:
         self._hook.remove()
 
 
-@pytest.fixture(scope="module", params=[1, 2], ids=["one-stage", "two-stage"])
+CONFIGS = {
+    "one-stage": ("small", ["encoder.stages=1"]),
+    "two-stage": ("small", ["encoder.stages=2"]),
+    # the released encoder (imported checkpoints), narrow: its stage 2 reads every stage-1 level
+    "released": ("released", ["encoder.md1=1", "encoder.md2=1", "encoder.pyramid=[8,8,8,8,8,8]",
+                              "encoder.dense=[8,8,8,8,8]", "encoder.context=[8,8,8,8,8,8]", "encoder.upfeat=4",
+                              "transformer.patch=[3,4]", "transformer.width=32", "transformer.mlp=64",
+                              "head.hidden=16"]),
+}
+
+
+@pytest.fixture(scope="module", params=sorted(CONFIGS))
 def net(request) -> XVO:
     torch.manual_seed(0)
-    return XVO(model_config("small", overrides=["input_size=[48,80]", f"encoder.stages={request.param}"])).eval()
+    preset, overrides = CONFIGS[request.param]
+    return XVO(model_config(preset, overrides=["input_size=[48,80]", *overrides])).eval()
 
 
 @pytest.mark.parametrize("batch", [1, 3])

@@ -192,8 +192,9 @@ def test_the_released_network_exports_to_onnx(tmp_path):
 
     torch.manual_seed(0)
     model = XVO(model_config("released", overrides=NARROW)).eval()
-    path = export_onnx(model, tmp_path / "released.onnx")
-    assert check_onnx(model, path, batch=1) < 1e-4
+    # the bare network: the graph's resize (tested in test_export_cli) would blur the comparison
+    path = export_onnx(model, tmp_path / "released.onnx", preprocess=False)
+    assert check_onnx(model, path, batch=1) < 1e-5
 
 
 def test_import_bad_inputs_are_one_line_errors(tmp_path, capsys):

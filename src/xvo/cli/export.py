@@ -50,6 +50,9 @@ def run(args: argparse.Namespace) -> int:
     model = load_model_checked(args.model).float()
     path = export_onnx(model, args.out, opset=args.opset, preprocess=not args.raw)
     print(f"wrote {path}")
+    if model.config.rotation == "fisher-mode":
+        print("note: this model's trajectories take the rotation from the mode of A (U V^T of the proper SVD of "
+              "`fisher`), as `xvo run` does; the graph's `euler` and `pose` are the regressed angles", file=sys.stderr)
     if not args.no_check:
         try:
             err = check_onnx(model, path)

@@ -65,6 +65,12 @@ def upsample_linear(x: torch.Tensor, factor: int) -> torch.Tensor:
     return x
 
 
+def _up(x: torch.Tensor, factor: int, size: tuple[int, ...]) -> torch.Tensor:
+    """:func:`upsample_linear`, cropped to ``size`` (rows, cols): inputs whose sides are not
+    multiples of 64, which the released code cannot run, go through like the deconvolutions."""
+    return upsample_linear(x, factor)[..., : size[0], : size[1]]
+
+
 def _sample(x: torch.Tensor, gy: torch.Tensor, gx: torch.Tensor) -> torch.Tensor:
     """Bilinear samples of x (B, C, H, W) at pixel coordinates (B, h, w), zero outside."""
     h, w = x.shape[-2:]
@@ -136,8 +142,9 @@ class ReleasedStage1(Stage1):
                 x, flow, mask = self.estimators[0](_leaky(correlation(c1, c2, self.md)))
                 flows.append(flow)
                 continue
-            up = self.upfeats[i - 1](x, tuple(c1.shape[-2:]))
-            flow, mask = upsample_linear(flow, 2), upsample_linear(mask, 2)
+            size = tuple(c1.shape[-2:])
+            up = self.upfeats[i - 1](x, size)
+            flow, mask = _up(flow, 2, size), _up(mask, 2, size)
             occ = self.warps[i - 1]
             warped = deform_conv_shared_offset(c2, flow * (self.scale / STRIDES[level]), occ.conv.weight, occ.conv.bias)
             warped = _leaky(warped * torch.sigmoid(mask) + occ.tradeoff(up))
@@ -176,8 +183,9 @@ class ReleasedStage2(nn.Module):
     def forward(self, im1: torch.Tensor, im2: torch.Tensor, p1: list[torch.Tensor], p2: list[torch.Tensor],
                 flows1: list[torch.Tensor], mask1: torch.Tensor) -> torch.Tensor:
         """Frames (B, 3, H, W) and stage 1's outputs -> the (B, out_channels, H/4, W/4) map."""
-        mask0 = torch.sigmoid(upsample_linear(mask1, 4)) - 0.5
-        im2w = warp_valid(im2, upsample_linear(flows1[-1], 4) * self.scale)
+        full = tuple(im1.shape[-2:])
+        mask0 = torch.sigmoid(_up(mask1, 4, full)) - 0.5
+        im2w = warp_valid(im2, _up(flows1[-1], 4, full) * self.scale)
         q1 = self.pyramid(torch.cat((im1, torch.zeros_like(mask0)), 1))
         q2 = self.pyramid(torch.cat((im2w, mask0), 1))
         # the released code lists frame 1's features as frame 2's at levels 2 and 3
@@ -189,7 +197,7 @@ class ReleasedStage2(nn.Module):
                 flow = s1
             else:
                 up = self.upfeats[i - 1](x, tuple(c1.shape[-2:]))
-                flow = upsample_linear(flow, 2)
+                flow = _up(flow, 2, tuple(c1.shape[-2:]))
             dc = self.deforms[i]
             warped = _leaky(deform_conv_shared_offset(p2[level - 1], flow * (self.scale / STRIDES[level]),
                                                       dc.weight, dc.bias))
