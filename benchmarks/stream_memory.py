@@ -26,7 +26,7 @@ from xvo.model import XVO, model_config
 from xvo.stream import Odometry
 
 TINY = ["input_size=[48,80]", "encoder.md1=1", "encoder.dense=[8,8]", "encoder.context=[8]", "transformer.depth=1",
-        "encoder.pyramid=[4,4,4,4,4,4]", "encoder.stages=2"]
+        "encoder.pyramid=[4,4,4,4,4,4]"]
 
 
 def rss_mib() -> float:
