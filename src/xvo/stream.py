@@ -137,7 +137,7 @@ class PairStream:
                 arrays = None if out is None else model.pair_arrays(out)
         finally:
             model.train(was_training)
-        return None if arrays is None else pair_prediction(arrays)
+        return None if arrays is None else pair_prediction(arrays, model.config)
 
 
 @dataclass

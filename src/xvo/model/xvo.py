@@ -222,7 +222,7 @@ class XVO(nn.Module):
                         parts.setdefault(k, []).append(v)
         finally:
             self.train(was_training)
-        return pair_prediction({k: np.concatenate(v) for k, v in parts.items()}, self.config.aux)
+        return pair_prediction({k: np.concatenate(v) for k, v in parts.items()}, self.config)
 
     def predict_pair(self, img1: np.ndarray, img2: np.ndarray, aux: bool = False) -> PairPrediction:
         """Relative pose of frame 2 w.r.t. frame 1 for two uint8 (H, W, 3) RGB frames of any size."""
@@ -270,14 +270,15 @@ class XVO(nn.Module):
         return counts
 
 
-def pair_prediction(arrays: dict[str, np.ndarray], aux_tasks: list[str] | tuple[str, ...] = ()) -> PairPrediction:
-    """:meth:`XVO.pair_arrays` output (batch N) -> a :class:`PairPrediction` of N pairs."""
+def pair_prediction(arrays: dict[str, np.ndarray], config: ModelConfig) -> PairPrediction:
+    """:meth:`XVO.pair_arrays` output (batch N) -> a :class:`PairPrediction` of N pairs of a model
+    of ``config``: the one place where raw outputs become poses (pairs and streams alike)."""
     from ..geometry import euler_to_rotation, make_pose
 
     pose6 = arrays["pose6"]
     t, e = pose6[:, :3], pose6[:, 3:]
     pose = make_pose(euler_to_rotation(e, degrees=True), t)
-    aux_out = {k: arrays[k] for k in aux_tasks if k in arrays}
+    aux_out = {k: arrays[k] for k in config.aux if k in arrays}
     return PairPrediction(pose, t, e, arrays["fisher"], arrays["entropy"], arrays["spread"], aux_out)
 
 
