@@ -178,12 +178,7 @@ class XVO(nn.Module):
         from .. import fisher as mf
 
         A = out.fisher.double()
-        euler = out.euler.double()
-        if self.config.rotation == "fisher-mode":  # the released code's test path: the mode of A
-            from ..geometry import rotation_to_euler
-
-            euler = rotation_to_euler(mf.mode(A), degrees=True)
-        items = {"pose6": torch.cat((out.translation.double(), euler), 1), "fisher": A,
+        items = {"pose6": torch.cat((out.translation, out.euler), 1).double(), "fisher": A,
                  "entropy": mf.entropy(A), "spread": mf.axis_spread(A, degrees=True)}
         if aux:
             items.update({t: getattr(out, t).float() for t in self.config.aux})
@@ -278,11 +273,18 @@ class XVO(nn.Module):
 def pair_prediction(arrays: dict[str, np.ndarray], config: ModelConfig) -> PairPrediction:
     """:meth:`XVO.pair_arrays` output (batch N) -> a :class:`PairPrediction` of N pairs of a model
     of ``config``: the one place where raw outputs become poses (pairs and streams alike)."""
-    from ..geometry import euler_to_rotation, make_pose
+    from ..geometry import euler_to_rotation, make_pose, rotation_to_euler
 
     pose6 = arrays["pose6"]
     t, e = pose6[:, :3], pose6[:, 3:]
-    pose = make_pose(euler_to_rotation(e, degrees=True), t)
+    if config.rotation == "fisher-mode":  # the released code's test path: the mode of A, U V^T
+        from .. import fisher as mf
+
+        R = mf.mode(torch.from_numpy(arrays["fisher"])).numpy()
+        e = rotation_to_euler(R, degrees=True)
+    else:
+        R = euler_to_rotation(e, degrees=True)
+    pose = make_pose(R, t)
     aux_out = {k: arrays[k] for k in config.aux if k in arrays}
     return PairPrediction(pose, t, e, arrays["fisher"], arrays["entropy"], arrays["spread"], aux_out)
 
