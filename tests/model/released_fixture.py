@@ -10,6 +10,12 @@ import torch
 
 DATA = Path(__file__).resolve().parent.parent / "data" / "released"
 
+NARROW = ["encoder.md1=1", "encoder.md2=1", "encoder.pyramid=[8,8,8,8,8,8]", "encoder.dense=[8,8,8,8,8]",
+          "encoder.context=[8,8,8,8,8,8]", "encoder.upfeat=4", "transformer.width=32", "transformer.mlp=64",
+          "head.hidden=16"]
+"""Overrides of the ``released`` preset: its graph with narrow channels and a 3x3 correlation
+window, quick to run and to export (add an ``input_size``)."""
+
 
 def read_shapes(name: str) -> dict[str, tuple[int, ...]]:
     """{tensor name: shape} of a fixture file (``teacher_state.tsv``, ``student_extra_state.tsv``)."""

@@ -10,6 +10,8 @@ import torch
 from xvo.infer import predict_frames
 from xvo.model import XVO, model_config
 
+from .released_fixture import NARROW
+
 
 def _frames(n, h=40, w=64, seed=0):
     rng = np.random.default_rng(seed)  # independent random frames: every pair's input differs
@@ -34,10 +36,7 @@ CONFIGS = {
     "one-stage": ("small", ["encoder.stages=1"]),
     "two-stage": ("small", ["encoder.stages=2"]),
     # the released encoder (imported checkpoints), narrow: its stage 2 reads every stage-1 level
-    "released": ("released", ["encoder.md1=1", "encoder.md2=1", "encoder.pyramid=[8,8,8,8,8,8]",
-                              "encoder.dense=[8,8,8,8,8]", "encoder.context=[8,8,8,8,8,8]", "encoder.upfeat=4",
-                              "transformer.patch=[3,4]", "transformer.width=32", "transformer.mlp=64",
-                              "head.hidden=16"]),
+    "released": ("released", [*NARROW, "transformer.patch=[3,4]"]),
 }
 
 

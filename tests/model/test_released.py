@@ -23,12 +23,10 @@ from xvo.model.released import (
 )
 from xvo.model.safeload import Opaque, UnsafeCheckpointError, load_checkpoint
 
+from .released_fixture import NARROW as NARROW_CHANNELS
 from .released_fixture import random_state, read_shapes, write_training_checkpoint
 
-NARROW = ["input_size=[192,256]", "encoder.md1=1", "encoder.md2=1", "encoder.pyramid=[8,8,8,8,8,8]",
-          "encoder.dense=[8,8,8,8,8]", "encoder.context=[8,8,8,8,8,8]", "encoder.upfeat=4",
-          "transformer.width=32", "transformer.mlp=64", "head.hidden=16"]
-"""The released network's graph with narrow channels: quick to run and to export."""
+NARROW = ["input_size=[192,256]", *NARROW_CHANNELS]
 
 
 @pytest.fixture(scope="module")

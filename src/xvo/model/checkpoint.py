@@ -21,7 +21,8 @@ from ..fileio import atomic_path, read_json, write_json_atomic
 
 FORMAT = "xvo-checkpoint/1"
 HOW_TO_GET = ("train one with `xvo train` (the teacher needs only labelled data) or download the "
-              "released checkpoint and pass its path; xvo never downloads weights at run time")
+              "authors' released checkpoint and convert it with `xvo import xvo-official`; xvo never downloads "
+              "weights at run time")
 
 
 def checkpoint_paths(path: str | Path) -> tuple[Path, Path]:

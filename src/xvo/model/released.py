@@ -126,10 +126,6 @@ class ImportReport:
         return "\n".join(lines)
 
 
-def _numel(t: torch.Tensor) -> int:
-    return int(t.numel())
-
-
 def convert_state(state: dict[str, torch.Tensor], names: dict[str, str], own: dict[str, torch.Tensor],
                   where: str | Path, strict_unknown: bool = True) -> tuple[dict[str, torch.Tensor], ImportReport]:
     """Rename ``state`` by ``names`` and check it against ``own`` (our state dict).
@@ -157,7 +153,7 @@ def convert_state(state: dict[str, torch.Tensor], names: dict[str, str], own: di
             unknown.append(src)
         else:
             report.left_out.setdefault(reason, []).append(src)
-            report.left_out_parameters += _numel(t)
+            report.left_out_parameters += t.numel()
     problems = []
     for what, items in (("missing", missing), ("with another shape", shapes),
                         ("unknown", unknown if strict_unknown else [])):
@@ -168,7 +164,7 @@ def convert_state(state: dict[str, torch.Tensor], names: dict[str, str], own: di
         raise InputError("does not hold the released XVO network: " + "; ".join(problems), where)
     report.skipped_unknown = [] if strict_unknown else unknown
     report.tensors = len(out)
-    report.parameters = sum(_numel(t) for t in out.values())
+    report.parameters = sum(t.numel() for t in out.values())
     return out, report
 
 
@@ -189,9 +185,6 @@ def import_xvo_checkpoint(path: str | Path, out: str | Path, euler_unit: str = "
     own = model.state_dict()
     ours, report = convert_state(state, released_name_map(model.config.transformer.depth), own, path)
     report.epoch = raw.get("epoch") if isinstance(raw, dict) else None
-    ours_only = [k for k in own if k not in ours]
-    if any(not k.startswith(("head.pose_mean", "head.pose_std")) for k in ours_only):  # the map's own consistency
-        raise AssertionError(f"released_name_map leaves {ours_only[:5]} unset")
     check_finite_weights(ours, path)
     # pose_mean 0 / pose_std 1: the released head regresses raw numbers
     model.load_state_dict({**own, **ours}, strict=True)
@@ -201,12 +194,6 @@ def import_xvo_checkpoint(path: str | Path, out: str | Path, euler_unit: str = "
         "left_out": {reason: len(names) for reason, names in report.left_out.items()},
     })
     return weights, report
-
-
-def maskflownet_name_map() -> dict[str, str]:
-    """MaskFlownet file name (as the released code reads it, before its ``encoder.maskflownet.``
-    prefix) -> our ``encoder.*`` name in the ``released`` preset."""
-    return {k[len(STAGE2):]: v for k, v in released_name_map().items() if k.startswith(STAGE2)}
 
 
 def import_maskflownet(path: str | Path, out: str | Path) -> tuple[Path, ImportReport]:
@@ -219,13 +206,11 @@ def import_maskflownet(path: str | Path, out: str | Path) -> tuple[Path, ImportR
     from .xvo import XVO
 
     state = plain_state_dict(load_checkpoint(path), path)
-    if all(k.startswith(STAGE2) for k in state):  # a file with the released code's prefix already
-        state = {k[len(STAGE2):]: v for k, v in state.items()}
-    own = XVO(released_config()).encoder.state_dict()
-    own = {f"encoder.{k}": v for k, v in own.items()}
-    prefixed = {STAGE2 + k: v for k, v in state.items()}  # LEFT_OUT is written on released names
-    names = {STAGE2 + k: v for k, v in maskflownet_name_map().items()}
-    ours, report = convert_state(prefixed, names, own, path, strict_unknown=False)
+    if not all(k.startswith(STAGE2) for k in state):  # the released code adds this prefix on loading
+        state = {STAGE2 + k: v for k, v in state.items()}
+    own = {f"encoder.{k}": v for k, v in XVO(released_config()).encoder.state_dict().items()}
+    names = {k: v for k, v in released_name_map().items() if k.startswith(STAGE2)}
+    ours, report = convert_state(state, names, own, path, strict_unknown=False)
     check_finite_weights(ours, path)
     out = Path(out)
     with atomic_path(out) as tmp:
@@ -235,4 +220,4 @@ def import_maskflownet(path: str | Path, out: str | Path) -> tuple[Path, ImportR
 
 
 __all__ = ["LEFT_OUT", "ImportReport", "convert_state", "import_maskflownet", "import_xvo_checkpoint",
-           "left_out_reason", "maskflownet_name_map", "released_config", "released_name_map"]
+           "left_out_reason", "released_config", "released_name_map"]
