@@ -55,16 +55,16 @@ def recipe() -> tuple[list, list, dict[str, list]]:
     rng = np.random.default_rng(2026)
     train: list[SequenceJob] = []
     # KITTI (10 Hz): evenly spaced 40-frame slices of sequences 00-06 and 08 (07 is a real test set; 09, 10 held out).
-    for seq, n_slices in (("00", 12), ("01", 3), ("02", 12), ("03", 2), ("04", 1), ("05", 8), ("06", 3), ("08", 11)):
+    for seq, n_slices in (("00", 30), ("01", 8), ("02", 30), ("03", 5), ("04", 2), ("05", 18), ("06", 8), ("08", 28)):
         poses = _traj(tr / "kitti" / f"{seq}.txt")
         starts = np.linspace(0, len(poses) - TRAIN_FRAMES - 1, n_slices).astype(int)
         for k, s in enumerate(starts):
             train.append(SequenceJob(f"k{seq}_{k:02d}", "kitti", None, 0, poses[s : s + TRAIN_FRAMES]))
-    # nuScenes (12 Hz) and Argoverse 2 (10 Hz): one slice of each of 32 / 16 scenes.
+    # nuScenes (12 Hz) and Argoverse 2 (10 Hz): one slice of each of 100 / 60 scenes.
     nus = sorted((tr / "nuscenes").glob("[0-9]*.txt"))
     av2 = sorted((tr / "argoverse2").glob("[0-9]*.txt"))
-    nus_train, nus_held = nus[:700:22], [nus[p] for p in (703, 741, 802)]
-    av2_train, av2_held = av2[:120:8], [av2[p] for p in (125, 131, 144)]
+    nus_train, nus_held = nus[:700:7], [nus[p] for p in (703, 741, 802)]
+    av2_train, av2_held = av2[:120:2], [av2[p] for p in (125, 131, 144)]
     for prefix, files in (("n", nus_train), ("a", av2_train)):
         for f in files:
             poses = _traj(f)
@@ -123,6 +123,7 @@ ROWS = {
     "xvo-down": ("small", {**COMMON, **PRETRAINED, "model_overrides": ["transformer.patch=[8,8]", "transformer.width=256"]}),
     "xvo-down-e2e": ("small", {**COMMON, **PRETRAINED, "freeze": [],
                               "model_overrides": ["transformer.patch=[8,8]", "transformer.width=256"]}),
+    "xvo-stem": ("small", {**COMMON, **PRETRAINED, "model_overrides": ["pair_stem=[32,64]"]}),
     "xvo-vit": ("small", {**COMMON, **PRETRAINED, "model_overrides": ["transformer.kind=vit"]}),
     "small-paper": ("small-paper", {"optim": {"name": "adamw", "lr": 3e-4, "lr_decay": 1.0, "grad_clip": 5.0},
                                     "batch_size": 8, "augment": {"crop_prob": 0.7}}),

@@ -35,6 +35,7 @@ class PyramidCounter:
 CONFIGS = {
     "one-stage": ("small", ["encoder.stages=1"]),
     "two-stage": ("small", ["encoder.stages=2"]),
+    "early-fusion": ("small", ["pair_stem=[16,32]"]),  # the pair branch sees whole pairs, the pyramid is still reused
     # the released encoder (imported checkpoints), narrow: its stage 2 reads every stage-1 level
     "released": ("released", [*NARROW, "transformer.patch=[3,4]"]),
 }

@@ -94,6 +94,7 @@ def test_batch_independence(small_teacher):
         (["aux=[seg, seg]"], "repeated"),
         (["dense.out_size=[50,40]"], "integer multiple"),
         (["transformer.heads=3"], "multiple of heads"),
+        (["pair_stem=[16,32,64]"], "two stage widths"),
     ],
 )
 def test_config_errors(override, match):
@@ -164,3 +165,17 @@ def test_shipped_model_configs_load():
     assert files
     for f in files:
         model_config(f)
+
+
+def test_pair_stem_joins_the_encoder_map_and_the_output_reads_it():
+    """The early-fusion branch's map is concatenated to the flow encoder's: changing only what the
+    branch sees (its weights) changes the pose, so the head reads it."""
+    torch.manual_seed(0)
+    net = XVO(model_config("small", overrides=["input_size=[48,80]", "pair_stem=[8,16]"])).eval()
+    assert net.pair_stem.out_channels == 16 and net.parameter_counts()["pair_stem"] > 0
+    x = torch.rand(2, 6, 48, 80)
+    with torch.no_grad():
+        before = net(x).pose.clone()
+        net.pair_stem.body[0].weight.mul_(3.0)
+        after = net(x).pose
+    assert (before - after).abs().max() > 1e-4

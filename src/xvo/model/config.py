@@ -154,6 +154,11 @@ class ModelConfig:
     matrix-Fisher distribution (U V^T of A's proper SVD), which the released code's test path
     uses for its trajectories (preset ``released``). The reported Euler angles follow it."""
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    pair_stem: list[int] = field(default_factory=list)
+    """Channels [c1, c2] of an early-fusion branch beside the flow encoder (empty: none, the
+    paper): two stride-2 stages of 3x3 conv + BatchNorm + ReLU on the stacked pair, down to the
+    encoder's 1/4 grid, concatenated to its map (FlowNetS-style fusion). At 96 x 160 the 1/4 flow
+    is coarser than the motion of one frame; the branch sees the pixels' sub-pixel changes."""
     transformer: TransformerConfig = field(default_factory=TransformerConfig)
     head: HeadConfig = field(default_factory=HeadConfig)
     dense: DenseDecoderConfig = field(default_factory=DenseDecoderConfig)
@@ -197,6 +202,8 @@ class ModelConfig:
             raise InputError(f"model.encoder.variant: 'xvo' or 'maskflownet', got {self.encoder.variant!r}")
         if self.encoder.variant == "maskflownet" and self.encoder.stages != 2:
             raise InputError("model.encoder.variant: maskflownet is the released two-stage encoder; it needs stages: 2")
+        if self.pair_stem and len(self.pair_stem) != 2:
+            raise InputError(f"model.pair_stem: two stage widths [c1, c2] or [], got {self.pair_stem}")
         if self.architecture == "plain-cnn":  # no encoder map, tokens or decoders to fit
             if self.aux:
                 raise InputError("model.aux: the plain-cnn peer has no auxiliary decoders")

@@ -301,4 +301,25 @@ class FlowEncoder(nn.Module):
         return self.stage2(im1, im2, p1, p2, flow, mask)
 
 
-__all__ = ["DenseEstimator", "FlowEncoder", "OcclusionWarp", "Pyramid", "Stage1", "Stage2", "conv", "init_msra"]
+class PairStem(nn.Module):
+    """Early fusion: (B, 6, H, W) stacked pair -> (B, c2, H/4, W/4), two stride-2 stages of two
+    3x3 conv + BatchNorm + ReLU (the first of each with stride 2), sizes rounded up like the pyramid's."""
+
+    def __init__(self, channels: list[int]):
+        super().__init__()
+        layers, c = [], 6
+        for ch in channels:
+            for stride in (2, 1):
+                layers += [nn.Conv2d(c, ch, 3, stride, 1, bias=False), nn.BatchNorm2d(ch), nn.ReLU(inplace=True)]
+                c = ch
+        self.body = nn.Sequential(*layers)
+        self.out_channels = c
+        for m in self.body.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
+
+    def forward(self, pair: torch.Tensor) -> torch.Tensor:
+        return self.body(pair - 0.5)
+
+
+__all__ = ["DenseEstimator", "FlowEncoder", "PairStem", "OcclusionWarp", "Pyramid", "Stage1", "Stage2", "conv", "init_msra"]

@@ -24,7 +24,7 @@ from ..errors import InputError
 from .checkpoint import checkpoint_paths, config_diff, load_weights, read_sidecar, save_model
 from .config import ModelConfig, config_from_dict
 from .decoders import AudioDecoder, DenseDecoder
-from .encoder import FlowEncoder
+from .encoder import FlowEncoder, PairStem
 from .heads import VOHead
 from .transformer import ConvTokenEncoder, TokenEncoder
 
@@ -105,10 +105,12 @@ class XVO(nn.Module):
         self.config = config
         grid = config.token_grid
         self.encoder = FlowEncoder(config.encoder)
+        self.pair_stem = PairStem(config.pair_stem) if config.pair_stem else None
+        channels = self.encoder.out_channels + (self.pair_stem.out_channels if self.pair_stem else 0)
         if config.transformer.kind == "conv":
-            self.transformer = ConvTokenEncoder(config.transformer, self.encoder.out_channels, grid)
+            self.transformer = ConvTokenEncoder(config.transformer, channels, grid)
         else:
-            self.transformer = TokenEncoder(config.transformer, self.encoder.out_channels, grid)
+            self.transformer = TokenEncoder(config.transformer, channels, grid)
         width, n_tokens = config.transformer.width, grid[0] * grid[1]
         self.head = VOHead(config.head, n_tokens * width)
         self.decoders = nn.ModuleDict()
@@ -140,7 +142,11 @@ class XVO(nn.Module):
 
     def features(self, pair: torch.Tensor) -> torch.Tensor:
         """(B, 6, H, W) -> (B, N, D) tokens: what the head and the decoders read."""
-        return self.transformer(self.encoder(pair))
+        return self.transformer(self._with_stem(self.encoder(pair), pair))
+
+    def _with_stem(self, encoder_map: torch.Tensor, pair: torch.Tensor) -> torch.Tensor:
+        """The encoder map, with the early-fusion branch's map concatenated when there is one."""
+        return encoder_map if self.pair_stem is None else torch.cat((encoder_map, self.pair_stem(pair)), 1)
 
     # ------------------------------------------------------------------ per-frame features
     @property
@@ -162,7 +168,9 @@ class XVO(nn.Module):
                          aux: bool = True) -> XVOOutput:
         """:meth:`forward` of the pairs (im1[b], im2[b]), each (B, 3, H, W), from their
         :meth:`frame_pyramid` outputs: equal to ``self(torch.cat((im1, im2), 1))``."""
-        return self._outputs(self.transformer(self.encoder.forward_pyramids(im1, im2, p1, p2)), aux)
+        m = self.encoder.forward_pyramids(im1, im2, p1, p2)
+        pair = torch.cat((im1, im2), 1) if self.pair_stem is not None else None
+        return self._outputs(self.transformer(self._with_stem(m, pair)), aux)
 
     def prepare_frames(self, frames: Any) -> torch.Tensor:
         """uint8 frames (H, W, 3) or (N, H, W, 3), any size -> (N, 3, h, w) float input in [0, 1],
@@ -262,8 +270,9 @@ class XVO(nn.Module):
 
         counts = {"encoder": n(self.encoder), "encoder.stage1": n(self.encoder.stage1),
                   "encoder.stage2": n(self.encoder.stage2) if self.encoder.stages == 2 else 0,
+                  "pair_stem": n(self.pair_stem) if self.pair_stem is not None else 0,
                   "transformer": n(self.transformer), "head": n(self.head)}
-        counts["teacher"] = counts["encoder"] + counts["transformer"] + counts["head"]
+        counts["teacher"] = counts["encoder"] + counts["pair_stem"] + counts["transformer"] + counts["head"]
         for task, dec in self.decoders.items():
             counts[f"decoder.{task}"] = n(dec)
         counts["total"] = n(self)
