@@ -1,7 +1,8 @@
 """Typed configuration of the XVO network and its losses.
 
 Two presets: ``paper`` (the network of the paper, 384 x 640 input) and ``small`` (the same
-structure with narrow channels and 96 x 160 input; trains on a laptop CPU). Any preset can
+structure with narrow channels and 96 x 160 input, plus an early-fusion branch on the pixels
+(``pair_stem``) that the coarse flow of so small an input needs; trains on a laptop CPU). Any preset can
 be adjusted with ``key=value`` overrides (see :func:`xvo.config.apply_overrides`).
 
 >>> cfg = model_config("small", aux=("audio", "seg"))
@@ -245,6 +246,7 @@ def _small() -> ModelConfig:
             upfeat=8,
             stages=1,
         ),
+        pair_stem=[32, 64],
         transformer=TransformerConfig(kind="conv", patch=(3, 4), width=64, depth=4, heads=4, mlp=256),
         head=HeadConfig(hidden=128, activation="gelu", norm="batch", standardize=True),
         dense=DenseDecoderConfig(channels=[64, 32, 32, 16, 16, 16, 8, 8, 8, 8, 8]),
@@ -257,6 +259,7 @@ def _small_paper() -> ModelConfig:
     cfg = _small()
     cfg.name = "small-paper"
     cfg.encoder.stages = 2
+    cfg.pair_stem = []
     cfg.transformer = TransformerConfig(patch=(3, 4), width=64, depth=4, heads=4, mlp=256)
     cfg.head = HeadConfig(hidden=64)
     return cfg

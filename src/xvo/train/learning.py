@@ -153,10 +153,10 @@ class DemoConfig:
     preset, a pose network trained on them for a fixed time, one long held-out drive.
     ``quick()`` is the CI-sized variant (48 short drives, 500 steps at 64 x 112).
 
-    The default model is the ``plain-cnn`` peer: on this CPU budget it is the one that learns
-    motion that carries to held-out drives; ``model="small"`` trains the XVO ``small`` teacher
-    from the shipped flow-pretrained encoder, which does not yet (docs/benchmarks.md,
-    "Learning benchmark")."""
+    The default model is the ``plain-cnn`` peer: on this CPU budget it is the most accurate on
+    held-out drives; ``model="small"`` trains the XVO ``small`` teacher from the shipped
+    flow-pretrained encoder, which reads motion too but is behind the peer at the same budget
+    (docs/benchmarks.md, "Learning benchmark")."""
 
     out: str = "out/demo"
     train_sequences: int = 64
