@@ -1,4 +1,5 @@
-"""``xvo label``: pseudo-label unlabelled sequences with a teacher and filter by confidence."""
+"""``xvo label``: pseudo-label unlabelled sequences: the teacher's pose labels (``--model``,
+filtered by confidence) and the auxiliary labels of pretrained models (``--aux seg,flow,depth``)."""
 
 from __future__ import annotations
 
@@ -10,11 +11,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
         "label",
-        help="pseudo-label unlabelled video with a teacher (entropy filter)",
-        description="Run the teacher on every frame pair of DATA (a dataset root in the common layout, "
-        "e.g. from `xvo ingest`) and write DATA/pseudo/<seq>/labels.npz with the kept pairs.",
+        help="pseudo-label unlabelled video: teacher poses (--model) and auxiliary labels (--aux)",
+        description="With --model, run the teacher on every frame pair of DATA (a dataset root in the common "
+        "layout, e.g. from `xvo ingest`) and write DATA/pseudo/<seq>/labels.npz with the kept pairs. With --aux, "
+        "label every frame with pretrained models and write the layout's mask/, flow/ and depth/ folders at "
+        "the student decoder's size (resumable; see docs/training.md, 'Auxiliary pseudo-labels').",
     )
-    p.add_argument("--model", required=True, help="teacher checkpoint (.safetensors)")
+    p.add_argument("--model", help="teacher checkpoint (.safetensors): pose pseudo-labels")
     p.add_argument("--data", required=True, help="dataset root to label")
     p.add_argument("--seqs", nargs="*", help="sequences (default: all)")
     g = p.add_mutually_exclusive_group()
@@ -22,26 +25,89 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--keep", type=float, default=None, metavar="Q", help="keep the most confident fraction Q instead")
     p.add_argument("--batch", type=int, default=8, help="frame pairs per forward pass (default 8)")
     p.add_argument("--device", default="auto", help="auto (default: a GPU when there is one), cpu, cuda or cuda:N")
+    a = p.add_argument_group("auxiliary labels")
+    a.add_argument("--aux", metavar="TASKS", help="comma-separated subset of seg, flow, depth")
+    a.add_argument("--flow", default="dis", metavar="NAME",
+                   help="flow labeller: dis (OpenCV, no weights; default), raft or raft-small (torchvision)")
+    a.add_argument("--seg-weights", metavar="FILE", help="Mask R-CNN weights (default: torchvision's cache)")
+    a.add_argument("--flow-weights", metavar="FILE", help="RAFT weights (default: torchvision's cache)")
+    a.add_argument("--depth-weights", metavar="FILE", help="GLPDepth NYU weights (best_model_nyu.ckpt or .safetensors)")
+    a.add_argument("--download", action="store_true",
+                   help="download torchvision's weights into its cache when absent (never done otherwise)")
+    a.add_argument("--label-size", metavar="HxW",
+                   help="size of the written labels, or 'full' (default: the decoder output of --preset)")
+    a.add_argument("--preset", default="paper", help="model preset or .yaml whose decoder size the labels take (default paper)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..device import resolve_device
+    from ..errors import InputError
+
+    if args.model is None and args.aux is None:
+        raise InputError("nothing to label: give --model (teacher poses) and/or --aux TASKS (seg, flow, depth)")
+    if args.batch < 1:
+        raise InputError(f"--batch must be at least 1, got {args.batch}")
+    tasks = _aux_tasks(args.aux) if args.aux is not None else []
+    device = resolve_device(args.device)
+    if args.model is not None:
+        _pose(args, device)
+    if tasks:
+        _aux(args, tasks, device)
+    return 0
+
+
+def _aux_tasks(text: str) -> list[str]:
+    from ..errors import InputError
+    from ..train.label.aux import ORDER
+
+    tasks = [t.strip() for t in text.split(",") if t.strip()]
+    bad = [t for t in tasks if t not in ORDER]
+    if bad or not tasks:
+        raise InputError(f"--aux {text!r}: expected a comma-separated subset of {', '.join(ORDER)}")
+    return tasks
+
+
+def _aux(args: argparse.Namespace, tasks: list[str], device) -> None:
+    from ..errors import InputError
+    from ..model import model_config
+    from ..train.label.aux import label_aux, parse_size
+    from ..train.label.labellers import make_labeller
+
+    if args.label_size is not None:
+        size = parse_size(args.label_size)
+    else:
+        size = tuple(model_config(args.preset).dense_out_size)
+    given = {"seg": args.seg_weights, "flow": args.flow_weights, "depth": args.depth_weights}
+    stray = [t for t, w in given.items() if w is not None and t not in tasks]
+    if stray:
+        raise InputError(f"--{stray[0]}-weights given but {stray[0]} is not in --aux {args.aux}")
+    labellers = {t: make_labeller(t, args.flow if t == "flow" else None, given[t], device, args.download) for t in tasks}
+    s = label_aux(args.data, labellers, seqs=args.seqs, label_size=size, batch_size=args.batch,
+                  progress=not args.quiet)
+    where = "full size" if size is None else f"{size[0]}x{size[1]}"
+    for t in tasks:
+        rec = labellers[t].record()
+        sha = (rec["weights_sha256"] or "")[:19]
+        print(f"{t}: {rec['labeller']}{' ' + sha if sha else ''}: wrote {s.written.get(t, 0)} files, "
+              f"kept {s.reused.get(t, 0)} from before ({where})")
+    for seq, t in s.foreign:
+        print(f"{t}: sequence {seq} already has labels from another producer; kept")
+
+
+def _pose(args: argparse.Namespace, device) -> None:
     import math
 
-    from ..device import resolve_device
     from ..errors import InputError
     from ..model.checkpoint import checkpoint_paths
     from ..train.label import pseudo_label, teacher_fingerprint
     from ._model import load_model_checked
 
-    if args.batch < 1:
-        raise InputError(f"--batch must be at least 1, got {args.batch}")
     if args.tau is not None and not math.isfinite(args.tau):
         raise InputError(f"--tau must be a finite number of nats, got {args.tau}")
     if args.keep is not None and not 0.0 < args.keep <= 1.0:
         raise InputError(f"--keep must lie in (0, 1], got {args.keep}")
-    device = resolve_device(args.device)
     model = load_model_checked(args.model, device)
     weights, _ = checkpoint_paths(args.model)
     rule = "fraction" if args.keep is not None else "entropy"
@@ -50,4 +116,3 @@ def run(args: argparse.Namespace) -> int:
                      progress=not args.quiet, teacher_id=teacher_fingerprint(weights), teacher_source=str(weights))
     print(f"labelled {s.pairs} pairs in {s.sequences} sequences; kept {s.kept} ({100 * s.kept_fraction:.1f} %) "
           f"with entropy {'<' if rule == 'entropy' else '<='} {s.threshold:.4f}")
-    return 0

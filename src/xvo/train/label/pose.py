@@ -28,16 +28,16 @@ from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
-from ..errors import InputError
-from ..fileio import read_json, write_json_atomic
+from ...errors import InputError
+from ...fileio import read_json, write_json_atomic
 
 if TYPE_CHECKING:
-    from ..model import XVO
+    from ...model import XVO
 
 
 def teacher_fingerprint(weights: str | Path) -> str:
     """``sha256:<hex>`` of the teacher's weights file: what identifies a teacher."""
-    from ..fileio import os_reason
+    from ...fileio import os_reason
 
     path = Path(weights)
     h = hashlib.sha256()
@@ -72,11 +72,11 @@ def pseudo_label(model: XVO, root: str | Path, seqs: list[str] | None = None, ru
     ``teacher_source`` (its path) is recorded and named in errors about its outputs."""
     from tqdm import tqdm
 
-    from ..data.pseudo import pseudo_path, read_pseudo_labels, write_pseudo_labels
-    from ..fisher import TAU_U
-    from ..geometry import pose_to_vector
-    from ..infer import predict_sequence
-    from ..layout import list_sequences, read_sequence
+    from ...data.pseudo import pseudo_path, read_pseudo_labels, write_pseudo_labels
+    from ...fisher import TAU_U
+    from ...geometry import pose_to_vector
+    from ...infer import predict_sequence
+    from ...layout import list_sequences, read_sequence
 
     root = Path(root)
     if rule not in ("entropy", "fraction"):

@@ -1,0 +1,151 @@
+"""The auxiliary labellers: pretrained models that give unlabelled video the student's dense
+labels (docs/training.md, "Auxiliary pseudo-labels").
+
+Three interfaces, batch-first, on uint8 RGB frames at their own resolution (H, W):
+
+- :class:`FlowLabeller` ``flow(im1, im2)``: (B, H, W, 3) x 2 -> forward flow (B, H, W, 2) in
+  pixels (u right, v down) and its validity (B, H, W);
+- :class:`SegLabeller` ``masks(frames)``: (B, H, W, 3) -> layout class ids (B, H, W) uint8
+  (0 background, 1 vehicle, 2 pedestrian: :mod:`xvo.layout`);
+- :class:`DepthLabeller` ``depth(frames)``: (B, H, W, 3) -> depth in metres (B, H, W) and
+  its validity (B, H, W).
+
+The driver (:mod:`.aux`) brings the outputs to the label size and writes them. Labellers:
+
+==========  ==============  =====================================================  ===========
+task        name            model                                                  needs
+==========  ==============  =====================================================  ===========
+flow        ``dis``         OpenCV's DIS optical flow (medium preset; default)     OpenCV
+flow        ``raft``        torchvision's RAFT (large), Sintel/KITTI weights       torchvision
+flow        ``raft-small``  torchvision's RAFT (small)                             torchvision
+seg         ``maskrcnn``    torchvision's Mask R-CNN (ResNet-50 FPN), COCO         torchvision
+depth       ``glpdepth``    GLPDepth (MiT-b4 + its decoder), NYU weights           weights
+==========  ==============  =====================================================  ===========
+
+Every labeller says what it is (:meth:`Labeller.record`: name, weights file, its SHA-256), which
+the driver writes into the sequence's meta and compares on a rerun.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+
+from ...errors import InputError
+
+FLOW_LABELLERS = ("dis", "raft", "raft-small")
+SEG_LABELLERS = ("maskrcnn",)
+DEPTH_LABELLERS = ("glpdepth",)
+DEFAULTS = {"flow": "dis", "seg": "maskrcnn", "depth": "glpdepth"}
+CHOICES = {"flow": FLOW_LABELLERS, "seg": SEG_LABELLERS, "depth": DEPTH_LABELLERS}
+
+
+@dataclass
+class Labeller:
+    """What every labeller has: its task, its name and its weights file (None: no weights)."""
+
+    task: ClassVar[str] = ""
+    name: str = ""
+    weights: Path | None = None
+    _sha: str | None = field(default=None, init=False, repr=False)
+
+    def record(self) -> dict[str, Any]:
+        """``{"labeller", "weights", "weights_sha256"}``: what identifies the labels it writes."""
+        from .weights import file_sha256
+
+        if self.weights is not None and self._sha is None:
+            self._sha = file_sha256(self.weights)
+        return {"labeller": self.name, "weights": None if self.weights is None else str(self.weights),
+                "weights_sha256": self._sha}
+
+
+class FlowLabeller(Labeller):
+    task: ClassVar[str] = "flow"
+
+    def flow(self, im1: np.ndarray, im2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(B, H, W, 3) uint8 frame pairs -> flow (B, H, W, 2) float32 pixels, valid (B, H, W) bool."""
+        raise NotImplementedError
+
+
+class SegLabeller(Labeller):
+    task: ClassVar[str] = "seg"
+
+    def masks(self, frames: np.ndarray) -> np.ndarray:
+        """(B, H, W, 3) uint8 frames -> (B, H, W) uint8 layout class ids."""
+        raise NotImplementedError
+
+
+class DepthLabeller(Labeller):
+    task: ClassVar[str] = "depth"
+
+    def depth(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(B, H, W, 3) uint8 frames -> depth (B, H, W) float32 metres, valid (B, H, W) bool."""
+        raise NotImplementedError
+
+
+def inside_valid(flow: np.ndarray) -> np.ndarray:
+    """(..., H, W, 2) flow -> (..., H, W) bool: finite and landing inside the second frame."""
+    H, W = flow.shape[-3:-1]
+    x = np.arange(W, dtype=np.float32)[None, :] + flow[..., 0]
+    y = np.arange(H, dtype=np.float32)[:, None] + flow[..., 1]
+    return np.isfinite(flow).all(-1) & (x >= 0) & (x <= W - 1) & (y >= 0) & (y <= H - 1)
+
+
+@dataclass
+class DISFlow(FlowLabeller):
+    """OpenCV's DIS optical flow on the grey frames: no weights, a few tens of ms a frame on a
+    CPU. ``preset``: ``ultrafast``, ``fast`` or ``medium`` (OpenCV's presets)."""
+
+    name: str = "dis"
+    preset: str = "medium"
+
+    def __post_init__(self) -> None:
+        import cv2
+
+        presets = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+                   "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+        if self.preset not in presets:
+            raise InputError(f"DIS preset {self.preset!r}: use one of {sorted(presets)}")
+        self._dis = cv2.DISOpticalFlow_create(presets[self.preset])
+
+    def record(self) -> dict[str, Any]:
+        return {**super().record(), "preset": self.preset}
+
+    def flow(self, im1: np.ndarray, im2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        import cv2
+
+        out = np.empty(im1.shape[:3] + (2,), np.float32)
+        for b in range(len(im1)):
+            g1 = cv2.cvtColor(np.ascontiguousarray(im1[b]), cv2.COLOR_RGB2GRAY)
+            g2 = cv2.cvtColor(np.ascontiguousarray(im2[b]), cv2.COLOR_RGB2GRAY)
+            out[b] = self._dis.calc(g1, g2, None)
+        return out, inside_valid(out)
+
+
+def make_labeller(task: str, name: str | None = None, weights: str | Path | None = None, device: str = "cpu",
+                  download: bool = False) -> Labeller:
+    """The labeller ``name`` (default :data:`DEFAULTS`) of ``task`` (``flow``, ``seg``, ``depth``)
+    on ``device``, its weights from ``weights`` or the cache (:func:`.weights.find_weights`)."""
+    if task not in CHOICES:
+        raise InputError(f"unknown auxiliary task {task!r}; choose from {sorted(CHOICES)}")
+    name = name or DEFAULTS[task]
+    if name not in CHOICES[task]:
+        raise InputError(f"unknown {task} labeller {name!r}; choose from {list(CHOICES[task])}")
+    if name == "dis":
+        if weights is not None:
+            raise InputError("the dis flow labeller has no weights (drop --weights for flow)")
+        return DISFlow()
+    if name in ("raft", "raft-small"):
+        from .vision import RAFTFlow
+
+        return RAFTFlow.load(small=name == "raft-small", weights=weights, device=device, download=download)
+    if name == "maskrcnn":
+        from .vision import MaskRCNNSeg
+
+        return MaskRCNNSeg.load(weights=weights, device=device, download=download)
+    from .glpdepth import GLPDepthLabeller
+
+    return GLPDepthLabeller.load(weights=weights, device=device)
