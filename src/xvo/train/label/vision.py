@@ -80,8 +80,8 @@ class MaskRCNNSeg(SegLabeller):
 
 @dataclass
 class RAFTFlow(FlowLabeller):
-    """torchvision's RAFT (large or small) with ``updates`` refinement iterations; frames are
-    padded (edge values) to a multiple of 8 and the flow cropped back."""
+    """torchvision's RAFT (large or small) with ``updates`` refinement iterations, on frames
+    resized to :func:`_raft_size` (the flow resized back and its vectors rescaled)."""
 
     name: str = "raft"
     model: Any = None
@@ -111,13 +111,27 @@ class RAFTFlow(FlowLabeller):
         import torch.nn.functional as F
 
         H, W = im1.shape[1:3]
-        ph, pw = (-H) % 8, (-W) % 8
+        h, w = _raft_size(H, W)
         a = _to_tensor(im1, self.device) * 2 - 1  # RAFT's input range [-1, 1]
         b = _to_tensor(im2, self.device) * 2 - 1
-        if ph or pw:
-            a = F.pad(a, (0, pw, 0, ph), mode="replicate")
-            b = F.pad(b, (0, pw, 0, ph), mode="replicate")
+        if (h, w) != (H, W):
+            a = F.interpolate(a, size=(h, w), mode="bilinear", align_corners=False)
+            b = F.interpolate(b, size=(h, w), mode="bilinear", align_corners=False)
         with torch.inference_mode():
-            f = self.model(a, b, num_flow_updates=self.updates)[-1][:, :, :H, :W]
+            f = self.model(a, b, num_flow_updates=self.updates)[-1]
+            if (h, w) != (H, W):
+                f = F.interpolate(f, size=(H, W), mode="bilinear", align_corners=False)
+                f = f * torch.tensor([W / w, H / h], device=f.device).view(1, 2, 1, 1)
         flow = f.permute(0, 2, 3, 1).float().cpu().numpy()
         return flow, inside_valid(flow)
+
+
+def _raft_size(H: int, W: int) -> tuple[int, int]:
+    """RAFT's working size for (H, W) frames: multiples of 8, both sides at least 128 (its
+    correlation pyramid needs 16 cells at 1/8), the aspect kept where a side is scaled up.
+
+    >>> _raft_size(540, 960), _raft_size(38, 124)
+    ((544, 960), (128, 424))
+    """
+    s = max(1.0, 128 / min(H, W))
+    return max(128, -(-round(H * s) // 8) * 8), max(128, -(-round(W * s) // 8) * 8)
