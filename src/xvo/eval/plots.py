@@ -282,3 +282,54 @@ def plot_prediction(pred: TrajectoryPrediction, path: str | Path, gt: np.ndarray
                 f.set_useOffset(False)
     fig.tight_layout()
     save_figure_atomic(fig, path, fmt, dpi=150)
+
+
+def flow_to_rgb(flow: np.ndarray, valid: np.ndarray | None = None, max_norm: float | None = None) -> np.ndarray:
+    """Flow (H, W, 2) in pixels -> (H, W, 3) uint8: hue the direction, saturation the length
+    (relative to ``max_norm``, default the 99th percentile of the valid lengths); invalid black."""
+    import cv2
+
+    f = np.nan_to_num(np.asarray(flow, np.float32))
+    ok = np.ones(f.shape[:2], bool) if valid is None else np.asarray(valid, bool)
+    mag = np.linalg.norm(f, axis=-1)
+    top = max_norm if max_norm is not None else (float(np.percentile(mag[ok], 99)) if ok.any() else 1.0)
+    hsv = np.zeros(f.shape[:2] + (3,), np.uint8)
+    hsv[..., 0] = ((np.arctan2(f[..., 1], f[..., 0]) + np.pi) / (2 * np.pi) * 179).astype(np.uint8)
+    hsv[..., 1] = np.clip(mag / max(top, 1e-6) * 255, 0, 255).astype(np.uint8)
+    hsv[..., 2] = 255
+    rgb = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+    rgb[~ok] = 0
+    return rgb
+
+
+def plot_flow_label(path: str | Path, im1: np.ndarray, im2: np.ndarray, flow: np.ndarray, valid: np.ndarray,
+                    title: str = "", fmt: str = "png") -> Path:
+    """One labelled pair: both frames (H, W, 3), the flow label (h, w, 2) in pixels of its own grid
+    (colour wheel) and the arrows of that flow over frame 1 (scaled back to frame pixels)."""
+    fig = Figure(figsize=(10, 6.2))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(2, 2)
+    H, W = im1.shape[:2]
+    h, w = flow.shape[:2]
+    for ax, img, name in ((axes[0, 0], im1, "frame i"), (axes[0, 1], im2, "frame i + 1")):
+        ax.imshow(img)
+        ax.set_title(name, fontsize=9)
+    axes[1, 0].imshow(flow_to_rgb(flow, valid), interpolation="nearest")
+    axes[1, 0].set_title(f"flow label {h} x {w} (hue: direction, saturation: length)", fontsize=9)
+    axes[1, 1].imshow(im1)
+    step = max(1, w // 24)
+    ys, xs = np.mgrid[step // 2 : h : step, step // 2 : w : step]
+    sx, sy = W / w, H / h
+    u, v = flow[ys, xs, 0] * sx, flow[ys, xs, 1] * sy
+    ok = valid[ys, xs]
+    axes[1, 1].quiver((xs[ok] + 0.5) * sx, (ys[ok] + 0.5) * sy, u[ok], v[ok], color="yellow", angles="xy",
+                      scale_units="xy", scale=0.25, width=0.003)
+    axes[1, 1].set_title("its vectors x 4, in frame pixels", fontsize=9)
+    for ax in axes.ravel():
+        _plain(ax)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return _save(fig, Path(path), fmt)

@@ -20,7 +20,6 @@ was kept.
 
 from __future__ import annotations
 
-import hashlib
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,17 +36,9 @@ if TYPE_CHECKING:
 
 def teacher_fingerprint(weights: str | Path) -> str:
     """``sha256:<hex>`` of the teacher's weights file: what identifies a teacher."""
-    from ...fileio import os_reason
+    from .weights import file_sha256
 
-    path = Path(weights)
-    h = hashlib.sha256()
-    try:
-        with open(path, "rb") as f:
-            for chunk in iter(lambda: f.read(1 << 20), b""):
-                h.update(chunk)
-    except OSError as e:
-        raise InputError(f"cannot read the teacher's weights: {os_reason(e)}", path) from None
-    return "sha256:" + h.hexdigest()
+    return file_sha256(weights, "teacher's weights")
 
 
 @dataclass

@@ -47,7 +47,10 @@ class MaskRCNNSeg(SegLabeller):
     @classmethod
     def load(cls, weights: str | Path | None = None, device: Any = "cpu", download: bool = False) -> MaskRCNNSeg:
         require_torchvision("maskrcnn")
-        from torchvision.models.detection import MaskRCNN_ResNet50_FPN_Weights, maskrcnn_resnet50_fpn
+        from torchvision.models.detection import (
+            MaskRCNN_ResNet50_FPN_Weights,
+            maskrcnn_resnet50_fpn,
+        )
 
         url = MaskRCNN_ResNet50_FPN_Weights.COCO_V1.url
         path = find_weights(weights, Path(url).name, url, "Mask R-CNN (COCO)", download)

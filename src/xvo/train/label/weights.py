@@ -21,8 +21,9 @@ from typing import Any
 from ...errors import InputError, MissingFileError
 
 
-def file_sha256(path: str | Path) -> str:
-    """``sha256:<hex>`` of a file: what identifies a labeller's weights in the pool's meta."""
+def file_sha256(path: str | Path, what: str = "weights file") -> str:
+    """``sha256:<hex>`` of a file: what identifies a teacher or a labeller's weights; an
+    unreadable file is an :class:`InputError` naming it and ``what`` it is."""
     from ...fileio import os_reason
 
     h = hashlib.sha256()
@@ -31,7 +32,7 @@ def file_sha256(path: str | Path) -> str:
             for chunk in iter(lambda: f.read(1 << 20), b""):
                 h.update(chunk)
     except OSError as e:
-        raise InputError(f"cannot read the weights file: {os_reason(e)}", path) from None
+        raise InputError(f"cannot read the {what}: {os_reason(e)}", path) from None
     return "sha256:" + h.hexdigest()
 
 
