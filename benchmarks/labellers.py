@@ -19,7 +19,7 @@ the plumbing. Needs torchvision for RAFT and Mask R-CNN (those rows are skipped 
 DIS at the ``paper`` decoder size and draws one labelled pair.
 
     python benchmarks/labellers.py [--frames 8] [--scale 0.25] [--label-size 96x160]
-        [--weights-dir DIR] [--dashcam CLIP --plot docs/images/aux_flow_dashcam.png]
+        [--weights-dir DIR] [--dashcam CLIP --plot FILE]
 """
 
 from __future__ import annotations
