@@ -176,7 +176,7 @@ def main() -> None:
 
     print("\n| labeller | weights | frames/s | error |\n|---|---|---|---|")
     for name, kind, fps, err in rows:
-        print(f"| {name} | {kind} | {fps:.1f} | {err} |")
+        print(f"| {name} | {kind} | {fps:.3g} | {err} |")
 
     if args.dashcam:
         from xvo.cli import main as xvo

@@ -193,8 +193,8 @@ def test_unsafe_or_foreign_weights_files_are_refused(tmp_path):
         load_state_dict(evil, "M")
     other = tmp_path / "other.pth"
     torch.save({"module.weight": torch.zeros(3, 2)}, other)
-    with pytest.raises(InputError, match=r"other\.pth: does not hold L weights: .*1 missing.*of another shape|"
-                       r"other\.pth: does not hold L weights"):
+    with pytest.raises(InputError, match=r"other\.pth: does not hold L weights: 1 missing \(e\.g\. \['bias'\]\); "
+                       r"1 of another shape \(e\.g\. weight: \(3, 2\) vs \(2, 2\)\)"):
         load_into(torch.nn.Linear(2, 2), other, "L")
 
 

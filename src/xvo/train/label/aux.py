@@ -80,12 +80,11 @@ def _weighted_resize(values: np.ndarray, valid: np.ndarray, size: tuple[int, int
     import cv2
 
     h, w = size
-    v = valid.astype(np.float32)
-    x = np.where(valid[..., None] if values.ndim == 3 else valid, values, 0).astype(np.float32)
-    num = cv2.resize(x * (v[..., None] if values.ndim == 3 else v), (w, h), interpolation=cv2.INTER_AREA)
-    den = cv2.resize(v, (w, h), interpolation=cv2.INTER_AREA)
+    den = cv2.resize(valid.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
+    mask = valid[..., None] if values.ndim == 3 else valid
+    num = cv2.resize(np.where(mask, values, 0).astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
     ok = den >= 0.5
-    out = num / np.maximum(den, 1e-6)[..., None] if values.ndim == 3 else num / np.maximum(den, 1e-6)
+    out = num / (np.maximum(den, 1e-6)[..., None] if values.ndim == 3 else np.maximum(den, 1e-6))
     out[~ok] = 0
     return out.astype(np.float32), ok
 
