@@ -47,3 +47,85 @@ def plot_training_log(log: str | Path, out: str | Path) -> Path | None:
         ax.legend(fontsize=8)
     fig.tight_layout()
     return save_figure_atomic(fig, out, "png", dpi=110)
+
+
+def _figure(w: float, h: float):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(w, h))
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def plot_pseudo_label_check(checks: dict[str, dict], threshold: dict[str, float], out: str | Path) -> Path:
+    """The pseudo-labels against the pool's hidden ground truth: the entropy histogram of each
+    teacher (its filter threshold dashed), and translation / rotation error against entropy
+    (every pair a dot, kept ones dark; the median of each entropy decile as a line).
+
+    ``checks``: name -> arrays ``entropy``, ``trans_err``, ``rot_err``, ``keep``."""
+    import numpy as np
+
+    fig = _figure(15, 4.2)
+    ax_h, ax_t, ax_r = fig.subplots(1, 3)
+    for k, (name, c) in enumerate(checks.items()):
+        color = f"C{k}"
+        h = np.asarray(c["entropy"])
+        ax_h.hist(h, bins=30, histtype="step", color=color, label=name)
+        if name in threshold:
+            ax_h.axvline(threshold[name], color=color, ls="--", lw=1)
+        keep = np.asarray(c["keep"], bool)
+        for ax, key in ((ax_t, "trans_err"), (ax_r, "rot_err")):
+            e = np.asarray(c[key])
+            ax.scatter(h[~keep], e[~keep], s=4, color=color, alpha=0.15)
+            ax.scatter(h[keep], e[keep], s=4, color=color, alpha=0.6)
+            edges = np.quantile(h, np.linspace(0, 1, 11))
+            idx = np.clip(np.searchsorted(edges, h, side="right") - 1, 0, 9)
+            mids = [float(np.median(h[idx == b])) for b in range(10) if (idx == b).any()]
+            meds = [float(np.median(e[idx == b])) for b in range(10) if (idx == b).any()]
+            ax.plot(mids, meds, "-o", color=color, ms=3, label=f"{name}: decile medians")
+    ax_h.set_xlabel("entropy H (nats)")
+    ax_h.set_ylabel("pairs")
+    ax_h.set_title("entropy of the pseudo-labels (dashed: threshold)")
+    ax_t.set_xlabel("entropy H (nats)")
+    ax_t.set_ylabel("translation error (m)")
+    ax_t.set_title("pseudo-label error vs entropy (dark: kept)")
+    ax_r.set_xlabel("entropy H (nats)")
+    ax_r.set_ylabel("rotation error (deg)")
+    ax_r.set_title("rotation error vs entropy")
+    for ax in (ax_h, ax_t, ax_r):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    return save_figure_atomic(fig, out, "png", dpi=110)
+
+
+def plot_recipe_rows(table: dict[str, dict[str, dict]], metric: str, label: str, baseline: dict[str, float | None],
+                     out: str | Path) -> Path:
+    """Bars of one metric per row and target (mean, error bar: std over seeds); the
+    constant-motion baseline as a black tick. ``table``: row -> target -> {mean, std}."""
+    import numpy as np
+
+    rows = list(table)
+    targets = sorted({t for r in table.values() for t in r})
+    fig = _figure(max(6.0, 1.2 * len(targets) * max(1, len(rows)) / 3 + 3), 4.2)
+    ax = fig.subplots()
+    width = 0.8 / max(1, len(rows))
+    x = np.arange(len(targets))
+    for k, row in enumerate(rows):
+        means = [table[row].get(t, {}).get("mean") for t in targets]
+        stds = [table[row].get(t, {}).get("std") or 0.0 for t in targets]
+        ax.bar(x + k * width, [m if m is not None else np.nan for m in means], width, yerr=stds, capsize=2,
+               label=row, color=f"C{k}")
+    for i, t in enumerate(targets):
+        if baseline.get(t) is not None:
+            ax.plot([i - width / 2, i + 0.8 - width / 2], [baseline[t]] * 2, color="k", lw=1.5,
+                    label="constant motion" if i == 0 else None)
+    ax.set_xticks(x + 0.4 - width / 2)
+    ax.set_xticklabels(targets)
+    ax.set_ylabel(label)
+    ax.set_title(f"{label} per target domain (mean and std over seeds)")
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    return save_figure_atomic(fig, out, "png", dpi=110)

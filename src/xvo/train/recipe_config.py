@@ -1,0 +1,177 @@
+"""The typed configuration of ``xvo experiment recipe`` (one YAML per grid under ``configs/``).
+
+A grid names the domains (the labelled source, the unlabelled pool, the targets never trained
+on, the real columns), the rows (each a training config of ``configs/`` plus which
+pseudo-labels it reads), the settings every row shares at this grid's size (``train``: the
+``key=value`` overrides that make a paper-sized row a CPU-sized one), the filter and the seeds.
+
+>>> cfg = RecipeConfig(rows={"teacher": RowSpec(config="teacher_nuscenes", labels="none")})
+>>> cfg.seeds, cfg.filter.rule, cfg.rows["teacher"].labels
+(3, 'entropy', 'none')
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from ..errors import InputError
+
+GRIDS = ("toy", "quick", "paper")
+"""The shipped grids: ``configs/experiment_recipe_<grid>.yaml``."""
+
+
+@dataclass
+class DomainSpec:
+    """Synthetic sequences of one camera domain."""
+
+    preset: str = "kitti"
+    """Synthetic camera preset (``kitti``, ``nuscenes``, ``argoverse2``, ``youtube``)."""
+    sequences: int = 4
+    frames: int = 40
+    """Frames per sequence (a slice of this many poses of a trajectory file)."""
+    scale: float = 0.25
+    """Resolution scale of the preset (0.25: nuscenes 400 x 225)."""
+    trajectories: str | None = None
+    """Folder of KITTI-format trajectory files to drive along (relative to ``data_dir`` unless
+    absolute); None: procedural drives (speed changing within and between them)."""
+    regions: list[str] = field(default_factory=list)
+    """Only the files of these regions (``<trajectories>/regions.json``: region -> file stems)."""
+    exclude_regions: list[str] = field(default_factory=list)
+    """Never the files of these regions (e.g. the source's region, for held-out targets)."""
+    exclude: list[str] = field(default_factory=list)
+    """File stems never used (e.g. KITTI ``07``, the real column)."""
+    seed: int = 0
+    """Seed of the worlds and of the slices' start frames."""
+    focal_scale: float = 1.0
+    audio: bool = True
+
+
+@dataclass
+class RealSpec:
+    """A real recording with ground truth: a folder of frames and a trajectory file."""
+
+    images: str = ""
+    """Folder of frames (relative to ``data_dir`` unless absolute); grey frames are read as RGB."""
+    poses: str = ""
+    """KITTI-format ground truth; its first len(frames) poses are used."""
+    frames: int | None = None
+    """Use only the first this many frames (None: all)."""
+
+
+@dataclass
+class RowSpec:
+    """One row of the table: a training config and the pseudo-labels it reads."""
+
+    config: str = ""
+    """A shipped experiment name (``student_audio``) or a YAML file: model, aux, optimiser, ..."""
+    labels: Literal["none", "filter", "all"] = "filter"
+    """``none``: the source only (the teacher); ``filter``: the source + the kept pseudo-labels;
+    ``all``: the source + every pseudo-label (no filter)."""
+    overrides: list[str] = field(default_factory=list)
+    """``key=value`` overrides of this row only (after the grid's ``train``)."""
+
+
+@dataclass
+class FilterSpec:
+    rule: Literal["entropy", "fraction"] = "entropy"
+    """``entropy``: keep H < tau (the paper's tau_u); ``fraction``: keep the most confident
+    ``fraction`` of the pool's pairs."""
+    tau: float | None = None
+    """Entropy threshold in nats (None: the paper's tau_u = -5.668)."""
+    fraction: float = 0.5
+
+
+@dataclass
+class RecipeConfig:
+    name: str = "recipe"
+    data_dir: str = ""
+    """Folder that relative ``trajectories`` / real paths are read from (needed only by
+    domains that drive along real trajectories and by the real columns)."""
+    seeds: int = 3
+    """Training seeds 0 .. seeds-1: a teacher per seed, its pseudo-labels and its students."""
+    source: DomainSpec = field(default_factory=lambda: DomainSpec(preset="nuscenes"))
+    """The labelled domain the teacher trains on."""
+    pool: DomainSpec = field(default_factory=lambda: DomainSpec(preset="youtube"))
+    """The unlabelled pool (its poses are moved aside: the report's hidden ground truth)."""
+    targets: dict[str, DomainSpec] = field(default_factory=dict)
+    """Evaluation domains, never trained on."""
+    home: str = ""
+    """The target that is the teacher's own domain (the source preset on held-out drives)."""
+    real: dict[str, RealSpec] = field(default_factory=dict)
+    """Real recordings evaluated like the targets; a missing one is left out with a note."""
+    rows: dict[str, RowSpec] = field(default_factory=dict)
+    """The rows; ``teacher`` (labels: none) is required: it labels the pool and starts every student."""
+    train: list[str] = field(default_factory=list)
+    """``key=value`` overrides of every row's training config (model size, steps, optimiser)."""
+    student_train: list[str] = field(default_factory=list)
+    """Further overrides of the student rows (labels filter / all) only."""
+    filter: FilterSpec = field(default_factory=FilterSpec)
+    rounds: int = 1
+    """Pseudo-labelling rounds; round r > 1 relabels the pool with ``next_teacher`` of round r - 1
+    and trains every student row again from it."""
+    next_teacher: str = "student_audio"
+    label_batch: int = 16
+    eval_batch: int = 16
+    device: str = "cpu"
+    """Device of every training, labelling and evaluation (``auto``, ``cpu``, ``cuda``)."""
+    workers: int = 0
+    """DataLoader workers of each training run."""
+    render_workers: int = 1
+    """Processes rendering a domain's sequences (in addition to ``--jobs``)."""
+    effect_metric: Literal["ate", "t_rel", "trans_err", "scale_error"] = "ate"
+    """The metric the effects section compares rows on (lower is better)."""
+
+    def __post_init__(self) -> None:
+        if self.seeds < 1:
+            raise InputError(f"seeds must be >= 1, got {self.seeds}")
+        if self.rounds < 1:
+            raise InputError(f"rounds must be >= 1, got {self.rounds}")
+
+    def validate(self, where: str = "recipe") -> None:
+        """Cross-field checks (after every override)."""
+        if "teacher" not in self.rows:
+            raise InputError(f"{where}: rows needs a 'teacher' row (it labels the pool); rows: {sorted(self.rows)}")
+        if self.rows["teacher"].labels != "none":
+            raise InputError(f"{where}: rows.teacher.labels must be 'none' (the teacher trains on the source only)")
+        for name, row in self.rows.items():
+            if not row.config:
+                raise InputError(f"{where}: rows.{name}.config: a training config is needed")
+            if name != "teacher" and row.labels == "none":
+                raise InputError(f"{where}: rows.{name}: only the teacher trains without pseudo-labels")
+        if not self.targets:
+            raise InputError(f"{where}: targets: at least one target domain is needed")
+        if self.home and self.home not in self.targets:
+            raise InputError(f"{where}: home {self.home!r} is not a target ({sorted(self.targets)})")
+        if self.rounds > 1 and self.next_teacher not in self.rows:
+            raise InputError(f"{where}: next_teacher {self.next_teacher!r} is not a row ({sorted(self.rows)})")
+        bad = [n for n in [*self.targets, *self.real] if not n.replace("-", "").replace("_", "").isalnum()]
+        if bad or set(self.targets) & set(self.real):
+            raise InputError(f"{where}: target and real names must be distinct words (letters, digits, - and _)")
+        for name, d in {"source": self.source, "pool": self.pool, **{f"targets.{k}": v for k, v in self.targets.items()}}.items():
+            if d.sequences < 1 or d.frames < 2:
+                raise InputError(f"{where}: {name}: sequences >= 1 and frames >= 2 needed")
+
+    def data_path(self, p: str) -> Path:
+        path = Path(p)
+        return path if path.is_absolute() or not self.data_dir else Path(self.data_dir) / path
+
+
+def grid_path(grid: str) -> Path:
+    """The YAML file of ``--grid``: a shipped grid name or a path."""
+    from .config import SHIPPED_CONFIGS
+
+    if grid in GRIDS:
+        return SHIPPED_CONFIGS / f"experiment_recipe_{grid}.yaml"
+    return Path(grid)
+
+
+def load_recipe_config(grid: str, overrides: list[str] | None = None) -> RecipeConfig:
+    """The grid's config with ``key=value`` overrides applied, checked."""
+    from ..config import load_config
+
+    path = grid_path(grid)
+    cfg = load_config(RecipeConfig, path, overrides)
+    cfg.validate(str(path))
+    return cfg

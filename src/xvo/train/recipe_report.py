@@ -1,0 +1,276 @@
+"""The recipe's report: per row and target domain the metrics' mean and std over seeds, the
+constant-motion baseline, the pseudo-labels against the pool's hidden ground truth, and the
+effects (student vs teacher, filter vs no filter, each auxiliary task) in plain words.
+
+An effect is the paired difference B - A of the effect metric over the seeds (the same seed
+shares its teacher and pseudo-labels, so the pairing removes the teacher's luck): with its
+mean d and standard error s = std / sqrt(n) over n seeds, it is **there** when |d| > 2 s and d
+helps (lower is better), **there, the other way** when |d| > 2 s and d hurts, else **within
+noise**; with one seed it is only reported (no spread to judge it by).
+
+>>> effect_verdict([1.0, 1.2, 0.9], [0.5, 0.6, 0.4])["verdict"]
+'there'
+>>> effect_verdict([1.0, 0.5, 0.9], [0.9, 0.7, 0.8])["verdict"]
+'within noise'
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..fileio import read_json, write_json_atomic, write_text_atomic
+
+METRICS = (("t_rel", "t_rel (%)", 2), ("r_rel", "r_rel (deg/100 m)", 2), ("ate", "ATE (m)", 2),
+           ("scale_error", "scale error", 3), ("trans_err", "per-pair trans. err (m)", 3))
+
+COMPARISONS = (
+    ("student vs teacher", "teacher", "student"),
+    ("filter vs no filter", "student_no_filter", "student"),
+    ("audio vs no audio", "student", "student_audio"),
+    ("seg vs no seg", "student", "student_seg"),
+    ("flow vs no flow", "student", "student_flow"),
+    ("depth vs no depth", "student", "student_depth"),
+    ("all auxiliary tasks vs none", "student", "student_all"),
+)
+
+
+def mean_std(values: list[float | None]) -> dict:
+    v = [float(x) for x in values if x is not None and math.isfinite(float(x))]
+    if not v:
+        return {"mean": None, "std": None, "n": 0}
+    return {"mean": float(np.mean(v)), "std": float(np.std(v, ddof=1)) if len(v) > 1 else None, "n": len(v)}
+
+
+def effect_verdict(a: list[float], b: list[float]) -> dict:
+    """The paired effect of B against A (lower is better; module docstring)."""
+    d = np.asarray(b, float) - np.asarray(a, float)
+    n = len(d)
+    rel = float(np.mean(d) / np.mean(a)) if n and np.mean(a) else None
+    if n < 2:
+        return {"diff": float(d.mean()) if n else None, "std": None, "n": n, "relative": rel,
+                "verdict": "one seed: no spread to judge by"}
+    se = float(np.std(d, ddof=1) / math.sqrt(n))
+    mean = float(d.mean())
+    verdict = "within noise" if abs(mean) <= 2 * se else ("there" if mean < 0 else "there, the other way")
+    return {"diff": mean, "std": float(np.std(d, ddof=1)), "n": n, "relative": rel, "verdict": verdict}
+
+
+def constant_baseline(cfg, paths) -> dict:
+    """Per target: the constant-motion baseline (the source's mean step for every pair)."""
+    from ..geometry import integrate_relative, relative_poses
+    from ..layout import list_sequences, read_sequence
+    from .learning import constant_prediction
+    from .recipe import real_frames, score
+
+    src = paths.domain("source")
+    train_rel = np.concatenate([relative_poses(read_sequence(src, s).poses) for s in list_sequences(src)])
+    out = {}
+    gts_by_target = {}
+    for t in cfg.targets:
+        root = paths.domain(t)
+        gts_by_target[t] = {s: read_sequence(root, s).poses for s in list_sequences(root)}
+    for name in cfg.real:
+        data = real_frames(cfg, name)
+        if data is not None:
+            gts_by_target[name] = {name: data[1]}
+    for t, gts in gts_by_target.items():
+        preds = {s: integrate_relative(constant_prediction(train_rel, len(g) - 1)) for s, g in gts.items()}
+        out[t] = score(gts, preds)
+    return out
+
+
+def _fmt(v, nd: int) -> str:
+    return "-" if v is None else f"{v:.{nd}f}"
+
+
+def _cell(ms: dict, nd: int) -> str:
+    if ms["mean"] is None:
+        return "-"
+    return _fmt(ms["mean"], nd) + ("" if ms["std"] is None else f" ± {_fmt(ms['std'], nd)}")
+
+
+def write_report(cfg, paths, rows: list[str] | None = None) -> dict:
+    """Collect every eval and label check of ``paths.out``; write report.json, report.md, figures/."""
+    from ..config import to_dict
+    from ..fisher import TAU_U
+    from .plots import plot_pseudo_label_check, plot_recipe_rows
+    from .recipe import model_tag
+
+    out = paths.out
+    rows = rows or list(cfg.rows)
+    tags = [(model_tag(r, 1), r, 1) for r in rows]
+    for rnd in range(2, cfg.rounds + 1):
+        tags += [(model_tag(r, rnd), r, rnd) for r in rows if r != "teacher"]
+    evals: dict[str, dict[int, dict]] = {}
+    for tag, row, rnd in tags:
+        for k in range(cfg.seeds):
+            f = paths.eval(row, rnd, k)
+            if f.is_file():
+                evals.setdefault(tag, {})[k] = read_json(f, "recipe evaluation", expect=dict)
+    domains = list(cfg.targets) + [n for n in cfg.real]
+    absent = {}
+    for per_seed in evals.values():
+        for e in per_seed.values():
+            absent.update(e.get("absent", {}))
+    domains = [d for d in domains if d not in absent]
+    baseline = constant_baseline(cfg, paths)
+
+    table: dict[str, dict[str, dict]] = {}
+    for tag, per_seed in evals.items():
+        table[tag] = {}
+        for d in domains:
+            table[tag][d] = {key: mean_std([per_seed[k]["targets"].get(d, {}).get(key) for k in sorted(per_seed)])
+                             for key, _, _ in METRICS}
+            table[tag][d]["seeds"] = sorted(per_seed)
+
+    # pseudo-labels against the hidden ground truth
+    labels: dict[str, dict] = {}
+    checks: dict[str, dict] = {}
+    thresholds: dict[str, float] = {}
+    for rnd in range(1, cfg.rounds + 1):
+        for k in range(cfg.seeds):
+            f = paths.labels(rnd, k) / "check.npz"
+            summ = paths.labels(rnd, k) / "filter" / "pseudo" / "summary.json"
+            if not f.is_file() or not summ.is_file():
+                continue
+            with np.load(f) as z:
+                c = {key: z[key] for key in z.files}
+            s = read_json(summ, "pseudo-label summary", expect=dict)
+            name = f"r{rnd}/s{k}"
+            keep, keep_tau = c["keep"].astype(bool), c["keep_tau"].astype(bool)
+            h = c["entropy"]
+            counts, edges = np.histogram(h, bins=20)
+
+            def err(mask, key, c=c):
+                return float(np.mean(c[key][mask])) if mask.any() else None
+
+            from scipy.stats import spearmanr
+
+            rho_t = spearmanr(h, c["trans_err"]).statistic if len(h) > 2 and np.ptp(h) > 0 else None
+            rho_r = spearmanr(h, c["rot_err"]).statistic if len(h) > 2 and np.ptp(h) > 0 else None
+            labels[name] = {
+                "round": rnd, "seed": k, "pairs": int(len(h)), "rule": s["rule"], "threshold": s["threshold"],
+                "kept_fraction": float(keep.mean()), "kept_fraction_tau_u": float(keep_tau.mean()),
+                "tau_u": TAU_U if cfg.filter.tau is None else cfg.filter.tau,
+                "trans_err_all": err(np.ones_like(keep), "trans_err"), "trans_err_kept": err(keep, "trans_err"),
+                "trans_err_dropped": err(~keep, "trans_err"),
+                "rot_err_all": err(np.ones_like(keep), "rot_err"), "rot_err_kept": err(keep, "rot_err"),
+                "rot_err_dropped": err(~keep, "rot_err"),
+                "spearman_entropy_trans_err": None if rho_t is None or not math.isfinite(rho_t) else float(rho_t),
+                "spearman_entropy_rot_err": None if rho_r is None or not math.isfinite(rho_r) else float(rho_r),
+                "entropy_histogram": {"counts": counts.tolist(), "edges": edges.tolist()},
+                "gt_step_mean": float(np.mean(c["gt_step"])),
+            }
+            checks[name] = c
+            thresholds[name] = float(s["threshold"])
+
+    effects = []
+    metric = cfg.effect_metric
+    for what, a, b in COMPARISONS:
+        if a not in evals or b not in evals:
+            continue
+        seeds = sorted(set(evals[a]) & set(evals[b]))
+        for d in domains:
+            va = [evals[a][k]["targets"].get(d, {}).get(metric) for k in seeds]
+            vb = [evals[b][k]["targets"].get(d, {}).get(metric) for k in seeds]
+            pairs = [(x, y) for x, y in zip(va, vb, strict=True) if x is not None and y is not None]
+            if not pairs:
+                continue
+            e = effect_verdict([p[0] for p in pairs], [p[1] for p in pairs])
+            effects.append({"effect": what, "a": a, "b": b, "domain": d, "metric": metric, **e})
+
+    home = None
+    if cfg.home and "teacher" in evals and cfg.home in baseline:
+        tm = table["teacher"][cfg.home]
+        bm = baseline[cfg.home]
+        home = {"domain": cfg.home, "metric": metric, "teacher": tm[metric]["mean"], "constant": bm.get(metric),
+                "teacher_trans_err": tm["trans_err"]["mean"], "constant_trans_err": bm.get("trans_err"),
+                "beats_constant": (tm[metric]["mean"] is not None and bm.get(metric) is not None
+                                   and tm[metric]["mean"] < bm[metric])}
+
+    figs = {}
+    fig_dir = out / "figures"
+    if checks:
+        figs["pseudo_labels"] = str(plot_pseudo_label_check(checks, thresholds, fig_dir / "pseudo_labels.png")
+                                    .relative_to(out))
+    for key, label, _ in METRICS:
+        if key in ("ate", "t_rel", "trans_err") and table:
+            sub = {tag: {d: v[key] for d, v in per.items()} for tag, per in table.items()}
+            if any(v["mean"] is not None for per in sub.values() for v in per.values()):
+                figs[key] = str(plot_recipe_rows(sub, key, label, {d: baseline.get(d, {}).get(key) for d in domains},
+                                                 fig_dir / f"rows_{key}.png").relative_to(out))
+
+    report = {"name": cfg.name, "seeds": cfg.seeds, "rows": list(table), "domains": domains, "absent": absent,
+              "table": table, "constant": {d: baseline[d] for d in domains if d in baseline},
+              "pseudo_labels": labels, "effects": effects, "home": home, "figures": figs,
+              "config": to_dict(cfg)}
+    write_json_atomic(out / "report.json", report)
+    write_text_atomic(out / "report.md", markdown(report))
+    return {"report": str(out / "report.md"), "rows": len(table), "effects": len(effects)}
+
+
+def markdown(r: dict) -> str:
+    cfg = r["config"]
+    lines = [f"# XVO recipe: {r['name']}", "",
+             f"Seeds: {r['seeds']} (cells: mean ± std over the seeds that finished). Metrics with no alignment "
+             "(metric scale). Source (labelled): "
+             f"`{cfg['source']['preset']}` preset; pool (unlabelled, poses hidden): `{cfg['pool']['preset']}` preset; "
+             f"targets never trained on: {', '.join(f'`{d}`' for d in r['domains'])}. "
+             "The synthetic world's exact masks, flow and depth stand in for the paper's pretrained labellers "
+             "(the seg, flow and depth rows); the audio is the world's engine and road sound.", ""]
+    if r["absent"]:
+        lines += ["Left out (data absent): " + "; ".join(f"{k} ({v})" for k, v in r["absent"].items()), ""]
+    for key, label, nd in METRICS:
+        lines += [f"## {label}", "", "| row | " + " | ".join(r["domains"]) + " |",
+                  "|---|" + "---|" * len(r["domains"])]
+        for tag, per in r["table"].items():
+            lines.append(f"| {tag} | " + " | ".join(_cell(per[d][key], nd) for d in r["domains"]) + " |")
+        lines.append("| constant motion | " + " | ".join(_fmt(r["constant"].get(d, {}).get(key), nd)
+                                                       for d in r["domains"]) + " |")
+        lines.append("")
+        if key in r["figures"]:
+            lines += [f"![{label}]({r['figures'][key]})", ""]
+    lines += ["## Pseudo-labels against the pool's hidden ground truth", "",
+              "| teacher | pairs | rule | threshold | kept | kept at tau_u | trans. err all / kept / dropped (m) | "
+              "rot. err all / kept / dropped (deg) | Spearman(H, trans. err) | Spearman(H, rot. err) |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, p in r["pseudo_labels"].items():
+        lines.append(
+            f"| {name} | {p['pairs']} | {p['rule']} | {p['threshold']:.3f} | {100 * p['kept_fraction']:.1f} % | "
+            f"{100 * p['kept_fraction_tau_u']:.1f} % | {_fmt(p['trans_err_all'], 3)} / {_fmt(p['trans_err_kept'], 3)}"
+            f" / {_fmt(p['trans_err_dropped'], 3)} | {_fmt(p['rot_err_all'], 3)} / {_fmt(p['rot_err_kept'], 3)} / "
+            f"{_fmt(p['rot_err_dropped'], 3)} | {_fmt(p['spearman_entropy_trans_err'], 2)} | "
+            f"{_fmt(p['spearman_entropy_rot_err'], 2)} |")
+    lines += ["", "The filter is worth having only where low entropy means low error: a positive Spearman "
+              "correlation and a lower error of the kept pairs than of the dropped ones.", ""]
+    if "pseudo_labels" in r["figures"]:
+        lines += [f"![pseudo-labels]({r['figures']['pseudo_labels']})", ""]
+    lines += ["## Effects", "",
+              f"Paired over seeds, metric `{r['effects'][0]['metric'] if r['effects'] else cfg['effect_metric']}` "
+              "(lower is better): diff = B - A, mean ± std over seeds; **there** when |mean| > 2 std / sqrt(n) "
+              "and B is better, **there, the other way** when B is worse, else **within noise**.", "",
+              "| effect (A -> B) | domain | A | B | diff (B - A) | relative | verdict |", "|---|---|---|---|---|---|---|"]
+    for e in r["effects"]:
+        a = r["table"][e["a"]][e["domain"]][e["metric"]]["mean"]
+        b = r["table"][e["b"]][e["domain"]][e["metric"]]["mean"]
+        diff = _fmt(e["diff"], 3) + ("" if e["std"] is None else f" ± {_fmt(e['std'], 3)}")
+        rel = "-" if e["relative"] is None else f"{100 * e['relative']:+.1f} %"
+        lines.append(f"| {e['effect']} ({e['a']} -> {e['b']}) | {e['domain']} | {_fmt(a, 3)} | {_fmt(b, 3)} | "
+                     f"{diff} | {rel} | {e['verdict']} |")
+    lines.append("")
+    for e in r["effects"]:
+        sd = "" if e["std"] is None else f" ± {_fmt(e['std'], 3)}"
+        lines.append(f"- {e['effect']} on {e['domain']}: {e['verdict']} ({e['metric']} {_fmt(e['diff'], 3)}{sd}, "
+                     f"n = {e['n']}).")
+    if r["home"]:
+        h = r["home"]
+        lines += ["", f"Teacher on its own domain ({h['domain']}): {h['metric']} {_fmt(h['teacher'], 3)} against "
+                  f"{_fmt(h['constant'], 3)} for constant motion; per-pair translation error "
+                  f"{_fmt(h['teacher_trans_err'], 3)} m against {_fmt(h['constant_trans_err'], 3)} m: "
+                  f"{'beats' if h['beats_constant'] else 'does NOT beat'} the constant-motion baseline."]
+    lines += ["", "Everything above, with every seed's figures: `report.json`; the runs: `runs/`; the "
+              "evaluations: `eval/`.", ""]
+    return "\n".join(lines)

@@ -1,0 +1,132 @@
+"""Issue 10: ``xvo experiment recipe``, the XVO recipe as one resumable experiment.
+
+The toy grid runs end to end (render, teacher, label, students, evaluate, report); the report's
+structure is checked, a rerun does nothing, and the teacher beats the constant-motion baseline
+on its own domain (a model that ignores its input scores about 1.0x the baseline there)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from xvo.errors import InputError
+from xvo.train.recipe import Paths, plan, run_recipe
+from xvo.train.recipe_config import RecipeConfig, RowSpec, load_recipe_config
+from xvo.train.recipe_report import effect_verdict
+
+
+def test_every_shipped_grid_loads_and_plans():
+    for grid in ("toy", "quick", "paper"):
+        cfg = load_recipe_config(grid)
+        steps = plan(cfg)
+        names = [s.name for s in steps]
+        assert len(names) == len(set(names))
+        assert names[-1] == "report"
+        seen: set[str] = set()
+        for s in steps:  # dependencies come first: the plan runs in order with one job
+            assert set(s.deps) <= seen, s.name
+            seen.add(s.name)
+        for k in range(cfg.seeds):
+            assert f"train:teacher:s{k}" in names and f"label:r1:s{k}" in names
+            assert all(f"eval:{r}:s{k}" in names for r in cfg.rows)
+
+
+def test_second_round_relabels_with_the_next_teacher():
+    cfg = load_recipe_config("toy", ["rounds=2", "seeds=2"])
+    steps = {s.name: s for s in plan(cfg)}
+    assert "train:student_audio:s1" in steps["label:r2:s1"].deps
+    assert "label:r2:s0" in steps["train:student@r2:s0"].deps
+    assert "eval:student@r2:s1" in steps
+
+
+def test_grid_mistakes_are_one_line_errors(tmp_path):
+    with pytest.raises(InputError, match="teacher"):
+        RecipeConfig(rows={"student": RowSpec(config="student")}, targets={"a": load_recipe_config("toy").targets["kitti"]}).validate()
+    with pytest.raises(InputError, match="unknown key"):
+        load_recipe_config("toy", ["nonsense=1"])
+    with pytest.raises(InputError, match="--rows"):
+        plan(load_recipe_config("toy"), ["student_sound"])
+    bad = tmp_path / "grid.yaml"
+    bad.write_text("rows: [1, 2\n")
+    r = subprocess.run([sys.executable, "-m", "xvo", "experiment", "recipe", "--out", str(tmp_path / "o"),
+                        "--grid", str(bad), "--plan"], capture_output=True, text=True)
+    assert r.returncode == 2 and "grid.yaml" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_effect_verdicts_follow_the_spread():
+    assert effect_verdict([1.0, 1.1, 0.9], [0.5, 0.6, 0.45])["verdict"] == "there"
+    assert effect_verdict([0.5, 0.6, 0.45], [1.0, 1.1, 0.9])["verdict"] == "there, the other way"
+    assert effect_verdict([1.0, 0.5, 0.9], [0.9, 0.7, 0.8])["verdict"] == "within noise"
+    one = effect_verdict([1.0], [0.5])
+    assert one["n"] == 1 and one["std"] is None and "one seed" in one["verdict"]
+
+
+@pytest.mark.slow
+def test_issue10_toy_recipe_end_to_end_resumes_and_the_teacher_beats_constant_motion(tmp_path):
+    out = tmp_path / "recipe"
+    cfg = load_recipe_config("toy")
+    t = time.perf_counter()
+    report = run_recipe(cfg, out, progress=False, say=lambda *_: None)
+    first_s = time.perf_counter() - t
+
+    # the report's structure: every row, every target, every metric, the baseline
+    rows = ["teacher", "student_no_filter", "student", "student_audio"]
+    assert report["rows"] == rows and report["domains"] == ["nuscenes", "kitti"]
+    for row in rows:
+        for d in report["domains"]:
+            cell = report["table"][row][d]
+            for key in ("t_rel", "r_rel", "ate", "scale_error", "trans_err"):
+                assert set(cell[key]) == {"mean", "std", "n"}
+            assert cell["ate"]["n"] == cfg.seeds and cell["ate"]["mean"] > 0
+    for d in report["domains"]:
+        assert report["constant"][d]["ate"] > 0
+    # the pseudo-labels, checked against the pool's hidden poses
+    (lab,) = report["pseudo_labels"].values()
+    assert lab["pairs"] == cfg.pool.sequences * (cfg.pool.frames - 1)
+    assert lab["kept_fraction"] == pytest.approx(cfg.filter.fraction, abs=0.05)
+    assert sum(lab["entropy_histogram"]["counts"]) == lab["pairs"]
+    assert lab["trans_err_all"] > 0 and lab["trans_err_kept"] is not None
+    assert not (out / "data" / "pool" / "poses").exists() or not any((out / "data" / "pool" / "poses").iterdir())
+    assert len(list((out / "data" / "pool-gt" / "poses").glob("*.txt"))) == cfg.pool.sequences
+    every = out / "labels" / "r1" / "s0" / "all" / "pseudo"
+    with np.load(next(every.glob("*/labels.npz"))) as z:
+        assert z["keep"].all()
+    effects = {(e["effect"], e["domain"]) for e in report["effects"]}
+    for what in ("student vs teacher", "filter vs no filter", "audio vs no audio"):
+        assert {(what, d) for d in report["domains"]} <= effects
+    md = (out / "report.md").read_text()
+    for heading in ("## ATE (m)", "## t_rel (%)", "## scale error", "## Pseudo-labels against the pool's hidden ground truth",
+                    "## Effects", "constant motion"):
+        assert heading in md
+    for fig in report["figures"].values():
+        assert (out / fig).stat().st_size > 1000
+    assert json.loads((out / "report.json").read_text())["home"] == report["home"]
+
+    # the teacher reads motion: it beats constant motion on its own domain (held-out drives)
+    home = report["home"]
+    assert home["domain"] == "nuscenes"
+    assert home["teacher"] < 0.8 * home["constant"], home
+
+    # a rerun does nothing: every step is marked done, no output is rewritten
+    stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file() and "steps" not in p.parts}
+    said = []
+    t = time.perf_counter()
+    run_recipe(load_recipe_config("toy"), out, progress=False, say=said.append)
+    assert time.perf_counter() - t < 0.2 * first_s + 10
+    assert "0 to run" in said[0]
+    changed = [p for p, m in stamps.items() if p.stat().st_mtime_ns != m and p.name != "recipe.yaml"]
+    assert not changed, changed[:5]
+
+    # a lost step is redone alone (the evaluation of one model), and the report follows
+    Paths(out).marker("eval:student:s0").unlink()
+    said.clear()
+    run_recipe(load_recipe_config("toy"), out, progress=False, say=said.append)
+    assert "2 to run" in said[0]  # that evaluation and the report
+    # other settings in the same folder are refused
+    with pytest.raises(InputError, match="other settings"):
+        run_recipe(load_recipe_config("toy", ["source.sequences=3"]), out, progress=False, say=lambda *_: None)
