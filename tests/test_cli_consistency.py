@@ -11,10 +11,11 @@ import pytest
 from xvo.cli import build_parser, main
 
 # Commands that draw a progress bar.
-PROGRESS = ["train", "run", "label", "synth", "ingest", "pretrain-encoder", "convert nuscenes", "convert argoverse2", "demo"]
+PROGRESS = ["train", "run", "label", "synth", "ingest", "pretrain-encoder", "convert nuscenes", "convert argoverse2", "demo",
+            "experiment recipe"]
 # Commands that write files, all into --out. (xvo label writes DATA/pseudo/, where training reads it.)
 WRITES = ["train", "run", "synth", "ingest", "pretrain-encoder", "evaluate", "export", "import", "demo",
-          "convert kitti", "convert nuscenes", "convert argoverse2"]
+          "convert kitti", "convert nuscenes", "convert argoverse2", "experiment recipe"]
 
 
 def _commands(parser: argparse.ArgumentParser, prefix: str = "") -> dict[str, argparse.ArgumentParser]:

@@ -17,7 +17,6 @@ noise**; with one seed it is only reported (no spread to judge it by).
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 
