@@ -54,7 +54,7 @@ def run_recipe(args: argparse.Namespace) -> int:
         return 0
     summary = run_recipe(cfg, args.out, rows=args.rows, jobs=args.jobs, progress=not args.quiet)
     home = summary.get("home")
-    if home:
+    if home and home["teacher"] is not None and home["constant"] is not None:
         print(f"teacher on its own domain ({home['domain']}): {home['metric']} {home['teacher']:.3f} vs constant "
               f"motion {home['constant']:.3f}: {'beats' if home['beats_constant'] else 'does NOT beat'} it")
     for e in summary.get("effects", []):
