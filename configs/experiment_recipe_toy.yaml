@@ -6,10 +6,10 @@
 name: toy
 seeds: 1
 source: {preset: nuscenes, sequences: 12, frames: 16, scale: 0.06, seed: 10}
-pool: {preset: youtube, sequences: 6, frames: 16, scale: 0.075, seed: 20}
+pool: {preset: youtube, sequences: 6, frames: 12, scale: 0.075, seed: 20}
 targets:
   nuscenes: {preset: nuscenes, sequences: 3, frames: 30, scale: 0.06, seed: 30}
-  kitti: {preset: kitti, sequences: 2, frames: 30, scale: 0.08, seed: 40}
+  kitti: {preset: kitti, sequences: 2, frames: 20, scale: 0.08, seed: 40}
 home: nuscenes
 rows:
   teacher: {config: teacher_nuscenes, labels: none}
@@ -36,7 +36,7 @@ train:                       # every row: the CPU-sized teacher recipe (configs/
   - ckpt_every=40
   - log_every=10
 student_train:               # students start from the teacher: fewer steps
-  - max_steps=40
+  - max_steps=20
   - optim.warmup_steps=5
   - unc_start_step=0
 filter: {rule: fraction, fraction: 0.5}

@@ -66,13 +66,19 @@ def test_effect_verdicts_follow_the_spread():
     assert one["n"] == 1 and one["std"] is None and "one seed" in one["verdict"]
 
 
-@pytest.mark.slow
-def test_issue10_toy_recipe_end_to_end_resumes_and_the_teacher_beats_constant_motion(tmp_path):
-    out = tmp_path / "recipe"
-    cfg = load_recipe_config("toy")
+@pytest.fixture(scope="module")
+def toy_run(tmp_path_factory):
+    """The toy grid run once for the tests below (report, seconds of the first run)."""
+    out = tmp_path_factory.mktemp("recipe") / "toy"
     t = time.perf_counter()
-    report = run_recipe(cfg, out, progress=False, say=lambda *_: None)
-    first_s = time.perf_counter() - t
+    report = run_recipe(load_recipe_config("toy"), out, progress=False, say=lambda *_: None)
+    return out, report, time.perf_counter() - t
+
+
+@pytest.mark.slow
+def test_issue10_toy_recipe_runs_end_to_end_and_resumes(toy_run):
+    out, report, first_s = toy_run
+    cfg = load_recipe_config("toy")
 
     # the report's structure: every row, every target, every metric, the baseline
     rows = ["teacher", "student_no_filter", "student", "student_audio"]
@@ -91,7 +97,8 @@ def test_issue10_toy_recipe_end_to_end_resumes_and_the_teacher_beats_constant_mo
     assert lab["kept_fraction"] == pytest.approx(cfg.filter.fraction, abs=0.05)
     assert sum(lab["entropy_histogram"]["counts"]) == lab["pairs"]
     assert lab["trans_err_all"] > 0 and lab["trans_err_kept"] is not None
-    assert not (out / "data" / "pool" / "poses").exists() or not any((out / "data" / "pool" / "poses").iterdir())
+    pool_poses = out / "data" / "pool" / "poses"
+    assert not pool_poses.exists() or not any(pool_poses.iterdir())  # the pool is unlabelled for training
     assert len(list((out / "data" / "pool-gt" / "poses").glob("*.txt"))) == cfg.pool.sequences
     every = out / "labels" / "r1" / "s0" / "all" / "pseudo"
     with np.load(next(every.glob("*/labels.npz"))) as z:
@@ -101,20 +108,15 @@ def test_issue10_toy_recipe_end_to_end_resumes_and_the_teacher_beats_constant_mo
         assert {(what, d) for d in report["domains"]} <= effects
     md = (out / "report.md").read_text()
     for heading in ("## ATE (m)", "## t_rel (%)", "## scale error", "## Pseudo-labels against the pool's hidden ground truth",
-                    "## Effects", "constant motion"):
+                    "## Effects", "constant motion", "Teacher on its own domain"):
         assert heading in md
     for fig in report["figures"].values():
         assert (out / fig).stat().st_size > 1000
     assert json.loads((out / "report.json").read_text())["home"] == report["home"]
 
-    # the teacher reads motion: it beats constant motion on its own domain (held-out drives)
-    home = report["home"]
-    assert home["domain"] == "nuscenes"
-    assert home["teacher"] < 0.8 * home["constant"], home
-
     # a rerun does nothing: every step is marked done, no output is rewritten
-    stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file() and "steps" not in p.parts}
-    said = []
+    stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
+    said: list[str] = []
     t = time.perf_counter()
     run_recipe(load_recipe_config("toy"), out, progress=False, say=said.append)
     assert time.perf_counter() - t < 0.2 * first_s + 10
@@ -126,7 +128,18 @@ def test_issue10_toy_recipe_end_to_end_resumes_and_the_teacher_beats_constant_mo
     Paths(out).marker("eval:student:s0").unlink()
     said.clear()
     run_recipe(load_recipe_config("toy"), out, progress=False, say=said.append)
-    assert "2 to run" in said[0]  # that evaluation and the report
+    assert "2 to run" in said[0]
+    assert Paths(out).marker("eval:student:s0").is_file()
     # other settings in the same folder are refused
     with pytest.raises(InputError, match="other settings"):
         run_recipe(load_recipe_config("toy", ["source.sequences=3"]), out, progress=False, say=lambda *_: None)
+
+
+@pytest.mark.slow
+def test_issue10_toy_teacher_beats_constant_motion_on_its_own_domain(toy_run):
+    """The teacher reads motion: on held-out drives of its own camera its ATE is well below the
+    constant-motion baseline's (a model that ignores its input scores about 1.0x)."""
+    _, report, _ = toy_run
+    home = report["home"]
+    assert home["domain"] == "nuscenes" and home["metric"] == "ate"
+    assert home["teacher"] < 0.8 * home["constant"], home
