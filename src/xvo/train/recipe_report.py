@@ -240,8 +240,8 @@ def markdown(r: dict) -> str:
         lines.append(
             f"| {name} | {p['pairs']} | {p['rule']} | {p['threshold']:.3f} | {100 * p['kept_fraction']:.1f} % | "
             f"{100 * p['kept_fraction_tau_u']:.1f} % | {_fmt(p['trans_err_all'], 3)} / {_fmt(p['trans_err_kept'], 3)}"
-            f" / {_fmt(p['trans_err_dropped'], 3)} | {_fmt(p['rot_err_all'], 3)} / {_fmt(p['rot_err_kept'], 3)} / "
-            f"{_fmt(p['rot_err_dropped'], 3)} | {_fmt(p['spearman_entropy_trans_err'], 2)} | "
+            f" / {_fmt(p['trans_err_dropped'], 3)} | {_fmt(p['rot_err_all'], 4)} / {_fmt(p['rot_err_kept'], 4)} / "
+            f"{_fmt(p['rot_err_dropped'], 4)} | {_fmt(p['spearman_entropy_trans_err'], 2)} | "
             f"{_fmt(p['spearman_entropy_rot_err'], 2)} |")
     lines += ["", "The filter is worth having only where low entropy means low error: a positive Spearman "
               "correlation and a lower error of the kept pairs than of the dropped ones.", ""]
