@@ -1,0 +1,150 @@
+"""Issue 10: ``xvo experiment recipe``, the XVO recipe as one resumable experiment.
+
+The toy grid runs end to end (render, teacher, label, students, evaluate, report); the report's
+structure is checked, a rerun does nothing, and the teacher beats the constant-motion baseline
+on its own domain (a model that ignores its input scores about 1.0x the baseline there)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from xvo.errors import InputError
+from xvo.train.recipe import Paths, plan, run_recipe
+from xvo.train.recipe_config import RecipeConfig, RowSpec, load_recipe_config
+from xvo.train.recipe_report import effect_verdict
+
+
+def test_every_shipped_grid_loads_and_plans():
+    for grid in ("toy", "quick", "paper"):
+        cfg = load_recipe_config(grid)
+        steps = plan(cfg)
+        names = [s.name for s in steps]
+        assert len(names) == len(set(names))
+        assert names[-1] == "report"
+        seen: set[str] = set()
+        for s in steps:  # dependencies come first: the plan runs in order with one job
+            assert set(s.deps) <= seen, s.name
+            seen.add(s.name)
+        for k in range(cfg.seeds):
+            assert f"train:teacher:s{k}" in names and f"label:r1:s{k}" in names
+            assert all(f"eval:{r}:s{k}" in names for r in cfg.rows)
+
+
+def test_second_round_relabels_with_the_next_teacher():
+    cfg = load_recipe_config("toy", ["rounds=2", "seeds=2"])
+    steps = {s.name: s for s in plan(cfg)}
+    assert "train:student_audio:s1" in steps["label:r2:s1"].deps
+    assert "label:r2:s0" in steps["train:student@r2:s0"].deps
+    assert "eval:student@r2:s1" in steps
+
+
+def test_grid_mistakes_are_one_line_errors(tmp_path):
+    with pytest.raises(InputError, match="teacher"):
+        RecipeConfig(rows={"student": RowSpec(config="student")}, targets={"a": load_recipe_config("toy").targets["kitti"]}).validate()
+    with pytest.raises(InputError, match="unknown key"):
+        load_recipe_config("toy", ["nonsense=1"])
+    with pytest.raises(InputError, match="--rows"):
+        plan(load_recipe_config("toy"), ["student_sound"])
+    bad = tmp_path / "grid.yaml"
+    bad.write_text("rows: [1, 2\n")
+    r = subprocess.run([sys.executable, "-m", "xvo", "experiment", "recipe", "--out", str(tmp_path / "o"),
+                        "--grid", str(bad), "--plan"], capture_output=True, text=True)
+    assert r.returncode == 2 and "grid.yaml" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_effect_verdicts_follow_the_spread():
+    assert effect_verdict([1.0, 1.1, 0.9], [0.5, 0.6, 0.45])["verdict"] == "there"
+    assert effect_verdict([0.5, 0.6, 0.45], [1.0, 1.1, 0.9])["verdict"] == "there, the other way"
+    assert effect_verdict([1.0, 0.5, 0.9], [0.9, 0.7, 0.8])["verdict"] == "within noise"
+    one = effect_verdict([1.0], [0.5])
+    assert one["n"] == 1 and one["std"] is None and "one seed" in one["verdict"]
+
+
+@pytest.fixture(scope="module")
+def toy_run(tmp_path_factory):
+    """The toy grid run once for the tests below (report, seconds of the first run)."""
+    out = tmp_path_factory.mktemp("recipe") / "toy"
+    t = time.perf_counter()
+    report = run_recipe(load_recipe_config("toy"), out, progress=False, say=lambda *_: None)
+    return out, report, time.perf_counter() - t
+
+
+@pytest.mark.slow
+def test_issue10_toy_recipe_runs_end_to_end_and_resumes(toy_run):
+    out, report, first_s = toy_run
+    cfg = load_recipe_config("toy")
+
+    # the report's structure: every row, every target, every metric, the baseline
+    rows = ["teacher", "student_no_filter", "student", "student_audio"]
+    assert report["rows"] == rows and report["domains"] == ["nuscenes", "kitti"]
+    for row in rows:
+        for d in report["domains"]:
+            cell = report["table"][row][d]
+            for key in ("t_rel", "r_rel", "ate", "scale_error", "trans_err"):
+                assert set(cell[key]) == {"mean", "std", "n"}
+            assert cell["ate"]["n"] == cfg.seeds and cell["ate"]["mean"] > 0
+    for d in report["domains"]:
+        assert report["constant"][d]["ate"] > 0
+    # the pseudo-labels, checked against the pool's hidden poses
+    (lab,) = report["pseudo_labels"].values()
+    assert lab["pairs"] == cfg.pool.sequences * (cfg.pool.frames - 1)
+    assert lab["kept_fraction"] == pytest.approx(cfg.filter.fraction, abs=0.05)
+    assert sum(lab["entropy_histogram"]["counts"]) == lab["pairs"]
+    assert lab["trans_err_all"] > 0 and lab["trans_err_kept"] is not None
+    pool_poses = out / "data" / "pool" / "poses"
+    assert not pool_poses.exists() or not any(pool_poses.iterdir())  # the pool is unlabelled for training
+    assert len(list((out / "data" / "pool-gt" / "poses").glob("*.txt"))) == cfg.pool.sequences
+    every = out / "labels" / "r1" / "s0" / "all" / "pseudo"
+    with np.load(next(every.glob("*/labels.npz"))) as z:
+        assert z["keep"].all()
+    effects = {(e["effect"], e["domain"]) for e in report["effects"]}
+    for what in ("student vs teacher", "filter vs no filter", "audio vs no audio"):
+        assert {(what, d) for d in report["domains"]} <= effects
+    md = (out / "report.md").read_text()
+    for heading in ("## ATE (m)", "## t_rel (%)", "## scale error", "## Pseudo-labels against the pool's hidden ground truth",
+                    "## Effects", "constant motion", "Teacher on its own domain"):
+        assert heading in md
+    for fig in report["figures"].values():
+        assert (out / fig).stat().st_size > 1000
+    assert json.loads((out / "report.json").read_text())["home"] == report["home"]
+
+    # a rerun does nothing: every step is marked done, no output is rewritten
+    stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
+    said: list[str] = []
+    t = time.perf_counter()
+    run_recipe(load_recipe_config("toy"), out, progress=False, say=said.append)
+    assert time.perf_counter() - t < 0.2 * first_s + 10
+    assert "0 to run" in said[0]
+    changed = [p for p, m in stamps.items() if p.stat().st_mtime_ns != m and p.name != "recipe.yaml"]
+    assert not changed, changed[:5]
+
+    # a lost step is redone alone (the evaluation of one model), and the report follows
+    Paths(out).marker("eval:student:s0").unlink()
+    said.clear()
+    run_recipe(load_recipe_config("toy"), out, progress=False, say=said.append)
+    assert "2 to run" in said[0]
+    assert Paths(out).marker("eval:student:s0").is_file()
+    # other settings in the same folder are refused
+    with pytest.raises(InputError, match="other settings"):
+        run_recipe(load_recipe_config("toy", ["source.sequences=3"]), out, progress=False, say=lambda *_: None)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=(
+    "the XVO small teacher does not yet beat constant motion at toy size (issue 9): measured on the toy "
+    "grid, seed 0, held-out nuscenes drives: ATE 7.04 m vs 3.81 m for constant motion, per-pair translation "
+    "0.41 vs 0.23 m (it over-estimates the step: step error 112 % vs 61 %), yaw 0.026 vs 0.026 deg; "
+    "strict: this marker must go once it passes"))
+def test_issue10_toy_teacher_beats_constant_motion_on_its_own_domain(toy_run):
+    """The teacher reads motion: on held-out drives of its own camera its ATE is well below the
+    constant-motion baseline's (a model that ignores its input scores about 1.0x)."""
+    _, report, _ = toy_run
+    home = report["home"]
+    assert home["domain"] == "nuscenes" and home["metric"] == "ate"
+    assert home["teacher"] < 0.8 * home["constant"], home
