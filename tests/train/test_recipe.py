@@ -138,9 +138,9 @@ def test_issue10_toy_recipe_runs_end_to_end_and_resumes(toy_run):
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
     "the XVO small teacher does not yet beat constant motion at toy size (issue 9): measured on the toy "
-    "grid, seed 0, held-out nuscenes drives: ATE 7.04 m vs 3.81 m for constant motion, per-pair translation "
-    "0.41 vs 0.23 m (it over-estimates the step: step error 112 % vs 61 %), yaw 0.026 vs 0.026 deg; "
-    "strict: this marker must go once it passes"))
+    "grid, seed 0, held-out nuscenes drives, with the early-fusion branch: ATE 3.58 m vs 3.81 m for constant "
+    "motion (0.94x, the check needs < 0.8x), per-pair translation 0.229 vs 0.226 m; without the branch ATE "
+    "7.04 vs 3.81 m; strict: this marker must go once it passes"))
 def test_issue10_toy_teacher_beats_constant_motion_on_its_own_domain(toy_run):
     """The teacher reads motion: on held-out drives of its own camera its ATE is well below the
     constant-motion baseline's (a model that ignores its input scores about 1.0x)."""
