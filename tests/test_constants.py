@@ -16,7 +16,8 @@ def test_loss_defaults_are_the_papers():
 
 def test_label_help_shows_the_threshold_in_use():
     sub = next(a for a in build_parser()._actions if a.dest == "command")
-    assert f"default {TAU_U} nats" in sub.choices["label"].format_help()
+    text = " ".join(sub.choices["label"].format_help().split())  # argparse wraps at the terminal's width
+    assert f"default {TAU_U} nats" in text
 
 
 def test_synth_writes_at_the_layout_rate():
