@@ -151,11 +151,9 @@ def train_row(row: str, root: Path, names: list[str], budget: float, out: Path, 
 
 def kitti07_frames() -> tuple[list[np.ndarray], np.ndarray]:
     """The 160 real KITTI 07 frames (grey -> RGB) and their ground-truth poses."""
-    import cv2
+    from xvo.infer import read_frames
 
-    folder = SHARED / "real" / "kitti07" / "image_0"
-    frames = [cv2.cvtColor(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE), cv2.COLOR_GRAY2RGB)
-              for f in sorted(folder.glob("*.png"))]
+    frames = list(read_frames(sorted((SHARED / "real" / "kitti07" / "image_0").glob("*.png"))))
     gt = _traj(SHARED / "trajectories" / "kitti" / "07.txt")[: len(frames)]
     return frames, gt
 

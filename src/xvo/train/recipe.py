@@ -298,22 +298,14 @@ def step_label(cfg: RecipeConfig, paths: Paths, seed: int, rnd: int, progress: b
 
 def real_frames(cfg: RecipeConfig, name: str) -> tuple[list[np.ndarray], np.ndarray] | None:
     """The frames (RGB) and ground-truth poses of a real recording, or None where it is absent."""
-    import cv2
-
-    from ..infer import image_folder_frames
+    from ..infer import image_folder_frames, read_frames
     from ..trajectory import read_trajectory
 
     spec = cfg.real[name]
     folder, poses = cfg.data_path(spec.images), cfg.data_path(spec.poses)
     if not folder.is_dir() or not poses.is_file():
         return None
-    files = image_folder_frames(folder)[: spec.frames]
-    frames = []
-    for f in files:
-        img = cv2.imread(str(f), cv2.IMREAD_COLOR)
-        if img is None:
-            raise InputError("unreadable image", f)
-        frames.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+    frames = list(read_frames(image_folder_frames(folder)[: spec.frames]))
     gt = read_trajectory(poses).poses
     if len(gt) < len(frames):
         raise InputError(f"{len(frames)} frames but only {len(gt)} poses", poses)
