@@ -1,4 +1,4 @@
-# xvo experiment recipe --grid quick: the recipe on a 2-core CPU (about 3 hours for the rows
+# xvo experiment recipe --grid quick: the recipe on a 2-core CPU (about 1.5-2 hours for the rows
 # teacher, student_no_filter, student, student_audio with 3 seeds and --jobs 2).
 # data_dir: the folder holding trajectories/{nuscenes,kitti,argoverse2} (KITTI-format files;
 # nuscenes/regions.json maps a region to its file stems) and real/kitti07 (frames + ground truth).
@@ -6,7 +6,7 @@ name: quick
 data_dir: ../shared/data
 seeds: 3
 source:                      # labelled: nuScenes camera along the paths of the paper's training region
-  {preset: nuscenes, sequences: 48, frames: 24, scale: 0.12, seed: 10,
+  {preset: nuscenes, sequences: 96, frames: 24, scale: 0.12, seed: 10,
    trajectories: trajectories/nuscenes, regions: [singapore-hollandvillage]}
 pool:                        # unlabelled: youtube cameras (fov 50-110 deg, height, pitch), with audio
   {preset: youtube, sequences: 48, frames: 24, scale: 0.15, seed: 20}
@@ -44,11 +44,11 @@ train:                       # every row: the CPU-sized teacher recipe (configs/
   - unc_start_step=100
   - batch_size=32
   - epochs=100000
-  - max_steps=400
+  - max_steps=300
   - ckpt_every=100
   - log_every=20
 student_train:
-  - max_steps=200
+  - max_steps=100
   - optim.warmup_steps=10
   - unc_start_step=0
 filter: {rule: fraction, fraction: 0.5}   # the teacher's entropies are not calibrated to tau_u on this budget
