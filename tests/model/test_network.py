@@ -102,6 +102,25 @@ def test_config_errors(override, match):
         model_config("small", overrides=override)
 
 
+@pytest.mark.parametrize("widths", [[16, 32, 64, 128], [8, 16]])
+def test_plain_cnn_stage_widths_come_from_the_config(widths):
+    torch.manual_seed(0)
+    net = XVO(model_config("plain-cnn", overrides=[f"cnn_channels={widths}", "input_size=[48,80]"])).eval()
+    convs = [m for m in net.body.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert [c.out_channels for c in convs] == [w for w in widths for _ in range(2)]
+    x = torch.rand(3, 6, 48, 80)
+    with torch.no_grad():
+        pose = net(x).pose
+    assert pose.shape == (3, 6) and torch.isfinite(pose).all()
+    assert pose.std(0).min() > 1e-6  # it reads its input
+
+
+@pytest.mark.parametrize("widths", ["[]", "[16, 0]"])
+def test_plain_cnn_rejects_empty_or_zero_widths(widths):
+    with pytest.raises(InputError, match="cnn_channels"):
+        model_config("plain-cnn", overrides=[f"cnn_channels={widths}"])
+
+
 def test_config_yaml_with_base(tmp_path):
     p = tmp_path / "m.yaml"
     p.write_text("base: small\naux: [depth, audio]\ntransformer:\n  depth: 2\n")

@@ -10,7 +10,7 @@
    constant-motion baseline (the training mean step for every pair).
 
 Every step is resumable: rerunning the command reuses what is already there. Defaults take
-about 15 minutes on 2 CPU cores; ``--quick`` about 3-5.
+about 15 minutes on 2 CPU cores; ``--quick`` about 2-4.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", default=d.out, help=f"output folder (default {d.out})")
     p.add_argument("--quick", action="store_true",
-                   help="CI size: 48 short drives, 500 training steps at 64x112 (3-5 min)")
+                   help="CI size: 48 short drives, 500 training steps of a half-width CNN at 64x112 (2-4 min)")
     p.add_argument("--train-sequences", type=int, default=None, help=f"training drives (default {d.train_sequences})")
     p.add_argument("--frames", type=int, default=None, help=f"frames per training drive (default {d.frames})")
     p.add_argument("--test-frames", type=int, default=None, help=f"frames of the held-out drive (default {d.test_frames})")

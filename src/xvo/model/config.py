@@ -144,6 +144,9 @@ class ModelConfig:
     architecture: Literal["xvo", "plain-cnn"] = "xvo"
     """``xvo``: flow encoder -> tokens -> head; ``plain-cnn``: the learning benchmark's peer, a
     plain 8-layer CNN with BatchNorm on the stacked pair (no flow, no transformer, no decoders)."""
+    cnn_channels: list[int] = field(default_factory=lambda: [32, 64, 128, 256])
+    """Stage widths of the ``plain-cnn`` peer (each stage: a stride-2 and a stride-1 conv block);
+    unused by ``xvo``. Half widths train 4x faster per step (``xvo demo --quick``)."""
     input_size: tuple[int, int] = (384, 640)
     """Network input (rows, cols); frames of any size are resized to it."""
     aux: list[str] = field(default_factory=list)
@@ -206,6 +209,8 @@ class ModelConfig:
         if self.pair_stem and len(self.pair_stem) != 2:
             raise InputError(f"model.pair_stem: two stage widths [c1, c2] or [], got {self.pair_stem}")
         if self.architecture == "plain-cnn":  # no encoder map, tokens or decoders to fit
+            if not self.cnn_channels or min(self.cnn_channels) < 1:
+                raise InputError(f"model.cnn_channels: one positive width per stage, got {self.cnn_channels}")
             if self.aux:
                 raise InputError("model.aux: the plain-cnn peer has no auxiliary decoders")
             return

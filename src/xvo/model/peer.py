@@ -1,7 +1,7 @@
 """The learning benchmark's peer: a plain CNN on the stacked frame pair (no flow, no tokens).
 
-Four stride-2 stages of two 3x3 conv + BatchNorm + ReLU blocks (32 -> 256 channels), adaptive
-average pooling to 3 x 5, then the same :class:`~xvo.model.heads.VOHead` as XVO (pose + matrix
+Four stride-2 stages of two 3x3 conv + BatchNorm + ReLU blocks (``cnn_channels``, by default
+32 -> 256), adaptive average pooling to 3 x 5, then the same :class:`~xvo.model.heads.VOHead` as XVO (pose + matrix
 Fisher). It is what a new model has to beat: if XVO, with its flow encoder, is no better than
 this at the same budget, the flow encoder is not earning its cost.
 
@@ -21,7 +21,6 @@ from .config import ModelConfig
 from .heads import VOHead
 from .xvo import XVO
 
-CHANNELS = (32, 64, 128, 256)
 POOL = (3, 5)
 
 
@@ -35,7 +34,7 @@ class PlainCNN(XVO):
         config.validate()
         self.config = config
         layers, c = [], 6
-        for ch in CHANNELS:
+        for ch in config.cnn_channels:
             layers += _block(c, ch, 2) + _block(ch, ch, 1)
             c = ch
         self.body = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(POOL), nn.Flatten(1))

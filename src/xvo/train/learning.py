@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -175,16 +175,19 @@ class DemoConfig:
     model: str = "plain-cnn"
     input_size: tuple[int, int] | None = None
     """Network input (rows, cols); None: the preset's (96 x 160)."""
+    model_overrides: list[str] = field(default_factory=list)
+    """More ``key=value`` model overrides (the quick variant: a half-width CNN)."""
     seed: int = 0
     device: str = "auto"
     workers: int = 2
 
     @classmethod
     def quick(cls, **kw) -> DemoConfig:
-        # 64 x 112 input: half the pixels of 96 x 160, so 500 steps fit the CI budget; 48 short
-        # drives (more speeds and turns) matter more than resolution here (docs/benchmarks.md)
+        # 64 x 112 input and a half-width CNN (a quarter of the work per step) so 500 steps fit
+        # the CI budget; 48 short drives (more speeds and turns) matter more than resolution
+        # here (docs/benchmarks.md)
         return cls(**{"train_sequences": 48, "frames": 24, "test_frames": 100, "scale": 0.2, "budget_s": None,
-                      "steps": 500, "input_size": (64, 112), **kw})
+                      "steps": 500, "input_size": (64, 112), "model_overrides": ["cnn_channels=[16,32,64,128]"], **kw})
 
 
 def train_config_for(cfg: DemoConfig, root: Path, seqs: list[str], run: Path):
@@ -197,7 +200,8 @@ def train_config_for(cfg: DemoConfig, root: Path, seqs: list[str], run: Path):
     xvo = cfg.model != "plain-cnn"
     return TrainConfig(
         name=f"demo-{cfg.model}", out=str(run), model=cfg.model, data=[SplitConfig(root=str(root), seqs=seqs)],
-        model_overrides=[f"input_size=[{cfg.input_size[0]},{cfg.input_size[1]}]"] if cfg.input_size else [],
+        model_overrides=([f"input_size=[{cfg.input_size[0]},{cfg.input_size[1]}]"] if cfg.input_size else [])
+        + cfg.model_overrides,
         init_encoder="builtin" if xvo else None, freeze=["encoder.stage1"] if xvo else [],
         augment=AugmentConfig(crop_prob=cfg.crop_prob, crop_min=0.7, crop_max=1.0, flip_prob=0.5),
         optim=OptimConfig(name="adamw", lr=cfg.lr, schedule="cosine", warmup_steps=30, grad_clip=5.0,
