@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/learning.py                    # render (cached), train both, report
     .venv/bin/python benchmarks/learning.py --budget 600       # seconds of training per model
     .venv/bin/python benchmarks/learning.py --models xvo cnn   # which models (default both)
+    .venv/bin/python benchmarks/learning.py --seeds 0 1 2      # training seeds (mean +- std)
 
 A fixed synthetic data recipe, rendered once into ``out/bench-learning/data`` (reused on
 later runs): the ``kitti`` preset (KITTI's camera) driving along 40-frame slices of REAL
@@ -132,7 +133,7 @@ ROWS = {
 }
 
 
-def train_row(row: str, root: Path, names: list[str], budget: float, out: Path, workers: int,
+def train_row(row: str, root: Path, names: list[str], budget: float, out: Path, workers: int, seed: int = 0,
               snapshots: int = 6) -> Path:
     from xvo.config import from_dict
     from xvo.train.config import TrainConfig
@@ -142,10 +143,11 @@ def train_row(row: str, root: Path, names: list[str], budget: float, out: Path, 
     cfg = from_dict(TrainConfig, {"name": f"bench-{row}", "out": str(out), "model": preset,
                                   "data": [{"root": str(root), "seqs": names}], "epochs": 100000,
                                   "time_budget_s": budget, "workers": workers, "log_every": 10,
-                                  "ckpt_every": 200, "keep_every_s": budget / snapshots, **settings},
+                                  "ckpt_every": 200, "keep_every_s": budget / snapshots, "seed": seed,
+                                  **settings},
                    where=row)
     res = train(cfg)
-    print(f"[{row}] {res.steps} steps in {budget:.0f} s; collapsed: {res.health['collapse'] is not None}", flush=True)
+    print(f"[{row} seed {seed}] {res.steps} steps in {budget:.0f} s; collapsed: {res.health['collapse'] is not None}", flush=True)
     return res.model_path
 
 
@@ -241,45 +243,56 @@ def plot_curves(results: dict, path: Path) -> None:
     fig.savefig(path, dpi=120)
 
 
+def run_name(row: str, tag: str, seed: int) -> str:
+    """Folder / record name of one training run (seed 0 keeps the name of single-seed runs)."""
+    return f"{row}{tag}" + (f"-s{seed}" if seed else "")
+
+
 def markdown(results: dict) -> str:
-    lines = ["| model | test set | trans. err (m) | step err | yaw err (deg) | t_rel (%) | r_rel (deg/100 m) | ATE (m) |",
-             "|---|---|---|---|---|---|---|---|"]
-    def f(v, nd=3):
-        return "-" if v is None else f"{v:.{nd}f}"
+    """One line per model and test set: the seeds' mean (+- their std when there are several)."""
+    lines = ["| model | seeds | test set | trans. err (m) | step err (%) | yaw err (deg) | t_rel (%) | r_rel (deg/100 m) | ATE (m) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    keys = (("trans_err", 1, 3), ("step_err", 100, 1), ("yaw_err", 1, 3), ("t_rel", 1, 2), ("r_rel", 1, 2), ("ate", 1, 2))
+
+    def cell(records: list[dict], key: str, mult: float, nd: int) -> str:
+        vals = [mult * r[key] for r in records if r.get(key) is not None]
+        if not vals:
+            return "-"
+        return f"{np.mean(vals):.{nd}f}" + (f" +- {np.std(vals):.{nd}f}" if len(vals) > 1 else "")
+
     first = True
-    for row, r in results["rows"].items():
-        for tag, e in r["eval"].items():
+    for row, runs in results["seeds"].items():
+        for tag in runs[0]["eval"]:
             for who in (["model"] + (["constant"] if first else [])):
-                m = e[who]
-                name = row if who == "model" else "constant motion"
-                lines.append(f"| {name} | {tag} | {f(m['trans_err'])} | {f(100 * m['step_err'], 1)} % | "
-                             f"{f(m['yaw_err'])} | {f(m['t_rel'], 2)} | {f(m['r_rel'], 2)} | {f(m['ate'], 2)} |")
+                recs = [r["eval"][tag][who] for r in runs]
+                name, n = (row, str(len(runs))) if who == "model" else ("constant motion", "-")
+                lines.append(f"| {name} | {n} | {tag} | " + " | ".join(cell(recs, *k) for k in keys) + " |")
         first = False
     return "\n".join(lines)
 
 
-def run_row(row: str, args, root: Path, names: list[str], sets: dict, train_rel: np.ndarray) -> dict:
-    """Train one row for the budget, evaluate it, write ``rows/<row><tag>.json``; returns the record."""
+def run_row(row: str, seed: int, args, root: Path, names: list[str], sets: dict, train_rel: np.ndarray) -> dict:
+    """Train one row with one seed for the budget, evaluate it, write ``rows/<run_name>.json``."""
     import torch
 
     from xvo.model import XVO
     from xvo.train.learning import write_json
 
     out = Path(args.out)
-    run = out / "runs" / f"{row}{args.tag}"
+    run = out / "runs" / run_name(row, args.tag, seed)
     t = time.perf_counter()
-    model_path = train_row(row, root, names, args.budget, run, args.workers)
+    model_path = train_row(row, root, names, args.budget, run, args.workers, seed)
     summary = json.loads((run / "summary.json").read_text())
     model = XVO.from_pretrained(model_path).eval()
     ev = evaluate_model(model, sets, train_rel)
-    rec = {"preset": ROWS[row][0], "settings": ROWS[row][1], "steps": summary["steps"],
+    rec = {"preset": ROWS[row][0], "settings": ROWS[row][1], "seed": seed, "steps": summary["steps"],
            "trained_s": summary["trained_s"], "threads": torch.get_num_threads(),
            "pairs_seen": summary["steps"] * ROWS[row][1].get("batch_size", 6),
            "collapsed": summary["collapsed"], "health": summary["health"]["last"],
            "parameters": sum(p.numel() for p in model.parameters()), "eval": ev,
            "curve": curve(run, sets, train_rel)}
-    write_json(out / "rows" / f"{row}{args.tag}.json", rec)
-    print(f"[{row}] done in {time.perf_counter() - t:.0f} s", flush=True)
+    write_json(out / "rows" / f"{run_name(row, args.tag, seed)}.json", rec)
+    print(f"[{row} seed {seed}] done in {time.perf_counter() - t:.0f} s", flush=True)
     for tag, e in ev.items():
         m, c = e["model"], e["constant"]
         print(f"  {tag:13s} trans {m['trans_err']:.3f} m (const {c['trans_err']:.3f}), "
@@ -294,6 +307,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=1, help="rendering / loading processes per row")
     ap.add_argument("--budget", type=float, default=600.0, help="training seconds per model (default 600)")
     ap.add_argument("--models", nargs="+", default=["xvo", "cnn"], choices=sorted(ROWS))
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0],
+                    help="training seeds, one run each (default 0); the report gives their mean +- std")
     ap.add_argument("--jobs", type=int, default=2,
                     help="rows trained at once, one core (torch thread) each (default 2: side by side)")
     ap.add_argument("--tag", default="", help="suffix of the run folders and results (several budgets side by side)")
@@ -318,35 +333,40 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     train_rel = np.concatenate([relative_poses(read_sequence(root, n).poses) for n in names])
     if not args.report_only:
-        if args.jobs > 1 and len(args.models) > 1:
-            # One process per row, one torch thread each, the rows side by side on the cores.
+        runs = [(row, seed) for seed in args.seeds for row in args.models]
+        if args.jobs > 1 and len(runs) > 1:
+            # One process per run, one torch thread each, the runs side by side on the cores.
             env = {**os.environ, "OMP_NUM_THREADS": "1"}
             base = [sys.executable, __file__, "--out", args.out, "--budget", str(args.budget), "--tag", args.tag,
-                    "--workers", str(args.workers), "--jobs", "1", "--models"]
-            pending = list(args.models)
+                    "--workers", str(args.workers), "--jobs", "1"]
+            pending = list(runs)
             running: list[subprocess.Popen] = []
             while pending or running:
                 while pending and len(running) < args.jobs:
-                    running.append(subprocess.Popen([*base, pending.pop(0), "--no-report"], env=env))
+                    row, seed = pending.pop(0)
+                    running.append(subprocess.Popen([*base, "--models", row, "--seeds", str(seed), "--no-report"],
+                                                    env=env))
                 time.sleep(2)
                 for p in [p for p in running if p.poll() is not None]:
                     running.remove(p)
                     if p.returncode:
                         raise SystemExit(f"a benchmark row failed (exit {p.returncode}): {p.args}")
         else:
-            for row in args.models:
-                run_row(row, args, root, names, sets, train_rel)
+            for row, seed in runs:
+                run_row(row, seed, args, root, names, sets, train_rel)
     if args.no_report:
         return 0
-    rows = {}
+    seeds: dict[str, list[dict]] = {}
     for row in ROWS:
-        f = out / "rows" / f"{row}{args.tag}.json"
-        if f.is_file():
-            rows[row] = json.loads(f.read_text())
+        for seed in args.seeds:
+            f = out / "rows" / f"{run_name(row, args.tag, seed)}.json"
+            if f.is_file():
+                seeds.setdefault(row, []).append(json.loads(f.read_text()))
+    rows = {row: recs[0] for row, recs in seeds.items()}  # the learning curves: the first seed's
     results = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
                           f"torch {torch.__version__}",
                "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "budget_s": args.budget,
-               "train_pairs": int(len(train_rel)), "rows": rows}
+               "train_pairs": int(len(train_rel)), "rows": rows, "seeds": seeds}
     write_json(out / f"results{args.tag}.json", results)
     if rows:
         plot_curves(results, out / f"learning{args.tag}.png")
