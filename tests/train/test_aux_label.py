@@ -244,3 +244,15 @@ def test_dashcam_ingest_then_flow_for_every_pair(tmp_path, capsys):
     f, v = read_flow(info.paths.flow_dir / "000010.png")
     assert f.shape == (96, 160, 2) and v.mean() > 0.8
     assert np.median(np.linalg.norm(f[v], axis=-1)) > 0.05  # a moving car: the road flows
+
+
+def test_missing_aux_weights_fail_before_the_pose_pass(pool, tmp_path, capsys):
+    """`xvo label --model M --aux depth` without depth weights: the error comes first, and the
+    teacher has not labelled anything (it used to run the whole pose pass, then fail)."""
+    from xvo.data.pseudo import pseudo_path
+    from xvo.model import XVO, model_config
+
+    model = XVO(model_config("small", overrides=TINY_MODEL)).save(tmp_path / "teacher.safetensors")
+    assert main(["label", "--data", str(pool), "--model", str(model), "--aux", "depth", "--quiet"]) == 2
+    assert "--depth-weights FILE" in capsys.readouterr().err
+    assert not any(pseudo_path(pool, s).exists() for s in ("00", "01"))

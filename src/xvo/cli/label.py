@@ -51,10 +51,13 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--batch must be at least 1, got {args.batch}")
     tasks = _aux_tasks(args.aux) if args.aux is not None else []
     device = resolve_device(args.device)
+    # The aux labellers (and their weight files) are found before the pose pass, so a missing
+    # weight file fails in seconds, not after the teacher has labelled the whole folder.
+    labellers = _aux_labellers(args, tasks, device) if tasks else None
     if args.model is not None:
         _pose(args, device)
-    if tasks:
-        _aux(args, tasks, device)
+    if labellers:
+        _aux(args, labellers)
     return 0
 
 
@@ -69,21 +72,26 @@ def _aux_tasks(text: str) -> list[str]:
     return tasks
 
 
-def _aux(args: argparse.Namespace, tasks: list[str], device) -> None:
+def _aux_labellers(args: argparse.Namespace, tasks: list[str], device) -> dict:
     from ..errors import InputError
+    from ..train.label.labellers import make_labeller
+
+    given = {"seg": args.seg_weights, "flow": args.flow_weights, "depth": args.depth_weights}
+    stray = [t for t, w in given.items() if w is not None and t not in tasks]
+    if stray:
+        raise InputError(f"--{stray[0]}-weights given but {stray[0]} is not in --aux {args.aux}")
+    return {t: make_labeller(t, args.flow if t == "flow" else None, given[t], device, args.download) for t in tasks}
+
+
+def _aux(args: argparse.Namespace, labellers: dict) -> None:
     from ..model import model_config
     from ..train.label.aux import label_aux, parse_size
-    from ..train.label.labellers import make_labeller
 
     if args.label_size is not None:
         size = parse_size(args.label_size)
     else:
         size = tuple(model_config(args.preset).dense_out_size)
-    given = {"seg": args.seg_weights, "flow": args.flow_weights, "depth": args.depth_weights}
-    stray = [t for t, w in given.items() if w is not None and t not in tasks]
-    if stray:
-        raise InputError(f"--{stray[0]}-weights given but {stray[0]} is not in --aux {args.aux}")
-    labellers = {t: make_labeller(t, args.flow if t == "flow" else None, given[t], device, args.download) for t in tasks}
+    tasks = list(labellers)
     s = label_aux(args.data, labellers, seqs=args.seqs, label_size=size, batch_size=args.batch,
                   progress=not args.quiet)
     where = "full size" if size is None else f"{size[0]}x{size[1]}"
