@@ -28,3 +28,10 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"real data not found at {SHARED_DATA} (set XVO_SHARED_DATA or place ../shared/data)")
     return SHARED_DATA
+
+
+def pytest_collection_modifyitems(config, items):
+    """The tests marked ``slow`` (minutes each) run first: under ``pytest -n 2`` each worker
+    starts on a long one and the short tests fill in around them, instead of one worker
+    finishing a long test alone at the end."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)  # stable: order kept otherwise

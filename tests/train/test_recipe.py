@@ -76,6 +76,7 @@ def toy_run(tmp_path_factory):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("toy_recipe")  # both tests share the module's one toy run: one worker
 def test_issue10_toy_recipe_runs_end_to_end_and_resumes(toy_run):
     out, report, first_s = toy_run
     cfg = load_recipe_config("toy")
@@ -136,6 +137,7 @@ def test_issue10_toy_recipe_runs_end_to_end_and_resumes(toy_run):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("toy_recipe")
 @pytest.mark.xfail(strict=True, reason=(
     "the XVO small teacher does not yet beat constant motion at toy size (issue 9): measured on the toy "
     "grid, seed 0, held-out nuscenes drives, with the early-fusion branch: ATE 3.58 m vs 3.81 m for constant "
