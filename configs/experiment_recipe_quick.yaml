@@ -1,4 +1,4 @@
-# xvo experiment recipe --grid quick: the recipe on a 2-core CPU (about 1.5-2 hours for the rows
+# xvo experiment recipe --grid quick: the recipe on a 2-core CPU (50 minutes measured for the rows
 # teacher, student_no_filter, student, student_audio with 3 seeds and --jobs 2).
 # data_dir: the folder holding trajectories/{nuscenes,kitti,argoverse2} (KITTI-format files;
 # nuscenes/regions.json maps a region to its file stems) and real/kitti07 (frames + ground truth).
