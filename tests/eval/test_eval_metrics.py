@@ -213,7 +213,8 @@ def test_sequence_metrics_equal_the_separate_functions(traj):
     pred = traj.noisy(gt, seed=5)
     seg, other = sequence_metrics(gt, pred)
     assert (seg.t_rel, seg.r_rel) == relative_errors(gt, pred)
-    assert other["ate"] == ate(gt, pred)
+    # to the last bits only: the SVD of the alignment may sum in another order (BLAS threads)
+    assert other["ate"] == pytest.approx(ate(gt, pred), rel=1e-12)
     assert (other["rpe_t"], other["rpe_r"]) == pytest.approx(rpe(gt, pred), rel=1e-12)
     assert other["scale_error"] == pytest.approx(scale_error(gt, pred), rel=1e-12)
 
