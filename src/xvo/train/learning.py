@@ -155,8 +155,8 @@ class DemoConfig:
 
     The default model is the ``plain-cnn`` peer: on this CPU budget it is the most accurate on
     held-out drives; ``model="small"`` trains the XVO ``small`` teacher from the shipped
-    flow-pretrained encoder, which reads motion too but is behind the peer at the same budget
-    (docs/benchmarks.md, "Learning benchmark")."""
+    flow-pretrained encoder, which matches the peer in translation at the same budget and is
+    behind it in yaw (docs/benchmarks.md, "Learning benchmark")."""
 
     out: str = "out/demo"
     train_sequences: int = 64
