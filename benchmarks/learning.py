@@ -227,11 +227,11 @@ def plot_curves(results: dict, path: Path) -> None:
             ("yaw_err", "yaw error / pair (deg)"))
     axes = fig.subplots(1, 3)
     for ax, (k, label) in zip(axes, keys, strict=True):
-        for row, r in results["rows"].items():
-            pts = [p for p in r.get("curve", []) if p["trained_s"] is not None]
+        for row, runs in results["seeds"].items():  # the first seed's curve of each model
+            pts = [p for p in runs[0].get("curve", []) if p["trained_s"] is not None]
             if pts:
                 ax.plot([p["trained_s"] for p in pts], [p[k] for p in pts], marker="o", label=row)
-        const = next(iter(results["rows"].values()))["eval"]["held-out"]["constant"][k]
+        const = next(iter(results["seeds"].values()))[0]["eval"]["held-out"]["constant"][k]
         ax.axhline(const, color="k", ls="--", lw=1, label="constant motion")
         ax.set_xlabel("training time (s, one core per model)")
         ax.set_ylabel(label)
@@ -362,13 +362,12 @@ def main(argv: list[str] | None = None) -> int:
             f = out / "rows" / f"{run_name(row, args.tag, seed)}.json"
             if f.is_file():
                 seeds.setdefault(row, []).append(json.loads(f.read_text()))
-    rows = {row: recs[0] for row, recs in seeds.items()}  # the learning curves: the first seed's
     results = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
                           f"torch {torch.__version__}",
                "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "budget_s": args.budget,
-               "train_pairs": int(len(train_rel)), "rows": rows, "seeds": seeds}
+               "train_pairs": int(len(train_rel)), "seeds": seeds}
     write_json(out / f"results{args.tag}.json", results)
-    if rows:
+    if seeds:
         plot_curves(results, out / f"learning{args.tag}.png")
         (out / f"results{args.tag}.md").write_text(markdown(results) + "\n")
         print(markdown(results))

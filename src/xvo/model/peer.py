@@ -1,8 +1,8 @@
 """The learning benchmark's peer: a plain CNN on the stacked frame pair (no flow, no tokens).
 
 Four stride-2 stages of two 3x3 conv + BatchNorm + ReLU blocks (``cnn_channels``, by default
-32 -> 256), adaptive average pooling to 3 x 5, then the same :class:`~xvo.model.heads.VOHead` as XVO (pose + matrix
-Fisher). It is what a new model has to beat: if XVO, with its flow encoder, is no better than
+32 -> 256), adaptive average pooling to 3 x 5, then the same :class:`~xvo.model.heads.VOHead`
+as XVO (pose + matrix Fisher). It is what a new model has to beat: if XVO, with its flow encoder, is no better than
 this at the same budget, the flow encoder is not earning its cost.
 
 >>> import torch
