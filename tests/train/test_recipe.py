@@ -113,10 +113,14 @@ def test_issue10_toy_recipe_runs_end_to_end_and_resumes(toy_run):
     for fig in report["figures"].values():
         assert (out / fig).stat().st_size > 1000
     assert json.loads((out / "report.json").read_text())["home"] == report["home"]
-    home = report["home"]  # the teacher against constant motion on its own camera, as the report words it
+    # the teacher learns motion: it beats constant motion on its own camera's held-out drives, in
+    # ATE and per pair (measured 0.35-0.66x the baseline over seeds and thread counts; a model
+    # that ignores its input scores about 1.0x)
+    home = report["home"]
     assert home["domain"] == "nuscenes" and home["metric"] == "ate" and home["constant"] > 0
-    assert home["beats_constant"] == (home["teacher"] < home["constant"])
-    assert ("beats the constant-motion baseline" if home["beats_constant"] else "does NOT beat") in md
+    assert home["beats_constant"] and home["teacher"] < 0.85 * home["constant"], home
+    assert home["teacher_trans_err"] < 0.85 * home["constant_trans_err"], home
+    assert "beats the constant-motion baseline" in md
 
     # a rerun does nothing: every step is marked done, no output is rewritten
     stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}

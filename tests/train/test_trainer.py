@@ -185,3 +185,35 @@ def test_missing_dataset_leaves_no_empty_run_folder(tmp_path):
     with pytest.raises(MissingFileError, match="not a dataset root"):
         train(_cfg(tmp_path / "empty", tmp_path / "run", max_steps=1), progress=False)
     assert not (tmp_path / "run").exists()
+
+
+def test_channels_last_training_follows_the_default_layout(tiny_dataset, tmp_path):
+    """The faster CPU layout (``channels_last: auto``) trains the same model as the default one:
+    the same first loss and, after an SGD step, the same weights, to float32 summation-order
+    noise (later steps drift apart as any two summation orders do)."""
+    from safetensors.torch import load_file
+
+    runs = {}
+    for setting in ("on", "off"):
+        out = tmp_path / setting
+        train(_cfg(tiny_dataset, out, max_steps=1, channels_last=setting, optim=OptimConfig(name="sgd", lr=1e-2)),
+              progress=False)
+        runs[setting] = ([r["loss/vo"] for r in _log(out) if "loss/vo" in r], load_file(str(out / "model.safetensors")))
+        assert json.loads((out / "summary.json").read_text())["channels_last"] == (setting == "on")
+    (loss_on, w_on), (loss_off, w_off) = runs["on"], runs["off"]
+    assert loss_on == pytest.approx(loss_off, rel=1e-5)
+    assert w_on.keys() == w_off.keys()
+    for k in w_on:
+        assert w_on[k].is_contiguous()  # checkpoints are written in the default layout
+        torch.testing.assert_close(w_on[k], w_off[k], rtol=1e-4, atol=1e-6, msg=k)
+
+
+def test_channels_last_auto_picks_the_cpu_flow_encoder_models_only():
+    from xvo.model.runtime import train_channels_last
+
+    xvo, cnn = XVO(model_config("small", overrides=TINY_MODEL)), XVO(model_config("plain-cnn"))
+    assert train_channels_last("auto", xvo, "cpu") and not train_channels_last("auto", cnn, "cpu")
+    assert not train_channels_last("auto", xvo, "cuda:0")
+    assert train_channels_last("on", cnn, "cpu") and not train_channels_last("off", xvo, "cpu")
+    with pytest.raises(InputError, match="auto, on or off"):
+        train_channels_last("yes", xvo, "cpu")

@@ -50,6 +50,17 @@ def use_channels_last(device: Any, input_size: tuple[int, int] | list[int]) -> b
     return torch.device(device).type == "cpu" and input_size[0] * input_size[1] >= CHANNELS_LAST_MIN_PIXELS
 
 
+def train_channels_last(setting: str, model: nn.Module, device: Any) -> bool:
+    """Whether training runs channels-last: ``on`` / ``off`` as asked; ``auto`` on the CPU for
+    models with the flow encoder (measured 15-20 % faster steps for ``small`` at batch 16-32;
+    the plain CNN gains nothing)."""
+    if setting not in ("auto", "on", "off"):
+        raise InputError(f"channels_last must be auto, on or off, got {setting!r}")
+    if setting != "auto":
+        return setting == "on"
+    return torch.device(device).type == "cpu" and hasattr(model, "encoder")
+
+
 def to_channels_last(x: torch.Tensor) -> torch.Tensor:
     """A (B, C, H, W) tensor in channels-last layout (the same values)."""
     return x.contiguous(memory_format=torch.channels_last)
@@ -76,4 +87,4 @@ def channels_last_weights(model: nn.Module, enabled: bool = True) -> Iterator[No
 
 
 __all__ = ["CHANNELS_LAST_MIN_PIXELS", "PRECISIONS", "channels_last_weights", "inference_context", "resolve_precision", "to_channels_last",
-           "use_channels_last"]
+           "train_channels_last", "use_channels_last"]

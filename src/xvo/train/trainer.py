@@ -42,6 +42,7 @@ import torch
 from ..device import resolve_device
 from ..errors import InputError
 from ..fileio import atomic_path, read_json, read_jsonl, write_json_atomic, write_text_atomic
+from ..model.runtime import to_channels_last, train_channels_last
 from .config import SplitConfig, TrainConfig
 from .monitor import HealthMonitor
 from .targets import loss_targets, model_input
@@ -550,6 +551,8 @@ def _restore(cfg: TrainConfig, proc: _Process, run: Path, model: XVO, ds) -> tup
     if cfg.freeze:
         freeze(model, cfg.freeze)
     model.to(proc.device)
+    if train_channels_last(cfg.channels_last, model, proc.device):
+        model.to(memory_format=torch.channels_last)  # before the optimiser: its state follows the layout
     optim = _optimizer(cfg, model)
     if point is None:
         return optim, _Start()
@@ -603,6 +606,7 @@ class _Loop:
             total_steps = min(total_steps, cfg.max_steps)
         self.total_steps = total_steps
 
+        self.channels_last = train_channels_last(cfg.channels_last, model, proc.device)
         self.amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(cfg.amp)
         self.scaler = torch.amp.GradScaler("cuda", enabled=cfg.amp == "fp16" and proc.device.type == "cuda")
         self.logger = _Logger(run, proc.main)
@@ -668,6 +672,8 @@ class _Loop:
         for g in optim.param_groups:
             g["lr"] = lr * g.get("lr_scale", 1.0)
         x = model_input(batch, device)
+        if self.channels_last:
+            x = to_channels_last(x)
         targets = loss_targets(batch, device)
         ctx = torch.autocast(device.type, dtype=self.amp_dtype) if self.amp_dtype is not None else nullcontext()
         with ctx:
@@ -783,7 +789,8 @@ class _Loop:
             summary = {"name": cfg.name, "steps": self.global_step, "epochs": self.epochs_done,
                        "epoch_steps": self.epoch_steps, "trained_s": self.trained_s,
                        "first_loss": _finite_or_none(first_loss), "last_loss": _finite_or_none(last_loss),
-                       "model": str(final), "health": health, "collapsed": monitor.collapse is not None}
+                       "model": str(final), "health": health, "collapsed": monitor.collapse is not None,
+                       "channels_last": self.channels_last}
             write_text_atomic(self.run / "summary.json", json.dumps(summary, indent=2) + "\n")
             from .plots import plot_training_log
 
