@@ -337,7 +337,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.jobs > 1 and len(runs) > 1:
             # One process per run, one torch thread each, the runs side by side on the cores.
             env = {**os.environ, "OMP_NUM_THREADS": "1"}
-            base = [sys.executable, __file__, "--out", args.out, "--budget", str(args.budget), "--tag", args.tag,
+            base = [sys.executable, __file__, "--out", args.out, "--budget", str(args.budget), f"--tag={args.tag}",
                     "--workers", str(args.workers), "--jobs", "1"]
             pending = list(runs)
             running: list[subprocess.Popen] = []
