@@ -208,12 +208,10 @@ def test_channels_last_training_follows_the_default_layout(tiny_dataset, tmp_pat
         torch.testing.assert_close(w_on[k], w_off[k], rtol=1e-4, atol=1e-6, msg=k)
 
 
-def test_channels_last_auto_picks_the_cpu_flow_encoder_models_only():
+def test_channels_last_auto_means_the_cpu():
     from xvo.model.runtime import train_channels_last
 
-    xvo, cnn = XVO(model_config("small", overrides=TINY_MODEL)), XVO(model_config("plain-cnn"))
-    assert train_channels_last("auto", xvo, "cpu") and not train_channels_last("auto", cnn, "cpu")
-    assert not train_channels_last("auto", xvo, "cuda:0")
-    assert train_channels_last("on", cnn, "cpu") and not train_channels_last("off", xvo, "cpu")
+    assert train_channels_last("auto", "cpu") and not train_channels_last("auto", "cuda:0")
+    assert train_channels_last("on", "cuda:0") and not train_channels_last("off", "cpu")
     with pytest.raises(InputError, match="auto, on or off"):
-        train_channels_last("yes", xvo, "cpu")
+        train_channels_last("yes", "cpu")

@@ -50,15 +50,15 @@ def use_channels_last(device: Any, input_size: tuple[int, int] | list[int]) -> b
     return torch.device(device).type == "cpu" and input_size[0] * input_size[1] >= CHANNELS_LAST_MIN_PIXELS
 
 
-def train_channels_last(setting: str, model: nn.Module, device: Any) -> bool:
-    """Whether training runs channels-last: ``on`` / ``off`` as asked; ``auto`` on the CPU for
-    models with the flow encoder (measured 15-20 % faster steps for ``small`` at batch 16-32;
-    the plain CNN gains nothing)."""
+def train_channels_last(setting: str, device: Any) -> bool:
+    """Whether training runs channels-last: ``on`` / ``off`` as asked; ``auto`` on the CPU
+    (training steps measured 1.25x faster for ``small`` and 1.10x for the plain CNN at batch 32,
+    one thread: docs/benchmarks.md); GPUs keep the default layout (not measured)."""
     if setting not in ("auto", "on", "off"):
         raise InputError(f"channels_last must be auto, on or off, got {setting!r}")
     if setting != "auto":
         return setting == "on"
-    return torch.device(device).type == "cpu" and hasattr(model, "encoder")
+    return torch.device(device).type == "cpu"
 
 
 def to_channels_last(x: torch.Tensor) -> torch.Tensor:

@@ -93,9 +93,9 @@ class TrainConfig:
     amp: Literal["none", "bf16", "fp16"] = "none"
     channels_last: Literal["auto", "on", "off"] = "auto"
     """Memory layout of the convolutions' weights and inputs while training (the same values,
-    another order in memory). ``auto``: channels-last on the CPU for the flow-encoder models,
-    whose steps it makes 15-20 % faster (``small`` at 48 x 80 and 96 x 160, docs/benchmarks.md);
-    the default layout for the plain CNN (no gain) and on GPUs (not measured)."""
+    another order in memory). ``auto``: channels-last on the CPU, where oneDNN runs it faster
+    (steps 1.25x for ``small``, 1.10x for the plain CNN: docs/benchmarks.md); the default
+    layout on GPUs (not measured)."""
     log_every: int = 20
     ckpt_every: int = 500
     """Also checkpoint every this many steps (0: only at epoch ends), so a killed run loses little."""

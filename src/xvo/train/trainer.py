@@ -551,7 +551,7 @@ def _restore(cfg: TrainConfig, proc: _Process, run: Path, model: XVO, ds) -> tup
     if cfg.freeze:
         freeze(model, cfg.freeze)
     model.to(proc.device)
-    if train_channels_last(cfg.channels_last, model, proc.device):
+    if train_channels_last(cfg.channels_last, proc.device):
         model.to(memory_format=torch.channels_last)  # before the optimiser: its state follows the layout
     optim = _optimizer(cfg, model)
     if point is None:
@@ -606,7 +606,7 @@ class _Loop:
             total_steps = min(total_steps, cfg.max_steps)
         self.total_steps = total_steps
 
-        self.channels_last = train_channels_last(cfg.channels_last, model, proc.device)
+        self.channels_last = train_channels_last(cfg.channels_last, proc.device)
         self.amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(cfg.amp)
         self.scaler = torch.amp.GradScaler("cuda", enabled=cfg.amp == "fp16" and proc.device.type == "cuda")
         self.logger = _Logger(run, proc.main)
