@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -256,3 +257,27 @@ def test_garbage_in_the_middle_is_clear(tmp_path, make_video, ext):
     with pytest.raises(InputError, match=rf"bad\.{ext}: (corrupt video|truncated video)"):
         ingest_video(bad, tmp_path / "out")
     assert not (tmp_path / "out/sequences/bad").exists()
+
+
+def test_regression_scratch_parent_removed_by_a_finishing_worker(tmp_path, make_video, monkeypatch):
+    """Bug: with ``--workers 2`` a worker that finished removed the empty ``.ingest-tmp`` between
+    another worker's ``mkdir`` and ``mkdtemp``, which then failed ("<name>.part: No such file or
+    directory") and lost that video. The scratch folder is now made again with its parent."""
+    import tempfile
+
+    from xvo.data import ingest as ingest_mod
+
+    make_video(tmp_path / "clip.mp4", n=6, fps=10)
+    real_mkdtemp, calls = tempfile.mkdtemp, []
+
+    def mkdtemp_after_the_other_worker(*args, dir=None, **kwargs):
+        calls.append(dir)
+        if len(calls) == 1:
+            Path(dir).rmdir()  # the other worker's cleanup wins the race once
+        return real_mkdtemp(*args, dir=dir, **kwargs)
+
+    monkeypatch.setattr(ingest_mod.tempfile, "mkdtemp", mkdtemp_after_the_other_worker)
+    res = ingest_video(tmp_path / "clip.mp4", tmp_path / "out")
+    assert res.status == "done" and res.frames == 6 and len(calls) == 2
+    assert (tmp_path / "out/sequences/clip/meta.json").is_file()
+    assert not (tmp_path / "out/.ingest-tmp").exists()

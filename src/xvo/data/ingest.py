@@ -252,7 +252,7 @@ def ingest_video(source: str | Path, out_root: str | Path, seq: str | None = Non
     tmp_parent = out_root / TMP_DIR
     tmp_parent.mkdir(parents=True, exist_ok=True)
     remove_stale_scratch(tmp_parent, seq)
-    tmp = Path(tempfile.mkdtemp(prefix=f"{seq}.", suffix=TMP_SUFFIX, dir=tmp_parent))
+    tmp = make_scratch(tmp_parent, seq)
     try:
         meta = _decode_into(source, SequencePaths(tmp, seq), options)
         final = paths.dir
@@ -281,6 +281,20 @@ def _check_replaceable(paths: SequencePaths) -> None:
     if meta.get("producer") != PRODUCER:
         raise InputError(f"sequence {paths.seq} exists and was not written by xvo ingest; refusing to replace it "
                          "(rename the video or use another --out)", d)
+
+
+def make_scratch(tmp_parent: Path, seq: str, attempts: int = 20) -> Path:
+    """A new scratch folder ``<seq>.<random>.part`` in ``tmp_parent``. A parallel worker that
+    finishes removes the shared parent when it is empty, possibly between this worker's
+    ``mkdir`` and ``mkdtemp``: then the parent is made again and the folder with it."""
+    for attempt in range(attempts):
+        tmp_parent.mkdir(parents=True, exist_ok=True)
+        try:
+            return Path(tempfile.mkdtemp(prefix=f"{seq}.", suffix=TMP_SUFFIX, dir=tmp_parent))
+        except FileNotFoundError:
+            if attempt == attempts - 1:
+                raise
+    raise AssertionError("unreachable")
 
 
 def remove_stale_scratch(tmp_parent: Path, seq: str) -> list[Path]:
