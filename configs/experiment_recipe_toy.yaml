@@ -1,8 +1,8 @@
 # xvo experiment recipe --grid toy: the whole recipe at CI size (minutes on one core).
 # Procedural drives only (no real data needed): the source is the nuscenes preset, many short
 # drives (96 x 4 frames: 96 speeds and places; 12 x 16 frames taught the teacher to recognise
-# each drive's scenery instead of its motion, and it lost to constant motion), the pool the youtube preset (a camera of its own per
-# sequence, with audio), the targets held-out nuscenes drives (the teacher's own domain) and the
+# each drive's scenery instead of its motion, and it lost to constant motion), the pool the
+# youtube preset (a camera of its own per sequence, with audio), the targets held-out nuscenes drives (the teacher's own domain) and the
 # kitti preset. The small XVO model at 48 x 80 from the shipped flow-pretrained encoder.
 name: toy
 seeds: 1

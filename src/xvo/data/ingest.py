@@ -250,9 +250,8 @@ def ingest_video(source: str | Path, out_root: str | Path, seq: str | None = Non
     if not source.is_file():
         raise InputError("no such video file", source)
     tmp_parent = out_root / TMP_DIR
-    tmp_parent.mkdir(parents=True, exist_ok=True)
     remove_stale_scratch(tmp_parent, seq)
-    tmp = make_scratch(tmp_parent, seq)
+    tmp = make_scratch(tmp_parent, seq)  # makes the parent too
     try:
         meta = _decode_into(source, SequencePaths(tmp, seq), options)
         final = paths.dir
