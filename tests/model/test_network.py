@@ -198,3 +198,47 @@ def test_pair_stem_joins_the_encoder_map_and_the_output_reads_it():
         net.pair_stem.body[0].weight.mul_(3.0)
         after = net(x).pose
     assert (before - after).abs().max() > 1e-4
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("stride, groups_of", [(1, (5, 3)), (2, (4, 2, 2)), (1, (8,))])
+def test_conv_on_parts_equals_the_convolution_of_the_concatenation(dtype, stride, groups_of):
+    from xvo.model.transformer import conv_on_parts
+
+    torch.manual_seed(0)
+    conv = torch.nn.Conv2d(sum(groups_of), 6, 3, stride, 1).to(dtype)
+    parts = tuple(torch.randn(3, c, 10, 12, dtype=dtype, requires_grad=True) for c in groups_of)
+    joint = conv(torch.cat(parts, 1))
+    split = conv_on_parts(conv, parts)
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    torch.testing.assert_close(split, joint, atol=tol, rtol=tol)
+    g_joint = torch.autograd.grad(joint.square().sum(), (conv.weight, conv.bias, *parts))
+    g_split = torch.autograd.grad(split.square().sum(), (conv.weight, conv.bias, *parts))
+    for a, b in zip(g_split, g_joint, strict=True):
+        torch.testing.assert_close(a, b, atol=10 * tol, rtol=10 * tol)
+
+
+def test_conv_on_parts_rejects_parts_of_the_wrong_width():
+    from xvo.model.transformer import conv_on_parts
+
+    with pytest.raises(ValueError, match="7 channels, the convolution takes 8"):
+        conv_on_parts(torch.nn.Conv2d(8, 4, 1), (torch.zeros(1, 4, 2, 2), torch.zeros(1, 3, 2, 2)))
+
+
+def test_frozen_encoder_map_gets_no_input_gradient_and_the_stem_trains():
+    """The token encoder reads the frozen encoder's map and the branch's map as parts: the same
+    pose as reading their concatenation, and the branch and the token encoder still get gradients."""
+    torch.manual_seed(0)
+    net = XVO(model_config("small", overrides=["input_size=[48,80]", "pair_stem=[8,16]"])).train()
+    for p in net.encoder.parameters():
+        p.requires_grad_(False)
+    x = torch.rand(4, 6, 48, 80)
+    maps = net._with_stem(net.encoder(x), x)
+    assert isinstance(maps, tuple) and not maps[0].requires_grad and maps[1].requires_grad
+    net.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(net.transformer(maps), net.transformer(torch.cat(maps, 1)))
+    net.train()
+    net(x, aux=False).pose.square().sum().backward()
+    assert net.pair_stem.body[0].weight.grad.abs().sum() > 0
+    assert net.transformer.body[0].weight.grad.abs().sum() > 0

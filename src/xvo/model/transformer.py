@@ -48,6 +48,35 @@ class Block(nn.Module):
         return x + self.mlp(self.norm2(x))
 
 
+Maps = torch.Tensor | tuple[torch.Tensor, ...]
+"""A (B, C, h, w) map, or maps (B, C_i, h, w) that stand for their concatenation on channels."""
+
+
+def conv_on_parts(conv: nn.Conv2d, maps: Maps) -> torch.Tensor:
+    """``conv(torch.cat(maps, 1))`` without the concatenation: the sum of each part's convolution
+    with its slice of the weight. The same function and parameters; but a part that needs no
+    gradient (a frozen encoder's map) gets no input gradient, which for the ``small`` token
+    encoder's first convolution (282 of its 346 input channels frozen) is most of its backward.
+
+    >>> conv = nn.Conv2d(5, 4, 3, padding=1)
+    >>> a, b = torch.randn(2, 3, 6, 8), torch.randn(2, 2, 6, 8)
+    >>> torch.allclose(conv_on_parts(conv, (a, b)), conv(torch.cat((a, b), 1)), atol=1e-5)
+    True
+    """
+    if isinstance(maps, torch.Tensor):
+        return conv(maps)
+    if len(maps) == 1:
+        return conv(maps[0])
+    out, c = None, 0
+    for k, part in enumerate(maps):
+        w = conv.weight[:, c : c + part.shape[1]]
+        y = F.conv2d(part, w, conv.bias if k == 0 else None, conv.stride, conv.padding, conv.dilation, conv.groups)
+        out, c = y if out is None else out + y, c + part.shape[1]
+    if c != conv.in_channels:
+        raise ValueError(f"conv_on_parts: the parts have {c} channels, the convolution takes {conv.in_channels}")
+    return out
+
+
 class TokenEncoder(nn.Module):
     """(B, C, h, w) encoder map -> (B, N, D) tokens, N = (h / ph) * (w / pw) in row-major order."""
 
@@ -61,7 +90,8 @@ class TokenEncoder(nn.Module):
                                       for _ in range(cfg.depth)])
         self.norm = nn.LayerNorm(cfg.width, eps=cfg.norm_eps)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, maps: Maps) -> torch.Tensor:
+        x = maps if isinstance(maps, torch.Tensor) else torch.cat(maps, 1)
         x = self.embed(x).flatten(2).transpose(1, 2) + self.pos
         return self.norm(self.blocks(x))
 
@@ -73,7 +103,8 @@ class ConvTokenEncoder(nn.Module):
     the first with stride 2) halves the map; what is left of the patch is average-pooled (exact,
     and exportable to ONNX). A patch with an odd side gets ``depth`` stride-1 blocks instead.
     Stride-2 stages widen the receptive field to the whole image (a global motion pattern: the
-    focus of expansion, a rotation) at a fraction of the stride-1 cost."""
+    focus of expansion, a rotation) at a fraction of the stride-1 cost. The first convolution reads the
+    encoder map and the early-fusion map as parts (:func:`conv_on_parts`)."""
 
     def __init__(self, cfg: TransformerConfig, in_channels: int, grid: tuple[int, int]):
         super().__init__()
@@ -99,12 +130,13 @@ class ConvTokenEncoder(nn.Module):
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.body(x).flatten(2).transpose(1, 2)
+    def forward(self, maps: Maps) -> torch.Tensor:
+        x = conv_on_parts(self.body[0], maps)
+        return self.body[1:](x).flatten(2).transpose(1, 2)
 
 
 def _conv_bn_relu(cin: int, cout: int, stride: int) -> list[nn.Module]:
     return [nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True)]
 
 
-__all__ = ["Attention", "Block", "ConvTokenEncoder", "TokenEncoder"]
+__all__ = ["Attention", "Block", "ConvTokenEncoder", "Maps", "TokenEncoder", "conv_on_parts"]

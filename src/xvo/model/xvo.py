@@ -26,7 +26,7 @@ from .config import ModelConfig, config_from_dict
 from .decoders import AudioDecoder, DenseDecoder
 from .encoder import FlowEncoder, PairStem
 from .heads import VOHead
-from .transformer import ConvTokenEncoder, TokenEncoder
+from .transformer import ConvTokenEncoder, Maps, TokenEncoder
 
 
 @dataclass
@@ -144,9 +144,10 @@ class XVO(nn.Module):
         """(B, 6, H, W) -> (B, N, D) tokens: what the head and the decoders read."""
         return self.transformer(self._with_stem(self.encoder(pair), pair))
 
-    def _with_stem(self, encoder_map: torch.Tensor, pair: torch.Tensor) -> torch.Tensor:
-        """The encoder map, with the early-fusion branch's map concatenated when there is one."""
-        return encoder_map if self.pair_stem is None else torch.cat((encoder_map, self.pair_stem(pair)), 1)
+    def _with_stem(self, encoder_map: torch.Tensor, pair: torch.Tensor | None) -> Maps:
+        """The encoder map, and the early-fusion branch's map when there is one: the token
+        encoder reads them as their concatenation on channels (without making it)."""
+        return encoder_map if self.pair_stem is None else (encoder_map, self.pair_stem(pair))
 
     # ------------------------------------------------------------------ per-frame features
     @property
