@@ -74,6 +74,7 @@ def write_plane_scene(root, H: int = 90, W: int = 160) -> None:
         m[10:30, 20:50] = 1
         layout.write_mask(sp.mask_dir / layout.frame_name(i), m)
     layout.write_poses(root, "plane", np.stack([np.eye(4), make_pose(R, t)]))
+    layout.write_calib(sp.calib, K)
 
 
 @pytest.fixture(scope="module", params=["handmade", "synth"])
@@ -210,3 +211,106 @@ def test_both_frames_share_the_window(tmp_path, make_sequence):
         assert torch.allclose(u, u[0]) and abs(abs(u[0].item()) - 3.0) < 1.3
         res = photometric_residual(_np(it, "img1") * 255, _np(it, "img2") * 255, _np(it, "flow"), it["flow_mask"].numpy())
         assert res < 40  # random texture: a wrong window would give ~85
+
+
+# ---------------------------------------------------------------- the second camera's rotation
+
+
+def _reprojected_flow(depth1: np.ndarray, K: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flow (H, W, 2) and new-camera depth (H, W) of frame-1 pixels at ``depth1`` moved by T."""
+    H, W = depth1.shape
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    X = depth1[..., None] * (np.stack([xx, yy, np.ones_like(xx)], -1) @ np.linalg.inv(K).T)
+    Xn = (X - T[:3, 3]) @ T[:3, :3]  # R^T (X - t) as rows
+    q = Xn @ K.T
+    return q[..., :2] / q[..., 2:] - np.stack([xx, yy], -1), Xn[..., 2]
+
+
+@pytest.mark.parametrize("rotation", [(1.5, 0.0), (-2.0, 0.4), (0.0, -0.5)])
+def test_camera_rotation_keeps_images_flow_and_pose_consistent(scene_root, rotation):
+    """The turned second frame, its flow label and its pose label describe one camera: the flow
+    still warps frame 2 onto frame 1, and reprojecting frame 1 by the new pose gives the new flow."""
+    from xvo.layout import read_calib
+
+    ds = SequenceDataset(scene_root, size=None, audio_len=0, labels=("flow", "mask", "depth"))
+    it0 = ds[0]
+    it = ds._build(ds.seqs[0], 0, 1, Window(rotation=rotation))
+    img1, img2, flow, valid = _np(it, "img1"), _np(it, "img2"), _np(it, "flow"), it["flow_mask"].numpy()
+    ref = photometric_residual(_np(it0, "img1"), _np(it0, "img2"), _np(it0, "flow"), it0["flow_mask"].numpy())
+    assert photometric_residual(img1, img2, flow, valid) < 1.3 * ref + 0.01
+    # negative control: the old flow on the turned frame misses by fx * angle (>= 0.9 px here)
+    assert photometric_residual(img1, img2, _np(it0, "flow"), valid) > 1.5 * photometric_residual(img1, img2, flow, valid)
+    # the pose label: T R_d, translation unchanged
+    K = read_calib(ds.seqs[0].info.paths.calib)
+    T0, T = it0["T"].numpy().astype(np.float64), it["T"].numpy().astype(np.float64)
+    np.testing.assert_allclose(T[:3, 3], T0[:3, 3], atol=1e-6)
+    angle = np.degrees(np.arccos(np.clip((np.trace(T0[:3, :3].T @ T[:3, :3]) - 1) / 2, -1, 1)))
+    assert abs(angle - np.hypot(*rotation)) < 0.01
+    # the new flow is the reprojection of frame 1 by the new pose (static pixels, where depth is exact)
+    depth1 = it["depth"][0].numpy().astype(np.float64)
+    ok = valid & it["depth_mask"][0].numpy() & (it["mask"][0].numpy() == 0)
+    geo, z_new = _reprojected_flow(depth1, K, T)
+    assert np.median(np.linalg.norm(geo - flow, axis=-1)[ok]) < 0.05
+    if scene_root.name.startswith("synth"):  # exact depth of frame 2 too: re-expressed along the new axis
+        H, W = depth1.shape
+        yy, xx = np.mgrid[0:H, 0:W]
+        qx, qy = np.rint(xx + flow[..., 0]).astype(int), np.rint(yy + flow[..., 1]).astype(int)
+        inside = ok & (qx >= 0) & (qx < W) & (qy >= 0) & (qy < H)
+        d2, v2 = it["depth"][1].numpy(), it["depth_mask"][1].numpy()
+        sel = inside.copy()
+        sel[inside] = v2[qy[inside], qx[inside]]
+        rel = np.abs(d2[qy[sel], qx[sel]] / z_new[sel] - 1)
+        assert sel.sum() > 0.3 * H * W and np.median(rel) < 0.01
+
+
+def test_camera_rotation_pose_matches_an_ideal_turned_camera():
+    """On the plane scene rendered directly with the extra turn, the dataset's image and label agree."""
+    from xvo.data.augment import CameraRotation
+    from xvo.geometry import euler_to_rotation
+
+    K = np.array([[100.0, 0, 80], [0, 100, 45], [0, 0, 1]])
+    rot = CameraRotation(K, (2.0, -0.5))
+    np.testing.assert_allclose(rot.R, euler_to_rotation(np.array([-0.5, 2.0, 0.0]), degrees=True))
+    # a point straight ahead of the old camera appears left of centre after turning right (yaw > 0
+    # turns +z towards +x): the homography maps the new centre pixel to an old pixel right of centre
+    p_old = rot.H @ np.array([80.0, 45.0, 1.0])
+    assert p_old[0] / p_old[2] > 80 + 100 * np.tan(np.radians(2.0)) - 0.05
+    A = np.diag([3.0, 2.0, 1.0])
+    R = euler_to_rotation(np.array([0.1, 0.3, -0.2]), degrees=True)
+    assert np.isclose(np.trace(A.T @ R), np.trace(rot.fisher(A).T @ rot.pose(np.block([[R, np.zeros((3, 1))], [np.zeros((1, 3)), 1]]))[:3, :3]))
+
+
+def test_sample_window_rotation_draws():
+    """rotate_prob of the pairs turn, uniformly within the limits; crops and flips are drawn as without it."""
+    cfg = AugmentConfig(crop_prob=0.7, flip_prob=0.5, rotate_prob=0.4, rotate_yaw_deg=1.5, rotate_pitch_deg=0.2)
+    plain = AugmentConfig(crop_prob=0.7, flip_prob=0.5)
+    r1, r2 = np.random.default_rng(3), np.random.default_rng(3)
+    wins = [sample_window(r1, cfg) for _ in range(4000)]
+    base = [sample_window(r2, plain) for _ in range(4000)]
+    turned = np.array([w.rotation for w in wins if w.rotates])
+    assert 0.37 < len(turned) / len(wins) < 0.43
+    assert np.abs(turned[:, 0]).max() <= 1.5 and np.abs(turned[:, 1]).max() <= 0.2
+    assert abs(turned[:, 0].mean()) < 0.1 and np.abs(turned[:, 0]).max() > 1.4
+    assert all((w.top, w.height, w.flip) == (b.top, b.height, b.flip) for w, b in zip(wins, base, strict=True))
+    assert not any(b.rotates for b in base)
+    with pytest.raises(ValueError, match="rotate"):
+        AugmentConfig(rotate_prob=1.2)
+    with pytest.raises(ValueError, match="rotate_yaw_deg"):
+        AugmentConfig(rotate_yaw_deg=-1.0)
+
+
+def test_camera_rotation_skips_sequences_without_intrinsics(tmp_path):
+    """No calib.txt: the pair is not turned (the homography needs K), everything else as usual."""
+    write_plane_scene(tmp_path)
+    (tmp_path / "sequences" / "plane" / "calib.txt").unlink()
+    ds = SequenceDataset(tmp_path, size=None, audio_len=0, labels=("flow",))
+    it0, it = ds[0], ds._build(ds.seqs[0], 0, 1, Window(rotation=(2.0, 0.0)))
+    assert torch.equal(it["T"], it0["T"]) and torch.equal(it["img2"], it0["img2"])
+    assert torch.equal(it["flow"], it0["flow"])
+
+
+def test_camera_rotation_mask_border_is_unknown(scene_root):
+    ds = SequenceDataset(scene_root, size=None, audio_len=0, labels=("mask",))
+    it = ds._build(ds.seqs[0], 0, 1, Window(rotation=(3.0, 0.0)))
+    m2 = it["mask"][1].numpy()
+    assert (m2[:, -1] == 255).all() and (m2[:, 0] != 255).any()  # turned right: new pixels enter on the right

@@ -16,6 +16,17 @@ Nearest sampling uses pixel centres: output pixel ``p`` reads source pixel
 An optional horizontal flip (``flip_prob``) mirrors images and labels and the pose label with
 them (tx, yaw and roll negated: R -> F R F, t -> F t, F = diag(-1, 1, 1)); flow u is negated and
 the stereo audio channels are swapped. The relative-pose label is unchanged by crop and resize.
+
+An optional camera rotation (``rotate_prob``; sequences with intrinsics only) turns the *second*
+camera about its own centre by a small yaw and pitch R_d (uniform in +-``rotate_yaw_deg`` and
++-``rotate_pitch_deg``). A pure rotation moves every pixel by the homography H = K R_d K^-1
+whatever the depth, so the second frame is re-rendered exactly (up to its borders, which repeat
+the edge pixels) and the labels follow: T -> T R_d (the translation is unchanged), a pseudo-label's
+matrix-Fisher parameter A -> A R_d, flow f(p) -> H^-1 (p + f(p)) - p, and the second frame's mask
+and depth are resampled (depth re-expressed along the new optical axis). Why: in driving video the
+camera turns mostly while it moves, so a network can read speed from the size of the whole flow
+field, rotation included; a slow drive through a bend, or a stop mid-turn, then reads as fast.
+Rotating the second camera alone decouples the two.
 """
 
 from __future__ import annotations
@@ -35,23 +46,35 @@ class AugmentConfig:
     crop_min: float = 0.7
     crop_max: float = 1.0
     flip_prob: float = 0.0
+    rotate_prob: float = 0.0
+    rotate_yaw_deg: float = 1.0
+    rotate_pitch_deg: float = 0.3
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.crop_prob <= 1.0 or not 0.0 <= self.flip_prob <= 1.0:
-            raise ValueError("crop_prob and flip_prob must lie in [0, 1]")
+        if not all(0.0 <= p <= 1.0 for p in (self.crop_prob, self.flip_prob, self.rotate_prob)):
+            raise ValueError("crop_prob, flip_prob and rotate_prob must lie in [0, 1]")
+        if not (0.0 <= self.rotate_yaw_deg <= 10.0 and 0.0 <= self.rotate_pitch_deg <= 10.0):
+            raise ValueError(f"rotate_yaw_deg and rotate_pitch_deg must lie in [0, 10] degrees, got "
+                             f"{self.rotate_yaw_deg}, {self.rotate_pitch_deg}")
         if not 0.0 < self.crop_min <= self.crop_max <= 1.0:
             raise ValueError(f"need 0 < crop_min <= crop_max <= 1, got {self.crop_min}, {self.crop_max}")
 
 
 @dataclass(frozen=True)
 class Window:
-    """A crop window as fractions of the frame (top, left, height, width) and a flip flag."""
+    """The augmentation of one pair: a crop window as fractions of the frame (top, left, height,
+    width), a flip flag, and the extra (yaw, pitch) in degrees of the second camera."""
 
     top: float = 0.0
     left: float = 0.0
     height: float = 1.0
     width: float = 1.0
     flip: bool = False
+    rotation: tuple[float, float] = (0.0, 0.0)
+
+    @property
+    def rotates(self) -> bool:
+        return self.rotation != (0.0, 0.0)
 
     def pixels(self, H: int, W: int) -> tuple[int, int, int, int]:
         """The window in pixels of an (H, W) array: (y0, x0, h, w), at least 1 x 1, inside."""
@@ -67,14 +90,17 @@ FULL = Window()
 
 def sample_window(rng: np.random.Generator, cfg: AugmentConfig | None) -> Window:
     """Draw the window for one pair (always the same number of draws, for reproducibility)."""
-    u = rng.random(5)
+    u = rng.random(8)  # the first five draws are those of the crop and flip alone, as before
     if cfg is None:
         return FULL
     flip = bool(u[4] < cfg.flip_prob)
+    rotation = (0.0, 0.0)
+    if u[5] < cfg.rotate_prob:
+        rotation = (float((2 * u[6] - 1) * cfg.rotate_yaw_deg), float((2 * u[7] - 1) * cfg.rotate_pitch_deg))
     if u[0] >= cfg.crop_prob:
-        return Window(flip=flip)
+        return Window(flip=flip, rotation=rotation)
     k = cfg.crop_min + (cfg.crop_max - cfg.crop_min) * u[1]
-    return Window(top=(1 - k) * u[2], left=(1 - k) * u[3], height=k, width=k, flip=flip)
+    return Window(top=(1 - k) * u[2], left=(1 - k) * u[3], height=k, width=k, flip=flip, rotation=rotation)
 
 
 def _nearest_index(start: int, crop: int, out: int) -> np.ndarray:
@@ -125,6 +151,77 @@ def warp_flow(flow: np.ndarray, valid: np.ndarray, win: Window, size: tuple[int,
     out = warp_nearest(flow, win, size).astype(np.float32, copy=False) * scale
     out[~v] = 0.0
     return out, v
+
+
+class CameraRotation:
+    """The second camera turned about its centre by ``rotation`` = (yaw, pitch) degrees, for an
+    image of intrinsics ``K`` (3, 3): re-renders its image, mask and depth and maps the labels.
+
+    >>> rot = CameraRotation(np.array([[100.0, 0, 80], [0, 100, 45], [0, 0, 1]]), (1.0, 0.0))
+    >>> bool(np.allclose(rot.pose(np.eye(4))[:3, 3], 0.0))  # the translation is unchanged
+    True
+    """
+
+    def __init__(self, K: np.ndarray, rotation: tuple[float, float]):
+        from ..geometry import euler_to_rotation
+
+        self.K = np.asarray(K, np.float64)
+        yaw, pitch = rotation
+        self.R = euler_to_rotation(np.array([pitch, yaw, 0.0]), degrees=True)  # new camera in the old one
+        self.H = self.K @ self.R @ np.linalg.inv(self.K)  # new pixel -> old pixel
+        self.H_inv = np.linalg.inv(self.H)
+
+    def pose(self, T: np.ndarray) -> np.ndarray:
+        """Relative pose (4, 4) from the first camera to the turned second camera: T diag(R_d, 1)."""
+        out = np.array(T, np.float64)
+        out[:3, :3] = out[:3, :3] @ self.R
+        return out
+
+    def fisher(self, A: np.ndarray) -> np.ndarray:
+        """Matrix-Fisher parameter (3, 3) of R R_d when A is that of R: tr(A^T R) = tr((A R_d)^T R R_d)."""
+        return np.asarray(A, np.float64) @ self.R
+
+    def _warp(self, arr: np.ndarray, interp: int, border: int, value: float = 0.0) -> np.ndarray:
+        import cv2
+
+        h, w = arr.shape[:2]
+        out = cv2.warpPerspective(arr, self.H, (w, h), flags=interp | cv2.WARP_INVERSE_MAP, borderMode=border,
+                                  borderValue=value)
+        return out.reshape(arr.shape)
+
+    def image(self, img: np.ndarray) -> np.ndarray:
+        """(H, W, C) image of the second camera as the turned camera sees it (edges repeated)."""
+        import cv2
+
+        return self._warp(img, cv2.INTER_LINEAR, cv2.BORDER_REPLICATE)
+
+    def mask(self, mask: np.ndarray) -> np.ndarray:
+        """(H, W) class ids of the second frame, nearest; outside the old view: 255 (unknown)."""
+        import cv2
+
+        return self._warp(mask, cv2.INTER_NEAREST, cv2.BORDER_CONSTANT, 255)
+
+    def depth(self, depth: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(H, W) depth (m, along the optical axis) and validity of the second frame after the turn."""
+        import cv2
+
+        h, w = depth.shape
+        d = self._warp(depth.astype(np.float32), cv2.INTER_NEAREST, cv2.BORDER_CONSTANT, 0)
+        v = self._warp(valid.astype(np.uint8), cv2.INTER_NEAREST, cv2.BORDER_CONSTANT, 0) > 0
+        # a point at depth z on the old ray K^-1 p_old has new depth z (R_d^T K^-1 p_old)_z
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+        p_old = np.stack([xx, yy, np.ones_like(xx)], -1) @ self.H.T
+        p_old /= p_old[..., 2:]
+        factor = (p_old @ np.linalg.inv(self.K).T @ self.R)[..., 2]
+        return (d * factor).astype(np.float32), v
+
+    def flow(self, flow: np.ndarray) -> np.ndarray:
+        """Forward flow (H, W, 2) from the first frame to the turned second one: H^-1 (p + f) - p."""
+        h, w = flow.shape[:2]
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+        q = np.stack([xx + flow[..., 0], yy + flow[..., 1], np.ones_like(xx)], -1) @ self.H_inv.T
+        q = q[..., :2] / q[..., 2:]
+        return (q - np.stack([xx, yy], -1)).astype(np.float32)
 
 
 def mirror_relative_pose(T: np.ndarray) -> np.ndarray:

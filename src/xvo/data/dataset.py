@@ -55,6 +55,7 @@ from ..layout import (
     SequenceInfo,
     frame_name,
     list_sequences,
+    read_calib,
     read_depth,
     read_flow,
     read_image,
@@ -64,6 +65,7 @@ from ..layout import (
 from .audio import DEFAULT_AUDIO_LEN, AudioTrack
 from .augment import (
     AugmentConfig,
+    CameraRotation,
     Window,
     mirror_fisher,
     mirror_relative_pose,
@@ -84,6 +86,7 @@ class _Seq:
     audio: AudioTrack | None
     pseudo: dict[tuple[int, int], int]
     pseudo_labels: PseudoLabels | None
+    K: np.ndarray | None = None  # intrinsics of the stored frames (calib.txt), for the camera rotation
 
 
 class SequenceDataset(Dataset):
@@ -149,7 +152,8 @@ class SequenceDataset(Dataset):
                 if plabels.pairs.size and plabels.pairs.max() >= info.num_frames:
                     raise InputError(f"sequence {name}: pseudo-label pair index beyond its {info.num_frames} frames", ppath)
                 lookup = plabels.lookup()
-            self.seqs.append(_Seq(info, audio, lookup, plabels))
+            K = read_calib(info.paths.calib) if info.has_calib else None
+            self.seqs.append(_Seq(info, audio, lookup, plabels, K))
         counts = [max(0, s.info.num_frames - self.stride) for s in self.seqs]
         self._offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
 
@@ -194,12 +198,18 @@ class SequenceDataset(Dataset):
         size = self.size or im1.shape[:2]
         lsize = self.label_size or size
         out: dict[str, Any] = {"seq": info.seq, "i": i, "j": j}
+        # the camera rotation needs intrinsics: sequences without calib.txt are not turned
+        rot = CameraRotation(seq.K, win.rotation) if (win.rotates and seq.K is not None) else None
+        if rot is not None:
+            im2 = rot.image(im2)
         out["img1"] = _image_tensor(warp_image(im1, win, size), self.uint8_images)
         out["img2"] = _image_tensor(warp_image(im2, win, size), self.uint8_images)
 
         T = np.eye(4)
         if info.poses is not None:
             T = invert_pose(info.poses[i]) @ info.poses[j]
+            if rot is not None:
+                T = rot.pose(T)
         out.update(_pose_fields("", T, win.flip, info.poses is not None))
 
         pl = seq.pseudo_labels
@@ -209,6 +219,8 @@ class SequenceDataset(Dataset):
 
             Tp = vector_to_pose(pl.pose[row], degrees=True)
             A = pl.fisher[row].reshape(3, 3)
+            if rot is not None:
+                Tp, A = rot.pose(Tp), rot.fisher(A)
             out.update(_pose_fields("pseudo_", Tp, win.flip, True))
             out["fisher"] = torch.from_numpy((mirror_fisher(A) if win.flip else A).astype(np.float32))
             out["entropy"] = torch.tensor(float(pl.entropy[row]), dtype=torch.float32)
@@ -230,7 +242,10 @@ class SequenceDataset(Dataset):
         h, w = lsize
         if "mask" in self.labels:
             if info.has_mask:
-                m = [warp_nearest(read_mask(info.paths.mask_dir / frame_name(k)), win, lsize) for k in (i, j)]
+                m1, m2 = (read_mask(info.paths.mask_dir / frame_name(k)) for k in (i, j))
+                if rot is not None:
+                    m2 = rot.mask(m2)
+                m = [warp_nearest(x, win, lsize) for x in (m1, m2)]
                 out["mask"] = torch.from_numpy(np.stack(m))
             else:
                 out["mask"] = torch.zeros(2, h, w, dtype=torch.uint8)
@@ -240,6 +255,8 @@ class SequenceDataset(Dataset):
             ok = info.has_flow and j == i + 1 and flow_file.is_file()
             if ok:
                 f, v = read_flow(flow_file)
+                if rot is not None:
+                    f = rot.flow(f)
                 f, v = warp_flow(f, v, win, lsize)
                 out["flow"] = torch.from_numpy(np.ascontiguousarray(f.transpose(2, 0, 1)))
                 out["flow_mask"] = torch.from_numpy(v)
@@ -250,6 +267,9 @@ class SequenceDataset(Dataset):
         if "depth" in self.labels:
             if info.has_depth:
                 ds, vs = zip(*(read_depth(info.paths.depth_dir / frame_name(k)) for k in (i, j)), strict=True)
+                if rot is not None:
+                    d2, v2 = rot.depth(ds[1], vs[1])
+                    ds, vs = (ds[0], d2), (vs[0], v2)
                 out["depth"] = torch.from_numpy(np.stack([warp_nearest(d, win, lsize) for d in ds]))
                 out["depth_mask"] = torch.from_numpy(np.stack([warp_nearest(v, win, lsize) for v in vs]))
             else:
