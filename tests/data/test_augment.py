@@ -314,3 +314,52 @@ def test_camera_rotation_mask_border_is_unknown(scene_root):
     it = ds._build(ds.seqs[0], 0, 1, Window(rotation=(3.0, 0.0)))
     m2 = it["mask"][1].numpy()
     assert (m2[:, -1] == 255).all() and (m2[:, 0] != 255).any()  # turned right: new pixels enter on the right
+
+
+# ---------------------------------------------------------------- pair steps: a stop, a skipped frame
+
+
+def test_sample_window_pair_steps():
+    cfg = AugmentConfig(crop_prob=0.7, flip_prob=0.5, rotate_prob=0.3, static_prob=0.1, skip_prob=0.2)
+    before = AugmentConfig(crop_prob=0.7, flip_prob=0.5, rotate_prob=0.3)
+    r1, r2 = np.random.default_rng(5), np.random.default_rng(5)
+    wins = [sample_window(r1, cfg) for _ in range(4000)]
+    base = [sample_window(r2, before) for _ in range(4000)]
+    steps = np.array([w.step for w in wins])
+    assert 0.08 < (steps == 0).mean() < 0.12 and 0.18 < (steps == 2).mean() < 0.22
+    assert all(w.noise == 2.0 for w in wins if w.step == 0) and all(w.noise == 0 for w in wins if w.step)
+    assert len({w.noise_seed for w in wins if w.step == 0}) > 300  # independent noise per pair
+    # the other draws are as without pair steps
+    assert all((w.top, w.height, w.flip, w.rotation) == (b.top, b.height, b.flip, b.rotation)
+               for w, b in zip(wins, base, strict=True))
+    assert all(b.step == 1 for b in base)
+    for bad in (dict(static_prob=0.6, skip_prob=0.5), dict(skip_prob=-0.1), dict(static_noise=-1.0)):
+        with pytest.raises(ValueError):
+            AugmentConfig(**bad)
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_pair_steps_in_the_dataset(tmp_path, make_sequence, stride):
+    """A static pair: one frame twice, noisy copy, identity pose, no audio or flow label; a skip:
+    (i, i + 2 stride) with the composed pose; near the end a skip falls back to the usual pair."""
+    from xvo.geometry import invert_pose
+
+    poses = make_sequence(tmp_path, n=8, flow=True)
+    kw = dict(size=None, audio_len=441, labels=("flow",), stride=stride)
+    ds = SequenceDataset(tmp_path, **kw)
+    static = ds._build(ds.seqs[0], 3, 3, Window(step=0, noise=2.0, noise_seed=7))
+    diff = static["img2"].numpy() * 255 - static["img1"].numpy() * 255
+    assert 1.5 < diff.std() < 2.5 and abs(diff.mean()) < 0.2
+    np.testing.assert_allclose(static["T"].numpy(), np.eye(4), atol=1e-7)
+    assert not static["audio_valid"] and not static["flow_valid"]
+
+    ds_skip = SequenceDataset(tmp_path, **kw, augment=AugmentConfig(crop_prob=0.0, skip_prob=1.0))
+    it = ds_skip[(1, 0)]
+    assert (it["i"], it["j"]) == (1, 1 + 2 * stride)
+    np.testing.assert_allclose(it["T"].numpy(), invert_pose(poses[1]) @ poses[1 + 2 * stride], atol=1e-5)
+    assert it["audio_valid"] and not it["flow_valid"]
+    last = ds_skip[(len(ds_skip) - 1, 0)]
+    assert last["j"] - last["i"] == stride
+    ds_static = SequenceDataset(tmp_path, **kw, augment=AugmentConfig(crop_prob=0.0, static_prob=1.0))
+    a, b = ds_static[(2, 0)], ds_static[(2, 1)]  # another epoch: other noise
+    assert a["i"] == a["j"] == 2 and not torch.equal(a["img2"], b["img2"]) and torch.equal(a["img1"], b["img1"])
