@@ -114,8 +114,6 @@ COMMON = {"optim": {"name": "adamw", "lr": 2e-3, "schedule": "cosine", "warmup_s
           "unc_start_step": 100}
 # The second camera turned by up to 1 deg of yaw and 0.3 deg of pitch in half the pairs (xvo.data.augment).
 ROTATE = {**COMMON["augment"], "rotate_prob": 0.5, "rotate_yaw_deg": 1.0, "rotate_pitch_deg": 0.3}
-# Pair steps: 10 % of the pairs one frame twice (a stop), 20 % a skipped frame (twice the motion).
-STEPS = {**COMMON["augment"], "static_prob": 0.1, "skip_prob": 0.2}
 PRETRAINED = {"init_encoder": "builtin", "freeze": ["encoder.stage1"],
               "optim": {**COMMON["optim"], "encoder_lr_scale": 0.3}}
 ROWS = {
@@ -133,8 +131,6 @@ ROWS = {
     "xvo-b16": ("small", {**COMMON, **PRETRAINED, "batch_size": 16}),
     "cnn-rot": ("plain-cnn", {**COMMON, "augment": ROTATE}),
     "xvo-b16-rot": ("small", {**COMMON, **PRETRAINED, "batch_size": 16, "augment": ROTATE}),
-    "cnn-steps": ("plain-cnn", {**COMMON, "augment": STEPS}),
-    "xvo-steps": ("small", {**COMMON, **PRETRAINED, "augment": STEPS}),
     "xvo-vit": ("small", {**COMMON, **PRETRAINED, "model_overrides": ["transformer.kind=vit"]}),
     "small-paper": ("small-paper", {"optim": {"name": "adamw", "lr": 3e-4, "lr_decay": 1.0, "grad_clip": 5.0},
                                     "batch_size": 8, "augment": {"crop_prob": 0.7}}),

@@ -27,12 +27,6 @@ and depth are resampled (depth re-expressed along the new optical axis). Why: in
 camera turns mostly while it moves, so a network can read speed from the size of the whole flow
 field, rotation included; a slow drive through a bend, or a stop mid-turn, then reads as fast.
 Rotating the second camera alone decouples the two.
-
-Optional pair steps change which frame is the second: with ``static_prob`` a pair shows one frame
-twice (the second copy with independent Gaussian noise of ``static_noise`` grey levels, as a
-sensor gives two frames of a stop) and the identity pose; with ``skip_prob`` it skips a frame,
-(i, i + 2 stride), with the composed ground truth. Why: every drive then also appears at zero
-and at twice its speed, so the network cannot learn a scene's speed from its look.
 """
 
 from __future__ import annotations
@@ -55,18 +49,10 @@ class AugmentConfig:
     rotate_prob: float = 0.0
     rotate_yaw_deg: float = 1.0
     rotate_pitch_deg: float = 0.3
-    static_prob: float = 0.0
-    skip_prob: float = 0.0
-    static_noise: float = 2.0
 
     def __post_init__(self) -> None:
-        if not all(0.0 <= p <= 1.0 for p in (self.crop_prob, self.flip_prob, self.rotate_prob, self.static_prob,
-                                              self.skip_prob)):
-            raise ValueError("crop_prob, flip_prob, rotate_prob, static_prob and skip_prob must lie in [0, 1]")
-        if self.static_prob + self.skip_prob > 1.0:
-            raise ValueError(f"static_prob + skip_prob must be <= 1, got {self.static_prob} + {self.skip_prob}")
-        if not 0.0 <= self.static_noise <= 50.0:
-            raise ValueError(f"static_noise must lie in [0, 50] grey levels, got {self.static_noise}")
+        if not all(0.0 <= p <= 1.0 for p in (self.crop_prob, self.flip_prob, self.rotate_prob)):
+            raise ValueError("crop_prob, flip_prob and rotate_prob must lie in [0, 1]")
         if not (0.0 <= self.rotate_yaw_deg <= 10.0 and 0.0 <= self.rotate_pitch_deg <= 10.0):
             raise ValueError(f"rotate_yaw_deg and rotate_pitch_deg must lie in [0, 10] degrees, got "
                              f"{self.rotate_yaw_deg}, {self.rotate_pitch_deg}")
@@ -77,9 +63,7 @@ class AugmentConfig:
 @dataclass(frozen=True)
 class Window:
     """The augmentation of one pair: a crop window as fractions of the frame (top, left, height,
-    width), a flip flag, the extra (yaw, pitch) in degrees of the second camera, and the pair
-    step: 1 the usual pair, 2 a skipped frame, 0 one frame twice (the second copy with Gaussian
-    noise of ``noise`` grey levels drawn from ``noise_seed``)."""
+    width), a flip flag, and the extra (yaw, pitch) in degrees of the second camera."""
 
     top: float = 0.0
     left: float = 0.0
@@ -87,9 +71,6 @@ class Window:
     width: float = 1.0
     flip: bool = False
     rotation: tuple[float, float] = (0.0, 0.0)
-    step: int = 1
-    noise: float = 0.0
-    noise_seed: int = 0
 
     @property
     def rotates(self) -> bool:
@@ -109,21 +90,17 @@ FULL = Window()
 
 def sample_window(rng: np.random.Generator, cfg: AugmentConfig | None) -> Window:
     """Draw the window for one pair (always the same number of draws, for reproducibility)."""
-    u = rng.random(9)  # the first five draws are those of the crop and flip alone, as before
-    noise_seed = int(rng.integers(2**31))
+    u = rng.random(8)  # the first five draws are those of the crop and flip alone, as before
     if cfg is None:
         return FULL
-    extra = {"flip": bool(u[4] < cfg.flip_prob)}
+    flip = bool(u[4] < cfg.flip_prob)
+    rotation = (0.0, 0.0)
     if u[5] < cfg.rotate_prob:
-        extra["rotation"] = (float((2 * u[6] - 1) * cfg.rotate_yaw_deg), float((2 * u[7] - 1) * cfg.rotate_pitch_deg))
-    if u[8] < cfg.static_prob:
-        extra.update(step=0, noise=float(cfg.static_noise), noise_seed=noise_seed)
-    elif u[8] < cfg.static_prob + cfg.skip_prob:
-        extra["step"] = 2
+        rotation = (float((2 * u[6] - 1) * cfg.rotate_yaw_deg), float((2 * u[7] - 1) * cfg.rotate_pitch_deg))
     if u[0] >= cfg.crop_prob:
-        return Window(**extra)
+        return Window(flip=flip, rotation=rotation)
     k = cfg.crop_min + (cfg.crop_max - cfg.crop_min) * u[1]
-    return Window(top=(1 - k) * u[2], left=(1 - k) * u[3], height=k, width=k, **extra)
+    return Window(top=(1 - k) * u[2], left=(1 - k) * u[3], height=k, width=k, flip=flip, rotation=rotation)
 
 
 def _nearest_index(start: int, crop: int, out: int) -> np.ndarray:

@@ -185,20 +185,13 @@ class SequenceDataset(Dataset):
         """Pair ``index`` at ``epoch``; ``rng_index`` (default ``index``) keys the random draws."""
         s, i = self._locate(index)
         rng = np.random.default_rng([self.seed, epoch, index if rng_index is None else rng_index])
-        win = sample_window(rng, self.augment)
-        j = i + win.step * self.stride
-        if j >= self.seqs[s].info.num_frames:  # no frame to skip to at the end: the usual pair
-            j = i + self.stride
-        return self._build(self.seqs[s], i, j, win)
+        return self._build(self.seqs[s], i, i + self.stride, sample_window(rng, self.augment))
 
     # ------------------------------------------------------------------ building an item
 
     def _build(self, seq: _Seq, i: int, j: int, win: Window) -> dict[str, Any]:
         info = seq.info
         im1, im2 = read_image(info.frame_path(i)), read_image(info.frame_path(j))
-        if j == i and win.noise > 0:  # one frame twice: two exposures of a stop differ by sensor noise
-            noise = np.random.default_rng(win.noise_seed).normal(0.0, win.noise, im2.shape)
-            im2 = np.clip(np.rint(im2 + noise), 0, 255).astype(im2.dtype)
         if im1.shape != im2.shape:
             raise InputError(f"sequence {info.seq}: frames {i} and {j} differ in size ({im1.shape[:2]} vs {im2.shape[:2]})",
                              info.frame_path(j))
