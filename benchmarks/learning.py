@@ -268,7 +268,7 @@ def markdown(results: dict) -> str:
     for row, runs in results["seeds"].items():
         for tag in runs[0]["eval"]:
             for who in (["model"] + (["constant"] if first else [])):
-                recs = [r["eval"][tag][who] for r in runs]
+                recs = [r["eval"][tag][who] for r in (runs if who == "model" else runs[:1])]  # one baseline
                 name, n = (row, str(len(runs))) if who == "model" else ("constant motion", "-")
                 lines.append(f"| {name} | {n} | {tag} | " + " | ".join(cell(recs, *k) for k in keys) + " |")
         first = False

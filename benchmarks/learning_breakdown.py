@@ -66,16 +66,18 @@ def breakdown(run: Path, data: Path, train_sample: int) -> dict:
         return per, np.concatenate(P), np.concatenate(G)
 
     held, P, G = predict(data / "held-out", list_sequences(data / "held-out"))
+    res = {"run": str(run), "held_out": held, "held_out_all": drive_figures(P, G), "held_out_bins": speed_bins(P, G)}
     names = list_sequences(data / "train")
-    sample = sorted(np.random.default_rng(0).choice(names, min(train_sample, len(names)), replace=False).tolist())
-    train, TP, TG = predict(data / "train", sample)
-    return {"run": str(run), "held_out": held, "held_out_all": drive_figures(P, G), "held_out_bins": speed_bins(P, G),
-            "train_sample": train, "train_all": drive_figures(TP, TG), "train_bins": speed_bins(TP, TG)}
+    if train_sample:
+        sample = sorted(np.random.default_rng(0).choice(names, min(train_sample, len(names)), replace=False).tolist())
+        train, TP, TG = predict(data / "train", sample)
+        res.update(train_sample=train, train_all=drive_figures(TP, TG), train_bins=speed_bins(TP, TG))
+    return res
 
 
 def print_breakdown(res: dict) -> None:
     print(f"== {res['run']}")
-    for part in ("held_out", "train_sample"):
+    for part in [p for p in ("held_out", "train_sample") if p in res]:
         for name, f in res[part].items():
             corr = "-" if f["corr"] is None else f"{f['corr']:.2f}"
             print(f"  {name:12s} trans {f['trans_err']:.3f} m  step {100 * f['step_err']:5.1f} %  yaw {f['yaw_err']:.3f} deg"
@@ -93,8 +95,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("runs", nargs="+", type=Path, help="run folders of benchmarks/learning.py")
     ap.add_argument("--data", type=Path, default=REPO / "out" / "bench-learning" / "data")
-    ap.add_argument("--train-sample", type=int, default=12, help="training drives to predict (default 12)")
+    ap.add_argument("--train-sample", type=int, default=12, help="training drives to predict (default 12; 0: none)")
     args = ap.parse_args(argv)
+    if args.train_sample < 0:
+        ap.error("--train-sample must be >= 0")
     for d in (args.data / "held-out", args.data / "train"):
         if not d.is_dir():
             print(f"error: {d} is missing: render the benchmark's data first (benchmarks/learning.py --render-only)",
