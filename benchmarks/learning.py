@@ -4,6 +4,7 @@
     .venv/bin/python benchmarks/learning.py --budget 600       # seconds of training per model
     .venv/bin/python benchmarks/learning.py --models xvo cnn   # which models (default both)
     .venv/bin/python benchmarks/learning.py --seeds 0 1 2      # training seeds (mean +- std)
+    .venv/bin/python benchmarks/learning.py --drives 2 --tag=-x2   # twice the training drives
 
 A fixed synthetic data recipe, rendered once into ``out/bench-learning/data`` (reused on
 later runs): the ``kitti`` preset (KITTI's camera) driving along 40-frame slices of REAL
@@ -47,17 +48,25 @@ def _traj(path: Path) -> np.ndarray:
     return read_trajectory(path).poses
 
 
-def recipe() -> tuple[list, list, dict[str, list]]:
-    """(training jobs, held-out jobs, {test set: jobs}) of the fixed data recipe."""
+def recipe(drives: int = 1) -> tuple[list, list, dict[str, list]]:
+    """(training jobs, held-out jobs, {test set: jobs}) of the fixed data recipe.
+
+    ``drives=2`` adds as many training slices again from the same training trajectories (KITTI
+    slices halfway between the first ones, the other nuScenes scenes and Argoverse 2 logs of the
+    same ranges); the first 289 slices and every held-out drive stay as they are."""
     from xvo.synth.generate import sequence_seed
     from xvo.train.learning import SequenceJob
 
+    if drives not in (1, 2):
+        raise ValueError(f"drives must be 1 or 2, got {drives}")
     tr = SHARED / "trajectories"
     rng = np.random.default_rng(2026)
     train: list[SequenceJob] = []
     # KITTI (10 Hz): evenly spaced 40-frame slices of sequences 00-06 and 08 (07 is a real test set; 09, 10 held out).
-    for seq, n_slices in (("00", 30), ("01", 8), ("02", 30), ("03", 5), ("04", 2), ("05", 18), ("06", 8), ("08", 28)):
-        poses = _traj(tr / "kitti" / f"{seq}.txt")
+    kitti = {seq: _traj(tr / "kitti" / f"{seq}.txt") for seq in ("00", "01", "02", "03", "04", "05", "06", "08")}
+    slices = {"00": 30, "01": 8, "02": 30, "03": 5, "04": 2, "05": 18, "06": 8, "08": 28}
+    for seq, n_slices in slices.items():
+        poses = kitti[seq]
         starts = np.linspace(0, len(poses) - TRAIN_FRAMES - 1, n_slices).astype(int)
         for k, s in enumerate(starts):
             train.append(SequenceJob(f"k{seq}_{k:02d}", "kitti", None, 0, poses[s : s + TRAIN_FRAMES]))
@@ -66,11 +75,19 @@ def recipe() -> tuple[list, list, dict[str, list]]:
     av2 = sorted((tr / "argoverse2").glob("[0-9]*.txt"))
     nus_train, nus_held = nus[:700:7], [nus[p] for p in (703, 741, 802)]
     av2_train, av2_held = av2[:120:2], [av2[p] for p in (125, 131, 144)]
-    for prefix, files in (("n", nus_train), ("a", av2_train)):
+    more = [("n", nus[3:700:7]), ("a", av2[1:120:2])] if drives == 2 else []
+    for prefix, files in [("n", nus_train), ("a", av2_train), *more]:
         for f in files:
             poses = _traj(f)
             s = int(rng.integers(0, len(poses) - TRAIN_FRAMES))
             train.append(SequenceJob(f"{prefix}{f.stem}", "kitti", None, 0, poses[s : s + TRAIN_FRAMES]))
+    if drives == 2:
+        for seq, n_slices in slices.items():
+            poses = kitti[seq]
+            span = len(poses) - TRAIN_FRAMES - 1
+            starts = np.linspace(0, span, n_slices) + (span / max(n_slices - 1, 1)) / 2
+            for k, s in enumerate(np.minimum(starts, span).astype(int)):
+                train.append(SequenceJob(f"k{seq}_m{k:02d}", "kitti", None, 0, poses[s : s + TRAIN_FRAMES]))
     for i, j in enumerate(train):
         j.seed = sequence_seed(7, i)
 
@@ -91,18 +108,19 @@ def recipe() -> tuple[list, list, dict[str, list]]:
     return train, held, sets
 
 
-def render(out: Path, workers: int) -> tuple[Path, list[str], dict[str, tuple[Path, list[str]]]]:
+def render(out: Path, workers: int, drives: int = 1) -> tuple[Path, list[str], dict[str, tuple[Path, list[str]]]]:
     from xvo.train.learning import render_jobs
 
-    train, _, sets = recipe()
+    train, _, sets = recipe(drives)
     t = time.perf_counter()
-    names = render_jobs(train, out / "train", SCALE, workers=workers)
+    train_root = out / ("train" if drives == 1 else f"train-x{drives}")
+    names = render_jobs(train, train_root, SCALE, workers=workers)
     roots = {}
     for tag, jobs in sets.items():
         roots[tag] = (out / tag, render_jobs(jobs, out / tag, SCALE, workers=workers))
     print(f"data ready in {time.perf_counter() - t:.0f} s: {len(names)} training sequences, "
           f"{sum(len(j) for j in sets.values())} test sequences", flush=True)
-    return out / "train", names, roots
+    return train_root, names, roots
 
 
 # Model rows: (name, model preset, training settings). The same optimiser recipe for every row
@@ -316,6 +334,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=2,
                     help="rows trained at once, one core (torch thread) each (default 2: side by side)")
     ap.add_argument("--tag", default="", help="suffix of the run folders and results (several budgets side by side)")
+    ap.add_argument("--drives", type=int, default=1, choices=(1, 2),
+                    help="training drives: 1 the fixed recipe (289 slices), 2 twice as many (give it its own --tag)")
     ap.add_argument("--render-only", action="store_true")
     ap.add_argument("--report-only", action="store_true", help="only collect rows/*.json into the report")
     ap.add_argument("--no-report", action="store_true", help=argparse.SUPPRESS)
@@ -332,7 +352,7 @@ def main(argv: list[str] | None = None) -> int:
     from xvo.train.learning import write_json
 
     out = Path(args.out)
-    root, names, sets = render(out / "data", max(args.workers, 2))
+    root, names, sets = render(out / "data", max(args.workers, 2), args.drives)
     if args.render_only:
         return 0
     train_rel = np.concatenate([relative_poses(read_sequence(root, n).poses) for n in names])
@@ -342,7 +362,7 @@ def main(argv: list[str] | None = None) -> int:
             # One process per run, one torch thread each, the runs side by side on the cores.
             env = {**os.environ, "OMP_NUM_THREADS": "1"}
             base = [sys.executable, __file__, "--out", args.out, "--budget", str(args.budget), f"--tag={args.tag}",
-                    "--workers", str(args.workers), "--jobs", "1"]
+                    "--workers", str(args.workers), "--jobs", "1", "--drives", str(args.drives)]
             pending = list(runs)
             running: list[subprocess.Popen] = []
             while pending or running:
