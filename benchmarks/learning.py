@@ -65,11 +65,16 @@ def recipe(drives: int = 1) -> tuple[list, list, dict[str, list]]:
     # KITTI (10 Hz): evenly spaced 40-frame slices of sequences 00-06 and 08 (07 is a real test set; 09, 10 held out).
     kitti = {seq: _traj(tr / "kitti" / f"{seq}.txt") for seq in ("00", "01", "02", "03", "04", "05", "06", "08")}
     slices = {"00": 30, "01": 8, "02": 30, "03": 5, "04": 2, "05": 18, "06": 8, "08": 28}
-    for seq, n_slices in slices.items():
-        poses = kitti[seq]
-        starts = np.linspace(0, len(poses) - TRAIN_FRAMES - 1, n_slices).astype(int)
-        for k, s in enumerate(starts):
-            train.append(SequenceJob(f"k{seq}_{k:02d}", "kitti", None, 0, poses[s : s + TRAIN_FRAMES]))
+
+    def kitti_slices(prefix: str, shift: float) -> None:  # shift: a fraction of the spacing
+        for seq, n_slices in slices.items():
+            poses = kitti[seq]
+            span = len(poses) - TRAIN_FRAMES - 1
+            starts = np.linspace(0, span, n_slices) + shift * span / max(n_slices - 1, 1)
+            for k, s in enumerate(np.minimum(starts, span).astype(int)):
+                train.append(SequenceJob(f"k{seq}_{prefix}{k:02d}", "kitti", None, 0, poses[s : s + TRAIN_FRAMES]))
+
+    kitti_slices("", 0.0)
     # nuScenes (12 Hz) and Argoverse 2 (10 Hz): one slice of each of 100 / 60 scenes.
     nus = sorted((tr / "nuscenes").glob("[0-9]*.txt"))
     av2 = sorted((tr / "argoverse2").glob("[0-9]*.txt"))
@@ -82,12 +87,7 @@ def recipe(drives: int = 1) -> tuple[list, list, dict[str, list]]:
             s = int(rng.integers(0, len(poses) - TRAIN_FRAMES))
             train.append(SequenceJob(f"{prefix}{f.stem}", "kitti", None, 0, poses[s : s + TRAIN_FRAMES]))
     if drives == 2:
-        for seq, n_slices in slices.items():
-            poses = kitti[seq]
-            span = len(poses) - TRAIN_FRAMES - 1
-            starts = np.linspace(0, span, n_slices) + (span / max(n_slices - 1, 1)) / 2
-            for k, s in enumerate(np.minimum(starts, span).astype(int)):
-                train.append(SequenceJob(f"k{seq}_m{k:02d}", "kitti", None, 0, poses[s : s + TRAIN_FRAMES]))
+        kitti_slices("m", 0.5)  # halfway between the first slices
     for i, j in enumerate(train):
         j.seed = sequence_seed(7, i)
 

@@ -205,23 +205,26 @@ class CameraRotation:
         """(H, W) depth (m, along the optical axis) and validity of the second frame after the turn."""
         import cv2
 
-        h, w = depth.shape
         d = self._warp(depth.astype(np.float32), cv2.INTER_NEAREST, cv2.BORDER_CONSTANT, 0)
         v = self._warp(valid.astype(np.uint8), cv2.INTER_NEAREST, cv2.BORDER_CONSTANT, 0) > 0
-        # a point at depth z on the old ray K^-1 p_old has new depth z (R_d^T K^-1 p_old)_z
-        yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
-        p_old = np.stack([xx, yy, np.ones_like(xx)], -1) @ self.H.T
-        p_old /= p_old[..., 2:]
-        factor = (p_old @ np.linalg.inv(self.K).T @ self.R)[..., 2]
-        return (d * factor).astype(np.float32), v
+        # new pixel p' sees the old point z K^-1 p_old with p_old = H p' / w, w = (H p')_z; in the
+        # new camera it lies at (z / w) K^-1 p', so its new depth is z / w
+        w = _homogeneous_pixels(*depth.shape) @ self.H[2]
+        return (d / w).astype(np.float32), v
 
     def flow(self, flow: np.ndarray) -> np.ndarray:
         """Forward flow (H, W, 2) from the first frame to the turned second one: H^-1 (p + f) - p."""
-        h, w = flow.shape[:2]
-        yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
-        q = np.stack([xx + flow[..., 0], yy + flow[..., 1], np.ones_like(xx)], -1) @ self.H_inv.T
-        q = q[..., :2] / q[..., 2:]
-        return (q - np.stack([xx, yy], -1)).astype(np.float32)
+        p = _homogeneous_pixels(*flow.shape[:2])
+        target = p.copy()
+        target[..., :2] += flow
+        q = target @ self.H_inv.T
+        return (q[..., :2] / q[..., 2:] - p[..., :2]).astype(np.float32)
+
+
+def _homogeneous_pixels(h: int, w: int) -> np.ndarray:
+    """(h, w, 3) float64 pixel coordinates (x, y, 1)."""
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    return np.stack([xx, yy, np.ones_like(xx)], -1)
 
 
 def mirror_relative_pose(T: np.ndarray) -> np.ndarray:
