@@ -132,6 +132,10 @@ COMMON = {"optim": {"name": "adamw", "lr": 2e-3, "schedule": "cosine", "warmup_s
           "unc_start_step": 100}
 # The second camera turned by up to 1 deg of yaw and 0.3 deg of pitch in half the pairs (xvo.data.augment).
 ROTATE = {**COMMON["augment"], "rotate_prob": 0.5, "rotate_yaw_deg": 1.0, "rotate_pitch_deg": 0.3}
+# Flips only: every pair at the camera's own focal length (a crop is a zoom of up to 1 / 0.7).
+NO_CROP = {**COMMON["augment"], "crop_prob": 0.0}
+# Each frame of half the pairs at its own exposure: gain and gamma each within +-10 %.
+PHOTO = {**COMMON["augment"], "photo_prob": 0.5, "photo_gain": 0.1, "photo_gamma": 0.1}
 PRETRAINED = {"init_encoder": "builtin", "freeze": ["encoder.stage1"],
               "optim": {**COMMON["optim"], "encoder_lr_scale": 0.3}}
 ROWS = {
@@ -149,6 +153,11 @@ ROWS = {
     "xvo-b16": ("small", {**COMMON, **PRETRAINED, "batch_size": 16}),
     "cnn-rot": ("plain-cnn", {**COMMON, "augment": ROTATE}),
     "xvo-b16-rot": ("small", {**COMMON, **PRETRAINED, "batch_size": 16, "augment": ROTATE}),
+    "cnn-no-crop": ("plain-cnn", {**COMMON, "augment": NO_CROP}),
+    "xvo-no-crop": ("small", {**COMMON, **PRETRAINED, "augment": NO_CROP}),
+    "cnn-photo": ("plain-cnn", {**COMMON, "augment": PHOTO}),
+    "xvo-photo": ("small", {**COMMON, **PRETRAINED, "augment": PHOTO}),
+    "xvo-no-crop-photo": ("small", {**COMMON, **PRETRAINED, "augment": {**PHOTO, "crop_prob": 0.0}}),
     "xvo-vit": ("small", {**COMMON, **PRETRAINED, "model_overrides": ["transformer.kind=vit"]}),
     "small-paper": ("small-paper", {"optim": {"name": "adamw", "lr": 3e-4, "lr_decay": 1.0, "grad_clip": 5.0},
                                     "batch_size": 8, "augment": {"crop_prob": 0.7}}),

@@ -10,6 +10,7 @@ from xvo.data import (
     AugmentConfig,
     SequenceDataset,
     Window,
+    photometric,
     sample_window,
     warp_flow,
     warp_image,
@@ -314,3 +315,59 @@ def test_camera_rotation_mask_border_is_unknown(scene_root):
     it = ds._build(ds.seqs[0], 0, 1, Window(rotation=(3.0, 0.0)))
     m2 = it["mask"][1].numpy()
     assert (m2[:, -1] == 255).all() and (m2[:, 0] != 255).any()  # turned right: new pixels enter on the right
+
+
+# ---------------------------------------------------------------- photometric jitter
+
+
+def test_sample_window_photo_draws():
+    """photo_prob of the pairs get a (gain, gamma) per frame, independent between the frames and
+    within +-photo_gain / +-photo_gamma (log-uniform); the other draws are as without it."""
+    cfg = AugmentConfig(crop_prob=0.7, flip_prob=0.5, rotate_prob=0.4, photo_prob=0.6, photo_gain=0.2, photo_gamma=0.05)
+    plain = AugmentConfig(crop_prob=0.7, flip_prob=0.5, rotate_prob=0.4)
+    r1, r2 = np.random.default_rng(5), np.random.default_rng(5)
+    wins = [sample_window(r1, cfg) for _ in range(4000)]
+    base = [sample_window(r2, plain) for _ in range(4000)]
+    jittered = np.array([w.photo for w in wins if w.photo != Window().photo])  # (n, 2 frames, 2)
+    assert 0.57 < len(jittered) / len(wins) < 0.63
+    gain, gamma = jittered[..., 0], jittered[..., 1]
+    assert gain.min() >= 1 / 1.2 - 1e-12 and gain.max() <= 1.2 + 1e-12 and gain.max() > 1.19
+    assert gamma.min() >= 1 / 1.05 - 1e-12 and gamma.max() <= 1.05 + 1e-12
+    assert abs(np.log(gain).mean()) < 0.01  # centred on no change
+    assert abs(np.corrcoef(gain[:, 0], gain[:, 1])[0, 1]) < 0.06  # each frame its own exposure
+    assert all((w.top, w.height, w.flip, w.rotation) == (b.top, b.height, b.flip, b.rotation)
+               for w, b in zip(wins, base, strict=True))
+    assert all(b.photo == Window().photo for b in base)
+
+
+@pytest.mark.parametrize("kwargs", [dict(photo_prob=-0.1), dict(photo_gain=1.5), dict(photo_gamma=-0.2)])
+def test_bad_photo_config(kwargs):
+    with pytest.raises(ValueError, match="photo"):
+        AugmentConfig(**kwargs)
+
+
+@pytest.mark.parametrize("gain, gamma", [(1.0, 1.0), (1.1, 1.0), (0.9, 1.0), (1.0, 1.1), (1.05, 0.92)])
+@pytest.mark.parametrize("shape", [(5, 7, 3), (5, 7)])
+def test_photometric_is_the_exposure_curve(gain, gamma, shape):
+    img = np.random.default_rng(0).integers(0, 256, shape, dtype=np.uint8)
+    out = photometric(img, gain, gamma)
+    want = np.clip(255.0 * gain * (img / 255.0) ** gamma, 0, 255)
+    assert out.dtype == np.uint8 and out.shape == img.shape
+    assert np.abs(out.astype(float) - want).max() <= 0.5 + 1e-9
+    if (gain, gamma) == (1.0, 1.0):
+        assert out is img  # no copy when nothing changes
+
+
+def test_photometric_jitter_changes_pixels_only(tmp_path):
+    """Each frame gets its own exposure; pose, flow and every other label stay as they were."""
+    write_plane_scene(tmp_path)
+    ds = SequenceDataset(tmp_path, size=None, audio_len=0, labels=("flow",), uint8_images=True)
+    plain = ds._build(ds.seqs[0], 0, 1, Window())
+    photo = ((1.12, 0.95), (0.9, 1.04))
+    it = ds._build(ds.seqs[0], 0, 1, Window(photo=photo))
+    for key, (g, c) in zip(("img1", "img2"), photo, strict=True):
+        want = photometric(plain[key].permute(1, 2, 0).numpy().copy(), g, c)
+        assert np.array_equal(it[key].permute(1, 2, 0).numpy(), want)
+        assert not torch.equal(it[key], plain[key])
+    for key in ("T", "euler", "flow", "flow_mask"):
+        assert torch.equal(it[key], plain[key])

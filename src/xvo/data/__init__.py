@@ -11,7 +11,8 @@ from typing import Any
 
 _EXPORTS = {
     "DEFAULT_AUDIO_LEN": "audio", "AudioTrack": "audio", "fit_length": "audio",
-    "AugmentConfig": "augment", "CameraRotation": "augment", "Window": "augment", "sample_window": "augment",
+    "AugmentConfig": "augment", "CameraRotation": "augment", "Window": "augment", "photometric": "augment",
+    "sample_window": "augment",
     "warp_flow": "augment", "warp_image": "augment", "warp_nearest": "augment",
     "ConcatPairs": "dataset", "PairSampler": "dataset", "SequenceDataset": "dataset", "make_dataset": "dataset",
     "make_loader": "dataset",

@@ -69,6 +69,7 @@ from .augment import (
     Window,
     mirror_fisher,
     mirror_relative_pose,
+    photometric,
     sample_window,
     warp_flow,
     warp_image,
@@ -202,8 +203,8 @@ class SequenceDataset(Dataset):
         rot = CameraRotation(seq.K, win.rotation) if (win.rotates and seq.K is not None) else None
         if rot is not None:
             im2 = rot.image(im2)
-        out["img1"] = _image_tensor(warp_image(im1, win, size), self.uint8_images)
-        out["img2"] = _image_tensor(warp_image(im2, win, size), self.uint8_images)
+        for key, im, photo in (("img1", im1, win.photo[0]), ("img2", im2, win.photo[1])):
+            out[key] = _image_tensor(photometric(warp_image(im, win, size), *photo), self.uint8_images)
 
         T = np.eye(4)
         if info.poses is not None:
