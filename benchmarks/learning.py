@@ -136,6 +136,7 @@ ROTATE = {**COMMON["augment"], "rotate_prob": 0.5, "rotate_yaw_deg": 1.0, "rotat
 NO_CROP = {**COMMON["augment"], "crop_prob": 0.0}
 # Each frame of half the pairs at its own exposure: gain and gamma each within +-10 %.
 PHOTO = {**COMMON["augment"], "photo_prob": 0.5, "photo_gain": 0.1, "photo_gamma": 0.1}
+WEIGHT_DECAY = 0.05  # AdamW's decoupled decay, as vision transformers train (the recipe's: 1e-4)
 PRETRAINED = {"init_encoder": "builtin", "freeze": ["encoder.stage1"],
               "optim": {**COMMON["optim"], "encoder_lr_scale": 0.3}}
 ROWS = {
@@ -158,6 +159,11 @@ ROWS = {
     "cnn-photo": ("plain-cnn", {**COMMON, "augment": PHOTO}),
     "xvo-photo": ("small", {**COMMON, **PRETRAINED, "augment": PHOTO}),
     "xvo-no-crop-photo": ("small", {**COMMON, **PRETRAINED, "augment": {**PHOTO, "crop_prob": 0.0}}),
+    "xvo-no-crop-rot": ("small", {**COMMON, **PRETRAINED, "augment": {**ROTATE, "crop_prob": 0.0}}),
+    "xvo-no-crop-wd": ("small", {**COMMON, **PRETRAINED, "augment": NO_CROP,
+                                  "optim": {**PRETRAINED["optim"], "weight_decay": WEIGHT_DECAY}}),
+    "xvo-wd": ("small", {**COMMON, **PRETRAINED, "optim": {**PRETRAINED["optim"], "weight_decay": WEIGHT_DECAY}}),
+    "cnn-wd": ("plain-cnn", {**COMMON, "optim": {**COMMON["optim"], "weight_decay": WEIGHT_DECAY}}),
     "xvo-vit": ("small", {**COMMON, **PRETRAINED, "model_overrides": ["transformer.kind=vit"]}),
     "small-paper": ("small-paper", {"optim": {"name": "adamw", "lr": 3e-4, "lr_decay": 1.0, "grad_clip": 5.0},
                                     "batch_size": 8, "augment": {"crop_prob": 0.7}}),

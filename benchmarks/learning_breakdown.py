@@ -7,8 +7,13 @@ For each trained run (a folder of ``benchmarks/learning.py`` with ``model.safete
 held-out drive, the per-pair translation, step-length and yaw errors with the drive's true and
 predicted step length (mean +- std, the mean bias, and their correlation); then the translation
 error and bias of all held-out pairs binned by their true step length (stops, slow, cruising,
-fast); and the same over a fixed random sample of training drives (how much is generalisation).
-Written to ``<run>/breakdown.json`` and printed. Needs the benchmark's rendered data.
+fast); the same over a fixed random sample of training drives (how much is generalisation);
+and what the model reads into pairs that hold no motion (``--probe DRIVE:FRAME``, default a
+stop of the slow nuScenes drive and a cruising frame of three others): the predicted step
+length for the real pair (frame, frame + 1), for the frame twice, for the frame and a noisy copy
+(Gaussian sigma 2 grey levels), and for the frame and a 3 % brighter copy. A model that reads
+motion from the pixels predicts ~0 m for the last three. Written to ``<run>/breakdown.json``
+and printed. Needs the benchmark's rendered data.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+PROBES = ("h_n703:160", "h_k09:100", "h_n741:100", "h_n802:100")  # (drive:frame): a stop, and cruising
 BINS = ((0.0, 0.1), (0.1, 0.5), (0.5, 1.0), (1.0, 1.5), (1.5, 10.0))  # true step length (m)
 
 
@@ -47,7 +53,29 @@ def speed_bins(pred_rel: np.ndarray, gt_rel: np.ndarray) -> list[dict]:
     return out
 
 
-def breakdown(run: Path, data: Path, train_sample: int) -> dict:
+def still_pairs(model, root: Path, probes: list[str]) -> dict[str, dict[str, float]]:
+    """Predicted step length (m) of pairs that hold no motion, per ``drive:frame`` of ``root``."""
+    from xvo.infer import predict_frames, sequence_frames
+    from xvo.layout import read_image
+
+    rng = np.random.default_rng(0)
+    out = {}
+    for probe in probes:
+        drive, frame = probe.rsplit(":", 1)
+        files, _ = sequence_frames(root, drive)
+        k = int(frame)
+        if not 0 <= k < len(files) - 1:
+            raise SystemExit(f"error: --probe {probe}: drive {drive} has frames 0-{len(files) - 1}")
+        a, b = read_image(files[k]), read_image(files[k + 1])
+        noisy = np.clip(a + rng.normal(0.0, 2.0, a.shape), 0, 255).astype(np.uint8)
+        brighter = np.clip(a * 1.03, 0, 255).astype(np.uint8)
+        pairs = {"real pair": (a, b), "same frame": (a, a), "noisy copy": (a, noisy), "3 % brighter": (a, brighter)}
+        out[probe] = {name: float(np.linalg.norm(predict_frames(model, list(p), batch_size=1).relative[0, :3, 3]))
+                      for name, p in pairs.items()}
+    return out
+
+
+def breakdown(run: Path, data: Path, train_sample: int, probes: list[str] = list(PROBES)) -> dict:
     from xvo.geometry import relative_poses
     from xvo.infer import predict_sequence
     from xvo.layout import list_sequences, read_sequence
@@ -66,7 +94,8 @@ def breakdown(run: Path, data: Path, train_sample: int) -> dict:
         return per, np.concatenate(P), np.concatenate(G)
 
     held, P, G = predict(data / "held-out", list_sequences(data / "held-out"))
-    res = {"run": str(run), "held_out": held, "held_out_all": drive_figures(P, G), "held_out_bins": speed_bins(P, G)}
+    res = {"run": str(run), "held_out": held, "held_out_all": drive_figures(P, G), "held_out_bins": speed_bins(P, G),
+           "still_pairs": still_pairs(model, data / "held-out", probes)}
     names = list_sequences(data / "train")
     if train_sample:
         sample = sorted(np.random.default_rng(0).choice(names, min(train_sample, len(names)), replace=False).tolist())
@@ -91,11 +120,19 @@ def print_breakdown(res: dict) -> None:
                   f" bias {b['bias']:+.3f} m")
 
 
+def print_still_pairs(res: dict) -> None:
+    print("  predicted step (m) of pairs without motion:")
+    for probe, f in res.get("still_pairs", {}).items():
+        print(f"    {probe:12s} " + "  ".join(f"{name} {v:.2f}" for name, v in f.items()))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("runs", nargs="+", type=Path, help="run folders of benchmarks/learning.py")
     ap.add_argument("--data", type=Path, default=REPO / "out" / "bench-learning" / "data")
     ap.add_argument("--train-sample", type=int, default=12, help="training drives to predict (default 12; 0: none)")
+    ap.add_argument("--probe", nargs="+", default=list(PROBES), metavar="DRIVE:FRAME",
+                    help="held-out frames whose motion-free pairs are probed (default: %(default)s)")
     args = ap.parse_args(argv)
     if args.train_sample < 0:
         ap.error("--train-sample must be >= 0")
@@ -114,9 +151,10 @@ def main(argv: list[str] | None = None) -> int:
     from xvo.train.learning import write_json
 
     for run in args.runs:
-        res = breakdown(run, args.data, args.train_sample)
+        res = breakdown(run, args.data, args.train_sample, args.probe)
         write_json(run / "breakdown.json", res)
         print_breakdown(res)
+        print_still_pairs(res)
     return 0
 
 
