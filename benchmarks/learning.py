@@ -5,6 +5,7 @@
     .venv/bin/python benchmarks/learning.py --models xvo cnn   # which models (default both)
     .venv/bin/python benchmarks/learning.py --seeds 0 1 2      # training seeds (mean +- std)
     .venv/bin/python benchmarks/learning.py --drives 2 --tag=-x2   # twice the training drives
+    .venv/bin/python benchmarks/learning.py --add-mirror --models xvo --seeds 0   # + the mirror-averaged figures
 
 A fixed synthetic data recipe, rendered once into ``out/bench-learning/data`` (reused on
 later runs): the ``kitti`` preset (KITTI's camera) driving along 40-frame slices of REAL
@@ -19,7 +20,8 @@ Each model trains for the same wall-clock budget on the same pairs (``xvo.train`
 model's config), then predicts every held-out sequence. Reported per model and per test set:
 per-pair translation error (m), relative step-length error, yaw error (deg), and t_rel / r_rel /
 ATE with no alignment (metric scale), next to the constant-motion baseline (the training mean
-step). Learning curves (validation error against training time) go to ``learning.png``;
+step), and the same figures with each pair's prediction averaged with its mirrored pair's
+(``xvo run --mirror``). Learning curves (validation error against training time) go to ``learning.png``;
 everything to ``results.json``. Needs ../shared/data (the trajectories and the real frames).
 """
 
@@ -197,8 +199,9 @@ def kitti07_frames() -> tuple[list[np.ndarray], np.ndarray]:
     return frames, gt
 
 
-def evaluate_model(model, sets: dict[str, tuple[Path, list[str]]], train_rel: np.ndarray) -> dict:
-    """Per test set: pair errors of the model and of the constant baseline, t_rel / r_rel / ATE."""
+def evaluate_model(model, sets: dict[str, tuple[Path, list[str]]], train_rel: np.ndarray, mirror: bool = False) -> dict:
+    """Per test set: pair errors of the model and of the constant baseline, t_rel / r_rel / ATE
+    (``mirror``: each pair's prediction averaged with its mirrored pair's, ``xvo run --mirror``)."""
     from xvo.eval import evaluate
     from xvo.geometry import integrate_relative, relative_poses
     from xvo.infer import predict_frames, predict_sequence
@@ -206,11 +209,11 @@ def evaluate_model(model, sets: dict[str, tuple[Path, list[str]]], train_rel: np
     from xvo.train.learning import constant_prediction, pair_errors
 
     out = {}
-    tests = {tag: [(read_sequence(r, n).poses, lambda r=r, n=n: predict_sequence(model, r, n).poses) for n in names]
-             for tag, (r, names) in sets.items()}
+    tests = {tag: [(read_sequence(r, n).poses, lambda r=r, n=n: predict_sequence(model, r, n, mirror=mirror).poses)
+                   for n in names] for tag, (r, names) in sets.items()}
     if (SHARED / "real" / "kitti07").is_dir():
         frames, gt = kitti07_frames()
-        tests["real-kitti07"] = [(gt, lambda f=frames: predict_frames(model, f).poses)]
+        tests["real-kitti07"] = [(gt, lambda f=frames: predict_frames(model, f, mirror=mirror).poses)]
     for tag, items in tests.items():
         gts, preds = {}, {}
         for k, (gt, predict) in enumerate(items):
@@ -304,6 +307,10 @@ def markdown(results: dict) -> str:
                 recs = [r["eval"][tag][who] for r in (runs if who == "model" else runs[:1])]  # one baseline
                 name, n = (row, str(len(runs))) if who == "model" else ("constant motion", "-")
                 lines.append(f"| {name} | {n} | {tag} | " + " | ".join(cell(recs, *k) for k in keys) + " |")
+            mirrored = [r["eval_mirror"][tag]["model"] for r in runs if "eval_mirror" in r]
+            if mirrored:  # the same runs, each pair averaged with its mirror (xvo run --mirror)
+                lines.append(f"| {row} + mirror | {len(mirrored)} | {tag} | "
+                             + " | ".join(cell(mirrored, *k) for k in keys) + " |")
         first = False
     return "\n".join(lines)
 
@@ -322,17 +329,18 @@ def run_row(row: str, seed: int, args, root: Path, names: list[str], sets: dict,
     summary = json.loads((run / "summary.json").read_text())
     model = XVO.from_pretrained(model_path).eval()
     ev = evaluate_model(model, sets, train_rel)
+    ev_mirror = evaluate_model(model, sets, train_rel, mirror=True)
     rec = {"preset": ROWS[row][0], "settings": ROWS[row][1], "seed": seed, "steps": summary["steps"],
            "trained_s": summary["trained_s"], "threads": torch.get_num_threads(),
            "pairs_seen": summary["steps"] * ROWS[row][1].get("batch_size", 6),
            "collapsed": summary["collapsed"], "health": summary["health"]["last"],
-           "parameters": sum(p.numel() for p in model.parameters()), "eval": ev,
+           "parameters": sum(p.numel() for p in model.parameters()), "eval": ev, "eval_mirror": ev_mirror,
            "curve": curve(run, sets, train_rel)}
     write_json(out / "rows" / f"{run_name(row, args.tag, seed)}.json", rec)
     print(f"[{row} seed {seed}] done in {time.perf_counter() - t:.0f} s", flush=True)
-    for tag, e in ev.items():
+    for tag, e in [*ev.items(), *((f"{t}+mirror", e) for t, e in ev_mirror.items())]:
         m, c = e["model"], e["constant"]
-        print(f"  {tag:13s} trans {m['trans_err']:.3f} m (const {c['trans_err']:.3f}), "
+        print(f"  {tag:20s} trans {m['trans_err']:.3f} m (const {c['trans_err']:.3f}), "
               f"step {100 * m['step_err']:.1f} % ({100 * c['step_err']:.1f}), yaw {m['yaw_err']:.3f} deg "
               f"({c['yaw_err']:.3f}), t_rel {m['t_rel']}", flush=True)
     return rec
@@ -353,6 +361,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="training drives: 1 the fixed recipe (289 slices), 2 twice as many (give it its own --tag)")
     ap.add_argument("--render-only", action="store_true")
     ap.add_argument("--report-only", action="store_true", help="only collect rows/*.json into the report")
+    ap.add_argument("--add-mirror", action="store_true",
+                    help="add the mirror-averaged evaluation to the trained runs of --models / --seeds that lack it")
     ap.add_argument("--no-report", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if not (SHARED / "trajectories").is_dir():
@@ -371,7 +381,19 @@ def main(argv: list[str] | None = None) -> int:
     if args.render_only:
         return 0
     train_rel = np.concatenate([relative_poses(read_sequence(root, n).poses) for n in names])
-    if not args.report_only:
+    if args.add_mirror:
+        from xvo.model import XVO
+
+        for row in args.models:
+            for seed in args.seeds:
+                f = out / "rows" / f"{run_name(row, args.tag, seed)}.json"
+                rec = json.loads(f.read_text()) if f.is_file() else None
+                if rec is not None and "eval_mirror" not in rec:
+                    model = XVO.from_pretrained(out / "runs" / run_name(row, args.tag, seed) / "model.safetensors")
+                    rec["eval_mirror"] = evaluate_model(model.eval(), sets, train_rel, mirror=True)
+                    write_json(f, rec)
+                    print(f"[{row} seed {seed}] mirror-averaged evaluation added", flush=True)
+    elif not args.report_only:
         runs = [(row, seed) for seed in args.seeds for row in args.models]
         if args.jobs > 1 and len(runs) > 1:
             # One process per run, one torch thread each, the runs side by side on the cores.

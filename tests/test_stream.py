@@ -136,6 +136,70 @@ def test_pair_stream_carries_the_previous_frame(checkpoint):
     assert stream.push(frames[:1]) is None and not PairStream(net).has_previous
 
 
+def _pose6(pred) -> np.ndarray:
+    return np.concatenate([pred.translation, pred.euler], 1)
+
+
+@pytest.mark.parametrize("name", ["small", "plain-cnn"])  # frame-feature reuse, and whole pairs
+def test_mirror_stream_averages_the_pair_and_its_mirror(name):
+    torch.manual_seed(1)
+    net = XVO(model_config(name, overrides=["input_size=[48,80]"])).eval()
+    frames = np.stack(_frames(7, seed=3))
+    mirrored = np.ascontiguousarray(frames[:, :, ::-1])
+    stream = PairStream(net, mirror=True)
+    got = [stream.push(frames[:3]), stream.push(frames[3:])]  # the carried frame of both streams
+    pose6 = np.concatenate([_pose6(g) for g in got])
+    fisher = np.concatenate([g.fisher for g in got])
+    plain, flip = net.predict_pairs(frames[:-1], frames[1:]), net.predict_pairs(mirrored[:-1], mirrored[1:])
+    signs = np.array([-1, 1, 1, 1, -1, -1])
+    np.testing.assert_allclose(pose6, 0.5 * (_pose6(plain) + signs * _pose6(flip)), atol=2e-5)
+    F = np.diag([-1.0, 1.0, 1.0])
+    np.testing.assert_allclose(fisher, 0.5 * (plain.fisher + F @ flip.fisher @ F), rtol=1e-4, atol=1e-4)
+    # an untrained network is not mirror-symmetric: the average differs from either view
+    assert np.abs(_pose6(plain) - signs * _pose6(flip)).max() > 1e-3
+    # ... and the averaged prediction is: mirrored frames give exactly the mirrored motion
+    back = PairStream(net, mirror=True).push(mirrored)
+    np.testing.assert_allclose(_pose6(back) * signs, pose6, atol=2e-5)
+    np.testing.assert_allclose(F @ back.fisher @ F, fisher, rtol=1e-4, atol=1e-4)
+    # entropy and spread are those of the averaged parameter
+    from xvo import fisher as mf
+    np.testing.assert_allclose(np.concatenate([g.entropy for g in got]), mf.entropy(torch.from_numpy(fisher)).numpy(),
+                               atol=1e-6)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("n", [1, 5])
+def test_mirror_average_of_a_mirror_symmetric_prediction_is_itself(dtype, n):
+    from xvo.model import mirror_average
+    from xvo.model.xvo import MIRROR_SIGNS
+
+    rng = np.random.default_rng(n)
+    pose6 = rng.normal(size=(n, 6)).astype(dtype)
+    A = (rng.normal(size=(n, 3, 3)) * 3).astype(dtype)
+    F = np.diag([-1.0, 1.0, 1.0]).astype(dtype)
+    out = mirror_average({"pose6": pose6, "fisher": A}, {"pose6": pose6 * MIRROR_SIGNS, "fisher": F @ A @ F})
+    np.testing.assert_allclose(out["pose6"], pose6, rtol=1e-6)
+    np.testing.assert_allclose(out["fisher"], A, rtol=1e-6)
+    assert out["entropy"].shape == (n,) and out["spread"].shape == (n, 3)
+    with pytest.raises(ValueError, match="mirrored"):
+        mirror_average({"pose6": pose6, "fisher": A}, {"pose6": pose6[:0], "fisher": A[:0]})
+
+
+def test_run_mirror_equals_live_odometry_mirror(checkpoint, tmp_path):
+    frames = _frames(6, seed=4)
+    folder = tmp_path / "frames"
+    for k, f in enumerate(frames):
+        write_image(folder / f"{k:04d}.png", f)
+    for flag, out in (([], "plain"), (["--mirror"], "mirror")):
+        assert main(["run", str(folder), "--model", str(checkpoint), "--out", str(tmp_path / out), "--no-plot",
+                     "--batch", "2", "--quiet", *flag]) == 0
+    plain, mirror = read_kitti(tmp_path / "plain" / "frames.txt"), read_kitti(tmp_path / "mirror" / "frames.txt")
+    assert np.abs(plain[:, :3, 3] - mirror[:, :3, 3]).max() > 1e-4  # --mirror changes the prediction
+    odo = Odometry(XVO.from_pretrained(checkpoint), mirror=True)
+    live = np.stack([odo.push(read_image(folder / f"{k:04d}.png")).pose for k in range(6)])
+    np.testing.assert_allclose(live, mirror, atol=1e-5)
+
+
 def test_prefetch_keeps_order_and_raises_the_producers_error():
     assert list(prefetch(iter(range(50)), depth=3)) == list(range(50))
 

@@ -60,12 +60,13 @@ class TrajectoryPrediction:
 
 def predict_frames(model: XVO, frames: Iterable[np.ndarray], batch_size: int = 8, progress: bool = False,
                    total: int | None = None, times: np.ndarray | None = None,
-                   precision: str = "auto") -> TrajectoryPrediction:
+                   precision: str = "auto", mirror: bool = False) -> TrajectoryPrediction:
     """Predict the trajectory of a stream of uint8 (H, W, 3) RGB frames of one size.
 
     Frames go through the network ``batch_size`` at a time (each frame's stage-1 features are
     computed once and shared by its two pairs: :class:`xvo.stream.PairStream`); ``precision``
-    as :func:`xvo.stream.resolve_precision`."""
+    as :func:`xvo.stream.resolve_precision`; ``mirror``: average each pair's prediction with
+    that of the pair mirrored left-right (twice the cost; :class:`xvo.stream.PairStream`)."""
     from tqdm import tqdm
 
     from .stream import PairStream
@@ -73,7 +74,7 @@ def predict_frames(model: XVO, frames: Iterable[np.ndarray], batch_size: int = 8
     if batch_size < 1:  # 0 would never flush: the whole video would become one batch
         raise InputError(f"batch size must be at least 1, got {batch_size}")
 
-    stream = PairStream(model, precision)
+    stream = PairStream(model, precision, mirror=mirror)
     rel, fisher, entropy, spread = [], [], [], []
     batch: list[np.ndarray] = []
     bar = tqdm(total=None if total is None else max(total - 1, 0), unit="pair", disable=not progress,
@@ -110,7 +111,8 @@ def predict_frames(model: XVO, frames: Iterable[np.ndarray], batch_size: int = 8
 
 
 def predict_live(model: XVO, frames: Iterable[np.ndarray], times: np.ndarray | None = None, progress: bool = False,
-                 total: int | None = None, precision: str = "auto") -> tuple[TrajectoryPrediction, dict[str, float]]:
+                 total: int | None = None, precision: str = "auto",
+                 mirror: bool = False) -> tuple[TrajectoryPrediction, dict[str, float]]:
     """:func:`predict_frames` through :class:`xvo.stream.Odometry`, one frame at a time as a live
     camera would feed it; returns the prediction and the per-pair latency statistics (``pairs``,
     ``mean_s``, ``max_s``, ``last_s``). The poses are the odometry's running products."""
@@ -118,7 +120,7 @@ def predict_live(model: XVO, frames: Iterable[np.ndarray], times: np.ndarray | N
 
     from .stream import Odometry
 
-    odo = Odometry(model, precision)
+    odo = Odometry(model, precision, mirror=mirror)
     poses, rel, fisher, entropy, spread = [], [], [], [], []
     with odo, tqdm(total=None if total is None else max(total - 1, 0), unit="pair", disable=not progress,
               desc="predict") as bar:
@@ -238,10 +240,12 @@ def sequence_frames(root: str | Path, seq: str) -> tuple[list[Path], np.ndarray]
     return [info.frame_path(i) for i in range(info.num_frames)], info.times
 
 
-def predict_sequence(model: XVO, root: str | Path, seq: str, batch_size: int = 8, progress: bool = False) -> TrajectoryPrediction:
-    """Predict sequence ``seq`` of a dataset in the common layout."""
+def predict_sequence(model: XVO, root: str | Path, seq: str, batch_size: int = 8, progress: bool = False,
+                     mirror: bool = False) -> TrajectoryPrediction:
+    """Predict sequence ``seq`` of a dataset in the common layout (``mirror`` as :func:`predict_frames`)."""
     files, times = sequence_frames(root, seq)
-    return predict_frames(model, read_frames(files), batch_size, progress, total=len(files), times=times)
+    return predict_frames(model, read_frames(files), batch_size, progress, total=len(files), times=times,
+                          mirror=mirror)
 
 
 def write_prediction(pred: TrajectoryPrediction, out_dir: str | Path, name: str = "trajectory",

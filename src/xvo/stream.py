@@ -50,12 +50,18 @@ class PairStream:
     frames[1]), ... (K - 1 pairs on the first push), computing the K frames' stage-1 pyramids
     in one batch and reusing the previous frame's. Models without the flow encoder (the
     plain-CNN peer) run on whole pairs instead. Outputs equal ``model.predict_pairs`` on the
-    same pairs (to float32 rounding: batching changes the order of sums). On the CPU, at
+    same pairs (to float32 rounding: batching changes the order of sums).
+
+    ``mirror=True`` also predicts every pair mirrored left-right and averages the two
+    predictions (:func:`xvo.model.mirror_average`): a test-time augmentation for models trained
+    with mirrored flips, at twice the cost, that cancels the part of the error that is not
+    mirror-symmetric (measured: 3-8 % lower translation error, about 15 % lower yaw error;
+    docs/benchmarks.md). On the CPU, at
     large inputs, the activations and the convolution weights are channels-last
     (:mod:`xvo.model.runtime`: measured ~25 % faster, the same outputs); the weights stay so
     from the first push until :meth:`close` (or the end of a ``with`` block)."""
 
-    def __init__(self, model: XVO, precision: str = "auto"):
+    def __init__(self, model: XVO, precision: str = "auto", mirror: bool = False):
         from .model.runtime import resolve_precision, use_channels_last
 
         p = next(model.parameters())
@@ -64,6 +70,7 @@ class PairStream:
         self.device = p.device
         self.precision = resolve_precision(precision, p.device)
         self.reuse = model.reuses_frame_features
+        self.mirror = bool(mirror)
         self._layout: contextlib.ExitStack | None = None
         self.reset()
 
@@ -82,21 +89,19 @@ class PairStream:
 
     def reset(self) -> None:
         """Forget the previous frame: the next push starts a new sequence."""
-        self._prev_image: torch.Tensor | None = None
-        self._prev_pyramid: list[torch.Tensor] | None = None
+        # the last frame (and its pyramid) of the plain stream and, with ``mirror``, of the mirrored one
+        self._carry: dict[str, tuple[torch.Tensor, list[torch.Tensor] | None]] = {}
         self._shape: tuple[int, ...] | None = None
 
     @property
     def has_previous(self) -> bool:
-        return self._prev_image is not None
+        return bool(self._carry)
 
     def push(self, frames: Any) -> PairPrediction | None:
         """uint8 frames (K, H, W, 3) or one (H, W, 3) -> a :class:`~xvo.model.PairPrediction` of the
         pairs they end, or ``None`` when there is none yet (the first frame of a sequence)."""
-        import torch
-
         from .model.runtime import channels_last_weights, inference_context, to_channels_last
-        from .model.xvo import _as_frames, pair_prediction
+        from .model.xvo import _as_frames, mirror_average, pair_prediction
 
         try:
             a = _as_frames(frames)
@@ -118,26 +123,38 @@ class PairStream:
                 self._layout = contextlib.ExitStack()
                 self._layout.enter_context(channels_last_weights(model))
             with inference_context(self.device, self.precision):
-                if self.reuse:
-                    pyr = model.frame_pyramid(x)
-                    if self._prev_image is not None:
-                        x = torch.cat((self._prev_image, x))
-                        pyr = [torch.cat((q, p)) for q, p in zip(self._prev_pyramid, pyr, strict=True)]
-                    out = None
-                    if len(x) >= 2:
-                        out = model.forward_pyramids(x[:-1], x[1:], [p[:-1] for p in pyr], [p[1:] for p in pyr],
-                                                     aux=False)
-                    # copies, not views: a view would keep the whole batch's storage alive
-                    self._prev_pyramid = [p[-1:].clone() for p in pyr]
-                else:
-                    if self._prev_image is not None:
-                        x = torch.cat((self._prev_image, x))
-                    out = model(torch.cat((x[:-1], x[1:]), 1), aux=False) if len(x) >= 2 else None
-                self._prev_image = x[-1:].clone()
-                arrays = None if out is None else model.pair_arrays(out)
+                arrays = self._pairs(x, "plain")
+                if self.mirror:
+                    xm = x.flip(-1)
+                    mirrored = self._pairs(to_channels_last(xm) if self.channels_last else xm, "mirrored")
+                    arrays = None if arrays is None else mirror_average(arrays, mirrored)
         finally:
             model.train(was_training)
         return None if arrays is None else pair_prediction(arrays, model.config)
+
+    def _pairs(self, x: torch.Tensor, key: str) -> dict[str, np.ndarray] | None:
+        """The pairs that the (K, 3, h, w) frames ``x`` end, after the carried last frame of stream
+        ``key``, as :meth:`XVO.pair_arrays`; None when there is no pair yet."""
+        import torch
+
+        model = self.model
+        prev = self._carry.get(key)
+        if self.reuse:
+            pyr = model.frame_pyramid(x)
+            if prev is not None:
+                x = torch.cat((prev[0], x))
+                pyr = [torch.cat((q, p)) for q, p in zip(prev[1], pyr, strict=True)]
+            out = None
+            if len(x) >= 2:
+                out = model.forward_pyramids(x[:-1], x[1:], [p[:-1] for p in pyr], [p[1:] for p in pyr], aux=False)
+            # copies, not views: a view would keep the whole batch's storage alive
+            self._carry[key] = (x[-1:].clone(), [p[-1:].clone() for p in pyr])
+        else:
+            if prev is not None:
+                x = torch.cat((prev[0], x))
+            out = model(torch.cat((x[:-1], x[1:]), 1), aux=False) if len(x) >= 2 else None
+            self._carry[key] = (x[-1:].clone(), None)
+        return None if out is None else model.pair_arrays(out)
 
 
 @dataclass
@@ -177,8 +194,8 @@ class Odometry:
     ``latency`` holds the running statistics of :attr:`OdometryStep.latency_s` (count, mean,
     max, last) over the pairs, for reporting."""
 
-    def __init__(self, model: XVO, precision: str = "auto"):
-        self._stream = PairStream(model, precision)
+    def __init__(self, model: XVO, precision: str = "auto", mirror: bool = False):
+        self._stream = PairStream(model, precision, mirror=mirror)
         self.reset()
 
     @property

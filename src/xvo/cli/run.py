@@ -50,6 +50,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--precision", choices=("auto", "float32", "bf16"), default="auto",
                    help="auto (default: float32, the accurate path), or bf16 autocast (about 2x faster on a CPU, "
                    "poses within ~1e-2 m / 0.1 deg: docs/inference.md)")
+    p.add_argument("--mirror", action="store_true",
+                   help="also predict every pair mirrored left-right and average the two (twice the cost; "
+                   "about 5 %% lower translation and 15 %% lower yaw error for models trained with flips)")
     p.add_argument("--device", default="auto", help="auto (default: a GPU when there is one), cpu, cuda or cuda:N")
     p.add_argument("--no-plot", action="store_true", help="do not draw NAME.png (nor the evaluation figures)")
     p.add_argument("--plot-format", choices=("png", "pdf", "svg"), default="png",
@@ -170,10 +173,10 @@ def _predict_checked(model, args: argparse.Namespace, name: str, frames, n: int,
     try:
         if live:
             pred, latency = predict_live(model, frames, times, progress=not args.quiet, total=n,
-                                         precision=args.precision)
+                                         precision=args.precision, mirror=args.mirror)
         else:
             pred = predict_frames(model, frames, batch_size=args.batch, progress=not args.quiet, total=n, times=times,
-                                  precision=args.precision)
+                                  precision=args.precision, mirror=args.mirror)
     except (np.linalg.LinAlgError, torch_linalg_error()) as e:
         raise InputError(f"the model gives non-finite outputs on {name} ({type(e).__name__}); "
                          "check the checkpoint's weights", args.model) from None

@@ -1,9 +1,9 @@
 """The XVO network (``XVO``), its configuration (``model_config``) and losses (``xvo_loss``)."""
 
 from .config import AUX_TASKS, LossConfig, ModelConfig, model_config
-from .xvo import XVO, PairPrediction, XVOOutput
+from .xvo import XVO, PairPrediction, XVOOutput, mirror_average
 
-__all__ = ["AUX_TASKS", "LossConfig", "ModelConfig", "PairPrediction", "XVO", "XVOOutput", "model_config"]
+__all__ = ["AUX_TASKS", "LossConfig", "ModelConfig", "PairPrediction", "XVO", "XVOOutput", "mirror_average", "model_config"]
 
 
 def __getattr__(name: str):

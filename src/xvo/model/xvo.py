@@ -280,6 +280,38 @@ class XVO(nn.Module):
         return counts
 
 
+MIRROR_SIGNS = np.array([-1.0, 1.0, 1.0, 1.0, -1.0, -1.0])
+"""Signs that map a ``pose6`` (tx, ty, tz, ex, ey, ez) seen in mirrored images back: F R F, F t
+with F = diag(-1, 1, 1) negates tx, the yaw ey and the roll ez (exact for R = Rz Ry Rx)."""
+
+
+def mirror_average(arrays: dict[str, np.ndarray], mirrored: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Average :meth:`XVO.pair_arrays` of N pairs with those of the same pairs mirrored left-right.
+
+    The mirrored prediction is mapped back (``pose6`` times :data:`MIRROR_SIGNS`, A -> F A F)
+    and the two are averaged: ``pose6`` and the matrix-Fisher parameter A (the mean of the two
+    parameters, not their product, which would count one pair as two independent views and
+    double the confidence); entropy and spread are those of the mean A. Auxiliary outputs are
+    not averaged (dense maps would need mirroring back).
+
+    >>> import numpy as np
+    >>> A = np.diag([5.0, 4.0, 3.0])[None]
+    >>> a = {"pose6": np.array([[0.2, 0.0, 1.0, 0.0, 1.0, 0.1]]), "fisher": A}
+    >>> m = {"pose6": np.array([[-0.2, 0.0, 1.2, 0.0, -1.0, -0.1]]), "fisher": A}
+    >>> mirror_average(a, m)["pose6"].round(3).tolist()
+    [[0.2, 0.0, 1.1, 0.0, 1.0, 0.1]]
+    """
+    from .. import fisher as mf
+    from ..geometry import MIRROR
+
+    if arrays["pose6"].shape != mirrored["pose6"].shape:
+        raise ValueError(f"mirror_average: {arrays['pose6'].shape} pairs vs {mirrored['pose6'].shape} mirrored")
+    A = 0.5 * (arrays["fisher"] + MIRROR @ mirrored["fisher"] @ MIRROR)
+    At = torch.from_numpy(A)
+    return {"pose6": 0.5 * (arrays["pose6"] + mirrored["pose6"] * MIRROR_SIGNS), "fisher": A,
+            "entropy": mf.entropy(At).numpy(), "spread": mf.axis_spread(At, degrees=True).numpy()}
+
+
 def pair_prediction(arrays: dict[str, np.ndarray], config: ModelConfig) -> PairPrediction:
     """:meth:`XVO.pair_arrays` output (batch N) -> a :class:`PairPrediction` of N pairs of a model
     of ``config``: the one place where raw outputs become poses (pairs and streams alike)."""
