@@ -164,6 +164,8 @@ ROWS = {
     "xvo-no-crop-rot": ("small", {**COMMON, **PRETRAINED, "augment": {**ROTATE, "crop_prob": 0.0}}),
     "xvo-no-crop-wd": ("small", {**COMMON, **PRETRAINED, "augment": NO_CROP,
                                   "optim": {**PRETRAINED["optim"], "weight_decay": WEIGHT_DECAY}}),
+    "xvo-no-crop-wd2": ("small", {**COMMON, **PRETRAINED, "augment": NO_CROP,
+                                   "optim": {**PRETRAINED["optim"], "weight_decay": 4 * WEIGHT_DECAY}}),
     "xvo-wd": ("small", {**COMMON, **PRETRAINED, "optim": {**PRETRAINED["optim"], "weight_decay": WEIGHT_DECAY}}),
     "cnn-wd": ("plain-cnn", {**COMMON, "optim": {**COMMON["optim"], "weight_decay": WEIGHT_DECAY}}),
     "xvo-vit": ("small", {**COMMON, **PRETRAINED, "model_overrides": ["transformer.kind=vit"]}),
