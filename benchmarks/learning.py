@@ -5,7 +5,7 @@
     .venv/bin/python benchmarks/learning.py --models xvo cnn   # which models (default both)
     .venv/bin/python benchmarks/learning.py --seeds 0 1 2      # training seeds (mean +- std)
     .venv/bin/python benchmarks/learning.py --drives 2 --tag=-x2   # twice the training drives
-    .venv/bin/python benchmarks/learning.py --add-mirror --models xvo --seeds 0   # + the mirror-averaged figures
+    .venv/bin/python benchmarks/learning.py --add-missing --models xvo --seeds 0  # evaluate old runs on new sets
 
 A fixed synthetic data recipe, rendered once into ``out/bench-learning/data`` (reused on
 later runs): the ``kitti`` preset (KITTI's camera) driving along 40-frame slices of REAL
@@ -14,7 +14,9 @@ accelerations and turns), and held-out sequences of at least 200 frames along tr
 no training slice comes from (KITTI 09 and 10, other nuScenes scenes and Argoverse 2 logs).
 The same held-out drives are rendered again with a narrower (focal x 1.4) and a wider
 (focal x 0.7) lens: the intrinsics gap. The real gap is ../shared/data/real/kitti07
-(160 real KITTI frames with ground truth).
+(160 real KITTI frames with ground truth). A validation set of five more drives of the same
+kind (other frames of KITTI 09 and 10, three other nuScenes scenes) is where settings are
+compared, so that the held-out figures stay a test.
 
 Each model trains for the same wall-clock budget on the same pairs (``xvo.train`` with the
 model's config), then predicts every held-out sequence. Reported per model and per test set:
@@ -107,6 +109,15 @@ def recipe(drives: int = 1) -> tuple[list, list, dict[str, list]]:
     sets = {"held-out": held}
     for tag, fs in (("narrow-fov", 1.4), ("wide-fov", 0.7)):
         sets[tag] = [SequenceJob(j.name, j.preset, j.frames, j.seed, j.trajectory, fs) for j in held]
+    # Validation: drives like the held-out ones (two KITTI, three nuScenes) that neither the training
+    # slices nor the held-out drives touch: other frames of KITTI 09 / 10, every 50th nuScenes scene
+    # after the training range. Rows are compared here; the held-out figures are the test.
+    val = [SequenceJob("v_k09", "kitti", None, 0, k09[1200 : 1200 + HELD_FRAMES]),
+           SequenceJob("v_k10", "kitti", None, 0, k10[700 : 700 + HELD_FRAMES])]
+    val += [SequenceJob(f"v_n{nus[p].stem}", "kitti", None, 0, _traj(nus[p])[:HELD_FRAMES]) for p in (710, 760, 810)]
+    for i, j in enumerate(val):
+        j.seed = sequence_seed(55, i)
+    sets["validation"] = val
     return train, held, sets
 
 
@@ -201,9 +212,11 @@ def kitti07_frames() -> tuple[list[np.ndarray], np.ndarray]:
     return frames, gt
 
 
-def evaluate_model(model, sets: dict[str, tuple[Path, list[str]]], train_rel: np.ndarray, mirror: bool = False) -> dict:
+def evaluate_model(model, sets: dict[str, tuple[Path, list[str]]], train_rel: np.ndarray, mirror: bool = False,
+                   only: set[str] | None = None) -> dict:
     """Per test set: pair errors of the model and of the constant baseline, t_rel / r_rel / ATE
-    (``mirror``: each pair's prediction averaged with its mirrored pair's, ``xvo run --mirror``)."""
+    (``mirror``: each pair's prediction averaged with its mirrored pair's, ``xvo run --mirror``;
+    ``only``: these test sets, ``real-kitti07`` among them, instead of all)."""
     from xvo.eval import evaluate
     from xvo.geometry import integrate_relative, relative_poses
     from xvo.infer import predict_frames, predict_sequence
@@ -212,8 +225,8 @@ def evaluate_model(model, sets: dict[str, tuple[Path, list[str]]], train_rel: np
 
     out = {}
     tests = {tag: [(read_sequence(r, n).poses, lambda r=r, n=n: predict_sequence(model, r, n, mirror=mirror).poses)
-                   for n in names] for tag, (r, names) in sets.items()}
-    if (SHARED / "real" / "kitti07").is_dir():
+                   for n in names] for tag, (r, names) in sets.items() if only is None or tag in only}
+    if (SHARED / "real" / "kitti07").is_dir() and (only is None or "real-kitti07" in only):
         frames, gt = kitti07_frames()
         tests["real-kitti07"] = [(gt, lambda f=frames: predict_frames(model, f, mirror=mirror).poses)]
     for tag, items in tests.items():
@@ -302,18 +315,19 @@ def markdown(results: dict) -> str:
             return "-"
         return f"{np.mean(vals):.{nd}f}" + (f" +- {np.std(vals):.{nd}f}" if len(vals) > 1 else "")
 
-    first = True
+    with_baseline: set[str] = set()  # the constant baseline once per test set, under its first row
     for row, runs in results["seeds"].items():
-        for tag in runs[0]["eval"]:
-            for who in (["model"] + (["constant"] if first else [])):
-                recs = [r["eval"][tag][who] for r in (runs if who == "model" else runs[:1])]  # one baseline
-                name, n = (row, str(len(runs))) if who == "model" else ("constant motion", "-")
+        for tag in dict.fromkeys(t for r in runs for t in r["eval"]):  # every test set, in order
+            have = [r for r in runs if tag in r["eval"]]  # rows from before a set was added lack it
+            for who in (["model"] + (["constant"] if tag not in with_baseline else [])):
+                recs = [r["eval"][tag][who] for r in (have if who == "model" else have[:1])]  # one baseline
+                name, n = (row, str(len(have))) if who == "model" else ("constant motion", "-")
                 lines.append(f"| {name} | {n} | {tag} | " + " | ".join(cell(recs, *k) for k in keys) + " |")
-            mirrored = [r["eval_mirror"][tag]["model"] for r in runs if "eval_mirror" in r]
+            mirrored = [r["eval_mirror"][tag]["model"] for r in runs if tag in r.get("eval_mirror", {})]
             if mirrored:  # the same runs, each pair averaged with its mirror (xvo run --mirror)
                 lines.append(f"| {row} + mirror | {len(mirrored)} | {tag} | "
                              + " | ".join(cell(mirrored, *k) for k in keys) + " |")
-        first = False
+            with_baseline.add(tag)
     return "\n".join(lines)
 
 
@@ -363,8 +377,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="training drives: 1 the fixed recipe (289 slices), 2 twice as many (give it its own --tag)")
     ap.add_argument("--render-only", action="store_true")
     ap.add_argument("--report-only", action="store_true", help="only collect rows/*.json into the report")
-    ap.add_argument("--add-mirror", action="store_true",
-                    help="add the mirror-averaged evaluation to the trained runs of --models / --seeds that lack it")
+    ap.add_argument("--add-missing", "--add-mirror", dest="add_missing", action="store_true",
+                    help="evaluate the trained runs of --models / --seeds on what their rows lack: a test set added "
+                         "since (validation), the mirror-averaged evaluation")
     ap.add_argument("--no-report", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if not (SHARED / "trajectories").is_dir():
@@ -383,18 +398,25 @@ def main(argv: list[str] | None = None) -> int:
     if args.render_only:
         return 0
     train_rel = np.concatenate([relative_poses(read_sequence(root, n).poses) for n in names])
-    if args.add_mirror:
+    if args.add_missing:
         from xvo.model import XVO
 
+        every = {*sets, "real-kitti07"}
         for row in args.models:
             for seed in args.seeds:
                 f = out / "rows" / f"{run_name(row, args.tag, seed)}.json"
                 rec = json.loads(f.read_text()) if f.is_file() else None
-                if rec is not None and "eval_mirror" not in rec:
-                    model = XVO.from_pretrained(out / "runs" / run_name(row, args.tag, seed) / "model.safetensors")
-                    rec["eval_mirror"] = evaluate_model(model.eval(), sets, train_rel, mirror=True)
-                    write_json(f, rec)
-                    print(f"[{row} seed {seed}] mirror-averaged evaluation added", flush=True)
+                if rec is None:
+                    continue
+                model = None
+                for key, mirror in (("eval", False), ("eval_mirror", True)):
+                    missing = every - set(rec.get(key, {}))
+                    if missing:
+                        model = model or XVO.from_pretrained(
+                            out / "runs" / run_name(row, args.tag, seed) / "model.safetensors").eval()
+                        rec[key] = {**rec.get(key, {}), **evaluate_model(model, sets, train_rel, mirror, missing)}
+                        write_json(f, rec)
+                        print(f"[{row} seed {seed}] {key}: {', '.join(sorted(missing))} added", flush=True)
     elif not args.report_only:
         runs = [(row, seed) for seed in args.seeds for row in args.models]
         if args.jobs > 1 and len(runs) > 1:

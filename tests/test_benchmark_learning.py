@@ -1,0 +1,56 @@
+"""benchmarks/learning.py's report: rows recorded before a test set was added sit beside newer ones."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _learning():
+    spec = importlib.util.spec_from_file_location("bench_learning", ROOT / "benchmarks" / "learning.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _figures(trans: float) -> dict:
+    return {"trans_err": trans, "step_err": 0.2, "yaw_err": 0.1, "t_rel": 10.0, "r_rel": 5.0, "ate": 3.0}
+
+
+def _row(sets: dict[str, float], mirror: bool = False) -> dict:
+    ev = {tag: {"model": _figures(t), "constant": _figures(0.283)} for tag, t in sets.items()}
+    return {"eval": ev, **({"eval_mirror": ev} if mirror else {})}
+
+
+def test_report_of_rows_without_the_validation_set():
+    learning = _learning()
+    old, new = _row({"held-out": 0.15}), _row({"held-out": 0.13, "validation": 0.11}, mirror=True)
+    table = learning.markdown({"seeds": {"cnn": [old], "xvo": [old, new]}}).splitlines()
+    cells = {tuple(c.strip() for c in line.strip("|").split("|")[:4]) for line in table[2:]}
+    assert ("constant motion", "-", "held-out", "0.283") in cells
+    assert ("constant motion", "-", "validation", "0.283") in cells  # under the first row that has the set
+    assert ("xvo", "2", "held-out", "0.140 +- 0.010") in cells
+    assert ("xvo", "1", "validation", "0.110") in cells  # only the run evaluated on it
+    assert ("xvo + mirror", "1", "validation", "0.110") in cells
+    assert not any(c[0] == "cnn" and c[2] == "validation" for c in cells)
+    assert sum(c[0] == "constant motion" for c in cells) == 2
+
+
+def test_validation_drives_touch_neither_training_nor_held_out_frames():
+    learning = _learning()
+    if not (learning.SHARED / "trajectories").is_dir():
+        import pytest
+
+        pytest.skip(f"{learning.SHARED} (the real trajectories) is absent")
+    train, held, sets = learning.recipe()
+    val = sets["validation"]
+    assert len(val) == 5 and all(len(j.trajectory) == learning.HELD_FRAMES for j in val)
+    # no validation pose appears in a training slice or a held-out drive (same trajectory, same frame);
+    # the origin is left out: nuScenes drives start there
+    def poses(jobs):
+        return {p.tobytes() for j in jobs for p in j.trajectory[:, :3, :].round(6) if abs(p[:, 3]).max() > 1e-6}
+
+    assert poses(val) and not poses(val) & poses([*train, *held])
+    assert len({j.seed for j in val} | {j.seed for j in held}) == len(val) + len(held)
