@@ -412,8 +412,9 @@ def main(argv: list[str] | None = None) -> int:
                 for key, mirror in (("eval", False), ("eval_mirror", True)):
                     missing = every - set(rec.get(key, {}))
                     if missing:
-                        model = model or XVO.from_pretrained(
-                            out / "runs" / run_name(row, args.tag, seed) / "model.safetensors").eval()
+                        if model is None:
+                            model = XVO.from_pretrained(
+                                out / "runs" / run_name(row, args.tag, seed) / "model.safetensors").eval()
                         rec[key] = {**rec.get(key, {}), **evaluate_model(model, sets, train_rel, mirror, missing)}
                         write_json(f, rec)
                         print(f"[{row} seed {seed}] {key}: {', '.join(sorted(missing))} added", flush=True)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import importlib.util
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -41,8 +43,6 @@ def test_report_of_rows_without_the_validation_set():
 def test_validation_drives_touch_neither_training_nor_held_out_frames():
     learning = _learning()
     if not (learning.SHARED / "trajectories").is_dir():
-        import pytest
-
         pytest.skip(f"{learning.SHARED} (the real trajectories) is absent")
     train, held, sets = learning.recipe()
     val = sets["validation"]
