@@ -12,8 +12,14 @@ and what the model reads into pairs that hold no motion (``--probe DRIVE:FRAME``
 stop of the slow nuScenes drive and a cruising frame of three others): the predicted step
 length for the real pair (frame, frame + 1), for the frame twice, for the frame and a noisy copy
 (Gaussian sigma 2 grey levels), and for the frame and a 3 % brighter copy. A model that reads
-motion from the pixels predicts ~0 m for the last three. Written to ``<run>/breakdown.json``
-and printed. Needs the benchmark's rendered data.
+motion from the pixels predicts ~0 m for the last three. With ``--worlds N``, the world probe:
+N training drives (moving ones, evenly spread over speed) driven again through worlds the
+model has never seen (a fresh world seed) and through the world of another training drive of
+very different speed (the slowest paired with the fastest): seen world against new world is
+how much of the model's accuracy is memorised scenery, and the partner's world shows whether a
+world's appearance carries its drive's speed (a shortcut: a slow drive read faster in a fast
+drive's world). Written to ``<run>/breakdown.json`` and printed. Needs the benchmark's rendered
+data (the world probe renders its 2 N drives once into ``<data>/world-probe``).
 """
 
 from __future__ import annotations
@@ -75,7 +81,63 @@ def still_pairs(model, root: Path, probes: list[str]) -> dict[str, dict[str, flo
     return out
 
 
-def breakdown(run: Path, data: Path, train_sample: int, probes: list[str] = list(PROBES)) -> dict:
+def world_probe_jobs(count: int) -> tuple[list, list[tuple[str, str, str]]]:
+    """Jobs to render and (seen-world name, new-world name, partner-world name) per probed drive.
+
+    ``count`` moving training drives (mean step >= 0.1 m) evenly spread over their speed ranks; the
+    i-th slowest is paired with the i-th fastest for the partner's world."""
+    from learning import recipe
+
+    from xvo.synth.generate import sequence_seed
+    from xvo.train.learning import SequenceJob
+
+    train, _, _ = recipe()
+    speed = np.array([np.linalg.norm(np.diff(j.trajectory[:, :3, 3], axis=0), axis=1).mean() for j in train])
+    moving = [i for i in np.argsort(speed, kind="stable") if speed[i] >= 0.1]
+    picked = [moving[k] for k in np.linspace(0, len(moving) - 1, min(count, len(moving))).round().astype(int)]
+    jobs, triples = [], []
+    for rank, i in enumerate(picked):
+        partner = train[picked[len(picked) - 1 - rank]]
+        drive = train[i]
+        new, other = f"{drive.name}_new_world", f"{drive.name}_world_of_{partner.name}"
+        jobs += [SequenceJob(new, drive.preset, None, sequence_seed(4242, int(i)), drive.trajectory),
+                 SequenceJob(other, drive.preset, None, partner.seed, drive.trajectory)]
+        triples.append((drive.name, new, other))
+    return jobs, triples
+
+
+def world_probe(model, data: Path, count: int, workers: int = 2) -> dict:
+    """Translation error and step-length bias of the probed drives in their own (seen) world, in
+    a new world and in the world of a drive of very different speed; split into the slower and
+    the faster half of the drives."""
+    from learning import SCALE  # benchmarks/learning.py, beside this script
+
+    from xvo.geometry import relative_poses
+    from xvo.infer import predict_sequence
+    from xvo.layout import read_sequence
+    from xvo.train.learning import render_jobs
+
+    jobs, triples = world_probe_jobs(count)
+    probe_root = data / "world-probe"
+    render_jobs(jobs, probe_root, SCALE, workers=workers, progress=False)
+    worlds = ("seen world", "new world", "partner's world")
+    rows = {w: [] for w in worlds}
+    for names in triples:
+        for world, root, name in zip(worlds, (data / "train", probe_root, probe_root), names, strict=True):
+            g = relative_poses(read_sequence(root, name).poses)
+            p = predict_sequence(model, root, name, batch_size=32).relative
+            rows[world].append(drive_figures(p, g))
+    half = len(triples) // 2
+    out = {}
+    for world, figs in rows.items():
+        for part, sel in (("slower half", figs[:half]), ("faster half", figs[half:])):
+            out[f"{world}, {part}"] = {"drives": len(sel), "gt_step": float(np.mean([f["gt_step"] for f in sel])),
+                                       "trans_err": float(np.mean([f["trans_err"] for f in sel])),
+                                       "bias": float(np.mean([f["bias"] for f in sel]))}
+    return out
+
+
+def breakdown(run: Path, data: Path, train_sample: int, probes: tuple[str, ...] = PROBES, worlds: int = 0) -> dict:
     from xvo.geometry import relative_poses
     from xvo.infer import predict_sequence
     from xvo.layout import list_sequences, read_sequence
@@ -95,12 +157,14 @@ def breakdown(run: Path, data: Path, train_sample: int, probes: list[str] = list
 
     held, P, G = predict(data / "held-out", list_sequences(data / "held-out"))
     res = {"run": str(run), "held_out": held, "held_out_all": drive_figures(P, G), "held_out_bins": speed_bins(P, G),
-           "still_pairs": still_pairs(model, data / "held-out", probes)}
+           "still_pairs": still_pairs(model, data / "held-out", list(probes))}
     names = list_sequences(data / "train")
     if train_sample:
         sample = sorted(np.random.default_rng(0).choice(names, min(train_sample, len(names)), replace=False).tolist())
         train, TP, TG = predict(data / "train", sample)
         res.update(train_sample=train, train_all=drive_figures(TP, TG), train_bins=speed_bins(TP, TG))
+    if worlds:
+        res["world_probe"] = world_probe(model, data, worlds)
     return res
 
 
@@ -126,6 +190,15 @@ def print_still_pairs(res: dict) -> None:
         print(f"    {probe:12s} " + "  ".join(f"{name} {v:.2f}" for name, v in f.items()))
 
 
+def print_world_probe(res: dict) -> None:
+    if "world_probe" not in res:
+        return
+    print("  world probe (the same training trajectories through other worlds):")
+    for name, f in res["world_probe"].items():
+        print(f"    {name:30s} {f['drives']:3d} drives, true step {f['gt_step']:.2f} m: trans {f['trans_err']:.3f} m,"
+              f" bias {f['bias']:+.3f} m")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("runs", nargs="+", type=Path, help="run folders of benchmarks/learning.py")
@@ -133,9 +206,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--train-sample", type=int, default=12, help="training drives to predict (default 12; 0: none)")
     ap.add_argument("--probe", nargs="+", default=list(PROBES), metavar="DRIVE:FRAME",
                     help="held-out frames whose motion-free pairs are probed (default: %(default)s)")
+    ap.add_argument("--worlds", type=int, default=0, metavar="N",
+                    help="world probe over N moving training drives (renders 2 N drives once; default 0: off)")
     args = ap.parse_args(argv)
     if args.train_sample < 0:
         ap.error("--train-sample must be >= 0")
+    if args.worlds < 0 or args.worlds == 1:
+        ap.error("--worlds must be 0 (off) or at least 2 (a slower and a faster half)")
     for d in (args.data / "held-out", args.data / "train"):
         if not d.is_dir():
             print(f"error: {d} is missing: render the benchmark's data first (benchmarks/learning.py --render-only)",
@@ -151,10 +228,11 @@ def main(argv: list[str] | None = None) -> int:
     from xvo.train.learning import write_json
 
     for run in args.runs:
-        res = breakdown(run, args.data, args.train_sample, args.probe)
+        res = breakdown(run, args.data, args.train_sample, args.probe, args.worlds)
         write_json(run / "breakdown.json", res)
         print_breakdown(res)
         print_still_pairs(res)
+        print_world_probe(res)
     return 0
 
 

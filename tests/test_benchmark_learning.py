@@ -54,3 +54,33 @@ def test_validation_drives_touch_neither_training_nor_held_out_frames():
 
     assert poses(val) and not poses(val) & poses([*train, *held])
     assert len({j.seed for j in val} | {j.seed for j in held}) == len(val) + len(held)
+
+
+def test_world_probe_drives_new_worlds_and_pairs_slow_with_fast(monkeypatch):
+    learning = _learning()
+    if not (learning.SHARED / "trajectories").is_dir():
+        pytest.skip(f"{learning.SHARED} (the real trajectories) is absent")
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))  # learning_breakdown imports learning from there
+    spec = importlib.util.spec_from_file_location("bench_breakdown", ROOT / "benchmarks" / "learning_breakdown.py")
+    breakdown = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(breakdown)
+    jobs, triples = breakdown.world_probe_jobs(8)
+    train = {j.name: j for j in learning.recipe()[0]}
+    by_name = {j.name: j for j in jobs}
+    assert len(triples) == 8 and len(jobs) == 16
+
+    def speed(job):
+        import numpy as np
+
+        return float(np.linalg.norm(np.diff(job.trajectory[:, :3, 3], axis=0), axis=1).mean())
+
+    speeds = [speed(train[seen]) for seen, _, _ in triples]
+    assert speeds == sorted(speeds) and speeds[0] >= 0.1 and speeds[-1] > 2 * speeds[0]
+    train_seeds = {j.seed for j in train.values()}
+    for rank, (seen, new, other) in enumerate(triples):
+        # the same trajectory through a world no training drive has, and through the world of the
+        # drive at the mirrored speed rank
+        assert (by_name[new].trajectory == train[seen].trajectory).all()
+        assert (by_name[other].trajectory == train[seen].trajectory).all()
+        assert by_name[new].seed not in train_seeds
+        assert by_name[other].seed == train[triples[-1 - rank][0]].seed != train[seen].seed
