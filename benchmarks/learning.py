@@ -4,7 +4,7 @@
     .venv/bin/python benchmarks/learning.py --budget 600       # seconds of training per model
     .venv/bin/python benchmarks/learning.py --models xvo cnn   # which models (default both)
     .venv/bin/python benchmarks/learning.py --seeds 0 1 2      # training seeds (mean +- std)
-    .venv/bin/python benchmarks/learning.py --drives 2 --tag=-x2   # twice the training drives
+    .venv/bin/python benchmarks/learning.py --drives 2 --tag=-x2   # twice the training drives (4: four times)
     .venv/bin/python benchmarks/learning.py --add-missing --models xvo --seeds 0  # evaluate old runs on new sets
 
 A fixed synthetic data recipe, rendered once into ``out/bench-learning/data`` (reused on
@@ -57,12 +57,14 @@ def recipe(drives: int = 1) -> tuple[list, list, dict[str, list]]:
 
     ``drives=2`` adds as many training slices again from the same training trajectories (KITTI
     slices halfway between the first ones, the other nuScenes scenes and Argoverse 2 logs of the
-    same ranges); the first 289 slices and every held-out drive stay as they are."""
+    same ranges); ``drives=4`` twice as many again (KITTI slices at the quarter points, two more
+    nuScenes scenes of every seven, a second slice of every Argoverse 2 log). Each slice is its
+    own world; the slices of a smaller recipe and every test drive stay as they are."""
     from xvo.synth.generate import sequence_seed
     from xvo.train.learning import SequenceJob
 
-    if drives not in (1, 2):
-        raise ValueError(f"drives must be 1 or 2, got {drives}")
+    if drives not in (1, 2, 4):
+        raise ValueError(f"drives must be 1, 2 or 4, got {drives}")
     tr = SHARED / "trajectories"
     rng = np.random.default_rng(2026)
     train: list[SequenceJob] = []
@@ -84,14 +86,23 @@ def recipe(drives: int = 1) -> tuple[list, list, dict[str, list]]:
     av2 = sorted((tr / "argoverse2").glob("[0-9]*.txt"))
     nus_train, nus_held = nus[:700:7], [nus[p] for p in (703, 741, 802)]
     av2_train, av2_held = av2[:120:2], [av2[p] for p in (125, 131, 144)]
-    more = [("n", nus[3:700:7]), ("a", av2[1:120:2])] if drives == 2 else []
-    for prefix, files in [("n", nus_train), ("a", av2_train), *more]:
-        for f in files:
-            poses = _traj(f)
-            s = int(rng.integers(0, len(poses) - TRAIN_FRAMES))
-            train.append(SequenceJob(f"{prefix}{f.stem}", "kitti", None, 0, poses[s : s + TRAIN_FRAMES]))
-    if drives == 2:
+    def scene_slices(groups: list) -> None:  # one random slice of each file
+        for prefix, files in groups:
+            for f in files:
+                poses = _traj(f)
+                s = int(rng.integers(0, len(poses) - TRAIN_FRAMES))
+                train.append(SequenceJob(f"{prefix}{f.stem}", "kitti", None, 0, poses[s : s + TRAIN_FRAMES]))
+
+    groups = [("n", nus_train), ("a", av2_train)]
+    if drives > 1:
+        groups += [("n", nus[3:700:7]), ("a", av2[1:120:2])]
+    scene_slices(groups)
+    if drives > 1:
         kitti_slices("m", 0.5)  # halfway between the first slices
+    if drives > 2:
+        scene_slices([("n", nus[1:700:7]), ("n", nus[5:700:7]), ("b", av2[:120])])  # b: a log's second slice
+        kitti_slices("q", 0.25)
+        kitti_slices("r", 0.75)
     for i, j in enumerate(train):
         j.seed = sequence_seed(7, i)
 
@@ -373,8 +384,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=2,
                     help="rows trained at once, one core (torch thread) each (default 2: side by side)")
     ap.add_argument("--tag", default="", help="suffix of the run folders and results (several budgets side by side)")
-    ap.add_argument("--drives", type=int, default=1, choices=(1, 2),
-                    help="training drives: 1 the fixed recipe (289 slices), 2 twice as many (give it its own --tag)")
+    ap.add_argument("--drives", type=int, default=1, choices=(1, 2, 4),
+                    help="training drives: 1 the fixed recipe (289 slices), 2 or 4 times as many (give it its own --tag)")
     ap.add_argument("--render-only", action="store_true")
     ap.add_argument("--report-only", action="store_true", help="only collect rows/*.json into the report")
     ap.add_argument("--add-missing", "--add-mirror", dest="add_missing", action="store_true",

@@ -44,7 +44,7 @@ def test_validation_drives_touch_neither_training_nor_held_out_frames():
     learning = _learning()
     if not (learning.SHARED / "trajectories").is_dir():
         pytest.skip(f"{learning.SHARED} (the real trajectories) is absent")
-    train, held, sets = learning.recipe()
+    train, held, sets = learning.recipe(drives=4)
     val = sets["validation"]
     assert len(val) == 5 and all(len(j.trajectory) == learning.HELD_FRAMES for j in val)
     # no validation pose appears in a training slice or a held-out drive (same trajectory, same frame);
@@ -54,6 +54,26 @@ def test_validation_drives_touch_neither_training_nor_held_out_frames():
 
     assert poses(val) and not poses(val) & poses([*train, *held])
     assert len({j.seed for j in val} | {j.seed for j in held}) == len(val) + len(held)
+
+
+def test_larger_recipes_keep_the_smaller_ones_and_give_every_slice_its_own_world():
+    learning = _learning()
+    if not (learning.SHARED / "trajectories").is_dir():
+        pytest.skip(f"{learning.SHARED} (the real trajectories) is absent")
+    recipes = {d: learning.recipe(drives=d) for d in (1, 2, 4)}
+    sizes = [len(recipes[d][0]) for d in (1, 2, 4)]
+    assert sizes == [289, 578, 1156]
+    big = recipes[4][0]
+    assert len({j.name for j in big}) == len({j.seed for j in big}) == len(big)
+
+    def same(jobs_a, jobs_b):
+        return all((a.name, a.seed, a.focal_scale) == (b.name, b.seed, b.focal_scale)
+                   and (a.trajectory == b.trajectory).all() for a, b in zip(jobs_a, jobs_b, strict=False))
+
+    for d in (1, 2):  # cached renders of a smaller recipe stay valid: same names, seeds, poses
+        assert same(recipes[d][0], big)
+        assert same(recipes[d][1], recipes[4][1])  # the held-out drives
+        assert all(same(recipes[d][2][tag], jobs) for tag, jobs in recipes[4][2].items())
 
 
 def test_world_probe_drives_new_worlds_and_pairs_slow_with_fast(monkeypatch):
