@@ -93,11 +93,9 @@ def recipe(drives: int = 1) -> tuple[list, list, dict[str, list]]:
                 s = int(rng.integers(0, len(poses) - TRAIN_FRAMES))
                 train.append(SequenceJob(f"{prefix}{f.stem}", "kitti", None, 0, poses[s : s + TRAIN_FRAMES]))
 
-    groups = [("n", nus_train), ("a", av2_train)]
+    scene_slices([("n", nus_train), ("a", av2_train)])
     if drives > 1:
-        groups += [("n", nus[3:700:7]), ("a", av2[1:120:2])]
-    scene_slices(groups)
-    if drives > 1:
+        scene_slices([("n", nus[3:700:7]), ("a", av2[1:120:2])])
         kitti_slices("m", 0.5)  # halfway between the first slices
     if drives > 2:
         scene_slices([("n", nus[1:700:7]), ("n", nus[5:700:7]), ("b", av2[:120])])  # b: a log's second slice

@@ -81,6 +81,11 @@ def still_pairs(model, root: Path, probes: list[str]) -> dict[str, dict[str, flo
     return out
 
 
+def mean_step(poses: np.ndarray) -> float:
+    """Mean step length (m) of (N, 4, 4) camera-to-world poses."""
+    return float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).mean())
+
+
 def world_probe_jobs(count: int) -> tuple[list, list[tuple[str, str, str]]]:
     """Jobs to render and (seen-world name, new-world name, partner-world name) per probed drive.
 
@@ -92,7 +97,7 @@ def world_probe_jobs(count: int) -> tuple[list, list[tuple[str, str, str]]]:
     from xvo.train.learning import SequenceJob
 
     train, _, _ = recipe()
-    speed = np.array([np.linalg.norm(np.diff(j.trajectory[:, :3, 3], axis=0), axis=1).mean() for j in train])
+    speed = np.array([mean_step(j.trajectory) for j in train])
     moving = [i for i in np.argsort(speed, kind="stable") if speed[i] >= 0.1]
     picked = [moving[k] for k in np.linspace(0, len(moving) - 1, min(count, len(moving))).round().astype(int)]
     jobs, triples = [], []

@@ -89,12 +89,7 @@ def test_world_probe_drives_new_worlds_and_pairs_slow_with_fast(monkeypatch):
     by_name = {j.name: j for j in jobs}
     assert len(triples) == 8 and len(jobs) == 16
 
-    def speed(job):
-        import numpy as np
-
-        return float(np.linalg.norm(np.diff(job.trajectory[:, :3, 3], axis=0), axis=1).mean())
-
-    speeds = [speed(train[seen]) for seen, _, _ in triples]
+    speeds = [breakdown.mean_step(train[seen].trajectory) for seen, _, _ in triples]
     assert speeds == sorted(speeds) and speeds[0] >= 0.1 and speeds[-1] > 2 * speeds[0]
     train_seeds = {j.seed for j in train.values()}
     for rank, (seen, new, other) in enumerate(triples):
