@@ -5,6 +5,7 @@
     .venv/bin/python benchmarks/learning.py --models xvo cnn   # which models (default both)
     .venv/bin/python benchmarks/learning.py --seeds 0 1 2      # training seeds (mean +- std)
     .venv/bin/python benchmarks/learning.py --drives 2 --tag=-x2   # twice the training drives (4: four times)
+    .venv/bin/python benchmarks/learning.py --busy-traffic --tag=-busy   # the same slices in busier streets
     .venv/bin/python benchmarks/learning.py --add-missing --models xvo --seeds 0  # evaluate old runs on new sets
 
 A fixed synthetic data recipe, rendered once into ``out/bench-learning/data`` (reused on
@@ -44,6 +45,9 @@ SHARED = REPO.parent / "shared" / "data"
 SCALE = 0.26  # kitti preset at 0.26: 323 x 98 frames, the small model reads 96 x 160
 TRAIN_FRAMES = 40
 HELD_FRAMES = 200
+# Moving traffic of the --busy-traffic slices relative to the preset's: in a slow drive, passing
+# and oncoming cars move faster than the camera and their flow reads as the camera's own motion.
+BUSY_TRAFFIC = (0.5, 4.0)
 
 
 def _traj(path: Path) -> np.ndarray:
@@ -52,14 +56,17 @@ def _traj(path: Path) -> np.ndarray:
     return read_trajectory(path).poses
 
 
-def recipe(drives: int = 1) -> tuple[list, list, dict[str, list]]:
+def recipe(drives: int = 1, busy_traffic: bool = False) -> tuple[list, list, dict[str, list]]:
     """(training jobs, held-out jobs, {test set: jobs}) of the fixed data recipe.
 
     ``drives=2`` adds as many training slices again from the same training trajectories (KITTI
     slices halfway between the first ones, the other nuScenes scenes and Argoverse 2 logs of the
     same ranges); ``drives=4`` twice as many again (KITTI slices at the quarter points, two more
     nuScenes scenes of every seven, a second slice of every Argoverse 2 log). Each slice is its
-    own world; the slices of a smaller recipe and every test drive stay as they are."""
+    own world; the slices of a smaller recipe and every test drive stay as they are.
+    ``busy_traffic``: every training slice with its own amount of moving traffic (vehicles and
+    pedestrians), uniform between BUSY_TRAFFIC[0] and BUSY_TRAFFIC[1] times the preset's (the
+    same slices, worlds and test drives otherwise)."""
     from xvo.synth.generate import sequence_seed
     from xvo.train.learning import SequenceJob
 
@@ -103,6 +110,9 @@ def recipe(drives: int = 1) -> tuple[list, list, dict[str, list]]:
         kitti_slices("r", 0.75)
     for i, j in enumerate(train):
         j.seed = sequence_seed(7, i)
+    if busy_traffic:
+        for j, f in zip(train, np.random.default_rng(2027).uniform(*BUSY_TRAFFIC, len(train)), strict=True):
+            j.traffic_scale = float(f)
 
     held: list[SequenceJob] = []
     k09, k10 = _traj(tr / "kitti" / "09.txt"), _traj(tr / "kitti" / "10.txt")
@@ -130,12 +140,13 @@ def recipe(drives: int = 1) -> tuple[list, list, dict[str, list]]:
     return train, held, sets
 
 
-def render(out: Path, workers: int, drives: int = 1) -> tuple[Path, list[str], dict[str, tuple[Path, list[str]]]]:
+def render(out: Path, workers: int, drives: int = 1,
+           busy_traffic: bool = False) -> tuple[Path, list[str], dict[str, tuple[Path, list[str]]]]:
     from xvo.train.learning import render_jobs
 
-    train, _, sets = recipe(drives)
+    train, _, sets = recipe(drives, busy_traffic)
     t = time.perf_counter()
-    train_root = out / ("train" if drives == 1 else f"train-x{drives}")
+    train_root = out / (("train" if drives == 1 else f"train-x{drives}") + ("-busy" if busy_traffic else ""))
     names = render_jobs(train, train_root, SCALE, workers=workers)
     roots = {}
     for tag, jobs in sets.items():
@@ -356,6 +367,7 @@ def run_row(row: str, seed: int, args, root: Path, names: list[str], sets: dict,
     ev = evaluate_model(model, sets, train_rel)
     ev_mirror = evaluate_model(model, sets, train_rel, mirror=True)
     rec = {"preset": ROWS[row][0], "settings": ROWS[row][1], "seed": seed, "steps": summary["steps"],
+           "recipe": {"drives": args.drives, "busy_traffic": args.busy_traffic, "train_root": str(root)},
            "trained_s": summary["trained_s"], "threads": torch.get_num_threads(),
            "pairs_seen": summary["steps"] * ROWS[row][1].get("batch_size", 6),
            "collapsed": summary["collapsed"], "health": summary["health"]["last"],
@@ -384,6 +396,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tag", default="", help="suffix of the run folders and results (several budgets side by side)")
     ap.add_argument("--drives", type=int, default=1, choices=(1, 2, 4),
                     help="training drives: 1 the fixed recipe (289 slices), 2 or 4 times as many (give it its own --tag)")
+    ap.add_argument("--busy-traffic", action="store_true",
+                    help=f"training slices with {BUSY_TRAFFIC[0]:g}-{BUSY_TRAFFIC[1]:g}x the moving traffic (its own --tag)")
     ap.add_argument("--render-only", action="store_true")
     ap.add_argument("--report-only", action="store_true", help="only collect rows/*.json into the report")
     ap.add_argument("--add-missing", "--add-mirror", dest="add_missing", action="store_true",
@@ -403,7 +417,7 @@ def main(argv: list[str] | None = None) -> int:
     from xvo.train.learning import write_json
 
     out = Path(args.out)
-    root, names, sets = render(out / "data", max(args.workers, 2), args.drives)
+    root, names, sets = render(out / "data", max(args.workers, 2), args.drives, args.busy_traffic)
     if args.render_only:
         return 0
     train_rel = np.concatenate([relative_poses(read_sequence(root, n).poses) for n in names])
@@ -433,7 +447,8 @@ def main(argv: list[str] | None = None) -> int:
             # One process per run, one torch thread each, the runs side by side on the cores.
             env = {**os.environ, "OMP_NUM_THREADS": "1"}
             base = [sys.executable, __file__, "--out", args.out, "--budget", str(args.budget), f"--tag={args.tag}",
-                    "--workers", str(args.workers), "--jobs", "1", "--drives", str(args.drives)]
+                    "--workers", str(args.workers), "--jobs", "1", "--drives", str(args.drives),
+                    *(["--busy-traffic"] if args.busy_traffic else [])]
             pending = list(runs)
             running: list[subprocess.Popen] = []
             while pending or running:

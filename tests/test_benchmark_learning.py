@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -67,13 +68,29 @@ def test_larger_recipes_keep_the_smaller_ones_and_give_every_slice_its_own_world
     assert len({j.name for j in big}) == len({j.seed for j in big}) == len(big)
 
     def same(jobs_a, jobs_b):
-        return all((a.name, a.seed, a.focal_scale) == (b.name, b.seed, b.focal_scale)
+        return all((a.name, a.seed, a.focal_scale, a.traffic_scale) == (b.name, b.seed, b.focal_scale, b.traffic_scale)
                    and (a.trajectory == b.trajectory).all() for a, b in zip(jobs_a, jobs_b, strict=False))
 
     for d in (1, 2):  # cached renders of a smaller recipe stay valid: same names, seeds, poses
         assert same(recipes[d][0], big)
         assert same(recipes[d][1], recipes[4][1])  # the held-out drives
         assert all(same(recipes[d][2][tag], jobs) for tag, jobs in recipes[4][2].items())
+
+
+def test_busy_traffic_recipe_changes_only_the_training_traffic():
+    learning = _learning()
+    if not (learning.SHARED / "trajectories").is_dir():
+        pytest.skip(f"{learning.SHARED} (the real trajectories) is absent")
+    plain, busy, busy4 = learning.recipe(1), learning.recipe(1, busy_traffic=True), learning.recipe(4, busy_traffic=True)
+    for a, b in zip(plain[0], busy[0], strict=True):  # the same slices in the same worlds, more traffic
+        assert (a.name, a.seed, a.traffic_scale) == (b.name, b.seed, 1.0) and (a.trajectory == b.trajectory).all()
+    scales = np.array([j.traffic_scale for j in busy[0]])
+    lo, hi = learning.BUSY_TRAFFIC
+    assert lo <= scales.min() and scales.max() <= hi and scales.std() > 0.5
+    assert [j.traffic_scale for j in busy4[0][: len(busy[0])]] == scales.tolist()  # the larger recipe keeps them
+    for jobs in (busy[1], *busy[2].values(), busy4[1]):  # every test drive at the preset's own traffic
+        assert all(j.traffic_scale == 1.0 for j in jobs)
+    assert [j.seed for j in busy[1]] == [j.seed for j in plain[1]]
 
 
 def test_world_probe_drives_new_worlds_and_pairs_slow_with_fast(monkeypatch):

@@ -134,3 +134,34 @@ def test_poses_array_changes_are_not_skipped(tmp_path):
     T2[:, 2, 3] *= 2
     with pytest.raises(InputError, match="other settings"):
         generate_sequence("kitti", None, 0.03, 0, tmp_path, "00", trajectory=T2, audio=False)
+
+
+def _moving(traffic_scale: float | None, seed: int) -> tuple[int, int]:
+    """(moving vehicles, moving pedestrians) of one small kitti scene."""
+    from xvo.synth import build_scene
+    from xvo.synth.world import CLASS_PEDESTRIAN, CLASS_VEHICLE
+
+    kw = {} if traffic_scale is None else {"traffic_scale": traffic_scale}
+    w = build_scene("kitti", 30, 0.05, seed=seed, sensor=False, **kw).world
+    cls = w.group_class[w.group_moving]
+    return int(np.sum(cls == CLASS_VEHICLE)), int(np.sum(cls == CLASS_PEDESTRIAN))
+
+
+def test_traffic_scale_changes_only_the_moving_traffic():
+    """1 is the preset's own world (cached renders stay valid); 4 fills the streets; 0 empties
+    them but for the car the camera follows (and people on zebra crossings)."""
+    seeds = range(4)
+    plain = [_moving(None, s) for s in seeds]
+    assert [_moving(1.0, s) for s in seeds] == plain
+    busy = [_moving(4.0, s) for s in seeds]
+    assert sum(v for v, _ in busy) > 2 * sum(v for v, _ in plain) > 0
+    assert sum(p for _, p in busy) > sum(p for _, p in plain)
+    assert all(v <= 1 for v, _ in (_moving(0.0, s) for s in seeds))
+
+
+def test_traffic_scale_out_of_range_is_refused(tmp_path, capsys):
+    with pytest.raises(InputError, match=r"traffic_scale must be in \[0, 10\], got -1"):
+        generate_sequence("kitti", 3, 0.05, 0, tmp_path, "00", traffic_scale=-1.0)
+    rc = main(["synth", "--preset", "kitti", "--frames", "3", "--traffic-scale", "12", "--out", str(tmp_path / "o"),
+               "--quiet"])
+    assert rc == 2 and "--traffic-scale must be in [0, 10], got 12" in capsys.readouterr().err

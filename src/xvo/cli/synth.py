@@ -30,6 +30,8 @@ def register(subparsers) -> None:
                    help="lighting of every sequence (default: drawn per sequence from the preset's mix)")
     p.add_argument("--weather", choices=("clear", "overcast", "rain", "fog"), default=None,
                    help="weather of every sequence (default: drawn per sequence from the preset's mix)")
+    p.add_argument("--traffic-scale", type=float, default=1.0,
+                   help="moving vehicles and pedestrians relative to the preset's (default 1; 0: none, 3: busy)")
     p.add_argument("--workers", type=int, default=1,
                    help="sequences rendered in parallel processes (default 1; up to the CPU cores)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -100,6 +102,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--scale must be in [{SCALE_RANGE[0]:g}, {SCALE_RANGE[1]:g}], got {args.scale}")
     if args.sequences is not None and args.sequences < 1:
         raise InputError(f"--sequences must be at least 1, got {args.sequences}")
+    if not 0.0 <= args.traffic_scale <= 10.0:
+        raise InputError(f"--traffic-scale must be in [0, 10], got {args.traffic_scale}")
     if args.workers < 1:
         raise InputError(f"--workers must be at least 1, got {args.workers}")
     device = check_device(args.device)
@@ -114,6 +118,7 @@ def run(args: argparse.Namespace) -> int:
         args.preset, sequences, args.frames, args.scale, args.seed, out, args.trajectory,
         show_progress=not args.quiet, workers=args.workers, device=device, sensor=not args.no_sensor,
         exact=args.exact, audio=not args.no_audio, time_of_day=args.time_of_day, weather=args.weather,
+        traffic_scale=args.traffic_scale,
     )
     print(f"{len(names)} sequence(s) in {args.out}: {', '.join(names)}")
     return 0

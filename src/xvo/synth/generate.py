@@ -96,7 +96,7 @@ def load_trajectory(path: str | Path, frames: int | None = None) -> np.ndarray:
 def build_scene(preset: str, frames: int | None, scale: float = 0.25, seed: int = 0,
                 trajectory: str | Path | np.ndarray | None = None, *, device: str = "cpu",
                 sensor: bool = True, time_of_day: str | None = None, weather: str | None = None,
-                focal_scale: float = 1.0) -> Scene:
+                focal_scale: float = 1.0, traffic_scale: float = 1.0) -> Scene:
     """Draw settings, camera path, world and look of one sequence from ``seed``."""
     from .render import Look, Renderer
     from .sensor import Sensor
@@ -106,7 +106,8 @@ def build_scene(preset: str, frames: int | None, scale: float = 0.25, seed: int 
         raise InputError(f"need at least 2 frames, got {frames}")
     streams = np.random.SeedSequence(int(seed)).spawn(6)
     rng = [np.random.default_rng(s) for s in streams]
-    st = draw_settings(p, scale, rng[0], time_of_day=time_of_day, weather=weather, focal_scale=focal_scale)
+    st = draw_settings(p, scale, rng[0], time_of_day=time_of_day, weather=weather, focal_scale=focal_scale,
+                       traffic_scale=traffic_scale)
     if trajectory is None:
         path = procedural_path(int(frames), st, rng[1])
     else:
@@ -192,11 +193,12 @@ def _finish_frame(scene: Scene, sp: SequencePaths, i: int, fr, exact: bool) -> N
 
 
 def _params(preset, frames, scale, seed, trajectory, sensor, exact, audio, time_of_day, weather,
-            focal_scale: float = 1.0) -> dict:
+            focal_scale: float = 1.0, traffic_scale: float = 1.0) -> dict:
     return {"preset": preset, "frames": frames, "scale": float(scale), "seed": int(seed),
             "trajectory": None if trajectory is None else str(trajectory), "sensor_effects": bool(sensor),
             "exact": bool(exact), "audio": bool(audio), "time_of_day_override": time_of_day,
-            "weather_override": weather, "focal_scale": float(focal_scale)}
+            "weather_override": weather, "focal_scale": float(focal_scale),
+            "traffic_scale": float(traffic_scale)}
 
 
 def is_complete(out_root: str | Path, seq_name: str, params: dict | None = None) -> bool:
@@ -223,7 +225,7 @@ def generate_sequence(preset: str, frames: int | None, scale: float = 0.25, seed
                       trajectory: str | Path | np.ndarray | None = None, *, device: str = "cpu",
                       sensor: bool = True, exact: bool = False, audio: bool = True,
                       time_of_day: str | None = None, weather: str | None = None, focal_scale: float = 1.0,
-                      threads: int | None = 1, progress: Callable[[int], None] | None = None) -> Path:
+                      traffic_scale: float = 1.0, threads: int | None = 1, progress: Callable[[int], None] | None = None) -> Path:
     """Render and write one sequence; returns its folder. Skips a complete one (same settings).
 
     ``frames=None`` with a trajectory takes all its poses. ``progress(n)`` is called with the
@@ -234,7 +236,8 @@ def generate_sequence(preset: str, frames: int | None, scale: float = 0.25, seed
         tr_key = "poses sha1:" + hashlib.sha1(np.ascontiguousarray(trajectory, dtype=np.float64).tobytes()).hexdigest()
     else:
         tr_key = trajectory
-    params = _params(preset, frames, scale, seed, tr_key, sensor, exact, audio, time_of_day, weather, focal_scale)
+    params = _params(preset, frames, scale, seed, tr_key, sensor, exact, audio, time_of_day, weather, focal_scale,
+                     traffic_scale)
     sp = SequencePaths(out_root, seq_name)
     if is_complete(out_root, seq_name, params):
         return sp.dir
@@ -260,7 +263,8 @@ def generate_sequence(preset: str, frames: int | None, scale: float = 0.25, seed
     write_meta(sp.meta, {"producer": PRODUCER, "version": __version__, "generation": params, "complete": False})
     with _torch_threads(threads if device == "cpu" else None):
         scene = build_scene(preset, frames, scale, seed, trajectory, device=device, sensor=sensor,
-                            time_of_day=time_of_day, weather=weather, focal_scale=focal_scale)
+                            time_of_day=time_of_day, weather=weather, focal_scale=focal_scale,
+                            traffic_scale=traffic_scale)
         n = scene.frames
         for d in (sp.image_dir, sp.depth_dir, sp.mask_dir, sp.flow_dir):
             d.mkdir(parents=True, exist_ok=True)
@@ -366,7 +370,7 @@ def generate(preset: str, sequences: int | None, frames: int | None, scale: floa
             s = sequence_seed(seed, k)
             p = _params(preset, frames, scale, s, traj, kwargs.get("sensor", True), kwargs.get("exact", False),
                         kwargs.get("audio", True), kwargs.get("time_of_day"), kwargs.get("weather"),
-                        kwargs.get("focal_scale", 1.0))
+                        kwargs.get("focal_scale", 1.0), kwargs.get("traffic_scale", 1.0))
             if is_complete(out, name, p):
                 bar.update(n)
             else:

@@ -119,17 +119,21 @@ def _choice(rng: np.random.Generator, table: dict[str, float]) -> str:
 
 def draw_settings(
     preset: Preset, scale: float, rng: np.random.Generator, *, time_of_day: str | None = None,
-    weather: str | None = None, focal_scale: float = 1.0,
+    weather: str | None = None, focal_scale: float = 1.0, traffic_scale: float = 1.0,
 ) -> SceneSettings:
     """Draw one sequence's settings; ``scale`` resizes the image and the intrinsics.
 
     ``focal_scale`` multiplies the focal length at the same image size (> 1: a narrower field
     of view, < 1: a wider one): the same drive seen through another lens, the domain shift a
-    calibration-free model has to absorb."""
+    calibration-free model has to absorb. ``traffic_scale`` multiplies the preset's moving traffic
+    (vehicles and pedestrians per 100 m): busier streets, whose moving objects a model must learn
+    to tell apart from its own motion."""
     if not (0.01 <= scale <= 4.0):
         raise InputError(f"scale must be in [0.01, 4], got {scale}")
     if not (0.2 <= focal_scale <= 5.0):
         raise InputError(f"focal_scale must be in [0.2, 5], got {focal_scale}")
+    if not (0.0 <= traffic_scale <= 10.0):
+        raise InputError(f"traffic_scale must be in [0, 10], got {traffic_scale}")
     w = max(8, int(round(preset.width * scale)))
     h = max(8, int(round(preset.height * scale)))
     sx, sy = w / preset.width, h / preset.height
@@ -156,7 +160,7 @@ def draw_settings(
         preset=preset.name, width=w, height=h, K=K, fps=preset.fps,
         camera_height=u(preset.camera_height), pitch_deg=u(preset.pitch_deg),
         roll_deg=u(preset.roll_deg), yaw_deg=u(preset.yaw_deg), speed_range=preset.speed_range,
-        vehicles_per_100m=preset.vehicles_per_100m, parked_per_100m=preset.parked_per_100m,
-        pedestrians_per_100m=preset.pedestrians_per_100m, building_height=preset.building_height,
+        vehicles_per_100m=preset.vehicles_per_100m * traffic_scale, parked_per_100m=preset.parked_per_100m,
+        pedestrians_per_100m=preset.pedestrians_per_100m * traffic_scale, building_height=preset.building_height,
         time_of_day=tod, weather=wea,
     )

@@ -93,6 +93,8 @@ class SequenceJob:
     trajectory: np.ndarray | None = None
     """(N, 4, 4) camera-to-world poses to drive along (None: a procedural drive)."""
     focal_scale: float = 1.0
+    traffic_scale: float = 1.0
+    """Moving traffic (vehicles, pedestrians) relative to the preset's."""
 
 
 def procedural_jobs(prefix: str, count: int, frames: int, seed: int, preset: str = "kitti",
@@ -119,14 +121,15 @@ def render_jobs(jobs: Sequence[SequenceJob], root: str | Path, scale: float, wor
     if workers <= 1:
         for j in jobs:
             generate_sequence(j.preset, j.frames, scale, j.seed, root, j.name, j.trajectory,
-                              focal_scale=j.focal_scale, **kwargs)
+                              focal_scale=j.focal_scale, traffic_scale=j.traffic_scale, **kwargs)
             bar.update(1)
     else:
         import multiprocessing as mp
 
         with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
             futures = [ex.submit(generate_sequence, j.preset, j.frames, scale, j.seed, root, j.name,
-                                 j.trajectory, focal_scale=j.focal_scale, **kwargs) for j in jobs]
+                                 j.trajectory, focal_scale=j.focal_scale, traffic_scale=j.traffic_scale,
+                                 **kwargs) for j in jobs]
             for f in futures:
                 f.result()
                 bar.update(1)

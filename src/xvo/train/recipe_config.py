@@ -45,6 +45,8 @@ class DomainSpec:
     seed: int = 0
     """Seed of the worlds and of the slices' start frames."""
     focal_scale: float = 1.0
+    traffic_scale: float = 1.0
+    """Moving vehicles and pedestrians relative to the preset's."""
     audio: bool = True
 
 
