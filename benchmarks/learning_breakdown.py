@@ -18,8 +18,14 @@ model has never seen (a fresh world seed) and through the world of another train
 very different speed (the slowest paired with the fastest): seen world against new world is
 how much of the model's accuracy is memorised scenery, and the partner's world shows whether a
 world's appearance carries its drive's speed (a shortcut: a slow drive read faster in a fast
-drive's world). Written to ``<run>/breakdown.json`` and printed. Needs the benchmark's rendered
-data (the world probe renders its 2 N drives once into ``<data>/world-probe``).
+drive's world). With ``--traffic F [F ...]``, the traffic probe: every held-out drive again in
+its own world along its own trajectory with F times the moving traffic (vehicles and
+pedestrians; 0: only the car ahead and people on zebra crossings): how much of a drive's error
+is other road users' motion read as the camera's. With ``--held-worlds K``, every held-out
+drive along its own trajectory through K worlds no drive of the benchmark has: whether a
+drive's error belongs to its trajectory (its speeds and turns) or to the scenery along it.
+Written to ``<run>/breakdown.json`` and printed. Needs the benchmark's rendered data (the
+probes render their drives once into ``<data>/world-probe`` and ``<data>/held-out-probe``).
 """
 
 from __future__ import annotations
@@ -142,7 +148,61 @@ def world_probe(model, data: Path, count: int, workers: int = 2) -> dict:
     return out
 
 
-def breakdown(run: Path, data: Path, train_sample: int, probes: tuple[str, ...] = PROBES, worlds: int = 0) -> dict:
+def held_out_probe_jobs(traffic: list[float], worlds: int) -> list:
+    """The held-out drives again along their own trajectories: in their own worlds with each of
+    ``traffic`` times the moving traffic (``<drive>_traffic<F>``), and through ``worlds`` worlds no
+    drive of the benchmark has (``<drive>_world<k>``)."""
+    from learning import recipe
+
+    from xvo.synth.generate import sequence_seed
+    from xvo.train.learning import SequenceJob
+
+    _, held, _ = recipe()
+    jobs = [SequenceJob(f"{j.name}_traffic{f:g}", j.preset, j.frames, j.seed, j.trajectory, j.focal_scale, float(f))
+            for f in traffic for j in held]
+    jobs += [SequenceJob(f"{j.name}_world{k}", j.preset, j.frames, sequence_seed(5151, k * len(held) + i),
+                         j.trajectory, j.focal_scale) for k in range(worlds) for i, j in enumerate(held)]
+    return jobs
+
+
+def held_out_probe(model, data: Path, traffic: list[float], worlds: int, workers: int = 2) -> dict:
+    """Translation error and step-length bias (m) of every held-out drive as it is (``x1`` in
+    ``traffic``, ``own`` in ``worlds``), with other amounts of traffic, and through new worlds."""
+    from learning import SCALE
+
+    from xvo.geometry import relative_poses
+    from xvo.infer import predict_sequence
+    from xvo.layout import list_sequences, read_sequence
+    from xvo.train.learning import render_jobs
+
+    jobs = held_out_probe_jobs(traffic, worlds)
+    probe_root = data / "held-out-probe"
+    render_jobs(jobs, probe_root, SCALE, workers=workers, progress=False)
+
+    def figures(root: Path, name: str) -> dict:
+        f = drive_figures(predict_sequence(model, root, name, batch_size=32).relative,
+                          relative_poses(read_sequence(root, name).poses))
+        return {"trans_err": f["trans_err"], "bias": f["bias"]}
+
+    own = {n: figures(data / "held-out", n) for n in list_sequences(data / "held-out")}
+    out: dict[str, dict] = {}
+    if traffic:
+        out["traffic"] = {d: {"1": f} for d, f in own.items()}
+        for j in jobs[: len(traffic) * len(own)]:
+            out["traffic"][j.name.rsplit("_traffic", 1)[0]][f"{j.traffic_scale:g}"] = figures(probe_root, j.name)
+        for d in out["traffic"]:
+            out["traffic"][d] = dict(sorted(out["traffic"][d].items(), key=lambda kv: float(kv[0])))
+    if worlds:
+        out["worlds"] = {d: {"own": f, "new": []} for d, f in own.items()}
+        for j in jobs[len(traffic) * len(own):]:
+            out["worlds"][j.name.rsplit("_world", 1)[0]]["new"].append(figures(probe_root, j.name))
+        for w in out["worlds"].values():
+            w["new_mean"] = {k: float(np.mean([f[k] for f in w["new"]])) for k in ("trans_err", "bias")}
+    return out
+
+
+def breakdown(run: Path, data: Path, train_sample: int, probes: tuple[str, ...] = PROBES, worlds: int = 0,
+              traffic: list[float] | None = None, held_worlds: int = 0) -> dict:
     from xvo.geometry import relative_poses
     from xvo.infer import predict_sequence
     from xvo.layout import list_sequences, read_sequence
@@ -170,6 +230,8 @@ def breakdown(run: Path, data: Path, train_sample: int, probes: tuple[str, ...] 
         res.update(train_sample=train, train_all=drive_figures(TP, TG), train_bins=speed_bins(TP, TG))
     if worlds:
         res["world_probe"] = world_probe(model, data, worlds)
+    if traffic or held_worlds:
+        res["held_out_probe"] = held_out_probe(model, data, list(traffic or []), held_worlds)
     return res
 
 
@@ -204,6 +266,21 @@ def print_world_probe(res: dict) -> None:
               f" bias {f['bias']:+.3f} m")
 
 
+def print_held_out_probe(res: dict) -> None:
+    probe = res.get("held_out_probe", {})
+    if "traffic" in probe:
+        print("  traffic probe (each held-out drive in its own world with F times the moving traffic):")
+        for drive, by_scale in probe["traffic"].items():
+            print(f"    {drive:10s} " + "  ".join(f"x{s}: trans {f['trans_err']:.3f} m, bias {f['bias']:+.3f}"
+                                                   for s, f in by_scale.items()))
+    if "worlds" in probe:
+        print("  held-out world probe (each held-out drive along its own trajectory through new worlds):")
+        for drive, w in probe["worlds"].items():
+            new = ", ".join(f"{f['trans_err']:.3f}" for f in w["new"])
+            print(f"    {drive:10s} own world trans {w['own']['trans_err']:.3f} m, bias {w['own']['bias']:+.3f};"
+                  f" new worlds {new} m (mean {w['new_mean']['trans_err']:.3f}, bias {w['new_mean']['bias']:+.3f})")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("runs", nargs="+", type=Path, help="run folders of benchmarks/learning.py")
@@ -213,7 +290,15 @@ def main(argv: list[str] | None = None) -> int:
                     help="held-out frames whose motion-free pairs are probed (default: %(default)s)")
     ap.add_argument("--worlds", type=int, default=0, metavar="N",
                     help="world probe over N moving training drives (renders 2 N drives once; default 0: off)")
+    ap.add_argument("--traffic", nargs="+", type=float, default=[], metavar="F",
+                    help="traffic probe: the held-out drives again with F times the moving traffic (e.g. 0 3)")
+    ap.add_argument("--held-worlds", type=int, default=0, metavar="K",
+                    help="held-out world probe: every held-out drive through K new worlds (default 0: off)")
     args = ap.parse_args(argv)
+    if args.held_worlds < 0:
+        ap.error("--held-worlds must be >= 0")
+    if any(not 0.0 <= f <= 10.0 or f == 1.0 for f in args.traffic):
+        ap.error("--traffic scales must be in [0, 10] and not 1 (1 is the held-out drive itself)")
     if args.train_sample < 0:
         ap.error("--train-sample must be >= 0")
     if args.worlds < 0 or args.worlds == 1:
@@ -233,11 +318,12 @@ def main(argv: list[str] | None = None) -> int:
     from xvo.train.learning import write_json
 
     for run in args.runs:
-        res = breakdown(run, args.data, args.train_sample, args.probe, args.worlds)
+        res = breakdown(run, args.data, args.train_sample, args.probe, args.worlds, args.traffic, args.held_worlds)
         write_json(run / "breakdown.json", res)
         print_breakdown(res)
         print_still_pairs(res)
         print_world_probe(res)
+        print_held_out_probe(res)
     return 0
 
 

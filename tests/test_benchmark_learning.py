@@ -93,14 +93,39 @@ def test_busy_traffic_recipe_changes_only_the_training_traffic():
     assert [j.seed for j in busy[1]] == [j.seed for j in plain[1]]
 
 
-def test_world_probe_drives_new_worlds_and_pairs_slow_with_fast(monkeypatch):
-    learning = _learning()
-    if not (learning.SHARED / "trajectories").is_dir():
-        pytest.skip(f"{learning.SHARED} (the real trajectories) is absent")
+def _breakdown(monkeypatch):
     monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))  # learning_breakdown imports learning from there
     spec = importlib.util.spec_from_file_location("bench_breakdown", ROOT / "benchmarks" / "learning_breakdown.py")
     breakdown = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(breakdown)
+    return breakdown
+
+
+def test_held_out_probe_changes_the_traffic_or_the_world_and_keeps_the_trajectory(monkeypatch):
+    learning = _learning()
+    if not (learning.SHARED / "trajectories").is_dir():
+        pytest.skip(f"{learning.SHARED} (the real trajectories) is absent")
+    jobs = _breakdown(monkeypatch).held_out_probe_jobs([0.0, 3.0], worlds=2)
+    train, held, sets = learning.recipe(4)
+    n = len(held)
+    assert len(jobs) == 4 * n
+    for f, part in ((0.0, jobs[:n]), (3.0, jobs[n : 2 * n])):  # its own world, other traffic
+        for j, h in zip(part, held, strict=True):
+            assert j.name == f"{h.name}_traffic{f:g}" and j.traffic_scale == f
+            assert (j.seed, j.preset, j.focal_scale) == (h.seed, h.preset, h.focal_scale) and (j.trajectory == h.trajectory).all()
+    known = {j.seed for j in [*train, *held, *(j for js in sets.values() for j in js)]}
+    new = jobs[2 * n :]
+    for k in range(2):  # a world no benchmark drive has, the preset's traffic
+        for j, h in zip(new[k * n : (k + 1) * n], held, strict=True):
+            assert j.name == f"{h.name}_world{k}" and j.traffic_scale == 1.0 and (j.trajectory == h.trajectory).all()
+    assert len({j.seed for j in new}) == 2 * n and not {j.seed for j in new} & known
+
+
+def test_world_probe_drives_new_worlds_and_pairs_slow_with_fast(monkeypatch):
+    learning = _learning()
+    if not (learning.SHARED / "trajectories").is_dir():
+        pytest.skip(f"{learning.SHARED} (the real trajectories) is absent")
+    breakdown = _breakdown(monkeypatch)
     jobs, triples = breakdown.world_probe_jobs(8)
     train = {j.name: j for j in learning.recipe()[0]}
     by_name = {j.name: j for j in jobs}
