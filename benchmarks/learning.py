@@ -45,8 +45,9 @@ SHARED = REPO.parent / "shared" / "data"
 SCALE = 0.26  # kitti preset at 0.26: 323 x 98 frames, the small model reads 96 x 160
 TRAIN_FRAMES = 40
 HELD_FRAMES = 200
-# Moving traffic of the --busy-traffic slices relative to the preset's: in a slow drive, passing
-# and oncoming cars move faster than the camera and their flow reads as the camera's own motion.
+# Moving traffic of the --busy-traffic slices relative to the preset's: more other road users whose
+# motion the model must tell apart from its own (learning_breakdown.py --traffic measures how much
+# they mislead it).
 BUSY_TRAFFIC = (0.5, 4.0)
 
 

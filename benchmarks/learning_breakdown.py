@@ -87,6 +87,16 @@ def still_pairs(model, root: Path, probes: list[str]) -> dict[str, dict[str, flo
     return out
 
 
+def predict_drive(model, root: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """(predicted, true) (N-1, 4, 4) relative poses of one rendered drive."""
+    from xvo.geometry import relative_poses
+    from xvo.infer import predict_sequence
+    from xvo.layout import read_sequence
+
+    return (predict_sequence(model, root, name, batch_size=32).relative,
+            relative_poses(read_sequence(root, name).poses))
+
+
 def mean_step(poses: np.ndarray) -> float:
     """Mean step length (m) of (N, 4, 4) camera-to-world poses."""
     return float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).mean())
@@ -123,9 +133,6 @@ def world_probe(model, data: Path, count: int, workers: int = 2) -> dict:
     the faster half of the drives."""
     from learning import SCALE  # benchmarks/learning.py, beside this script
 
-    from xvo.geometry import relative_poses
-    from xvo.infer import predict_sequence
-    from xvo.layout import read_sequence
     from xvo.train.learning import render_jobs
 
     jobs, triples = world_probe_jobs(count)
@@ -135,9 +142,7 @@ def world_probe(model, data: Path, count: int, workers: int = 2) -> dict:
     rows = {w: [] for w in worlds}
     for names in triples:
         for world, root, name in zip(worlds, (data / "train", probe_root, probe_root), names, strict=True):
-            g = relative_poses(read_sequence(root, name).poses)
-            p = predict_sequence(model, root, name, batch_size=32).relative
-            rows[world].append(drive_figures(p, g))
+            rows[world].append(drive_figures(*predict_drive(model, root, name)))
     half = len(triples) // 2
     out = {}
     for world, figs in rows.items():
@@ -165,26 +170,26 @@ def held_out_probe_jobs(traffic: list[float], worlds: int) -> list:
     return jobs
 
 
-def held_out_probe(model, data: Path, traffic: list[float], worlds: int, workers: int = 2) -> dict:
-    """Translation error and step-length bias (m) of every held-out drive as it is (``x1`` in
-    ``traffic``, ``own`` in ``worlds``), with other amounts of traffic, and through new worlds."""
+def held_out_probe(model, data: Path, held: dict[str, dict], traffic: list[float], worlds: int,
+                   workers: int = 2) -> dict:
+    """Translation error and step-length bias (m) of every held-out drive as it is (``held``: its
+    :func:`drive_figures`; ``x1`` in ``traffic``, ``own`` in ``worlds``), with other amounts of
+    traffic, and through new worlds."""
     from learning import SCALE
 
-    from xvo.geometry import relative_poses
-    from xvo.infer import predict_sequence
-    from xvo.layout import list_sequences, read_sequence
     from xvo.train.learning import render_jobs
 
     jobs = held_out_probe_jobs(traffic, worlds)
     probe_root = data / "held-out-probe"
     render_jobs(jobs, probe_root, SCALE, workers=workers, progress=False)
 
-    def figures(root: Path, name: str) -> dict:
-        f = drive_figures(predict_sequence(model, root, name, batch_size=32).relative,
-                          relative_poses(read_sequence(root, name).poses))
+    def short(f: dict) -> dict:
         return {"trans_err": f["trans_err"], "bias": f["bias"]}
 
-    own = {n: figures(data / "held-out", n) for n in list_sequences(data / "held-out")}
+    def figures(root: Path, name: str) -> dict:
+        return short(drive_figures(*predict_drive(model, root, name)))
+
+    own = {n: short(f) for n, f in held.items()}
     out: dict[str, dict] = {}
     if traffic:
         out["traffic"] = {d: {"1": f} for d, f in own.items()}
@@ -203,9 +208,7 @@ def held_out_probe(model, data: Path, traffic: list[float], worlds: int, workers
 
 def breakdown(run: Path, data: Path, train_sample: int, probes: tuple[str, ...] = PROBES, worlds: int = 0,
               traffic: list[float] | None = None, held_worlds: int = 0) -> dict:
-    from xvo.geometry import relative_poses
-    from xvo.infer import predict_sequence
-    from xvo.layout import list_sequences, read_sequence
+    from xvo.layout import list_sequences
     from xvo.model import XVO
 
     model = XVO.from_pretrained(run / "model.safetensors").eval()
@@ -213,8 +216,7 @@ def breakdown(run: Path, data: Path, train_sample: int, probes: tuple[str, ...] 
     def predict(root: Path, names: list[str]) -> tuple[dict, np.ndarray, np.ndarray]:
         per, P, G = {}, [], []
         for n in names:
-            g = relative_poses(read_sequence(root, n).poses)
-            p = predict_sequence(model, root, n, batch_size=32).relative
+            p, g = predict_drive(model, root, n)
             per[n] = drive_figures(p, g)
             P.append(p)
             G.append(g)
@@ -231,7 +233,7 @@ def breakdown(run: Path, data: Path, train_sample: int, probes: tuple[str, ...] 
     if worlds:
         res["world_probe"] = world_probe(model, data, worlds)
     if traffic or held_worlds:
-        res["held_out_probe"] = held_out_probe(model, data, list(traffic or []), held_worlds)
+        res["held_out_probe"] = held_out_probe(model, data, held, list(traffic or []), held_worlds)
     return res
 
 
