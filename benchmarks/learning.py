@@ -170,6 +170,9 @@ ROTATE = {**COMMON["augment"], "rotate_prob": 0.5, "rotate_yaw_deg": 1.0, "rotat
 NO_CROP = {**COMMON["augment"], "crop_prob": 0.0}
 # Each frame of half the pairs at its own exposure: gain and gamma each within +-10 %.
 PHOTO = {**COMMON["augment"], "photo_prob": 0.5, "photo_gain": 0.1, "photo_gamma": 0.1}
+# One frame twice, labelled no motion, in 10 % / 25 % of the pairs (xvo.data.augment): a floor of
+# zero for what a network reads off the scene's appearance alone.
+STILL = {**NO_CROP, "still_prob": 0.1}
 WEIGHT_DECAY = 0.05  # AdamW's decoupled decay, as vision transformers train (the recipe's: 1e-4)
 PRETRAINED = {"init_encoder": "builtin", "freeze": ["encoder.stage1"],
               "optim": {**COMMON["optim"], "encoder_lr_scale": 0.3}}
@@ -196,6 +199,11 @@ ROWS = {
     "xvo-no-crop-rot": ("small", {**COMMON, **PRETRAINED, "augment": {**ROTATE, "crop_prob": 0.0}}),
     "xvo-no-crop-wd": ("small", {**COMMON, **PRETRAINED, "augment": NO_CROP,
                                   "optim": {**PRETRAINED["optim"], "weight_decay": WEIGHT_DECAY}}),
+    "xvo-no-crop-wd-still": ("small", {**COMMON, **PRETRAINED, "augment": STILL,
+                                        "optim": {**PRETRAINED["optim"], "weight_decay": WEIGHT_DECAY}}),
+    "xvo-no-crop-wd-still2": ("small", {**COMMON, **PRETRAINED, "augment": {**STILL, "still_prob": 0.25},
+                                         "optim": {**PRETRAINED["optim"], "weight_decay": WEIGHT_DECAY}}),
+    "cnn-still": ("plain-cnn", {**COMMON, "augment": {**COMMON["augment"], "still_prob": 0.1}}),
     "xvo-no-crop-wd2": ("small", {**COMMON, **PRETRAINED, "augment": NO_CROP,
                                    "optim": {**PRETRAINED["optim"], "weight_decay": 4 * WEIGHT_DECAY}}),
     "xvo-wd": ("small", {**COMMON, **PRETRAINED, "optim": {**PRETRAINED["optim"], "weight_decay": WEIGHT_DECAY}}),

@@ -141,3 +141,16 @@ def test_world_probe_drives_new_worlds_and_pairs_slow_with_fast(monkeypatch):
         assert (by_name[other].trajectory == train[seen].trajectory).all()
         assert by_name[new].seed not in train_seeds
         assert by_name[other].seed == train[triples[-1 - rank][0]].seed != train[seen].seed
+
+
+def test_every_row_is_a_valid_training_config():
+    """A typo in a row's settings (an unknown key, a probability out of range) fails here, not
+    half an hour into a benchmark; the still rows train still pairs, the others none."""
+    from xvo.config import from_dict
+    from xvo.train.config import TrainConfig
+
+    rows = _learning().ROWS
+    for row, (preset, settings) in rows.items():
+        cfg = from_dict(TrainConfig, {"model": preset, "data": [{"root": "unused"}], **settings}, where=row)
+        assert (cfg.augment.still_prob > 0) == ("still" in row), row
+    assert rows["xvo-no-crop-wd-still"][1]["augment"]["crop_prob"] == 0.0

@@ -371,3 +371,69 @@ def test_photometric_jitter_changes_pixels_only(tmp_path):
         assert not torch.equal(it[key], plain[key])
     for key in ("T", "euler", "flow", "flow_mask"):
         assert torch.equal(it[key], plain[key])
+
+
+# ---------------------------------------------------------------- still pairs (one frame twice)
+
+
+def test_sample_window_still_draws():
+    """still_prob of the pairs are still, independent of the other draws, which stay as without it."""
+    cfg = AugmentConfig(crop_prob=0.7, flip_prob=0.5, rotate_prob=0.4, photo_prob=0.6, still_prob=0.2)
+    plain = AugmentConfig(crop_prob=0.7, flip_prob=0.5, rotate_prob=0.4, photo_prob=0.6)
+    r1, r2 = np.random.default_rng(9), np.random.default_rng(9)
+    wins = [sample_window(r1, cfg) for _ in range(4000)]
+    base = [sample_window(r2, plain) for _ in range(4000)]
+    still = np.array([w.still for w in wins])
+    assert 0.18 < still.mean() < 0.22 and not any(b.still for b in base)
+    assert all((w.top, w.height, w.flip, w.rotation, w.photo) == (b.top, b.height, b.flip, b.rotation, b.photo)
+               for w, b in zip(wins, base, strict=True))
+    assert abs(np.corrcoef(still, [w.flip for w in wins])[0, 1]) < 0.05
+
+
+@pytest.mark.parametrize("flip", [False, True])
+def test_still_pair_is_one_frame_twice_labelled_no_motion(scene_root, flip):
+    """The second frame is the first (through the same window), the pose is the identity, the flow
+    zero and valid everywhere, mask and depth the first frame's twice."""
+    ds = SequenceDataset(scene_root, size=(48, 80), audio_len=0, labels=("flow", "mask", "depth"))
+    moving = ds._build(ds.seqs[0], 0, 1, Window(top=0.1, left=0.05, height=0.8, width=0.8, flip=flip))
+    it = ds._build(ds.seqs[0], 0, 0, Window(top=0.1, left=0.05, height=0.8, width=0.8, flip=flip, still=True))
+    assert torch.equal(it["img1"], it["img2"]) and torch.equal(it["img1"], moving["img1"])
+    assert torch.equal(it["T"], torch.eye(4)) and it["pose_valid"]
+    assert float(moving["translation"].norm()) > 0.1  # the same pair moving, for contrast
+    assert not it["flow"].any() and it["flow_mask"].all() and it["flow_valid"]
+    for key in ("mask", "depth", "depth_mask"):
+        assert torch.equal(it[key][1], it[key][0]) and torch.equal(it[key][0], moving[key][0])
+
+
+def test_still_pair_with_a_camera_rotation_is_a_pure_rotation(scene_root):
+    """A still pair whose second camera is turned: the label is that turn and no translation, and the
+    flow is the turn's homography (the second image warped back by it matches the first)."""
+    ds = SequenceDataset(scene_root, size=None, audio_len=0, labels=("flow",))
+    it = ds._build(ds.seqs[0], 0, 0, Window(rotation=(1.5, 0.3), still=True))
+    from xvo.geometry import rotation_to_euler
+
+    assert float(it["translation"].abs().max()) < 1e-6
+    np.testing.assert_allclose(rotation_to_euler(it["R"].double().numpy(), degrees=True), [0.3, 1.5, 0.0], atol=1e-4)
+    f = it["flow"].numpy().transpose(1, 2, 0)
+    assert np.abs(f[..., 0]).mean() > 1.0  # 1.5 deg at f = 100 px moves pixels ~2.6 px
+    img1, img2, valid = _np(it, "img1"), _np(it, "img2"), it["flow_mask"].numpy()
+    # the flow warps the turned frame back onto the first; no flow (a still pair unturned) does not
+    assert photometric_residual(img1, img2, f, valid) < 0.5 * photometric_residual(img1, img2, 0 * f, valid)
+
+
+def test_still_pair_labels_sequences_without_poses_and_drops_audio(tmp_path, make_sequence):
+    """The still label is exact: a sequence without ground truth (student data) gets it too; the
+    audio window is dropped (a standing car's sound is unknown)."""
+    make_sequence(tmp_path, poses=False, audio=True)
+    ds = SequenceDataset(tmp_path, size=None, audio_len=800, augment=AugmentConfig(crop_prob=0.0, still_prob=1.0))
+    moving = SequenceDataset(tmp_path, size=None, audio_len=800, augment=None)
+    it, m = ds[1], moving[1]
+    assert (it["i"], it["j"]) == (1, 1) and (m["i"], m["j"]) == (1, 2)
+    assert it["pose_valid"] and not m["pose_valid"] and torch.equal(it["T"], torch.eye(4))
+    assert m["audio_valid"] and not it["audio_valid"] and not it["audio"].any()
+    assert torch.equal(it["img1"], it["img2"]) and torch.equal(it["img1"], m["img1"])
+
+
+def test_bad_still_config():
+    with pytest.raises(ValueError, match="still_prob"):
+        AugmentConfig(still_prob=1.2)

@@ -34,6 +34,14 @@ An optional photometric jitter (``photo_prob``) changes the exposure of each fra
 No label changes: geometry is untouched. Why: a rendered or real auto-exposure changes the gain
 mostly while the camera moves, so a network can learn "brighter or darker -> moving"; a network
 trained without it reads 0.3 m more motion when one frame of a standing pair is 3 % brighter.
+
+An optional still pair (``still_prob``) replaces the second frame by the first: the pair is one
+frame twice and its label is no motion at all (identity pose, zero flow, the first frame's mask
+and depth twice; the audio window is dropped, since a standing car's sound is unknown). Crop, flip,
+camera rotation and exposure jitter still apply, so a still pair may carry a pure rotation or two
+exposures. Why: a network that reads motion off the appearance of a scene (a wide open
+intersection reads as fast) gives a non-zero step for a standing camera; identical frames with a
+zero label pin that floor at zero. The label is exact, so it holds with or without ground truth.
 """
 
 from __future__ import annotations
@@ -59,10 +67,12 @@ class AugmentConfig:
     photo_prob: float = 0.0
     photo_gain: float = 0.1
     photo_gamma: float = 0.1
+    still_prob: float = 0.0
 
     def __post_init__(self) -> None:
-        if not all(0.0 <= p <= 1.0 for p in (self.crop_prob, self.flip_prob, self.rotate_prob, self.photo_prob)):
-            raise ValueError("crop_prob, flip_prob, rotate_prob and photo_prob must lie in [0, 1]")
+        if not all(0.0 <= p <= 1.0 for p in (self.crop_prob, self.flip_prob, self.rotate_prob, self.photo_prob,
+                                            self.still_prob)):
+            raise ValueError("crop_prob, flip_prob, rotate_prob, photo_prob and still_prob must lie in [0, 1]")
         if not (0.0 <= self.photo_gain <= 1.0 and 0.0 <= self.photo_gamma <= 1.0):
             raise ValueError(f"photo_gain and photo_gamma must lie in [0, 1], got {self.photo_gain}, {self.photo_gamma}")
         if not (0.0 <= self.rotate_yaw_deg <= 10.0 and 0.0 <= self.rotate_pitch_deg <= 10.0):
@@ -75,8 +85,8 @@ class AugmentConfig:
 @dataclass(frozen=True)
 class Window:
     """The augmentation of one pair: a crop window as fractions of the frame (top, left, height,
-    width), a flip flag, the extra (yaw, pitch) in degrees of the second camera, and each
-    frame's photometric (gain, gamma)."""
+    width), a flip flag, the extra (yaw, pitch) in degrees of the second camera, each frame's
+    photometric (gain, gamma), and whether the pair is the first frame twice (``still``)."""
 
     top: float = 0.0
     left: float = 0.0
@@ -85,6 +95,7 @@ class Window:
     flip: bool = False
     rotation: tuple[float, float] = (0.0, 0.0)
     photo: tuple[tuple[float, float], tuple[float, float]] = ((1.0, 1.0), (1.0, 1.0))
+    still: bool = False
 
     @property
     def rotates(self) -> bool:
@@ -106,10 +117,11 @@ def sample_window(rng: np.random.Generator, cfg: AugmentConfig | None) -> Window
     """Draw the window for one pair (always the same number of draws, for reproducibility)."""
     # the first five draws are those of the crop and flip alone, the next three the rotation's:
     # each addition keeps the earlier draws (and so earlier runs) as they were
-    u = rng.random(13)
+    u = rng.random(14)
     if cfg is None:
         return FULL
     flip = bool(u[4] < cfg.flip_prob)
+    still = bool(u[13] < cfg.still_prob)
     rotation = (0.0, 0.0)
     if u[5] < cfg.rotate_prob:
         rotation = (float((2 * u[6] - 1) * cfg.rotate_yaw_deg), float((2 * u[7] - 1) * cfg.rotate_pitch_deg))
@@ -119,10 +131,10 @@ def sample_window(rng: np.random.Generator, cfg: AugmentConfig | None) -> Window
         photo = tuple((float(np.exp((2 * g - 1) * a)), float(np.exp((2 * c - 1) * b)))
                       for g, c in ((u[9], u[10]), (u[11], u[12])))
     if u[0] >= cfg.crop_prob:
-        return Window(flip=flip, rotation=rotation, photo=photo)
+        return Window(flip=flip, rotation=rotation, photo=photo, still=still)
     k = cfg.crop_min + (cfg.crop_max - cfg.crop_min) * u[1]
     return Window(top=(1 - k) * u[2], left=(1 - k) * u[3], height=k, width=k, flip=flip, rotation=rotation,
-                  photo=photo)
+                  photo=photo, still=still)
 
 
 def _nearest_index(start: int, crop: int, out: int) -> np.ndarray:

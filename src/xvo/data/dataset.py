@@ -186,7 +186,8 @@ class SequenceDataset(Dataset):
         """Pair ``index`` at ``epoch``; ``rng_index`` (default ``index``) keys the random draws."""
         s, i = self._locate(index)
         rng = np.random.default_rng([self.seed, epoch, index if rng_index is None else rng_index])
-        return self._build(self.seqs[s], i, i + self.stride, sample_window(rng, self.augment))
+        win = sample_window(rng, self.augment)
+        return self._build(self.seqs[s], i, i if win.still else i + self.stride, win)
 
     # ------------------------------------------------------------------ building an item
 
@@ -206,12 +207,13 @@ class SequenceDataset(Dataset):
         for key, im, photo in (("img1", im1, win.photo[0]), ("img2", im2, win.photo[1])):
             out[key] = _image_tensor(photometric(warp_image(im, win, size), *photo), self.uint8_images)
 
+        # a still pair (one frame twice) has an exact label, no motion, with or without ground truth
         T = np.eye(4)
         if info.poses is not None:
             T = invert_pose(info.poses[i]) @ info.poses[j]
-            if rot is not None:
-                T = rot.pose(T)
-        out.update(_pose_fields("", T, win.flip, info.poses is not None))
+        if rot is not None:
+            T = rot.pose(T)
+        out.update(_pose_fields("", T, win.flip, info.poses is not None or win.still))
 
         pl = seq.pseudo_labels
         row = seq.pseudo.get((i, j))
@@ -231,7 +233,7 @@ class SequenceDataset(Dataset):
             out["entropy"] = torch.tensor(0.0)
 
         if self.audio_len:
-            if seq.audio is not None:
+            if seq.audio is not None and not win.still:
                 a, ok = seq.audio.window(float(info.times[i]), float(info.times[j]), self.audio_len)
                 if win.flip:
                     a = a[::-1].copy()  # mirrored world: left and right swap
@@ -253,9 +255,10 @@ class SequenceDataset(Dataset):
             out["mask_valid"] = torch.tensor(info.has_mask)
         if "flow" in self.labels:
             flow_file = info.paths.flow_dir / frame_name(i)
-            ok = info.has_flow and j == i + 1 and flow_file.is_file()
+            ok = win.still or (info.has_flow and j == i + 1 and flow_file.is_file())
             if ok:
-                f, v = read_flow(flow_file)
+                f, v = (np.zeros((*im1.shape[:2], 2), np.float32), np.ones(im1.shape[:2], bool)) if win.still \
+                    else read_flow(flow_file)
                 if rot is not None:
                     f = rot.flow(f)
                 f, v = warp_flow(f, v, win, lsize)
