@@ -193,7 +193,8 @@ class SequenceDataset(Dataset):
 
     def _build(self, seq: _Seq, i: int, j: int, win: Window) -> dict[str, Any]:
         info = seq.info
-        im1, im2 = read_image(info.frame_path(i)), read_image(info.frame_path(j))
+        im1 = read_image(info.frame_path(i))
+        im2 = im1 if j == i else read_image(info.frame_path(j))  # a still pair: read once
         if im1.shape != im2.shape:
             raise InputError(f"sequence {info.seq}: frames {i} and {j} differ in size ({im1.shape[:2]} vs {im2.shape[:2]})",
                              info.frame_path(j))
