@@ -203,6 +203,17 @@ ROWS = {
                                         "optim": {**PRETRAINED["optim"], "weight_decay": WEIGHT_DECAY}}),
     "xvo-no-crop-wd-still2": ("small", {**COMMON, **PRETRAINED, "augment": {**STILL, "still_prob": 0.25},
                                          "optim": {**PRETRAINED["optim"], "weight_decay": WEIGHT_DECAY}}),
+    # The lead row plus the paper's dense auxiliary tasks on the synthetic world's exact labels:
+    # optical flow (what moved where) and log depth (how far, in metres: the scene's metric scale).
+    # The depth term's weight is raised to 0.1 so that both terms weigh about a tenth of the pose
+    # loss once training settles (flow ~7 px^2 x 0.01, log-depth ~0.8 x 0.1 against ~0.5).
+    "xvo-no-crop-wd-still-aux": ("small", {**COMMON, **PRETRAINED, "augment": STILL, "aux": ["flow", "depth"],
+                                           "model_overrides": ["loss.lambda_d=0.1"],
+                                           "optim": {**PRETRAINED["optim"], "weight_decay": WEIGHT_DECAY}}),
+    # The same with ten times both weights: each dense term about half the pose loss.
+    "xvo-no-crop-wd-still-aux10": ("small", {**COMMON, **PRETRAINED, "augment": STILL, "aux": ["flow", "depth"],
+                                             "model_overrides": ["loss.lambda_f=0.1", "loss.lambda_d=1.0"],
+                                             "optim": {**PRETRAINED["optim"], "weight_decay": WEIGHT_DECAY}}),
     "cnn-still": ("plain-cnn", {**COMMON, "augment": {**COMMON["augment"], "still_prob": 0.1}}),
     "xvo-no-crop-wd2": ("small", {**COMMON, **PRETRAINED, "augment": NO_CROP,
                                    "optim": {**PRETRAINED["optim"], "weight_decay": 4 * WEIGHT_DECAY}}),
