@@ -176,6 +176,9 @@ STILL = {**NO_CROP, "still_prob": 0.1}
 WEIGHT_DECAY = 0.05  # AdamW's decoupled decay, as vision transformers train (the recipe's: 1e-4)
 PRETRAINED = {"init_encoder": "builtin", "freeze": ["encoder.stage1"],
               "optim": {**COMMON["optim"], "encoder_lr_scale": 0.3}}
+# The lead row since 2026-12-22: pretrained encoder, no crops, weight decay 0.05, still pairs.
+LEAD_STILL = {**COMMON, **PRETRAINED, "augment": STILL,
+              "optim": {**PRETRAINED["optim"], "weight_decay": WEIGHT_DECAY}}
 ROWS = {
     "cnn": ("plain-cnn", COMMON),
     "xvo": ("small", {**COMMON, **PRETRAINED}),
@@ -199,21 +202,17 @@ ROWS = {
     "xvo-no-crop-rot": ("small", {**COMMON, **PRETRAINED, "augment": {**ROTATE, "crop_prob": 0.0}}),
     "xvo-no-crop-wd": ("small", {**COMMON, **PRETRAINED, "augment": NO_CROP,
                                   "optim": {**PRETRAINED["optim"], "weight_decay": WEIGHT_DECAY}}),
-    "xvo-no-crop-wd-still": ("small", {**COMMON, **PRETRAINED, "augment": STILL,
-                                        "optim": {**PRETRAINED["optim"], "weight_decay": WEIGHT_DECAY}}),
-    "xvo-no-crop-wd-still2": ("small", {**COMMON, **PRETRAINED, "augment": {**STILL, "still_prob": 0.25},
-                                         "optim": {**PRETRAINED["optim"], "weight_decay": WEIGHT_DECAY}}),
+    "xvo-no-crop-wd-still": ("small", LEAD_STILL),
+    "xvo-no-crop-wd-still2": ("small", {**LEAD_STILL, "augment": {**STILL, "still_prob": 0.25}}),
     # The lead row plus the paper's dense auxiliary tasks on the synthetic world's exact labels:
     # optical flow (what moved where) and log depth (how far, in metres: the scene's metric scale).
-    # The depth term's weight is raised to 0.1 so that both terms weigh about a tenth of the pose
-    # loss once training settles (flow ~7 px^2 x 0.01, log-depth ~0.8 x 0.1 against ~0.5).
-    "xvo-no-crop-wd-still-aux": ("small", {**COMMON, **PRETRAINED, "augment": STILL, "aux": ["flow", "depth"],
-                                           "model_overrides": ["loss.lambda_d=0.1"],
-                                           "optim": {**PRETRAINED["optim"], "weight_decay": WEIGHT_DECAY}}),
-    # The same with ten times both weights: each dense term about half the pose loss.
-    "xvo-no-crop-wd-still-aux10": ("small", {**COMMON, **PRETRAINED, "augment": STILL, "aux": ["flow", "depth"],
-                                             "model_overrides": ["loss.lambda_f=0.1", "loss.lambda_d=1.0"],
-                                             "optim": {**PRETRAINED["optim"], "weight_decay": WEIGHT_DECAY}}),
+    # Depth's weight raised to 0.1: once training settles each term is about a twentieth of the
+    # pose loss (flow ~1.3 px^2 x 0.01, log-depth ~0.13 x 0.1, against ~0.25).
+    "xvo-no-crop-wd-still-aux": ("small", {**LEAD_STILL, "aux": ["flow", "depth"],
+                                           "model_overrides": ["loss.lambda_d=0.1"]}),
+    # Ten times both weights: each dense term about half the pose loss.
+    "xvo-no-crop-wd-still-aux10": ("small", {**LEAD_STILL, "aux": ["flow", "depth"],
+                                             "model_overrides": ["loss.lambda_f=0.1", "loss.lambda_d=1.0"]}),
     "cnn-still": ("plain-cnn", {**COMMON, "augment": {**COMMON["augment"], "still_prob": 0.1}}),
     "xvo-no-crop-wd2": ("small", {**COMMON, **PRETRAINED, "augment": NO_CROP,
                                    "optim": {**PRETRAINED["optim"], "weight_decay": 4 * WEIGHT_DECAY}}),
