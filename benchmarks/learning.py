@@ -179,6 +179,8 @@ PRETRAINED = {"init_encoder": "builtin", "freeze": ["encoder.stage1"],
 # The lead row since 2026-12-22: pretrained encoder, no crops, weight decay 0.05, still pairs.
 LEAD_STILL = {**COMMON, **PRETRAINED, "augment": STILL,
               "optim": {**PRETRAINED["optim"], "weight_decay": WEIGHT_DECAY}}
+# The lead row plus the dense tasks at ten times the paper's flow weight (row -aux10 below).
+LEAD_AUX10 = {**LEAD_STILL, "aux": ["flow", "depth"], "model_overrides": ["loss.lambda_f=0.1", "loss.lambda_d=1.0"]}
 ROWS = {
     "cnn": ("plain-cnn", COMMON),
     "xvo": ("small", {**COMMON, **PRETRAINED}),
@@ -211,8 +213,11 @@ ROWS = {
     "xvo-no-crop-wd-still-aux": ("small", {**LEAD_STILL, "aux": ["flow", "depth"],
                                            "model_overrides": ["loss.lambda_d=0.1"]}),
     # Ten times both weights: each dense term about half the pose loss.
-    "xvo-no-crop-wd-still-aux10": ("small", {**LEAD_STILL, "aux": ["flow", "depth"],
-                                             "model_overrides": ["loss.lambda_f=0.1", "loss.lambda_d=1.0"]}),
+    "xvo-no-crop-wd-still-aux10": ("small", LEAD_AUX10),
+    # The -aux10 row with reversed pairs (xvo.data.augment): the frames swapped, the motion inverted,
+    # in half / a fifth of the pairs. Half makes the expected label of any appearance exactly zero.
+    "xvo-no-crop-wd-still-aux10-rev": ("small", {**LEAD_AUX10, "augment": {**STILL, "reverse_prob": 0.5}}),
+    "xvo-no-crop-wd-still-aux10-rev20": ("small", {**LEAD_AUX10, "augment": {**STILL, "reverse_prob": 0.2}}),
     "cnn-still": ("plain-cnn", {**COMMON, "augment": {**COMMON["augment"], "still_prob": 0.1}}),
     "xvo-no-crop-wd2": ("small", {**COMMON, **PRETRAINED, "augment": NO_CROP,
                                    "optim": {**PRETRAINED["optim"], "weight_decay": 4 * WEIGHT_DECAY}}),

@@ -437,3 +437,79 @@ def test_still_pair_labels_sequences_without_poses_and_drops_audio(tmp_path, mak
 def test_bad_still_config():
     with pytest.raises(ValueError, match="still_prob"):
         AugmentConfig(still_prob=1.2)
+
+
+# ---------------------------------------------------------------- reversed pairs (frames swapped)
+
+
+def test_sample_window_reverse_draws():
+    """reverse_prob of the non-still pairs are reversed; the other draws stay as without it."""
+    cfg = AugmentConfig(crop_prob=0.7, flip_prob=0.5, photo_prob=0.6, still_prob=0.2, reverse_prob=0.5)
+    plain = AugmentConfig(crop_prob=0.7, flip_prob=0.5, photo_prob=0.6, still_prob=0.2)
+    r1, r2 = np.random.default_rng(4), np.random.default_rng(4)
+    wins = [sample_window(r1, cfg) for _ in range(4000)]
+    base = [sample_window(r2, plain) for _ in range(4000)]
+    rev, still = np.array([w.reverse for w in wins]), np.array([w.still for w in wins])
+    assert not (rev & still).any() and not any(b.reverse for b in base)
+    assert 0.47 < rev[~still].mean() < 0.53
+    assert all((w.top, w.height, w.flip, w.photo, w.still) == (b.top, b.height, b.flip, b.photo, b.still)
+               for w, b in zip(wins, base, strict=True))
+
+
+@pytest.mark.parametrize("flip", [False, True])
+def test_reversed_pair_swaps_frames_and_inverts_the_motion(scene_root, flip):
+    """Frames, masks and depths swap; the pose is the inverse of the forward pair's (mirrored with
+    it); there is no flow label (only forward flow is rendered)."""
+    from xvo.geometry import invert_pose
+
+    ds = SequenceDataset(scene_root, size=(48, 80), audio_len=0, labels=("flow", "mask", "depth"))
+    win = Window(top=0.1, left=0.05, height=0.8, width=0.8, flip=flip)
+    fwd = ds._build(ds.seqs[0], 0, 1, win)
+    rev = ds._build(ds.seqs[0], 1, 0, Window(top=0.1, left=0.05, height=0.8, width=0.8, flip=flip, reverse=True))
+    assert torch.equal(rev["img1"], fwd["img2"]) and torch.equal(rev["img2"], fwd["img1"])
+    np.testing.assert_allclose(rev["T"].double().numpy(), invert_pose(fwd["T"].double().numpy()), atol=1e-5)
+    assert float(rev["translation"].norm()) > 0.1 and rev["pose_valid"]
+    assert not rev["flow_valid"] and not rev["flow_mask"].any() and fwd["flow_valid"]
+    for key in ("mask", "depth", "depth_mask"):
+        assert torch.equal(rev[key][0], fwd[key][1]) and torch.equal(rev[key][1], fwd[key][0])
+
+
+def test_reversed_pairs_from_the_sampler_drop_audio(tmp_path, make_sequence):
+    """Every pair reversed: index k shows frames (k + 1, k) with the inverse ground truth and no audio."""
+    from xvo.geometry import invert_pose
+
+    make_sequence(tmp_path, audio=True)
+    ds = SequenceDataset(tmp_path, size=None, audio_len=800, augment=AugmentConfig(crop_prob=0.0, reverse_prob=1.0))
+    fwd = SequenceDataset(tmp_path, size=None, audio_len=800, augment=None)
+    it, m = ds[1], fwd[1]
+    assert (it["i"], it["j"]) == (2, 1) and (m["i"], m["j"]) == (1, 2)
+    np.testing.assert_allclose(it["T"].double().numpy(), invert_pose(m["T"].double().numpy()), atol=1e-5)
+    assert m["audio_valid"] and not it["audio_valid"] and not it["audio"].any()
+    assert torch.equal(it["img1"], m["img2"])
+
+
+def test_reversed_pair_inverts_its_pseudo_label(tmp_path, make_sequence):
+    """A reversed pair reads the pseudo-label of its forward pair, inverted: (T, A) -> (T^-1, A^T),
+    which keeps the matrix-Fisher density: tr(A^T R) = tr((A^T)^T R^T)."""
+    from xvo.data.pseudo import write_pseudo_labels
+    from xvo.geometry import invert_pose
+
+    make_sequence(tmp_path, n=4, poses=False)
+    A = np.diag([5.0, 6.0, 7.0]) + np.array([[0, 1, 2], [3, 0, 4], [5, 6, 0]])
+    write_pseudo_labels(tmp_path, "00", [[0, 1], [1, 2], [2, 3]], [[0.1, 0, 1, 1, 2, 3]] * 3, [A.ravel()] * 3,
+                        [-6.0, -5.0, -7.0], keep=[True, False, True])
+    fwd = SequenceDataset(tmp_path, size=(20, 32), audio_len=0)
+    rev = SequenceDataset(tmp_path, size=(20, 32), audio_len=0, augment=AugmentConfig(crop_prob=0, reverse_prob=1))
+    f, r = fwd[0], rev[0]
+    assert (r["i"], r["j"]) == (1, 0) and r["pseudo_valid"] and not r["pose_valid"]
+    np.testing.assert_allclose(r["pseudo_T"].double().numpy(), invert_pose(f["pseudo_T"].double().numpy()), atol=1e-5)
+    np.testing.assert_allclose(r["fisher"].numpy(), A.T, atol=1e-6)
+    assert np.trace(r["fisher"].double().numpy().T @ r["pseudo_R"].double().numpy()) == pytest.approx(
+        np.trace(A.T @ f["pseudo_R"].double().numpy()), rel=1e-5)
+    assert r["entropy"].item() == -6.0
+    assert not rev[1]["pseudo_valid"]  # the forward pair was filtered out: so is its reverse
+
+
+def test_bad_reverse_config():
+    with pytest.raises(ValueError, match="reverse_prob"):
+        AugmentConfig(reverse_prob=-0.1)

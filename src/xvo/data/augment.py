@@ -42,6 +42,15 @@ camera rotation and exposure jitter still apply, so a still pair may carry a pur
 exposures. Why: a network that reads motion off the appearance of a scene (a wide open
 intersection reads as fast) gives a non-zero step for a standing camera; identical frames with a
 zero label pin that floor at zero. The label is exact, so it holds with or without ground truth.
+
+An optional reversed pair (``reverse_prob``) shows the two frames in the opposite order, labelled
+with the inverse motion T^-1 (a pseudo-label's (T, A) -> (T^-1, A^T): tr(A^T R) = tr((A^T)^T R^T)),
+so the camera seems to drive backwards; its masks and depths swap with the frames. The renderer
+writes forward flow only, so a reversed pair has no flow label, and its audio window is dropped
+(a car's sound does not run backwards). Why: whatever a network reads off the *appearance* of a
+scene is the same for both orders, while the label changes sign; only what differs between the
+frames can explain both. It is a second, stronger floor than still pairs for "an open road reads
+as fast", which a slow drive through a wide, bare intersection shows. Still pairs take precedence.
 """
 
 from __future__ import annotations
@@ -68,11 +77,13 @@ class AugmentConfig:
     photo_gain: float = 0.1
     photo_gamma: float = 0.1
     still_prob: float = 0.0
+    reverse_prob: float = 0.0
 
     def __post_init__(self) -> None:
         if not all(0.0 <= p <= 1.0 for p in (self.crop_prob, self.flip_prob, self.rotate_prob, self.photo_prob,
-                                            self.still_prob)):
-            raise ValueError("crop_prob, flip_prob, rotate_prob, photo_prob and still_prob must lie in [0, 1]")
+                                            self.still_prob, self.reverse_prob)):
+            raise ValueError("crop_prob, flip_prob, rotate_prob, photo_prob, still_prob and reverse_prob must lie "
+                             "in [0, 1]")
         if not (0.0 <= self.photo_gain <= 1.0 and 0.0 <= self.photo_gamma <= 1.0):
             raise ValueError(f"photo_gain and photo_gamma must lie in [0, 1], got {self.photo_gain}, {self.photo_gamma}")
         if not (0.0 <= self.rotate_yaw_deg <= 10.0 and 0.0 <= self.rotate_pitch_deg <= 10.0):
@@ -86,7 +97,8 @@ class AugmentConfig:
 class Window:
     """The augmentation of one pair: a crop window as fractions of the frame (top, left, height,
     width), a flip flag, the extra (yaw, pitch) in degrees of the second camera, each frame's
-    photometric (gain, gamma), and whether the pair is the first frame twice (``still``)."""
+    photometric (gain, gamma), whether the pair is the first frame twice (``still``) and whether its
+    frames come in reverse order (``reverse``; never together with ``still``)."""
 
     top: float = 0.0
     left: float = 0.0
@@ -96,6 +108,7 @@ class Window:
     rotation: tuple[float, float] = (0.0, 0.0)
     photo: tuple[tuple[float, float], tuple[float, float]] = ((1.0, 1.0), (1.0, 1.0))
     still: bool = False
+    reverse: bool = False
 
     @property
     def rotates(self) -> bool:
@@ -117,11 +130,12 @@ def sample_window(rng: np.random.Generator, cfg: AugmentConfig | None) -> Window
     """Draw the window for one pair (always the same number of draws, for reproducibility)."""
     # the first five draws are those of the crop and flip alone, the next three the rotation's:
     # each addition keeps the earlier draws (and so earlier runs) as they were
-    u = rng.random(14)
+    u = rng.random(15)
     if cfg is None:
         return FULL
     flip = bool(u[4] < cfg.flip_prob)
     still = bool(u[13] < cfg.still_prob)
+    reverse = bool(u[14] < cfg.reverse_prob) and not still
     rotation = (0.0, 0.0)
     if u[5] < cfg.rotate_prob:
         rotation = (float((2 * u[6] - 1) * cfg.rotate_yaw_deg), float((2 * u[7] - 1) * cfg.rotate_pitch_deg))
@@ -131,10 +145,10 @@ def sample_window(rng: np.random.Generator, cfg: AugmentConfig | None) -> Window
         photo = tuple((float(np.exp((2 * g - 1) * a)), float(np.exp((2 * c - 1) * b)))
                       for g, c in ((u[9], u[10]), (u[11], u[12])))
     if u[0] >= cfg.crop_prob:
-        return Window(flip=flip, rotation=rotation, photo=photo, still=still)
+        return Window(flip=flip, rotation=rotation, photo=photo, still=still, reverse=reverse)
     k = cfg.crop_min + (cfg.crop_max - cfg.crop_min) * u[1]
     return Window(top=(1 - k) * u[2], left=(1 - k) * u[3], height=k, width=k, flip=flip, rotation=rotation,
-                  photo=photo, still=still)
+                  photo=photo, still=still, reverse=reverse)
 
 
 def _nearest_index(start: int, crop: int, out: int) -> np.ndarray:

@@ -187,7 +187,8 @@ class SequenceDataset(Dataset):
         s, i = self._locate(index)
         rng = np.random.default_rng([self.seed, epoch, index if rng_index is None else rng_index])
         win = sample_window(rng, self.augment)
-        return self._build(self.seqs[s], i, i if win.still else i + self.stride, win)
+        j = i if win.still else i + self.stride
+        return self._build(self.seqs[s], j, i, win) if win.reverse else self._build(self.seqs[s], i, j, win)
 
     # ------------------------------------------------------------------ building an item
 
@@ -217,12 +218,16 @@ class SequenceDataset(Dataset):
         out.update(_pose_fields("", T, win.flip, info.poses is not None or win.still))
 
         pl = seq.pseudo_labels
-        row = seq.pseudo.get((i, j))
+        row, backwards = seq.pseudo.get((i, j)), False
+        if row is None and j < i:  # a reversed pair: the label of (j, i), inverted
+            row, backwards = seq.pseudo.get((j, i)), True
         if pl is not None and row is not None:
             from ..geometry import vector_to_pose
 
             Tp = vector_to_pose(pl.pose[row], degrees=True)
             A = pl.fisher[row].reshape(3, 3)
+            if backwards:
+                Tp, A = invert_pose(Tp), A.T
             if rot is not None:
                 Tp, A = rot.pose(Tp), rot.fisher(A)
             out.update(_pose_fields("pseudo_", Tp, win.flip, True))
@@ -234,7 +239,7 @@ class SequenceDataset(Dataset):
             out["entropy"] = torch.tensor(0.0)
 
         if self.audio_len:
-            if seq.audio is not None and not win.still:
+            if seq.audio is not None and j > i:  # neither a still pair nor a reversed one
                 a, ok = seq.audio.window(float(info.times[i]), float(info.times[j]), self.audio_len)
                 if win.flip:
                     a = a[::-1].copy()  # mirrored world: left and right swap
