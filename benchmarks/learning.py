@@ -218,6 +218,10 @@ ROWS = {
     # in half / a fifth of the pairs. Half makes the expected label of any appearance exactly zero.
     "xvo-no-crop-wd-still-aux10-rev": ("small", {**LEAD_AUX10, "augment": {**STILL, "reverse_prob": 0.5}}),
     "xvo-no-crop-wd-still-aux10-rev20": ("small", {**LEAD_AUX10, "augment": {**STILL, "reverse_prob": 0.2}}),
+    # The -aux10 row at the rendered frames' own width (96 x 320 instead of 96 x 160: half the
+    # horizontal squeeze, twice the tokens, about 2.2x the cost of a step).
+    "xvo-no-crop-wd-still-aux10-320": ("small", {**LEAD_AUX10, "model_overrides": [*LEAD_AUX10["model_overrides"],
+                                                                                    "input_size=[96,320]"]}),
     "cnn-still": ("plain-cnn", {**COMMON, "augment": {**COMMON["augment"], "still_prob": 0.1}}),
     "xvo-no-crop-wd2": ("small", {**COMMON, **PRETRAINED, "augment": NO_CROP,
                                    "optim": {**PRETRAINED["optim"], "weight_decay": 4 * WEIGHT_DECAY}}),
