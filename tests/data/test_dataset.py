@@ -259,3 +259,74 @@ def test_uint8_images_match_float(tmp_path, make_sequence):
     b = SequenceDataset(tmp_path, size=(24, 40), augment=AUG, audio_len=0, uint8_images=True)[(1, 3)]
     assert b["img1"].dtype == torch.uint8 and b["img1"].shape == (3, 24, 40)
     assert torch.equal(b["img2"].float().div_(255), a["img2"])
+
+
+# ---------------------------------------------------------------- speed-balanced sampling
+
+
+@pytest.mark.parametrize("strength", [0.0, 0.5, 1.0])
+def test_speed_balance_weights_even_out_the_step_bins(strength):
+    """Mostly cruising (0.5-1 m), some creeping (0.1-0.3 m), a few unknown: strength 1 gives every
+    occupied 0.1 m bin the same total weight, 0 changes nothing, 0.5 lies between."""
+    from xvo.data.dataset import speed_balance_weights
+
+    rng = np.random.default_rng(0)
+    steps = np.concatenate([rng.uniform(0.5, 1.0, 900), rng.uniform(0.1, 0.3, 100), [np.nan] * 10, [2.4, 7.0]])
+    w = speed_balance_weights(steps, strength)
+    assert w.shape == steps.shape and np.all(w > 0) and w.mean() == pytest.approx(1.0)
+    known = np.isfinite(steps)
+    bins = np.minimum((steps[known] / 0.1).astype(int), 15)
+    per_bin = np.bincount(bins, weights=w[known])[np.unique(bins)]
+    creeping = w[known][steps[known] < 0.3].sum() / w[known].sum()
+    if strength == 0.0:
+        assert np.allclose(w, 1.0)
+    elif strength == 1.0:
+        assert np.allclose(per_bin, per_bin[0])  # every occupied bin alike; 2.4 and 7.0 m share one
+        assert creeping == pytest.approx(2 / 8)
+    else:
+        assert 0.1 < creeping < 2 / 8
+    assert np.allclose(w[~known], w[known].mean())  # unknown steps weigh the labelled mean
+
+
+def test_weighted_sampler_draws_in_proportion_reproducibly_and_resumes():
+    w = np.array([1.0, 1.0, 2.0, 0.0, 4.0])
+    s = PairSampler(5, seed=3, weights=w)
+    counts = np.zeros(5)
+    for e in range(400):
+        s.set_epoch(e)
+        idx = [k for k, _ in s]
+        assert len(idx) == 5
+        counts += np.bincount(idx, minlength=5)
+    assert counts[3] == 0
+    np.testing.assert_allclose(counts / counts.sum(), w / w.sum(), atol=0.02)
+    s.set_epoch(7)
+    first = list(s)
+    s.set_epoch(7, skip=2)
+    assert list(s) == first[2:]
+    s.set_epoch(8)
+    assert list(s) != first  # another epoch, other draws
+    with pytest.raises(ValueError, match="weights"):
+        PairSampler(5, weights=np.ones(4))
+    with pytest.raises(ValueError, match="weights"):
+        PairSampler(2, weights=np.array([np.nan, 1.0]))
+
+
+def test_pair_steps_are_the_labels_step_lengths(tmp_path, make_sequence):
+    """Ground truth where there is some, kept pseudo-labels else, NaN for the rest, in index order."""
+    make_sequence(tmp_path / "a", n=4)
+    make_sequence(tmp_path / "b", seq="x", n=4, poses=False)
+    write_pseudo_labels(tmp_path / "b", "x", [[0, 1], [1, 2], [2, 3]], [[0.3, 0, 0.4, 1, 2, 3]] * 3,
+                        [np.eye(3).ravel()] * 3, [-6.0, -5.0, -7.0], keep=[True, False, True])
+    ds = make_dataset([tmp_path / "a", tmp_path / "b"], size=(20, 32), audio_len=0)
+    steps = ds.pair_steps()
+    want = [float(ds[k]["translation"].norm()) for k in range(3)]
+    np.testing.assert_allclose(steps[:3], want, rtol=1e-5)
+    np.testing.assert_allclose(steps[[3, 5]], [0.5, 0.5])  # |(0.3, 0, 0.4)|
+    assert np.isnan(steps[4]) and len(steps) == len(ds)  # filtered out: unknown
+
+
+def test_bad_speed_balance_is_clear():
+    from xvo.train.config import TrainConfig
+
+    with pytest.raises(InputError, match="speed_balance"):
+        TrainConfig(speed_balance=1.5)

@@ -167,6 +167,23 @@ class SequenceDataset(Dataset):
         """Epoch used for plain integer indices (the loader of :func:`make_loader` passes its own)."""
         self.epoch = int(epoch)
 
+    def pair_steps(self) -> np.ndarray:
+        """(len,) step length (m) of every pair in index order: the ground truth, else a kept
+        pseudo-label's, else NaN."""
+        out = []
+        for s in self.seqs:
+            n = max(0, s.info.num_frames - self.stride)
+            if s.info.poses is not None:
+                T = s.info.poses
+                out.append(np.linalg.norm(T[self.stride :, :3, 3] - T[: -self.stride, :3, 3], axis=1)[:n])
+                continue
+            steps = np.full(n, np.nan)
+            for (i, j), row in s.pseudo.items():
+                if j == i + self.stride and i < n:
+                    steps[i] = np.linalg.norm(s.pseudo_labels.pose[row, :3])
+            out.append(steps)
+        return np.concatenate(out) if out else np.zeros(0)
+
     def pair(self, index: int) -> tuple[str, int, int]:
         """(sequence, i, j) of pair ``index``."""
         s, i = self._locate(index)
@@ -325,6 +342,10 @@ class ConcatPairs(Dataset):
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
 
+    def pair_steps(self) -> np.ndarray:
+        """(len,) step length (m) of every pair, the parts in order (:meth:`SequenceDataset.pair_steps`)."""
+        return np.concatenate([d.pair_steps() for d in self.datasets])
+
     def __getitem__(self, key: Key) -> dict[str, Any]:
         index, epoch = (key if isinstance(key, tuple) else (key, self.epoch))
         if not 0 <= index < len(self):
@@ -345,15 +366,44 @@ def make_dataset(roots: str | Path | Sequence[str | Path], **kwargs: Any) -> Seq
 # --------------------------------------------------------------------------- loading
 
 
+def speed_balance_weights(steps: np.ndarray, strength: float, bin_m: float = 0.1, top_m: float = 1.5) -> np.ndarray:
+    """(N,) sampling weights, mean 1, that even out the step lengths ``steps`` (N,) metres.
+
+    Steps fall in bins of ``bin_m`` up to ``top_m`` and one bin above; a pair in a bin of n pairs
+    weighs n^-strength (0: all alike; 1: every occupied bin drawn equally often). A pair of
+    unknown step (NaN) weighs the labelled pairs' mean.
+
+    >>> w = speed_balance_weights(np.array([0.55, 0.52, 0.58, 0.05]), 1.0)
+    >>> w.round(2).tolist()  # three cruising pairs share one bin, the creeping pair has its own
+    [0.67, 0.67, 0.67, 2.0]
+    """
+    steps = np.asarray(steps, np.float64)
+    known = np.isfinite(steps)
+    w = np.ones(len(steps))
+    if known.any():
+        bins = np.minimum((steps[known] / bin_m).astype(np.int64), int(round(top_m / bin_m)))
+        counts = np.bincount(bins)
+        w[known] = counts[bins].astype(np.float64) ** -float(strength)
+        w[~known] = w[known].mean()
+    return w / w.mean() if len(w) else w
+
+
 class PairSampler(Sampler):
     """Shuffled (or ordered) pair indices, yielded as ``(index, epoch)``; call :meth:`set_epoch`.
 
     With ``num_replicas`` > 1 each rank takes every ``num_replicas``-th index of the same
-    permutation (padded by wrapping so all ranks get the same count), as DistributedSampler."""
+    permutation (padded by wrapping so all ranks get the same count), as DistributedSampler.
+    With ``weights`` (length,) an epoch is ``length`` draws with replacement in proportion to
+    them instead of a permutation (:func:`speed_balance_weights`); determinism and ``skip`` hold."""
 
-    def __init__(self, length: int, shuffle: bool = True, seed: int = 0, num_replicas: int = 1, rank: int = 0):
+    def __init__(self, length: int, shuffle: bool = True, seed: int = 0, num_replicas: int = 1, rank: int = 0,
+                 weights: np.ndarray | None = None):
         if not 0 <= rank < num_replicas:
             raise ValueError(f"rank {rank} not in [0, {num_replicas})")
+        if weights is not None and (len(weights) != length or not np.all(np.isfinite(weights))
+                                    or np.any(np.asarray(weights) < 0) or not np.any(np.asarray(weights) > 0)):
+            raise ValueError(f"weights: expected {length} finite non-negative values, not all zero")
+        self.weights = None if weights is None else torch.as_tensor(np.asarray(weights, np.float64))
         self.length, self.shuffle, self.seed = int(length), shuffle, int(seed)
         self.num_replicas, self.rank = int(num_replicas), int(rank)
         self.epoch = 0
@@ -371,7 +421,10 @@ class PairSampler(Sampler):
     def __iter__(self) -> Iterator[tuple[int, int]]:
         if self.shuffle:
             g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
-            order = torch.randperm(self.length, generator=g).tolist()
+            if self.weights is not None:
+                order = torch.multinomial(self.weights, self.length, replacement=True, generator=g).tolist()
+            else:
+                order = torch.randperm(self.length, generator=g).tolist()
         else:
             order = list(range(self.length))
         total = math.ceil(self.length / self.num_replicas) * self.num_replicas
@@ -392,11 +445,12 @@ def _worker_init(worker_id: int) -> None:
 def make_loader(dataset: Dataset, batch_size: int, workers: int = 2, shuffle: bool = True, seed: int = 0,
                 drop_last: bool = True, pin_memory: bool | None = None, prefetch_factor: int = 4,
                 num_replicas: int = 1, rank: int = 0, persistent_workers: bool = True,
-                multiprocessing_context: str | None = None) -> DataLoader:
+                multiprocessing_context: str | None = None, weights: np.ndarray | None = None) -> DataLoader:
     """A DataLoader tuned for pair datasets: persistent workers, pinned memory when CUDA is there,
     cv2 single-threaded per worker, and a :class:`PairSampler` (``loader.sampler.set_epoch(e)``
-    each epoch; the epoch reaches the workers with every index)."""
-    sampler = PairSampler(len(dataset), shuffle=shuffle, seed=seed, num_replicas=num_replicas, rank=rank)
+    each epoch; the epoch reaches the workers with every index; ``weights`` as there)."""
+    sampler = PairSampler(len(dataset), shuffle=shuffle, seed=seed, num_replicas=num_replicas, rank=rank,
+                          weights=weights)
     if pin_memory is None:
         pin_memory = torch.cuda.is_available()
     kwargs: dict[str, Any] = {}

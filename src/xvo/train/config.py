@@ -77,6 +77,12 @@ class TrainConfig:
     """Stop after this many optimiser steps in all (for quick runs)."""
     time_budget_s: float | None = None
     """Stop after this many seconds of training (this process's; resumed runs add up)."""
+    speed_balance: float = 0.0
+    """Sample the training pairs so that their step lengths are more even: a pair in a 0.1 m bin of
+    step length (the last bin: 1.5 m and more) that holds n pairs is drawn with weight n^-x
+    (0: every pair once an epoch, as without it; 1: every bin alike). Driving data is mostly
+    cruising; a creeping car (0.05-0.3 m a step at 10 Hz) is rare, and a network unsure of a
+    step reads it towards the common speed (:func:`xvo.data.dataset.speed_balance_weights`)."""
     unc_start_step: int = 0
     """Switch the matrix-Fisher term on at this step (let the pose fit first)."""
     collapse_threshold: float = 0.05
@@ -115,6 +121,8 @@ class TrainConfig:
             raise InputError(f"batch_size must be >= 1, got {self.batch_size}")
         if self.epochs < 1:
             raise InputError(f"epochs must be >= 1, got {self.epochs}")
+        if not 0.0 <= self.speed_balance <= 1.0:
+            raise InputError(f"speed_balance must lie in [0, 1], got {self.speed_balance}")
 
     @property
     def run_dir(self) -> str:

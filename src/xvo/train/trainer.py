@@ -587,7 +587,7 @@ class _Loop:
                  start: _Start, progress: bool):
         from tqdm import tqdm
 
-        from ..data.dataset import make_loader
+        from ..data.dataset import make_loader, speed_balance_weights
 
         self.cfg, self.proc, self.run, self.model, self.optim = cfg, proc, run, model, optim
         self.net = model
@@ -596,8 +596,9 @@ class _Loop:
 
             device = proc.device
             self.net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+        weights = speed_balance_weights(ds.pair_steps(), cfg.speed_balance) if cfg.speed_balance else None
         self.loader = make_loader(ds, cfg.batch_size, workers=cfg.workers, shuffle=True, seed=cfg.seed,
-                                  num_replicas=proc.world, rank=proc.rank)
+                                  num_replicas=proc.world, rank=proc.rank, weights=weights)
         self.steps_per_epoch = len(self.loader)
         if self.steps_per_epoch == 0:
             raise InputError(f"{len(ds)} pairs are fewer than one batch of {cfg.batch_size} per process")
