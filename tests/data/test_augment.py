@@ -376,13 +376,17 @@ def test_photometric_jitter_changes_pixels_only(tmp_path):
 # ---------------------------------------------------------------- still pairs (one frame twice)
 
 
+def windows_with_and_without(seed: int, n: int = 4000, **extra) -> tuple[list[Window], list[Window]]:
+    """``n`` windows drawn with the settings ``extra`` added, and the same draws without them."""
+    common = {"crop_prob": 0.7, "flip_prob": 0.5, "rotate_prob": 0.4, "photo_prob": 0.6}
+    with_, without = np.random.default_rng(seed), np.random.default_rng(seed)
+    cfg, plain = AugmentConfig(**common, **extra), AugmentConfig(**common)
+    return [sample_window(with_, cfg) for _ in range(n)], [sample_window(without, plain) for _ in range(n)]
+
+
 def test_sample_window_still_draws():
     """still_prob of the pairs are still, independent of the other draws, which stay as without it."""
-    cfg = AugmentConfig(crop_prob=0.7, flip_prob=0.5, rotate_prob=0.4, photo_prob=0.6, still_prob=0.2)
-    plain = AugmentConfig(crop_prob=0.7, flip_prob=0.5, rotate_prob=0.4, photo_prob=0.6)
-    r1, r2 = np.random.default_rng(9), np.random.default_rng(9)
-    wins = [sample_window(r1, cfg) for _ in range(4000)]
-    base = [sample_window(r2, plain) for _ in range(4000)]
+    wins, base = windows_with_and_without(9, still_prob=0.2)
     still = np.array([w.still for w in wins])
     assert 0.18 < still.mean() < 0.22 and not any(b.still for b in base)
     assert all((w.top, w.height, w.flip, w.rotation, w.photo) == (b.top, b.height, b.flip, b.rotation, b.photo)
@@ -444,15 +448,11 @@ def test_bad_still_config():
 
 def test_sample_window_reverse_draws():
     """reverse_prob of the non-still pairs are reversed; the other draws stay as without it."""
-    cfg = AugmentConfig(crop_prob=0.7, flip_prob=0.5, photo_prob=0.6, still_prob=0.2, reverse_prob=0.5)
-    plain = AugmentConfig(crop_prob=0.7, flip_prob=0.5, photo_prob=0.6, still_prob=0.2)
-    r1, r2 = np.random.default_rng(4), np.random.default_rng(4)
-    wins = [sample_window(r1, cfg) for _ in range(4000)]
-    base = [sample_window(r2, plain) for _ in range(4000)]
+    wins, base = windows_with_and_without(4, still_prob=0.2, reverse_prob=0.5)
     rev, still = np.array([w.reverse for w in wins]), np.array([w.still for w in wins])
     assert not (rev & still).any() and not any(b.reverse for b in base)
-    assert 0.47 < rev[~still].mean() < 0.53
-    assert all((w.top, w.height, w.flip, w.photo, w.still) == (b.top, b.height, b.flip, b.photo, b.still)
+    assert 0.47 < rev[~still].mean() < 0.53 and 0.18 < still.mean() < 0.22
+    assert all((w.top, w.height, w.flip, w.rotation, w.photo) == (b.top, b.height, b.flip, b.rotation, b.photo)
                for w, b in zip(wins, base, strict=True))
 
 
