@@ -218,7 +218,7 @@ def test_pyramid_epe_is_zero_on_the_label_pyramid_and_trains_every_level(dtype):
     assert float(pyramid_epe(exact, label, valid)) < 2e-3  # the EPE floor is sqrt(1e-6)
     flows = [torch.zeros(2, 2, *s, dtype=dtype, requires_grad=True) for s in sizes]
     loss = pyramid_epe(flows, label, valid)
-    assert float(loss) > 0.1
+    assert float(loss.detach()) > 0.1
     loss.backward()
     assert all(float(f.grad.abs().sum()) > 0 for f in flows)
     # Invalid pixels do not count: garbage there changes nothing.
