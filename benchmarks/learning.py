@@ -223,9 +223,8 @@ ROWS = {
     "xvo-no-crop-wd-still-aux10-320": ("small", {**LEAD_AUX10, "model_overrides": [*LEAD_AUX10["model_overrides"],
                                                                                     "input_size=[96,320]"]}),
     # The -aux10 row drawing its pairs with even step lengths (train.speed_balance: every 0.1 m
-    # bin alike / n^-0.5): creeping and fast pairs more often, cruising ones less.
+    # bin alike): creeping and fast pairs more often, cruising ones less.
     "xvo-no-crop-wd-still-aux10-bal": ("small", {**LEAD_AUX10, "speed_balance": 1.0}),
-    "xvo-no-crop-wd-still-aux10-bal05": ("small", {**LEAD_AUX10, "speed_balance": 0.5}),
     "cnn-still": ("plain-cnn", {**COMMON, "augment": {**COMMON["augment"], "still_prob": 0.1}}),
     "xvo-no-crop-wd2": ("small", {**COMMON, **PRETRAINED, "augment": NO_CROP,
                                    "optim": {**PRETRAINED["optim"], "weight_decay": 4 * WEIGHT_DECAY}}),

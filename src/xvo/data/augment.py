@@ -49,8 +49,9 @@ so the camera seems to drive backwards; its masks and depths swap with the frame
 writes forward flow only, so a reversed pair has no flow label, and its audio window is dropped
 (a car's sound does not run backwards). Why: whatever a network reads off the *appearance* of a
 scene is the same for both orders, while the label changes sign; only what differs between the
-frames can explain both. It is a second, stronger floor than still pairs for "an open road reads
-as fast", which a slow drive through a wide, bare intersection shows. Still pairs take precedence.
+frames can explain both: a second floor, beside still pairs, for "an open road reads as fast".
+Measured, it does not shorten the slow drives' steps (docs/benchmarks.md). Still pairs take
+precedence.
 """
 
 from __future__ import annotations

@@ -172,14 +172,13 @@ class SequenceDataset(Dataset):
         pseudo-label's, else NaN."""
         out = []
         for s in self.seqs:
-            n = max(0, s.info.num_frames - self.stride)
-            if s.info.poses is not None:
+            if s.info.poses is not None:  # |t_rel| is the distance between the two camera centres
                 T = s.info.poses
-                out.append(np.linalg.norm(T[self.stride :, :3, 3] - T[: -self.stride, :3, 3], axis=1)[:n])
+                out.append(np.linalg.norm(T[self.stride :, :3, 3] - T[: -self.stride, :3, 3], axis=1))
                 continue
-            steps = np.full(n, np.nan)
-            for (i, j), row in s.pseudo.items():
-                if j == i + self.stride and i < n:
+            steps = np.full(max(0, s.info.num_frames - self.stride), np.nan)
+            for (i, j), row in s.pseudo.items():  # pair indices were checked against the frames on loading
+                if j == i + self.stride:
                     steps[i] = np.linalg.norm(s.pseudo_labels.pose[row, :3])
             out.append(steps)
         return np.concatenate(out) if out else np.zeros(0)
@@ -400,10 +399,11 @@ class PairSampler(Sampler):
                  weights: np.ndarray | None = None):
         if not 0 <= rank < num_replicas:
             raise ValueError(f"rank {rank} not in [0, {num_replicas})")
-        if weights is not None and (len(weights) != length or not np.all(np.isfinite(weights))
-                                    or np.any(np.asarray(weights) < 0) or not np.any(np.asarray(weights) > 0)):
-            raise ValueError(f"weights: expected {length} finite non-negative values, not all zero")
-        self.weights = None if weights is None else torch.as_tensor(np.asarray(weights, np.float64))
+        if weights is not None:
+            weights = np.asarray(weights, np.float64)
+            if len(weights) != length or not np.all(np.isfinite(weights) & (weights >= 0)) or not weights.any():
+                raise ValueError(f"weights: expected {length} finite non-negative values, not all zero")
+        self.weights = None if weights is None else torch.from_numpy(weights)
         self.length, self.shuffle, self.seed = int(length), shuffle, int(seed)
         self.num_replicas, self.rank = int(num_replicas), int(rank)
         self.epoch = 0
