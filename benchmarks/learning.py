@@ -225,6 +225,12 @@ ROWS = {
     # The -aux10 row drawing its pairs with even step lengths (train.speed_balance: every 0.1 m
     # bin alike): creeping and fast pairs more often, cruising ones less.
     "xvo-no-crop-wd-still-aux10-bal": ("small", {**LEAD_AUX10, "speed_balance": 1.0}),
+    # The -aux10 row plus the log step-length term (loss.lambda_step): errors relative to the step,
+    # aimed at the creeping pairs whose absolute errors the pose term lets drift to the mean.
+    "xvo-no-crop-wd-still-aux10-logstep": ("small", {**LEAD_AUX10, "model_overrides": [
+        *LEAD_AUX10["model_overrides"], "loss.lambda_step=1.0"]}),
+    "xvo-no-crop-wd-still-aux10-logstep03": ("small", {**LEAD_AUX10, "model_overrides": [
+        *LEAD_AUX10["model_overrides"], "loss.lambda_step=0.3"]}),
     "cnn-still": ("plain-cnn", {**COMMON, "augment": {**COMMON["augment"], "still_prob": 0.1}}),
     "xvo-no-crop-wd2": ("small", {**COMMON, **PRETRAINED, "augment": NO_CROP,
                                    "optim": {**PRETRAINED["optim"], "weight_decay": 4 * WEIGHT_DECAY}}),

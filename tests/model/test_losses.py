@@ -6,7 +6,7 @@ import torch
 from xvo import fisher
 from xvo.geometry import euler_to_rotation
 from xvo.model import LossConfig, XVOOutput, xvo_loss
-from xvo.model.losses import dice_loss, stft_magnitude, vo_loss
+from xvo.model.losses import dice_loss, log_step_loss, stft_magnitude, vo_loss
 
 B, H, W, L = 3, 6, 8, 400
 
@@ -42,7 +42,7 @@ CFG = LossConfig(stft_n_fft=64, stft_hop=16)
 def test_total_is_weighted_sum_and_backward_finite(dtype):
     out, batch = make_out(dtype), make_batch(dtype)
     t = xvo_loss(out, batch, CFG)
-    assert set(t) == {"vo", "unc", "audio", "audio_mse", "audio_stft", "seg", "flow", "depth", "total"}
+    assert set(t) == {"vo", "step", "unc", "audio", "audio_mse", "audio_stft", "seg", "flow", "depth", "total"}
     expect = (t["vo"] + CFG.lambda_u * t["unc"] + CFG.lambda_a * t["audio"] + CFG.lambda_s * t["seg"]
               + CFG.lambda_f * t["flow"] + CFG.lambda_d * t["depth"])
     torch.testing.assert_close(t["total"], expect)
@@ -54,7 +54,7 @@ def test_total_is_weighted_sum_and_backward_finite(dtype):
 
 def test_teacher_terms_only():
     t = xvo_loss(make_out(aux=()), make_batch(), CFG)
-    assert set(t) == {"vo", "unc", "total"}
+    assert set(t) == {"vo", "step", "unc", "total"}
 
 
 def test_vo_term_by_hand_mean_and_sum():
@@ -71,6 +71,48 @@ def test_vo_in_radians_converts_degree_labels():
     pred = torch.tensor([[0.0, 0.0, 0.0, math.pi / 2, 0.0, 0.0]])
     labels = torch.zeros(1, 3), torch.tensor([[90.0, 0.0, 0.0]])
     assert vo_loss(pred, *labels, LossConfig(), euler_unit="rad").item() == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("batch_size", [1, 4])
+def test_log_step_by_hand(dtype, batch_size):
+    g = torch.Generator().manual_seed(batch_size)
+    t = torch.randn(batch_size, 3, generator=g, dtype=dtype)
+    pred = torch.randn(batch_size, 3, generator=g, dtype=dtype)
+    expect = torch.log((pred.norm(dim=1) + 0.1) / (t.norm(dim=1) + 0.1)) ** 2
+    torch.testing.assert_close(log_step_loss(pred, t, eps=0.1), expect)
+    assert log_step_loss(t, t, eps=0.1).abs().max() < 1e-6  # the direction does not count
+    torch.testing.assert_close(log_step_loss(-t, t, eps=0.1), torch.zeros(batch_size, dtype=dtype), atol=1e-6, rtol=0)
+
+
+def test_log_step_is_relative_to_the_step():
+    """The same 0.1 m costs a creeping pair (0.25 m) several times what it costs a cruising one (1.5 m)."""
+    fwd = torch.tensor([[0.0, 0.0, 1.0]])
+    creep, cruise = log_step_loss(0.35 * fwd, 0.25 * fwd, 0.1), log_step_loss(1.6 * fwd, 1.5 * fwd, 0.1)
+    assert creep.item() > 10 * cruise.item()
+    # The same 20 % at 2 m and at 20 m (both far above eps) cost about the same.
+    assert log_step_loss(2.4 * fwd, 2 * fwd, 0.1).item() == pytest.approx(log_step_loss(24 * fwd, 20 * fwd, 0.1).item(), rel=0.1)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_regression_log_step_still_prediction_has_finite_gradient(dtype):
+    """A prediction of exactly no motion (a still pair's target) must not make the norm's gradient NaN."""
+    pred = torch.zeros(2, 3, dtype=dtype, requires_grad=True)
+    loss = log_step_loss(pred, torch.tensor([[0.0, 0.0, 0.5], [0.0, 0.0, 0.0]], dtype=dtype), eps=0.1).sum()
+    loss.backward()
+    assert torch.isfinite(loss) and torch.isfinite(pred.grad).all()
+
+
+def test_lambda_step_weighs_the_step_term_into_the_total():
+    out, batch = make_out(aux=()), make_batch()
+    off = xvo_loss(out, batch, CFG)
+    on = xvo_loss(out, batch, LossConfig(stft_n_fft=64, stft_hop=16, lambda_step=0.5))
+    expect = log_step_loss(out.pose[:, :3], batch["translation"], CFG.step_eps).mean()
+    torch.testing.assert_close(off["step"], expect)  # reported even when it does not count
+    torch.testing.assert_close(off["total"], off["vo"] + CFG.lambda_u * off["unc"])
+    torch.testing.assert_close(on["total"], off["total"] + 0.5 * expect)
+    on["total"].backward()
+    assert torch.isfinite(out.pose.grad).all()
 
 
 def test_unc_is_fisher_nll_of_label_rotation():
@@ -92,6 +134,7 @@ def test_regression_invalid_pose_rows_hold_nan():
     ref = xvo_loss(out3, {k: batch[k][:2] for k in ("translation", "euler")}, CFG)
     torch.testing.assert_close(t["vo"], ref["vo"])
     torch.testing.assert_close(t["unc"], ref["unc"])
+    torch.testing.assert_close(t["step"], ref["step"])
     t["total"].backward()
     assert torch.isfinite(out2.pose.grad).all() and torch.isfinite(out2.fisher.grad).all()
     assert torch.all(out2.pose.grad[2] == 0)

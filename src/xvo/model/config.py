@@ -122,6 +122,12 @@ class LossConfig:
     """Weights and conventions of L = L_vo + l_u L_unc + l_a L_audio + l_s L_seg + l_f L_flow + l_d L_depth."""
 
     lambda_theta: float = 1.0
+    lambda_step: float = 0.0
+    """Weight of the log step-length term (log(|t_pred| + step_eps) - log(|t| + step_eps))^2:
+    errors relative to the step, so a creeping pair's 0.1 m weighs as a cruising pair's 0.4 m.
+    0 (the paper): the pose term alone, whose absolute errors let slow pairs drift to the mean."""
+    step_eps: float = 0.1
+    """Metres added to both step lengths of the log term: still pairs (0 m) stay finite."""
     vo_reduction: Literal["mean", "sum"] = "mean"
     """``mean`` averages the six squared errors (released code); ``sum`` is the paper's norm."""
     lambda_u: float = 0.1

@@ -1,7 +1,7 @@
 """Training losses (docs/method.md, "The losses"), with per-sample / per-pixel masks for missing
 labels.
 
-L = L_vo + lambda_u L_unc + lambda_a L_audio + lambda_s L_seg + lambda_f L_flow + lambda_d L_depth
+L = L_vo + lambda_step L_step + lambda_u L_unc + lambda_a L_audio + lambda_s L_seg + lambda_f L_flow + lambda_d L_depth
 
 Label conventions (the ``batch`` mapping, every tensor batch first):
 
@@ -67,6 +67,22 @@ def vo_loss(pred: torch.Tensor, translation: torch.Tensor, euler: torch.Tensor, 
     return err.mean(1) if cfg.vo_reduction == "mean" else err.sum(1)
 
 
+def log_step_loss(pred_translation: torch.Tensor, translation: torch.Tensor, eps: float) -> torch.Tensor:
+    """(B,) squared log ratio of the step lengths, (log(|t_pred| + eps) - log(|t| + eps))^2.
+
+    Shapes: both (B, 3) in metres. Scale-relative: a 20 % error costs the same at any speed
+    above ``eps``.
+
+    >>> t = torch.tensor([[0.0, 0.0, 1.0]])
+    >>> round(float(log_step_loss(1.2 * t, t, eps=0.0)), 4)  # log(1.2)^2
+    0.0332
+    """
+    # The norm's gradient is NaN at exactly zero (a still prediction): add a tiny floor inside.
+    pred_len = (pred_translation.square().sum(1) + 1e-12).sqrt()
+    true_len = translation.norm(dim=1)
+    return (torch.log(pred_len + eps) - torch.log(true_len + eps)).square()
+
+
 def dice_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, smooth: float = 1.0) -> torch.Tensor:
     """(B,) squared-form Dice loss 1 - (2 sum S S^ + s) / (sum S^2 + sum S^^2 + s) over valid pixels."""
     target = torch.where(valid > 0, target, torch.zeros_like(target))
@@ -90,7 +106,7 @@ def stft_magnitude(x: torch.Tensor, n_fft: int, hop: int) -> torch.Tensor:
 
 
 def xvo_loss(out: XVOOutput, batch: dict, cfg: LossConfig) -> dict[str, torch.Tensor]:
-    """Every loss term of the enabled tasks (``vo``, ``unc``, ``audio``, ``audio_mse``,
+    """Every loss term of the enabled tasks (``vo``, ``step``, ``unc``, ``audio``, ``audio_mse``,
     ``audio_stft``, ``seg``, ``flow``, ``depth``) and their weighted sum ``total``; all scalars."""
     from .. import fisher
     from ..geometry import euler_to_rotation
@@ -109,11 +125,14 @@ def xvo_loss(out: XVOOutput, batch: dict, cfg: LossConfig) -> dict[str, torch.Te
         t = torch.where(pv[:, None] > 0, t, torch.zeros_like(t))
         e = torch.where(pv[:, None] > 0, e, torch.zeros_like(e))
         terms["vo"] = _masked_mean(vo_loss(pose, t, e, cfg, out.euler_unit, out.pose_scale), pv)
+        terms["step"] = _masked_mean(log_step_loss(pose[:, :3], t, cfg.step_eps), pv)
         R = euler_to_rotation(e.to(A.dtype), degrees=True)
         terms["unc"] = _masked_mean(fisher.nll(A, R, rho=cfg.rho), pv.to(A.dtype)).to(pose.dtype)
     else:
-        terms["vo"] = terms["unc"] = zero
+        terms["vo"] = terms["unc"] = terms["step"] = zero
     total = terms["vo"] + cfg.lambda_u * terms["unc"]
+    if cfg.lambda_step:
+        total = total + cfg.lambda_step * terms["step"]
 
     if out.audio is not None:
         if "audio" in batch:
