@@ -181,6 +181,13 @@ LEAD_STILL = {**COMMON, **PRETRAINED, "augment": STILL,
               "optim": {**PRETRAINED["optim"], "weight_decay": WEIGHT_DECAY}}
 # The lead row plus the dense tasks at ten times the paper's flow weight (row -aux10 below).
 LEAD_AUX10 = {**LEAD_STILL, "aux": ["flow", "depth"], "model_overrides": ["loss.lambda_f=0.1", "loss.lambda_d=1.0"]}
+
+
+def aux10_with(*model_overrides: str) -> dict:
+    """The -aux10 row's settings with more model overrides after its own."""
+    return {**LEAD_AUX10, "model_overrides": [*LEAD_AUX10["model_overrides"], *model_overrides]}
+
+
 ROWS = {
     "cnn": ("plain-cnn", COMMON),
     "xvo": ("small", {**COMMON, **PRETRAINED}),
@@ -220,17 +227,14 @@ ROWS = {
     "xvo-no-crop-wd-still-aux10-rev20": ("small", {**LEAD_AUX10, "augment": {**STILL, "reverse_prob": 0.2}}),
     # The -aux10 row at the rendered frames' own width (96 x 320 instead of 96 x 160: half the
     # horizontal squeeze, twice the tokens, about 2.2x the cost of a step).
-    "xvo-no-crop-wd-still-aux10-320": ("small", {**LEAD_AUX10, "model_overrides": [*LEAD_AUX10["model_overrides"],
-                                                                                    "input_size=[96,320]"]}),
+    "xvo-no-crop-wd-still-aux10-320": ("small", aux10_with("input_size=[96,320]")),
     # The -aux10 row drawing its pairs with even step lengths (train.speed_balance: every 0.1 m
     # bin alike): creeping and fast pairs more often, cruising ones less.
     "xvo-no-crop-wd-still-aux10-bal": ("small", {**LEAD_AUX10, "speed_balance": 1.0}),
     # The -aux10 row plus the log step-length term (loss.lambda_step): errors relative to the step,
     # aimed at the creeping pairs whose absolute errors the pose term lets drift to the mean.
-    "xvo-no-crop-wd-still-aux10-logstep": ("small", {**LEAD_AUX10, "model_overrides": [
-        *LEAD_AUX10["model_overrides"], "loss.lambda_step=1.0"]}),
-    "xvo-no-crop-wd-still-aux10-logstep03": ("small", {**LEAD_AUX10, "model_overrides": [
-        *LEAD_AUX10["model_overrides"], "loss.lambda_step=0.3"]}),
+    "xvo-no-crop-wd-still-aux10-logstep": ("small", aux10_with("loss.lambda_step=1.0")),
+    "xvo-no-crop-wd-still-aux10-logstep03": ("small", aux10_with("loss.lambda_step=0.3")),
     "cnn-still": ("plain-cnn", {**COMMON, "augment": {**COMMON["augment"], "still_prob": 0.1}}),
     "xvo-no-crop-wd2": ("small", {**COMMON, **PRETRAINED, "augment": NO_CROP,
                                    "optim": {**PRETRAINED["optim"], "weight_decay": 4 * WEIGHT_DECAY}}),

@@ -119,12 +119,13 @@ class AudioDecoderConfig:
 
 @dataclass
 class LossConfig:
-    """Weights and conventions of L = L_vo + l_u L_unc + l_a L_audio + l_s L_seg + l_f L_flow + l_d L_depth."""
+    """Weights and conventions of
+    L = L_vo + l_step L_step + l_u L_unc + l_a L_audio + l_s L_seg + l_f L_flow + l_d L_depth."""
 
     lambda_theta: float = 1.0
     lambda_step: float = 0.0
     """Weight of the log step-length term (log(|t_pred| + step_eps) - log(|t| + step_eps))^2:
-    errors relative to the step, so a creeping pair's 0.1 m weighs as a cruising pair's 0.4 m.
+    errors relative to the step, so 0.1 m too long on a 0.25 m step costs what 0.31 m does on 1 m.
     0 (the paper): the pose term alone, whose absolute errors let slow pairs drift to the mean."""
     step_eps: float = 0.1
     """Metres added to both step lengths of the log term: still pairs (0 m) stay finite."""
