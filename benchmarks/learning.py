@@ -7,6 +7,8 @@
     .venv/bin/python benchmarks/learning.py --drives 2 --tag=-x2   # twice the training drives (4: four times)
     .venv/bin/python benchmarks/learning.py --busy-traffic --tag=-busy   # the same slices in busier streets
     .venv/bin/python benchmarks/learning.py --add-missing --models xvo --seeds 0  # evaluate old runs on new sets
+    .venv/bin/python benchmarks/learning.py --init-run RUN --models xvo-no-crop-wd-still-aux10-ft --tag=-ft
+                                                               # fine-tune from runs/RUN/'s weights
 
 A fixed synthetic data recipe, rendered once into ``out/bench-learning/data`` (reused on
 later runs): the ``kitti`` preset (KITTI's camera) driving along 40-frame slices of REAL
@@ -173,6 +175,7 @@ PHOTO = {**COMMON["augment"], "photo_prob": 0.5, "photo_gain": 0.1, "photo_gamma
 # One frame twice, labelled no motion, in 10 % / 25 % of the pairs (xvo.data.augment): a floor of
 # zero for what a network reads off the scene's appearance alone.
 STILL = {**NO_CROP, "still_prob": 0.1}
+STILL_PHOTO = {**STILL, **{k: PHOTO[k] for k in ("photo_prob", "photo_gain", "photo_gamma")}}
 WEIGHT_DECAY = 0.05  # AdamW's decoupled decay, as vision transformers train (the recipe's: 1e-4)
 PRETRAINED = {"init_encoder": "builtin", "freeze": ["encoder.stage1"],
               "optim": {**COMMON["optim"], "encoder_lr_scale": 0.3}}
@@ -181,6 +184,9 @@ LEAD_STILL = {**COMMON, **PRETRAINED, "augment": STILL,
               "optim": {**PRETRAINED["optim"], "weight_decay": WEIGHT_DECAY}}
 # The lead row plus the dense tasks at ten times the paper's flow weight (row -aux10 below).
 LEAD_AUX10 = {**LEAD_STILL, "aux": ["flow", "depth"], "model_overrides": ["loss.lambda_f=0.1", "loss.lambda_d=1.0"]}
+
+
+FINETUNE_OPTIM = {**LEAD_AUX10["optim"], "lr": LEAD_AUX10["optim"]["lr"] / 4}
 
 
 def aux10_with(*model_overrides: str) -> dict:
@@ -235,6 +241,18 @@ ROWS = {
     # aimed at the creeping pairs whose absolute errors the pose term lets drift to the mean.
     "xvo-no-crop-wd-still-aux10-logstep": ("small", aux10_with("loss.lambda_step=1.0")),
     "xvo-no-crop-wd-still-aux10-logstep03": ("small", aux10_with("loss.lambda_step=0.3")),
+    # The log step-length rows with exposure jitter too: each frame of half the pairs at its own
+    # gain and gamma, so that a brightness change between the frames is not read as motion (the
+    # creeping drive 0703 reads 0.25 m off a 3 % brighter copy of a standing frame).
+    "xvo-no-crop-wd-still-aux10-logstep-photo": ("small", {**aux10_with("loss.lambda_step=1.0"),
+                                                           "augment": STILL_PHOTO}),
+    "xvo-no-crop-wd-still-aux10-logstep03-photo": ("small", {**aux10_with("loss.lambda_step=0.3"),
+                                                             "augment": STILL_PHOTO}),
+    # Fine-tuning rows, meant for --init-run (a trained run's weights): the -aux10 row's settings at a
+    # quarter of its peak learning rate, without and with the log step-length term at 0.3.
+    "xvo-no-crop-wd-still-aux10-ft": ("small", {**LEAD_AUX10, "optim": FINETUNE_OPTIM}),
+    "xvo-no-crop-wd-still-aux10-logstep03-ft": ("small", {**aux10_with("loss.lambda_step=0.3"),
+                                                          "optim": FINETUNE_OPTIM}),
     "cnn-still": ("plain-cnn", {**COMMON, "augment": {**COMMON["augment"], "still_prob": 0.1}}),
     "xvo-no-crop-wd2": ("small", {**COMMON, **PRETRAINED, "augment": NO_CROP,
                                    "optim": {**PRETRAINED["optim"], "weight_decay": 4 * WEIGHT_DECAY}}),
@@ -247,7 +265,7 @@ ROWS = {
 
 
 def train_row(row: str, root: Path, names: list[str], budget: float, out: Path, workers: int, seed: int = 0,
-              snapshots: int = 6) -> Path:
+              snapshots: int = 6, init: Path | None = None) -> Path:
     from xvo.config import from_dict
     from xvo.train.config import TrainConfig
     from xvo.train.trainer import train
@@ -257,7 +275,7 @@ def train_row(row: str, root: Path, names: list[str], budget: float, out: Path, 
                                   "data": [{"root": str(root), "seqs": names}], "epochs": 100000,
                                   "time_budget_s": budget, "workers": workers, "log_every": 10,
                                   "ckpt_every": 200, "keep_every_s": budget / snapshots, "seed": seed,
-                                  **settings},
+                                  **settings, **({"init": str(init)} if init else {})},
                    where=row)
     res = train(cfg)
     print(f"[{row} seed {seed}] {res.steps} steps in {budget:.0f} s; collapsed: {res.health['collapse'] is not None}", flush=True)
@@ -392,6 +410,16 @@ def markdown(results: dict) -> str:
     return "\n".join(lines)
 
 
+def init_weights(out: Path, run: str | None) -> Path | None:
+    """The weights of ``runs/<run>/`` that ``--init-run`` starts from (None without it)."""
+    if run is None:
+        return None
+    path = out / "runs" / run / "model.safetensors"
+    if not (path.is_file() and (path.parent / "summary.json").is_file()):
+        raise SystemExit(f"--init-run {run}: {path} (and its summary.json) not found; train that run first")
+    return path
+
+
 def run_row(row: str, seed: int, args, root: Path, names: list[str], sets: dict, train_rel: np.ndarray) -> dict:
     """Train one row with one seed for the budget, evaluate it, write ``rows/<run_name>.json``."""
     import torch
@@ -402,7 +430,8 @@ def run_row(row: str, seed: int, args, root: Path, names: list[str], sets: dict,
     out = Path(args.out)
     run = out / "runs" / run_name(row, args.tag, seed)
     t = time.perf_counter()
-    model_path = train_row(row, root, names, args.budget, run, args.workers, seed)
+    init = init_weights(out, args.init_run)
+    model_path = train_row(row, root, names, args.budget, run, args.workers, seed, init=init)
     summary = json.loads((run / "summary.json").read_text())
     model = XVO.from_pretrained(model_path).eval()
     ev = evaluate_model(model, sets, train_rel)
@@ -414,6 +443,9 @@ def run_row(row: str, seed: int, args, root: Path, names: list[str], sets: dict,
            "collapsed": summary["collapsed"], "health": summary["health"]["last"],
            "parameters": sum(p.numel() for p in model.parameters()), "eval": ev, "eval_mirror": ev_mirror,
            "curve": curve(run, sets, train_rel)}
+    if init:
+        first = json.loads((init.parent / "summary.json").read_text())
+        rec["init"] = {"run": args.init_run, "steps": first["steps"], "trained_s": first["trained_s"]}
     write_json(out / "rows" / f"{run_name(row, args.tag, seed)}.json", rec)
     print(f"[{row} seed {seed}] done in {time.perf_counter() - t:.0f} s", flush=True)
     for tag, e in [*ev.items(), *((f"{t}+mirror", e) for t, e in ev_mirror.items())]:
@@ -439,6 +471,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="training drives: 1 the fixed recipe (289 slices), 2 or 4 times as many (give it its own --tag)")
     ap.add_argument("--busy-traffic", action="store_true",
                     help=f"training slices with {BUSY_TRAFFIC[0]:g}-{BUSY_TRAFFIC[1]:g}x the moving traffic (its own --tag)")
+    ap.add_argument("--init-run", metavar="RUN",
+                    help="start every row from the weights of runs/RUN/ (a finished run of this benchmark): "
+                         "fine-tuning, the figures count both budgets (give it its own --tag)")
     ap.add_argument("--render-only", action="store_true")
     ap.add_argument("--report-only", action="store_true", help="only collect rows/*.json into the report")
     ap.add_argument("--add-missing", "--add-mirror", dest="add_missing", action="store_true",
@@ -483,13 +518,15 @@ def main(argv: list[str] | None = None) -> int:
                         write_json(f, rec)
                         print(f"[{row} seed {seed}] {key}: {', '.join(sorted(missing))} added", flush=True)
     elif not args.report_only:
+        init_weights(out, args.init_run)  # a missing run fails here, before any row starts
         runs = [(row, seed) for seed in args.seeds for row in args.models]
         if args.jobs > 1 and len(runs) > 1:
             # One process per run, one torch thread each, the runs side by side on the cores.
             env = {**os.environ, "OMP_NUM_THREADS": "1"}
             base = [sys.executable, __file__, "--out", args.out, "--budget", str(args.budget), f"--tag={args.tag}",
                     "--workers", str(args.workers), "--jobs", "1", "--drives", str(args.drives),
-                    *(["--busy-traffic"] if args.busy_traffic else [])]
+                    *(["--busy-traffic"] if args.busy_traffic else []),
+                    *(["--init-run", args.init_run] if args.init_run else [])]
             pending = list(runs)
             running: list[subprocess.Popen] = []
             while pending or running:

@@ -154,3 +154,26 @@ def test_every_row_is_a_valid_training_config():
         cfg = from_dict(TrainConfig, {"model": preset, "data": [{"root": "unused"}], **settings}, where=row)
         assert (cfg.augment.still_prob > 0) == ("still" in row), row
     assert rows["xvo-no-crop-wd-still"][1]["augment"]["crop_prob"] == 0.0
+
+
+def test_init_run_needs_a_finished_run(tmp_path):
+    learning = _learning()
+    assert learning.init_weights(tmp_path, None) is None
+    with pytest.raises(SystemExit, match=r"--init-run lead: .*runs/lead/model.safetensors .*not found"):
+        learning.init_weights(tmp_path, "lead")
+    run = tmp_path / "runs" / "lead"
+    run.mkdir(parents=True)
+    (run / "model.safetensors").write_bytes(b"")
+    with pytest.raises(SystemExit, match="summary.json"):  # weights of a run that never finished
+        learning.init_weights(tmp_path, "lead")
+    (run / "summary.json").write_text("{}")
+    assert learning.init_weights(tmp_path, "lead") == run / "model.safetensors"
+
+
+def test_finetune_rows_are_their_rows_at_a_quarter_of_the_learning_rate():
+    rows = _learning().ROWS
+    for row in ("xvo-no-crop-wd-still-aux10", "xvo-no-crop-wd-still-aux10-logstep03"):
+        (preset, base), (ft_preset, ft) = rows[row], rows[f"{row}-ft"]
+        assert preset == ft_preset and {k: v for k, v in ft.items() if k != "optim"} == {
+            k: v for k, v in base.items() if k != "optim"}
+        assert ft["optim"] == {**base["optim"], "lr": base["optim"]["lr"] / 4}
