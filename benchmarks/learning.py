@@ -186,12 +186,15 @@ LEAD_STILL = {**COMMON, **PRETRAINED, "augment": STILL,
 LEAD_AUX10 = {**LEAD_STILL, "aux": ["flow", "depth"], "model_overrides": ["loss.lambda_f=0.1", "loss.lambda_d=1.0"]}
 
 
-FINETUNE_OPTIM = {**LEAD_AUX10["optim"], "lr": LEAD_AUX10["optim"]["lr"] / 4}
-
-
 def aux10_with(*model_overrides: str) -> dict:
     """The -aux10 row's settings with more model overrides after its own."""
     return {**LEAD_AUX10, "model_overrides": [*LEAD_AUX10["model_overrides"], *model_overrides]}
+
+
+# The -aux10 row with the log step-length term at weight 1.0 / 0.3 (rows -logstep, -logstep03 and variants).
+LOGSTEP, LOGSTEP03 = aux10_with("loss.lambda_step=1.0"), aux10_with("loss.lambda_step=0.3")
+# Fine-tuning a trained run (--init-run): the -aux10 row's optimiser at a quarter of its peak learning rate.
+FINETUNE_OPTIM = {**LEAD_AUX10["optim"], "lr": LEAD_AUX10["optim"]["lr"] / 4}
 
 
 ROWS = {
@@ -239,20 +242,17 @@ ROWS = {
     "xvo-no-crop-wd-still-aux10-bal": ("small", {**LEAD_AUX10, "speed_balance": 1.0}),
     # The -aux10 row plus the log step-length term (loss.lambda_step): errors relative to the step,
     # aimed at the creeping pairs whose absolute errors the pose term lets drift to the mean.
-    "xvo-no-crop-wd-still-aux10-logstep": ("small", aux10_with("loss.lambda_step=1.0")),
-    "xvo-no-crop-wd-still-aux10-logstep03": ("small", aux10_with("loss.lambda_step=0.3")),
+    "xvo-no-crop-wd-still-aux10-logstep": ("small", LOGSTEP),
+    "xvo-no-crop-wd-still-aux10-logstep03": ("small", LOGSTEP03),
     # The log step-length rows with exposure jitter too: each frame of half the pairs at its own
     # gain and gamma, so that a brightness change between the frames is not read as motion (the
     # creeping drive 0703 reads 0.25 m off a 3 % brighter copy of a standing frame).
-    "xvo-no-crop-wd-still-aux10-logstep-photo": ("small", {**aux10_with("loss.lambda_step=1.0"),
-                                                           "augment": STILL_PHOTO}),
-    "xvo-no-crop-wd-still-aux10-logstep03-photo": ("small", {**aux10_with("loss.lambda_step=0.3"),
-                                                             "augment": STILL_PHOTO}),
+    "xvo-no-crop-wd-still-aux10-logstep-photo": ("small", {**LOGSTEP, "augment": STILL_PHOTO}),
+    "xvo-no-crop-wd-still-aux10-logstep03-photo": ("small", {**LOGSTEP03, "augment": STILL_PHOTO}),
     # Fine-tuning rows, meant for --init-run (a trained run's weights): the -aux10 row's settings at a
     # quarter of its peak learning rate, without and with the log step-length term at 0.3.
     "xvo-no-crop-wd-still-aux10-ft": ("small", {**LEAD_AUX10, "optim": FINETUNE_OPTIM}),
-    "xvo-no-crop-wd-still-aux10-logstep03-ft": ("small", {**aux10_with("loss.lambda_step=0.3"),
-                                                          "optim": FINETUNE_OPTIM}),
+    "xvo-no-crop-wd-still-aux10-logstep03-ft": ("small", {**LOGSTEP03, "optim": FINETUNE_OPTIM}),
     "cnn-still": ("plain-cnn", {**COMMON, "augment": {**COMMON["augment"], "still_prob": 0.1}}),
     "xvo-no-crop-wd2": ("small", {**COMMON, **PRETRAINED, "augment": NO_CROP,
                                    "optim": {**PRETRAINED["optim"], "weight_decay": 4 * WEIGHT_DECAY}}),
@@ -493,6 +493,8 @@ def main(argv: list[str] | None = None) -> int:
     from xvo.train.learning import write_json
 
     out = Path(args.out)
+    if not (args.report_only or args.add_missing):
+        init_weights(out, args.init_run)  # a missing run fails here, before rendering or any row
     root, names, sets = render(out / "data", max(args.workers, 2), args.drives, args.busy_traffic)
     if args.render_only:
         return 0
@@ -518,7 +520,6 @@ def main(argv: list[str] | None = None) -> int:
                         write_json(f, rec)
                         print(f"[{row} seed {seed}] {key}: {', '.join(sorted(missing))} added", flush=True)
     elif not args.report_only:
-        init_weights(out, args.init_run)  # a missing run fails here, before any row starts
         runs = [(row, seed) for seed in args.seeds for row in args.models]
         if args.jobs > 1 and len(runs) > 1:
             # One process per run, one torch thread each, the runs side by side on the cores.
