@@ -6,6 +6,7 @@
     .venv/bin/python benchmarks/learning.py --seeds 0 1 2      # training seeds (mean +- std)
     .venv/bin/python benchmarks/learning.py --drives 2 --tag=-x2   # twice the training drives (4: four times)
     .venv/bin/python benchmarks/learning.py --busy-traffic --tag=-busy   # the same slices in busier streets
+    .venv/bin/python benchmarks/learning.py --even-crossings --tag=-crossings  # intersections for slow slices too
     .venv/bin/python benchmarks/learning.py --add-missing --models xvo --seeds 0  # evaluate old runs on new sets
     .venv/bin/python benchmarks/learning.py --init-run RUN --models xvo-no-crop-wd-still-aux10-ft --tag=-ft
                                                                # fine-tune from runs/RUN/'s weights
@@ -51,6 +52,12 @@ HELD_FRAMES = 200
 # motion the model must tell apart from its own (learning_breakdown.py --traffic measures how much
 # they mislead it).
 BUSY_TRAFFIC = (0.5, 4.0)
+# Intersections per km of the --even-crossings training worlds: about the density the generator's
+# original rule gives a long world (one per whole 250 m), for every slice length. Under that rule a
+# world under 250 m has none, and a 40-frame slice slower than about 1 m a frame drives through a
+# world that short, so no slow training slice ever sees an intersection (the test drives, 200
+# frames long, do).
+EVEN_CROSSINGS_PER_KM = 4.0
 
 
 def _traj(path: Path) -> np.ndarray:
@@ -59,7 +66,8 @@ def _traj(path: Path) -> np.ndarray:
     return read_trajectory(path).poses
 
 
-def recipe(drives: int = 1, busy_traffic: bool = False) -> tuple[list, list, dict[str, list]]:
+def recipe(drives: int = 1, busy_traffic: bool = False, even_crossings: bool = False
+           ) -> tuple[list, list, dict[str, list]]:
     """(training jobs, held-out jobs, {test set: jobs}) of the fixed data recipe.
 
     ``drives=2`` adds as many training slices again from the same training trajectories (KITTI
@@ -69,7 +77,9 @@ def recipe(drives: int = 1, busy_traffic: bool = False) -> tuple[list, list, dic
     own world; the slices of a smaller recipe and every test drive stay as they are.
     ``busy_traffic``: every training slice with its own amount of moving traffic (vehicles and
     pedestrians), uniform between BUSY_TRAFFIC[0] and BUSY_TRAFFIC[1] times the preset's (the
-    same slices, worlds and test drives otherwise)."""
+    same slices, worlds and test drives otherwise). ``even_crossings``: every training world with
+    EVEN_CROSSINGS_PER_KM intersections per km whatever its length (the same slices and test
+    drives; new training worlds)."""
     from xvo.synth.generate import sequence_seed
     from xvo.train.learning import SequenceJob
 
@@ -116,6 +126,9 @@ def recipe(drives: int = 1, busy_traffic: bool = False) -> tuple[list, list, dic
     if busy_traffic:
         for j, f in zip(train, np.random.default_rng(2027).uniform(*BUSY_TRAFFIC, len(train)), strict=True):
             j.traffic_scale = float(f)
+    if even_crossings:
+        for j in train:
+            j.crossings_per_km = EVEN_CROSSINGS_PER_KM
 
     held: list[SequenceJob] = []
     k09, k10 = _traj(tr / "kitti" / "09.txt"), _traj(tr / "kitti" / "10.txt")
@@ -143,13 +156,14 @@ def recipe(drives: int = 1, busy_traffic: bool = False) -> tuple[list, list, dic
     return train, held, sets
 
 
-def render(out: Path, workers: int, drives: int = 1,
-           busy_traffic: bool = False) -> tuple[Path, list[str], dict[str, tuple[Path, list[str]]]]:
+def render(out: Path, workers: int, drives: int = 1, busy_traffic: bool = False, even_crossings: bool = False
+           ) -> tuple[Path, list[str], dict[str, tuple[Path, list[str]]]]:
     from xvo.train.learning import render_jobs
 
-    train, _, sets = recipe(drives, busy_traffic)
+    train, _, sets = recipe(drives, busy_traffic, even_crossings)
     t = time.perf_counter()
-    train_root = out / (("train" if drives == 1 else f"train-x{drives}") + ("-busy" if busy_traffic else ""))
+    train_root = out / (("train" if drives == 1 else f"train-x{drives}") + ("-busy" if busy_traffic else "")
+                        + ("-crossings" if even_crossings else ""))
     names = render_jobs(train, train_root, SCALE, workers=workers)
     roots = {}
     for tag, jobs in sets.items():
@@ -437,7 +451,8 @@ def run_row(row: str, seed: int, args, root: Path, names: list[str], sets: dict,
     ev = evaluate_model(model, sets, train_rel)
     ev_mirror = evaluate_model(model, sets, train_rel, mirror=True)
     rec = {"preset": ROWS[row][0], "settings": ROWS[row][1], "seed": seed, "steps": summary["steps"],
-           "recipe": {"drives": args.drives, "busy_traffic": args.busy_traffic, "train_root": str(root)},
+           "recipe": {"drives": args.drives, "busy_traffic": args.busy_traffic,
+                      "even_crossings": args.even_crossings, "train_root": str(root)},
            "trained_s": summary["trained_s"], "threads": torch.get_num_threads(),
            "pairs_seen": summary["steps"] * ROWS[row][1].get("batch_size", 6),
            "collapsed": summary["collapsed"], "health": summary["health"]["last"],
@@ -471,6 +486,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="training drives: 1 the fixed recipe (289 slices), 2 or 4 times as many (give it its own --tag)")
     ap.add_argument("--busy-traffic", action="store_true",
                     help=f"training slices with {BUSY_TRAFFIC[0]:g}-{BUSY_TRAFFIC[1]:g}x the moving traffic (its own --tag)")
+    ap.add_argument("--even-crossings", action="store_true",
+                    help=f"training worlds with {EVEN_CROSSINGS_PER_KM:g} intersections per km at any length, so that "
+                         "slow slices see them too (its own --tag)")
     ap.add_argument("--init-run", metavar="RUN",
                     help="start every row from the weights of runs/RUN/ (a finished run of this benchmark): "
                          "fine-tuning, the figures count both budgets (give it its own --tag)")
@@ -495,7 +513,8 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     if not (args.report_only or args.add_missing):
         init_weights(out, args.init_run)  # a missing run fails here, before rendering or any row
-    root, names, sets = render(out / "data", max(args.workers, 2), args.drives, args.busy_traffic)
+    root, names, sets = render(out / "data", max(args.workers, 2), args.drives, args.busy_traffic,
+                               args.even_crossings)
     if args.render_only:
         return 0
     train_rel = np.concatenate([relative_poses(read_sequence(root, n).poses) for n in names])
@@ -527,6 +546,7 @@ def main(argv: list[str] | None = None) -> int:
             base = [sys.executable, __file__, "--out", args.out, "--budget", str(args.budget), f"--tag={args.tag}",
                     "--workers", str(args.workers), "--jobs", "1", "--drives", str(args.drives),
                     *(["--busy-traffic"] if args.busy_traffic else []),
+                    *(["--even-crossings"] if args.even_crossings else []),
                     *(["--init-run", args.init_run] if args.init_run else [])]
             pending = list(runs)
             running: list[subprocess.Popen] = []

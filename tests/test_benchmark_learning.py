@@ -93,6 +93,18 @@ def test_busy_traffic_recipe_changes_only_the_training_traffic():
     assert [j.seed for j in busy[1]] == [j.seed for j in plain[1]]
 
 
+def test_even_crossings_recipe_changes_only_the_training_worlds():
+    learning = _learning()
+    if not (learning.SHARED / "trajectories").is_dir():
+        pytest.skip(f"{learning.SHARED} (the real trajectories) is absent")
+    plain, even = learning.recipe(4), learning.recipe(4, even_crossings=True)
+    for a, b in zip(plain[0], even[0], strict=True):  # the same slices, seeds and traffic
+        assert (a.name, a.seed, a.traffic_scale, a.crossings_per_km) == (b.name, b.seed, b.traffic_scale, None)
+        assert (a.trajectory == b.trajectory).all() and b.crossings_per_km == learning.EVEN_CROSSINGS_PER_KM
+    for plain_jobs, even_jobs in ((plain[1], even[1]), *((plain[2][t], even[2][t]) for t in plain[2])):
+        assert [(j.name, j.seed, j.crossings_per_km) for j in even_jobs] == [(j.name, j.seed, None) for j in plain_jobs]
+
+
 def _breakdown(monkeypatch):
     monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))  # learning_breakdown imports learning from there
     spec = importlib.util.spec_from_file_location("bench_breakdown", ROOT / "benchmarks" / "learning_breakdown.py")

@@ -91,6 +91,7 @@ def test_cli_trajectory_folder(tmp_path):
     (["--preset", "kitti", "--frames", "3", "--scale", "0"], "--scale must be in [0.01, 4], got 0"),
     (["--preset", "kitti", "--frames", "3", "--sequences", "0"], "--sequences must be at least 1"),
     (["--preset", "kitti", "--trajectory", "/nonexistent/x.txt"], "no such trajectory"),
+    (["--preset", "kitti", "--frames", "3", "--crossings-per-km", "-1"], "--crossings-per-km must be in [0, 50], got -1"),
 ])
 def test_cli_bad_arguments_exit_2_with_one_line(tmp_path, capsys, argv, msg):
     rc = main(["synth", *argv, "--out", str(tmp_path), "--quiet"])
@@ -102,6 +103,7 @@ def test_cli_bad_arguments_exit_2_with_one_line(tmp_path, capsys, argv, msg):
 @pytest.mark.parametrize("kw, msg", [
     (dict(frames=1), "frames must be at least 2, got 1"),
     (dict(scale=0.0), "scale must be in [0.01, 4], got 0.0"),
+    (dict(crossings_per_km=80.0), "crossings_per_km must be in [0, 50], got 80.0"),
 ])
 def test_library_errors_name_the_parameters(tmp_path, kw, msg):
     """A Python caller is told about generate()'s parameters, not about the CLI's flags."""
@@ -165,3 +167,59 @@ def test_traffic_scale_out_of_range_is_refused(tmp_path, capsys):
     rc = main(["synth", "--preset", "kitti", "--frames", "3", "--traffic-scale", "12", "--out", str(tmp_path / "o"),
                "--quiet"])
     assert rc == 2 and "--traffic-scale must be in [0, 10], got 12" in capsys.readouterr().err
+
+
+def _straight(frames: int, step_m: float) -> np.ndarray:
+    """(frames, 4, 4) camera poses driving straight ahead, ``step_m`` a frame."""
+    T = np.tile(np.eye(4), (frames, 1, 1))
+    T[:, 2, 3] = step_m * np.arange(frames)
+    return T
+
+
+def _crossings(poses: np.ndarray, seed: int, rate: float | None) -> np.ndarray:
+    """Arclengths of the intersections of the world a kitti sequence along ``poses`` gets."""
+    from xvo.synth.generate import get_preset
+    from xvo.synth.paths import path_from_poses
+    from xvo.synth.presets import draw_settings
+    from xvo.synth.world import build_world
+
+    rng = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(6)]
+    st = draw_settings(get_preset("kitti"), 0.05, rng[0], crossings_per_km=rate)
+    path = path_from_poses(poses, st, "poses")
+    return np.asarray(build_world(path, st, rng[2]).crossings) - path.s_cam[0]
+
+
+def test_slow_training_slice_never_saw_an_intersection():
+    """The bug: one intersection per whole 250 m of world gives a 40-frame slice at a creeping
+    0.25 m a frame (a 220 m world) none, whatever the seed, so a model trained on such slices
+    never sees slow driving at an intersection. A rate gives them the long worlds' density."""
+    slow, fast = _straight(40, 0.25), _straight(40, 1.5)
+    seeds = range(40)
+    assert all(len(_crossings(slow, s, None)) == 0 for s in seeds)
+    assert all(len(_crossings(fast, s, None)) >= 1 for s in seeds)  # the rule itself is unchanged
+    with_rate = [_crossings(slow, s, 4.0) for s in seeds]
+    counts = np.array([len(c) for c in with_rate])
+    # Poisson with mean 4 per km over the 170 m where crossings go (the world is 60 m behind the
+    # first frame to 150 m ahead of the last): 0.68
+    assert 0.35 < counts.mean() < 1.05 and (counts == 0).any() and (counts >= 1).sum() >= 12
+    in_view = [((c > -10) & (c < 50)).any() for c in with_rate]
+    assert sum(in_view) >= 4  # some slow slices now drive up to or across one
+    assert all(len(_crossings(slow, s, 0.0)) == 0 for s in range(5))
+
+
+def test_sequences_rendered_before_the_crossing_rate_are_complete_for_the_original_rule(tmp_path):
+    """Cached renders stay valid: a sequence written before ``crossings_per_km`` existed (no
+    such key in its meta.json) is complete for None, and other settings for a rate."""
+    import json
+
+    T = _straight(3, 0.5)
+    generate_sequence("kitti", None, 0.03, 0, tmp_path, "00", trajectory=T, audio=False)
+    meta = tmp_path / "sequences" / "00" / "meta.json"
+    m = json.loads(meta.read_text())
+    assert m["generation"]["crossings_per_km"] is None
+    del m["generation"]["crossings_per_km"]
+    meta.write_text(json.dumps(m))
+    assert is_complete(tmp_path, "00")
+    generate_sequence("kitti", None, 0.03, 0, tmp_path, "00", trajectory=T, audio=False)  # skipped, no error
+    with pytest.raises(InputError, match="crossings_per_km=None"):
+        generate_sequence("kitti", None, 0.03, 0, tmp_path, "00", trajectory=T, audio=False, crossings_per_km=4.0)

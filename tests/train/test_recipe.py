@@ -49,6 +49,9 @@ def test_grid_mistakes_are_one_line_errors(tmp_path):
         RecipeConfig(rows={"student": RowSpec(config="student")}, targets={"a": load_recipe_config("toy").targets["kitti"]}).validate()
     with pytest.raises(InputError, match="unknown key"):
         load_recipe_config("toy", ["nonsense=1"])
+    with pytest.raises(InputError, match=r"targets.kitti.crossings_per_km must be in \[0, 50\]"):
+        load_recipe_config("toy", ["targets.kitti.crossings_per_km=-1"])
+    assert load_recipe_config("toy", ["targets.kitti.crossings_per_km=4"]).targets["kitti"].crossings_per_km == 4.0
     with pytest.raises(InputError, match="--rows"):
         plan(load_recipe_config("toy"), ["student_sound"])
     bad = tmp_path / "grid.yaml"

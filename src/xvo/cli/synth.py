@@ -32,6 +32,10 @@ def register(subparsers) -> None:
                    help="weather of every sequence (default: drawn per sequence from the preset's mix)")
     p.add_argument("--traffic-scale", type=float, default=1.0,
                    help="moving vehicles and pedestrians relative to the preset's (default 1; 0: none, 3: busy)")
+    p.add_argument("--crossings-per-km", type=float, default=None, metavar="RATE",
+                   help="with --trajectory: intersections per km of road, a Poisson draw for any path length "
+                        "(default: the original rule, one per whole 250 m of the world, so a short or slow "
+                        "path gets none)")
     p.add_argument("--workers", type=int, default=1,
                    help="sequences rendered in parallel processes (default 1; up to the CPU cores)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -93,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
     from ..layout import check_name
     from ..synth import generate
     from ..synth.generate import SCALE_RANGE, load_trajectory, plan
+    from ..synth.presets import MAX_CROSSINGS_PER_KM
 
     if args.frames is None and args.trajectory is None:
         raise InputError("--frames is required without --trajectory")
@@ -104,6 +109,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--sequences must be at least 1, got {args.sequences}")
     if not 0.0 <= args.traffic_scale <= 10.0:
         raise InputError(f"--traffic-scale must be in [0, 10], got {args.traffic_scale}")
+    if args.crossings_per_km is not None and not 0.0 <= args.crossings_per_km <= MAX_CROSSINGS_PER_KM:
+        raise InputError(f"--crossings-per-km must be in [0, {MAX_CROSSINGS_PER_KM:g}], got {args.crossings_per_km}")
     if args.workers < 1:
         raise InputError(f"--workers must be at least 1, got {args.workers}")
     device = check_device(args.device)
@@ -118,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
         args.preset, sequences, args.frames, args.scale, args.seed, out, args.trajectory,
         show_progress=not args.quiet, workers=args.workers, device=device, sensor=not args.no_sensor,
         exact=args.exact, audio=not args.no_audio, time_of_day=args.time_of_day, weather=args.weather,
-        traffic_scale=args.traffic_scale,
+        traffic_scale=args.traffic_scale, crossings_per_km=args.crossings_per_km,
     )
     print(f"{len(names)} sequence(s) in {args.out}: {', '.join(names)}")
     return 0

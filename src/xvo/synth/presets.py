@@ -104,6 +104,9 @@ class SceneSettings:
     building_height: tuple[float, float]
     time_of_day: str
     weather: str
+    crossings_per_km: float | None = None
+    """Intersections along a given trajectory: a Poisson draw at this rate per km of the world's
+    road (None: the original rule, one per whole 250 m, which gives a world under 250 m none)."""
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -120,6 +123,7 @@ def _choice(rng: np.random.Generator, table: dict[str, float]) -> str:
 def draw_settings(
     preset: Preset, scale: float, rng: np.random.Generator, *, time_of_day: str | None = None,
     weather: str | None = None, focal_scale: float = 1.0, traffic_scale: float = 1.0,
+    crossings_per_km: float | None = None,
 ) -> SceneSettings:
     """Draw one sequence's settings; ``scale`` resizes the image and the intrinsics.
 
@@ -127,13 +131,16 @@ def draw_settings(
     of view, < 1: a wider one): the same drive seen through another lens, the domain shift a
     calibration-free model has to absorb. ``traffic_scale`` multiplies the preset's moving traffic
     (vehicles and pedestrians per 100 m): busier streets, whose moving objects a model must learn
-    to tell apart from its own motion."""
+    to tell apart from its own motion. ``crossings_per_km``: see
+    :attr:`SceneSettings.crossings_per_km` (only with a rate do slow drives see intersections
+    as often per metre as fast ones)."""
     if not (0.01 <= scale <= 4.0):
         raise InputError(f"scale must be in [0.01, 4], got {scale}")
     if not (0.2 <= focal_scale <= 5.0):
         raise InputError(f"focal_scale must be in [0.2, 5], got {focal_scale}")
     if not (0.0 <= traffic_scale <= 10.0):
         raise InputError(f"traffic_scale must be in [0, 10], got {traffic_scale}")
+    check_crossings_per_km(crossings_per_km)
     w = max(8, int(round(preset.width * scale)))
     h = max(8, int(round(preset.height * scale)))
     sx, sy = w / preset.width, h / preset.height
@@ -162,5 +169,13 @@ def draw_settings(
         roll_deg=u(preset.roll_deg), yaw_deg=u(preset.yaw_deg), speed_range=preset.speed_range,
         vehicles_per_100m=preset.vehicles_per_100m * traffic_scale, parked_per_100m=preset.parked_per_100m,
         pedestrians_per_100m=preset.pedestrians_per_100m * traffic_scale, building_height=preset.building_height,
-        time_of_day=tod, weather=wea,
+        time_of_day=tod, weather=wea, crossings_per_km=crossings_per_km,
     )
+
+
+MAX_CROSSINGS_PER_KM = 50.0
+
+
+def check_crossings_per_km(rate: float | None) -> None:
+    if rate is not None and not (0.0 <= rate <= MAX_CROSSINGS_PER_KM):
+        raise InputError(f"crossings_per_km must be in [0, {MAX_CROSSINGS_PER_KM:g}], got {rate}")

@@ -204,6 +204,19 @@ def _lane_collides(s_obj: np.ndarray, l_obj: np.ndarray, path: CameraPath, half_
                  & (np.abs(l_obj - path.lat_cam) < half_wid + 1.2)).any())
 
 
+def _crossing_count(s_lo: float, s_hi: float, st, rng: np.random.Generator) -> int:
+    """Intersections to place uniformly on ``[s_lo + 40, s_hi]`` of a given trajectory's road.
+
+    The original rule (``st.crossings_per_km`` None) floors one per 250 m of the world, so a
+    world under 250 m, every slow training slice, has none: a model never sees slow driving at
+    an intersection. A rate draws a Poisson count, the same density for any length; kept
+    optional so that worlds already rendered come out the same."""
+    rate = st.crossings_per_km
+    if rate is None:
+        return max(0, int((s_hi - s_lo) / 250))
+    return int(rng.poisson(rate * max(s_hi - s_lo - 40.0, 0.0) / 1000.0))
+
+
 def build_world(path: CameraPath, st, rng: np.random.Generator, crossings: np.ndarray | None = None
                 ) -> World:
     """Populate the world along ``path.road`` with densities from settings ``st``."""
@@ -219,7 +232,7 @@ def build_world(path: CameraPath, st, rng: np.random.Generator, crossings: np.nd
     if crossings is None:
         crossings = road.crossings
         if len(crossings) == 0 and path.source != "procedural":
-            crossings = np.sort(rng.uniform(s_lo + 40, s_hi, size=max(0, int((s_hi - s_lo) / 250))))
+            crossings = np.sort(rng.uniform(s_lo + 40, s_hi, size=_crossing_count(s_lo, s_hi, st, rng)))
     crossings = np.asarray(crossings, dtype=np.float64)
 
     def near_crossing(s: float, clearance: float) -> bool:

@@ -95,6 +95,8 @@ class SequenceJob:
     focal_scale: float = 1.0
     traffic_scale: float = 1.0
     """Moving traffic (vehicles, pedestrians) relative to the preset's."""
+    crossings_per_km: float | None = None
+    """Intersections along the trajectory per km (None: the generator's original rule)."""
 
 
 def procedural_jobs(prefix: str, count: int, frames: int, seed: int, preset: str = "kitti",
@@ -121,7 +123,8 @@ def render_jobs(jobs: Sequence[SequenceJob], root: str | Path, scale: float, wor
     if workers <= 1:
         for j in jobs:
             generate_sequence(j.preset, j.frames, scale, j.seed, root, j.name, j.trajectory,
-                              focal_scale=j.focal_scale, traffic_scale=j.traffic_scale, **kwargs)
+                              focal_scale=j.focal_scale, traffic_scale=j.traffic_scale,
+                              crossings_per_km=j.crossings_per_km, **kwargs)
             bar.update(1)
     else:
         import multiprocessing as mp
@@ -129,6 +132,7 @@ def render_jobs(jobs: Sequence[SequenceJob], root: str | Path, scale: float, wor
         with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
             futures = [ex.submit(generate_sequence, j.preset, j.frames, scale, j.seed, root, j.name,
                                  j.trajectory, focal_scale=j.focal_scale, traffic_scale=j.traffic_scale,
+                                 crossings_per_km=j.crossings_per_km,
                                  **kwargs) for j in jobs]
             for f in futures:
                 f.result()

@@ -145,7 +145,7 @@ def domain_jobs(cfg: RecipeConfig, name: str) -> list:
     d = domain_spec(cfg, name)
     if d.trajectories is None:
         return [SequenceJob(f"{i:03d}", d.preset, d.frames, sequence_seed(d.seed, i), None, d.focal_scale,
-                            d.traffic_scale)
+                            d.traffic_scale, d.crossings_per_km)
                 for i in range(d.sequences)]
     folder = cfg.data_path(d.trajectories)
     if not folder.is_dir():
@@ -170,7 +170,7 @@ def domain_jobs(cfg: RecipeConfig, name: str) -> list:
         p, T = poses[(i * len(poses)) // d.sequences] if d.sequences <= len(poses) else poses[i % len(poses)]
         start = int(rng.integers(0, len(T) - d.frames + 1))
         jobs.append(SequenceJob(f"{p.stem}_{start:05d}", d.preset, None, sequence_seed(d.seed, i),
-                                T[start:start + d.frames], d.focal_scale, d.traffic_scale))
+                                T[start:start + d.frames], d.focal_scale, d.traffic_scale, d.crossings_per_km))
     return jobs
 
 

@@ -47,6 +47,9 @@ class DomainSpec:
     focal_scale: float = 1.0
     traffic_scale: float = 1.0
     """Moving vehicles and pedestrians relative to the preset's."""
+    crossings_per_km: float | None = None
+    """Intersections per km along the trajectories (None: the generator's original rule, one
+    per whole 250 m of a world, so slices under about 40 m of driving see none)."""
     audio: bool = True
 
 
@@ -133,6 +136,8 @@ class RecipeConfig:
 
     def validate(self, where: str = "recipe") -> None:
         """Cross-field checks (after every override)."""
+        from ..synth.presets import MAX_CROSSINGS_PER_KM
+
         if "teacher" not in self.rows:
             raise InputError(f"{where}: rows needs a 'teacher' row (it labels the pool); rows: {sorted(self.rows)}")
         if self.rows["teacher"].labels != "none":
@@ -154,6 +159,9 @@ class RecipeConfig:
         for name, d in {"source": self.source, "pool": self.pool, **{f"targets.{k}": v for k, v in self.targets.items()}}.items():
             if d.sequences < 1 or d.frames < 2:
                 raise InputError(f"{where}: {name}: sequences >= 1 and frames >= 2 needed")
+            if d.crossings_per_km is not None and not 0.0 <= d.crossings_per_km <= MAX_CROSSINGS_PER_KM:
+                raise InputError(f"{where}: {name}.crossings_per_km must be in [0, {MAX_CROSSINGS_PER_KM:g}] "
+                                 f"(or null), got {d.crossings_per_km}")
 
     def data_path(self, p: str) -> Path:
         path = Path(p)
