@@ -97,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
     from ..layout import check_name
     from ..synth import generate
     from ..synth.generate import SCALE_RANGE, load_trajectory, plan
-    from ..synth.presets import MAX_CROSSINGS_PER_KM
+    from ..synth.presets import check_crossings_per_km
 
     if args.frames is None and args.trajectory is None:
         raise InputError("--frames is required without --trajectory")
@@ -109,8 +109,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--sequences must be at least 1, got {args.sequences}")
     if not 0.0 <= args.traffic_scale <= 10.0:
         raise InputError(f"--traffic-scale must be in [0, 10], got {args.traffic_scale}")
-    if args.crossings_per_km is not None and not 0.0 <= args.crossings_per_km <= MAX_CROSSINGS_PER_KM:
-        raise InputError(f"--crossings-per-km must be in [0, {MAX_CROSSINGS_PER_KM:g}], got {args.crossings_per_km}")
+    check_crossings_per_km(args.crossings_per_km, "--crossings-per-km")
     if args.workers < 1:
         raise InputError(f"--workers must be at least 1, got {args.workers}")
     device = check_device(args.device)

@@ -176,6 +176,7 @@ def draw_settings(
 MAX_CROSSINGS_PER_KM = 50.0
 
 
-def check_crossings_per_km(rate: float | None) -> None:
+def check_crossings_per_km(rate: float | None, name: str = "crossings_per_km") -> None:
+    """Refuse a rate outside [0, MAX_CROSSINGS_PER_KM]; ``name`` is what the message calls it."""
     if rate is not None and not (0.0 <= rate <= MAX_CROSSINGS_PER_KM):
-        raise InputError(f"crossings_per_km must be in [0, {MAX_CROSSINGS_PER_KM:g}], got {rate}")
+        raise InputError(f"{name} must be in [0, {MAX_CROSSINGS_PER_KM:g}], got {rate}")

@@ -136,7 +136,7 @@ class RecipeConfig:
 
     def validate(self, where: str = "recipe") -> None:
         """Cross-field checks (after every override)."""
-        from ..synth.presets import MAX_CROSSINGS_PER_KM
+        from ..synth.presets import check_crossings_per_km
 
         if "teacher" not in self.rows:
             raise InputError(f"{where}: rows needs a 'teacher' row (it labels the pool); rows: {sorted(self.rows)}")
@@ -159,9 +159,7 @@ class RecipeConfig:
         for name, d in {"source": self.source, "pool": self.pool, **{f"targets.{k}": v for k, v in self.targets.items()}}.items():
             if d.sequences < 1 or d.frames < 2:
                 raise InputError(f"{where}: {name}: sequences >= 1 and frames >= 2 needed")
-            if d.crossings_per_km is not None and not 0.0 <= d.crossings_per_km <= MAX_CROSSINGS_PER_KM:
-                raise InputError(f"{where}: {name}.crossings_per_km must be in [0, {MAX_CROSSINGS_PER_KM:g}] "
-                                 f"(or null), got {d.crossings_per_km}")
+            check_crossings_per_km(d.crossings_per_km, f"{where}: {name}.crossings_per_km")
 
     def data_path(self, p: str) -> Path:
         path = Path(p)
