@@ -471,6 +471,44 @@ def run_row(row: str, seed: int, args, root: Path, names: list[str], sets: dict,
     return rec
 
 
+def average_row(name: str, members: list[str], out: Path, sets: dict, train_rel: np.ndarray) -> dict:
+    """Average the weights of trained runs (a model soup) into ``runs/<name>/``, evaluate it like a
+    trained row, write ``rows/<name>.json``. The soup's summary counts every member's steps and
+    seconds, so ``--init-run <name>`` starts a fine-tune from it with the full cost on record."""
+    from xvo.model import XVO
+    from xvo.model.checkpoint import average_checkpoints
+    from xvo.train.learning import write_json
+
+    recs, sums = [], []
+    for m in members:
+        f, s = out / "rows" / f"{m}.json", out / "runs" / m / "summary.json"
+        if not (f.is_file() and s.is_file()):
+            raise SystemExit(f"--average {m}: {f} or {s} not found; train that run first")
+        recs.append(json.loads(f.read_text()))
+        sums.append(json.loads(s.read_text()))
+    run = out / "runs" / name
+    weights = average_checkpoints([out / "runs" / m / "model.safetensors" for m in members],
+                                  run / "model.safetensors")
+    # Members that started from another run carry its cost once (they share the start).
+    starts = {r["init"]["run"]: r["init"] for r in recs if r.get("init")}
+    steps = sum(s["steps"] for s in sums) + sum(i["steps"] for i in starts.values())
+    seconds = sum(s["trained_s"] for s in sums) + sum(i["trained_s"] for i in starts.values())
+    write_json(run / "summary.json", {"name": name, "steps": steps, "trained_s": seconds, "averaged_from": members,
+                                      "starts": sorted(starts), "collapsed": False})
+    model = XVO.from_pretrained(weights).eval()
+    rec = {"preset": recs[0]["preset"], "settings": recs[0]["settings"], "seed": None, "steps": steps,
+           "recipe": recs[0]["recipe"], "trained_s": seconds, "averaged_from": members, "starts": sorted(starts),
+           "parameters": sum(p.numel() for p in model.parameters()),
+           "eval": evaluate_model(model, sets, train_rel), "eval_mirror": evaluate_model(model, sets, train_rel, True),
+           "curve": []}
+    write_json(out / "rows" / f"{name}.json", rec)
+    for tag, e in [*rec["eval"].items(), *((f"{t}+mirror", e) for t, e in rec["eval_mirror"].items())]:
+        m = e["model"]
+        print(f"  {tag:20s} trans {m['trans_err']:.3f} m, step {100 * m['step_err']:.1f} %, "
+              f"yaw {m['yaw_err']:.3f} deg, t_rel {m['t_rel']}", flush=True)
+    return rec
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default=str(REPO / "out" / "bench-learning"))
@@ -492,6 +530,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--init-run", metavar="RUN",
                     help="start every row from the weights of runs/RUN/ (a finished run of this benchmark): "
                          "fine-tuning, the figures count both budgets (give it its own --tag)")
+    ap.add_argument("--average", nargs="+", metavar=("NAME", "RUN"),
+                    help="average the weights of trained runs RUN ... (rows/<RUN>.json; fine-tunes of one start) "
+                         "into runs/NAME and evaluate the soup as a row")
     ap.add_argument("--render-only", action="store_true")
     ap.add_argument("--report-only", action="store_true", help="only collect rows/*.json into the report")
     ap.add_argument("--add-missing", "--add-mirror", dest="add_missing", action="store_true",
@@ -511,6 +552,8 @@ def main(argv: list[str] | None = None) -> int:
     from xvo.train.learning import write_json
 
     out = Path(args.out)
+    if args.average is not None and len(args.average) < 3:
+        ap.error("--average needs a name and at least two runs")
     if not (args.report_only or args.add_missing):
         init_weights(out, args.init_run)  # a missing run fails here, before rendering or any row
     root, names, sets = render(out / "data", max(args.workers, 2), args.drives, args.busy_traffic,
@@ -518,6 +561,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.render_only:
         return 0
     train_rel = np.concatenate([relative_poses(read_sequence(root, n).poses) for n in names])
+    if args.average:
+        average_row(args.average[0], args.average[1:], out, sets, train_rel)
+        return 0
     if args.add_missing:
         from xvo.model import XVO
 

@@ -189,3 +189,32 @@ def test_finetune_rows_are_their_rows_at_a_quarter_of_the_learning_rate():
         assert preset == ft_preset and {k: v for k, v in ft.items() if k != "optim"} == {
             k: v for k, v in base.items() if k != "optim"}
         assert ft["optim"] == {**base["optim"], "lr": base["optim"]["lr"] / 4}
+
+
+def test_soup_row_counts_every_member_and_their_shared_start_once(tmp_path, monkeypatch):
+    import json
+
+    import torch
+
+    from xvo.model import XVO, model_config
+
+    learning = _learning()
+    monkeypatch.setattr(learning, "evaluate_model", lambda model, sets, train_rel, mirror=False: _row(
+        {"held-out": 0.07 if mirror else 0.08})["eval"])
+    start = {"run": "lead-7200", "steps": 4720, "trained_s": 7200.0}
+    for name, steps, seconds in (("ft-a", 2225, 3600.0), ("ft-b", 1072, 1800.0)):
+        torch.manual_seed(steps)
+        XVO(model_config("small")).save(tmp_path / "runs" / name / "model.safetensors")
+        (tmp_path / "runs" / name / "summary.json").write_text(json.dumps({"steps": steps, "trained_s": seconds}))
+        (tmp_path / "rows").mkdir(exist_ok=True)
+        (tmp_path / "rows" / f"{name}.json").write_text(json.dumps(
+            {"preset": "small", "settings": {}, "recipe": {"drives": 4}, "init": start}))
+    rec = learning.average_row("soup", ["ft-a", "ft-b"], tmp_path, {}, np.zeros((0, 4, 4)))
+    assert rec["steps"] == 2225 + 1072 + 4720 and rec["trained_s"] == 3600 + 1800 + 7200
+    assert rec["averaged_from"] == ["ft-a", "ft-b"] and rec["starts"] == ["lead-7200"]
+    assert rec["eval"]["held-out"]["model"]["trans_err"] == 0.08
+    assert rec["eval_mirror"]["held-out"]["model"]["trans_err"] == 0.07
+    assert json.loads((tmp_path / "rows" / "soup.json").read_text())["steps"] == rec["steps"]
+    assert learning.init_weights(tmp_path, "soup") == tmp_path / "runs" / "soup" / "model.safetensors"
+    with pytest.raises(SystemExit, match=r"--average ft-c: .*not found"):
+        learning.average_row("soup2", ["ft-a", "ft-c"], tmp_path, {}, np.zeros((0, 4, 4)))

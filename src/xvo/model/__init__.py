@@ -16,7 +16,7 @@ def __getattr__(name: str):
         from .xvo import load_model
 
         return load_model
-    if name in ("save_model", "load_weights"):
+    if name in ("average_checkpoints", "save_model", "load_weights"):
         from . import checkpoint
 
         return getattr(checkpoint, name)

@@ -139,4 +139,63 @@ def check_finite_weights(state: dict[str, torch.Tensor] | torch.nn.Module, weigh
                          "this checkpoint cannot be used (retrain, or take an earlier checkpoint)", weights)
 
 
-__all__ = ["check_finite_weights", "checkpoint_paths", "config_diff", "load_weights", "read_sidecar", "save_model"]
+def average_checkpoints(paths: list[str | Path], out: str | Path) -> Path:
+    """Write the uniform average of the weights of ``paths`` to ``out`` (a "model soup").
+
+    Fine-tunes of one start land in one basin of the loss, and their average is usually better
+    than each of them (Wortsman et al., "Model soups", ICML 2022); checkpoints along one run at a
+    low learning rate average the same way (stochastic weight averaging). The checkpoints must
+    share one model configuration and the same tensors; floating-point tensors (BatchNorm running
+    statistics included) are averaged in float64 and stored in their own dtype, integer tensors
+    (BatchNorm's batch counters) are taken from the first. The sidecar keeps the first's
+    configuration and lists every source with its training record. Returns the weights path.
+
+    >>> average_checkpoints(["runs/a/model.safetensors", "runs/b"], "soup.safetensors")  # doctest: +SKIP
+    """
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file, save_file
+
+    if len(paths) < 2:
+        raise InputError(f"averaging needs at least two checkpoints, got {len(paths)}")
+    metas, states, files = [], [], []
+    for path in paths:
+        meta = read_sidecar(path)
+        weights, _ = checkpoint_paths(path)
+        try:
+            state = load_file(str(weights))
+        except (SafetensorError, OSError) as e:
+            raise InputError(f"cannot read safetensors weights: {e}", weights) from None
+        check_finite_weights(state, weights)
+        if metas:
+            keys = config_diff(metas[0]["config"], meta["config"])
+            if keys:
+                raise InputError(f"other model configuration than {files[0]} (keys {', '.join(keys)}); only "
+                                 "checkpoints of one configuration can be averaged", weights)
+            if set(state) != set(states[0]) or any(state[k].shape != states[0][k].shape for k in state):
+                raise InputError(f"other tensors than {files[0]}; only checkpoints of one model can be averaged",
+                                 weights)
+        metas.append(meta)
+        states.append(state)
+        files.append(weights)
+    soup = {}
+    for name, first in states[0].items():
+        if first.is_floating_point():
+            soup[name] = (sum(s[name].double() for s in states) / len(states)).to(first.dtype).contiguous()
+        else:
+            soup[name] = first
+    weights, sidecar = checkpoint_paths(out)
+    if weights.resolve() in {f.resolve() for f in files}:
+        raise InputError("the output would overwrite one of the averaged checkpoints", weights)
+    weights.parent.mkdir(parents=True, exist_ok=True)
+    meta = {**metas[0], "training": {"averaged_from": [{"weights": str(f), "training": m.get("training", {})}
+                                                        for f, m in zip(files, metas, strict=True)]}}
+    meta["provenance"] = {**metas[0].get("provenance", {}), "xvo_version": __version__,
+                          "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
+    with atomic_path(weights) as tmp:
+        save_file(soup, str(tmp), metadata={"format": FORMAT})
+    write_json_atomic(sidecar, meta)
+    return weights
+
+
+__all__ = ["average_checkpoints", "check_finite_weights", "checkpoint_paths", "config_diff", "load_weights",
+           "read_sidecar", "save_model"]
