@@ -10,6 +10,7 @@
     .venv/bin/python benchmarks/learning.py --add-missing --models xvo --seeds 0  # evaluate old runs on new sets
     .venv/bin/python benchmarks/learning.py --init-run RUN --models xvo-no-crop-wd-still-aux10-ft --tag=-ft
                                                                # fine-tune from runs/RUN/'s weights
+    .venv/bin/python benchmarks/learning.py --average SOUP RUN RUN ...   # average fine-tunes of one start
 
 A fixed synthetic data recipe, rendered once into ``out/bench-learning/data`` (reused on
 later runs): the ``kitti`` preset (KITTI's camera) driving along 40-frame slices of REAL
