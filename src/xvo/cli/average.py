@@ -9,7 +9,7 @@ Fine-tunes of one start (other seeds, other data, other lengths) sit in one basi
 the average of their weights is one model, as fast as each, and usually better than each
 (docs/training.md, "Averaging checkpoints"). The same holds for the last checkpoints of one run
 at a low learning rate (stochastic weight averaging). The checkpoints must have one model
-configuration. Checkpoints of unrelated runs (other starts) do not average into a working model.
+configuration. Checkpoints of unrelated runs (other random starts) do not in general average into a working model.
 Example:
   xvo average runs/ft-a runs/ft-b runs/ft-c --out runs/soup/model.safetensors
 """
