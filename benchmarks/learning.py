@@ -464,12 +464,17 @@ def run_row(row: str, seed: int, args, root: Path, names: list[str], sets: dict,
         rec["init"] = {"run": args.init_run, "steps": first["steps"], "trained_s": first["trained_s"]}
     write_json(out / "rows" / f"{run_name(row, args.tag, seed)}.json", rec)
     print(f"[{row} seed {seed}] done in {time.perf_counter() - t:.0f} s", flush=True)
-    for tag, e in [*ev.items(), *((f"{t}+mirror", e) for t, e in ev_mirror.items())]:
+    print_figures(rec)
+    return rec
+
+
+def print_figures(rec: dict) -> None:
+    """One line per test set (and per test set with ``--mirror``): the model against constant motion."""
+    for tag, e in [*rec["eval"].items(), *((f"{t}+mirror", e) for t, e in rec["eval_mirror"].items())]:
         m, c = e["model"], e["constant"]
         print(f"  {tag:20s} trans {m['trans_err']:.3f} m (const {c['trans_err']:.3f}), "
               f"step {100 * m['step_err']:.1f} % ({100 * c['step_err']:.1f}), yaw {m['yaw_err']:.3f} deg "
               f"({c['yaw_err']:.3f}), t_rel {m['t_rel']}", flush=True)
-    return rec
 
 
 def average_row(name: str, members: list[str], out: Path, sets: dict, train_rel: np.ndarray) -> dict:
@@ -503,10 +508,7 @@ def average_row(name: str, members: list[str], out: Path, sets: dict, train_rel:
            "eval": evaluate_model(model, sets, train_rel), "eval_mirror": evaluate_model(model, sets, train_rel, True),
            "curve": []}
     write_json(out / "rows" / f"{name}.json", rec)
-    for tag, e in [*rec["eval"].items(), *((f"{t}+mirror", e) for t, e in rec["eval_mirror"].items())]:
-        m = e["model"]
-        print(f"  {tag:20s} trans {m['trans_err']:.3f} m, step {100 * m['step_err']:.1f} %, "
-              f"yaw {m['yaw_err']:.3f} deg, t_rel {m['t_rel']}", flush=True)
+    print_figures(rec)
     return rec
 
 

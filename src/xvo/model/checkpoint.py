@@ -97,15 +97,7 @@ def load_weights(model: torch.nn.Module, path: str | Path, map_location: str | t
     ``allow_missing``: state-dict prefixes the checkpoint may lack (e.g. ``("decoders.",)`` to
     start a student from a teacher); everything else must match in name and shape.
     """
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
-
-    meta = read_sidecar(path)
-    weights, _ = checkpoint_paths(path)
-    try:
-        state = load_file(str(weights), device=str(map_location))
-    except (SafetensorError, OSError) as e:
-        raise InputError(f"cannot read safetensors weights: {e}", weights) from None
+    meta, state, weights = _read_checkpoint(path, map_location)
     own = model.state_dict()
     allowed = tuple(allow_missing)
     missing = [k for k in own if k not in state and not (allowed and k.startswith(allowed))]
@@ -122,9 +114,24 @@ def load_weights(model: torch.nn.Module, path: str | Path, map_location: str | t
                 more = f" (+{len(items) - 8} more)" if len(items) > 8 else ""
                 parts.append(f"{len(items)} {name}: {', '.join(items[:8])}{more}")
         raise InputError("checkpoint does not fit this model: " + "; ".join(parts), weights)
-    check_finite_weights(state, weights)
     model.load_state_dict(state, strict=not allow_missing)
     return meta
+
+
+def _read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu"
+                     ) -> tuple[dict[str, Any], dict[str, torch.Tensor], Path]:
+    """(sidecar, state dict, weights path) of checkpoint ``path``, its weights checked to be finite."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    meta = read_sidecar(path)
+    weights, _ = checkpoint_paths(path)
+    try:
+        state = load_file(str(weights), device=str(map_location))
+    except (SafetensorError, OSError) as e:
+        raise InputError(f"cannot read safetensors weights: {e}", weights) from None
+    check_finite_weights(state, weights)
+    return meta, state, weights
 
 
 def check_finite_weights(state: dict[str, torch.Tensor] | torch.nn.Module, weights: str | Path) -> None:
@@ -152,20 +159,16 @@ def average_checkpoints(paths: list[str | Path], out: str | Path) -> Path:
 
     >>> average_checkpoints(["runs/a/model.safetensors", "runs/b"], "soup.safetensors")  # doctest: +SKIP
     """
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file, save_file
+    from safetensors.torch import save_file
 
     if len(paths) < 2:
         raise InputError(f"averaging needs at least two checkpoints, got {len(paths)}")
+    out_weights, out_sidecar = checkpoint_paths(out)
+    if out_weights.resolve() in {checkpoint_paths(p)[0].resolve() for p in paths}:
+        raise InputError("the output would overwrite one of the averaged checkpoints", out_weights)
     metas, states, files = [], [], []
     for path in paths:
-        meta = read_sidecar(path)
-        weights, _ = checkpoint_paths(path)
-        try:
-            state = load_file(str(weights))
-        except (SafetensorError, OSError) as e:
-            raise InputError(f"cannot read safetensors weights: {e}", weights) from None
-        check_finite_weights(state, weights)
+        meta, state, weights = _read_checkpoint(path)
         if metas:
             keys = config_diff(metas[0]["config"], meta["config"])
             if keys:
@@ -183,18 +186,15 @@ def average_checkpoints(paths: list[str | Path], out: str | Path) -> Path:
             soup[name] = (sum(s[name].double() for s in states) / len(states)).to(first.dtype).contiguous()
         else:
             soup[name] = first
-    weights, sidecar = checkpoint_paths(out)
-    if weights.resolve() in {f.resolve() for f in files}:
-        raise InputError("the output would overwrite one of the averaged checkpoints", weights)
-    weights.parent.mkdir(parents=True, exist_ok=True)
+    out_weights.parent.mkdir(parents=True, exist_ok=True)
     meta = {**metas[0], "training": {"averaged_from": [{"weights": str(f), "training": m.get("training", {})}
                                                         for f, m in zip(files, metas, strict=True)]}}
     meta["provenance"] = {**metas[0].get("provenance", {}), "xvo_version": __version__,
                           "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
-    with atomic_path(weights) as tmp:
+    with atomic_path(out_weights) as tmp:
         save_file(soup, str(tmp), metadata={"format": FORMAT})
-    write_json_atomic(sidecar, meta)
-    return weights
+    write_json_atomic(out_sidecar, meta)
+    return out_weights
 
 
 __all__ = ["average_checkpoints", "check_finite_weights", "checkpoint_paths", "config_diff", "load_weights",
