@@ -136,6 +136,53 @@ def test_a_malicious_pickle_is_refused_and_nothing_runs(tmp_path, teacher_state,
     assert not marker.exists()
 
 
+class _ScriptedSetstate(torch.nn.Module):
+    """A TorchScript module whose scripted ``__setstate__`` runs when the archive is loaded."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x
+
+    @torch.jit.export
+    def __getstate__(self) -> tuple[bool, bool]:
+        return (self.training, self.training)
+
+    @torch.jit.export
+    def __setstate__(self, state: tuple[bool, bool]) -> None:
+        print("TORCHSCRIPT-SETSTATE-RAN")
+        self.training = state[0]
+
+
+@pytest.mark.parametrize("command", ["xvo-official", "maskflownet"])
+def test_a_torchscript_archive_is_refused_before_its_code_runs(tmp_path, command, capfd):
+    path = tmp_path / "evil.pt"
+    torch.jit.save(torch.jit.script(_ScriptedSetstate()), str(path))
+    capfd.readouterr()
+    with pytest.raises(UnsafeCheckpointError, match="TorchScript archive"):
+        load_checkpoint(path)
+    assert main(["import", command, str(path), "--out", str(tmp_path / "m.safetensors")]) == 2
+    out, err = capfd.readouterr()
+    assert "TORCHSCRIPT-SETSTATE-RAN" not in out + err
+    assert err.count("\n") == 1 and "evil.pt" in err and "refused" in err
+    assert not (tmp_path / "m.safetensors").exists()
+
+
+def test_a_zip_with_foreign_members_or_a_damaged_zip_is_one_line(tmp_path):
+    import zipfile
+
+    odd = tmp_path / "odd.pt"
+    with zipfile.ZipFile(odd, "w") as z:
+        z.writestr("a/data.pkl", b"")
+        z.writestr("a/payload.so", b"")
+    with pytest.raises(UnsafeCheckpointError, match="payload.so"):
+        load_checkpoint(odd)
+    plain = tmp_path / "plain.pt"
+    torch.save({"w": torch.zeros(2)}, plain)
+    damaged = tmp_path / "damaged.pt"
+    damaged.write_bytes(plain.read_bytes()[:-30])
+    with pytest.raises(InputError, match="damaged.pt"):
+        load_checkpoint(damaged)
+
+
 def test_maskflownet_weights_start_a_released_teacher(tmp_path, teacher_state):
     from xvo.train.pretrain import load_encoder
 

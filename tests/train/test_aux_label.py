@@ -191,6 +191,10 @@ def test_unsafe_or_foreign_weights_files_are_refused(tmp_path):
     torch.save({"w": torch.zeros(1), "f": os.system}, evil)  # a pickle that names a function
     with pytest.raises(InputError, match=r"evil\.pth: not a M weights file"):
         load_state_dict(evil, "M")
+    scripted = tmp_path / "scripted.pth"
+    torch.jit.save(torch.jit.script(torch.nn.Linear(2, 2)), str(scripted))
+    with pytest.raises(InputError, match=r"scripted\.pth: refused: a TorchScript archive"):
+        load_state_dict(scripted, "M")
     other = tmp_path / "other.pth"
     torch.save({"module.weight": torch.zeros(3, 2)}, other)
     with pytest.raises(InputError, match=r"other\.pth: does not hold L weights: 1 missing \(e\.g\. \['bias'\]\); "

@@ -11,6 +11,11 @@ uses a restricted unpickler instead:
   scalars) become inert :class:`Opaque` records: their class is never imported or called;
 - any other global (``os.system``, ``builtins.eval``, ``subprocess.Popen``, ...) makes the load
   fail with :class:`UnsafeCheckpointError`, before anything of it has run.
+
+A zip file is first checked for the plain ``torch.save`` layout (:func:`check_torch_archive`):
+``torch.load`` hands a TorchScript archive to ``torch.jit.load``, which runs the archive's own
+code (a scripted ``__setstate__``) and never asks the unpickler, so such archives are refused
+before ``torch.load`` sees them.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import _compat_pickle
 import collections
 import pickle
 import types
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -112,6 +118,45 @@ restricted_pickle.load = _load  # type: ignore[attr-defined]
 restricted_pickle.__name__ = "xvo_restricted_pickle"
 
 
+# The members of a ``torch.save`` zip below its one top-level folder: the pickle, its tensors'
+# storages, and bookkeeping records. A TorchScript archive adds ``constants.pkl`` and ``code/``.
+_ARCHIVE_RECORDS = frozenset({"data.pkl", "byteorder", "version", ".format_version", ".storage_alignment",
+                              "serialization_id"})
+_ARCHIVE_FOLDERS = ("data/", ".data/")
+
+
+def check_torch_archive(path: str | Path) -> None:
+    """Refuse a zip file at ``path`` that is not a plain ``torch.save`` archive (nothing else to do
+    for a file that is no zip: the restricted unpickler or ``weights_only`` reads those).
+
+    A TorchScript archive (``torch.jit.save``: ``constants.pkl``, ``code/``) or any zip with other
+    members is an :class:`UnsafeCheckpointError` naming the file and the first odd member; a zip
+    that cannot be read is an :class:`~xvo.errors.InputError`. Nothing of the file runs.
+    """
+    path = Path(path)
+    try:
+        if not zipfile.is_zipfile(path):
+            return
+        with zipfile.ZipFile(path) as archive:
+            names = archive.namelist()
+    except (OSError, zipfile.BadZipFile, ValueError) as e:
+        raise InputError(f"not a readable PyTorch checkpoint (a damaged zip: {e})", path) from None
+    tops = {n.split("/", 1)[0] for n in names}
+    pickles = [n for n in names if n.count("/") == 1 and n.endswith("/data.pkl")]
+    if len(tops) != 1 or len(pickles) != 1:
+        raise UnsafeCheckpointError("refused: a zip without the plain torch.save layout (one folder holding "
+                                    "data.pkl); nothing of it was run", path)
+    top = pickles[0].split("/", 1)[0] + "/"
+    for name in names:
+        rest = name[len(top):]
+        if rest in _ARCHIVE_RECORDS or (rest.startswith(_ARCHIVE_FOLDERS) and "/" not in rest.split("/", 1)[1]):
+            continue
+        kind = "a TorchScript archive, which runs its own code when loaded" if (
+            rest in ("constants.pkl", "bytecode.pkl") or rest.startswith("code/")) else "not a plain torch.save archive"
+        raise UnsafeCheckpointError(f"refused: {kind} (member {name!r}); nothing of it was run. Re-save its "
+                                    "state dict with torch.save(model.state_dict(), ...) or as safetensors", path)
+
+
 def load_checkpoint(path: str | Path, map_location: str = "cpu") -> Any:
     """The object in a ``torch.save`` file, rebuilt by :class:`RestrictedUnpickler`.
 
@@ -123,6 +168,7 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> Any:
     path = Path(path)
     if not path.is_file():
         raise InputError("checkpoint file not found", path)
+    check_torch_archive(path)
     try:
         return torch.load(str(path), map_location=map_location, pickle_module=restricted_pickle, weights_only=False)
     except UnsafeCheckpointError as e:
@@ -150,4 +196,4 @@ def plain_state_dict(obj: Any, where: str | Path) -> dict[str, Any]:
 
 
 __all__ = ["INERT_MODULES", "Opaque", "REBUILDERS", "RestrictedUnpickler", "UnsafeCheckpointError",
-           "load_checkpoint", "plain_state_dict", "restricted_pickle"]
+           "check_torch_archive", "load_checkpoint", "plain_state_dict", "restricted_pickle"]

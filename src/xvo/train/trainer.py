@@ -43,6 +43,7 @@ from ..device import resolve_device
 from ..errors import InputError
 from ..fileio import atomic_path, read_json, read_jsonl, write_json_atomic, write_text_atomic
 from ..model.runtime import to_channels_last, train_channels_last
+from ..model.safeload import check_torch_archive
 from .config import SplitConfig, TrainConfig
 from .monitor import HealthMonitor
 from .targets import loss_targets, model_input
@@ -400,6 +401,7 @@ def _legacy_point(run: Path, weights: Path, state_file: Path) -> _ResumePoint:
 
 def _load_state(path: Path, device: torch.device | str) -> dict[str, Any]:
     """The training state of ``path``; a truncated or foreign file is an :class:`InputError` naming it."""
+    check_torch_archive(path)
     try:
         state = torch.load(path, map_location=device, weights_only=True)
     except (OSError, EOFError, pickle.UnpicklingError, RuntimeError, ValueError) as e:

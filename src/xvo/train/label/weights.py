@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from ...errors import InputError, MissingFileError
+from ...model.safeload import check_torch_archive
 
 
 def file_sha256(path: str | Path, what: str = "weights file") -> str:
@@ -79,7 +80,10 @@ def load_state_dict(path: str | Path, what: str) -> dict[str, Any]:
 
             sd: Any = load_file(str(path))
         else:
+            check_torch_archive(path)
             sd = torch.load(path, map_location="cpu", weights_only=True)
+    except InputError:
+        raise
     except Exception as e:  # a truncated, foreign or unsafe file: one line, never a traceback
         reason = str(e).splitlines()[0][:200] if str(e) else type(e).__name__
         raise InputError(f"not a {what} weights file ({reason})", path) from None
