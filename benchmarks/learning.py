@@ -157,6 +157,25 @@ def recipe(drives: int = 1, busy_traffic: bool = False, even_crossings: bool = F
     return train, held, sets
 
 
+def youtube_jobs() -> list:
+    """The training slices of :func:`recipe` again through the ``youtube`` preset's cameras: a
+    field of view drawn from 50-110 deg, mounting height 1.1-2.2 m, pitch, roll and yaw of the
+    mount, 16:9 frames (what dashcam videos look like); new worlds (their own seeds)."""
+    from xvo.synth.generate import sequence_seed
+    from xvo.train.learning import SequenceJob
+
+    train, _, _ = recipe()
+    return [SequenceJob(f"y{j.name}", "youtube", None, sequence_seed(8, i), j.trajectory) for i, j in enumerate(train)]
+
+
+def render_youtube(out: Path, workers: int) -> tuple[Path, list[str]]:
+    """Render (cached) :func:`youtube_jobs` into ``out/train-youtube``."""
+    from xvo.train.learning import render_jobs
+
+    root = out / "train-youtube"
+    return root, render_jobs(youtube_jobs(), root, SCALE, workers=workers)
+
+
 def render(out: Path, workers: int, drives: int = 1, busy_traffic: bool = False, even_crossings: bool = False
            ) -> tuple[Path, list[str], dict[str, tuple[Path, list[str]]]]:
     from xvo.train.learning import render_jobs
@@ -214,6 +233,13 @@ FINETUNE_OPTIM = {**LEAD_AUX10["optim"], "lr": LEAD_AUX10["optim"]["lr"] / 4}
 
 ROWS = {
     "cnn": ("plain-cnn", COMMON),
+    # The plain CNN on DIS optical flow at 96 x 320 (preset flow-cnn): flips only, and with crops
+    # (each pair zoomed by up to 1 / 0.7: other focal lengths, for the calibration-free claim).
+    "flow-cnn": ("flow-cnn", {**COMMON, "augment": NO_CROP}),
+    "flow-cnn-crop": ("flow-cnn", COMMON),
+    # Frames of another shape enter through their centred band of the input's aspect ratio
+    # (input_fit: crop; square pixels, a 16:9 dashcam frame not squashed), flips only.
+    "flow-cnn-fit": ("flow-cnn", {**COMMON, "augment": NO_CROP, "model_overrides": ["input_fit=crop"]}),
     "xvo": ("small", {**COMMON, **PRETRAINED}),
     "xvo-end-to-end": ("small", {**COMMON, **PRETRAINED, "freeze": []}),
     "xvo-tanh-head": ("small-paper", {**COMMON, **PRETRAINED}),
@@ -280,15 +306,15 @@ ROWS = {
 
 
 def train_row(row: str, root: Path, names: list[str], budget: float, out: Path, workers: int, seed: int = 0,
-              snapshots: int = 6, init: Path | None = None) -> Path:
+              snapshots: int = 6, init: Path | None = None, extra: list[tuple[Path, list[str]]] = ()) -> Path:
     from xvo.config import from_dict
     from xvo.train.config import TrainConfig
     from xvo.train.trainer import train
 
     preset, settings = ROWS[row]
     cfg = from_dict(TrainConfig, {"name": f"bench-{row}", "out": str(out), "model": preset,
-                                  "data": [{"root": str(root), "seqs": names}], "epochs": 100000,
-                                  "time_budget_s": budget, "workers": workers, "log_every": 10,
+                                  "data": [{"root": str(r), "seqs": n} for r, n in [(root, names), *extra]],
+                                  "epochs": 100000, "time_budget_s": budget, "workers": workers, "log_every": 10,
                                   "ckpt_every": 200, "keep_every_s": budget / snapshots, "seed": seed,
                                   **settings, **({"init": str(init)} if init else {})},
                    where=row)
@@ -446,19 +472,20 @@ def run_row(row: str, seed: int, args, root: Path, names: list[str], sets: dict,
     run = out / "runs" / run_name(row, args.tag, seed)
     t = time.perf_counter()
     init = init_weights(out, args.init_run)
-    model_path = train_row(row, root, names, args.budget, run, args.workers, seed, init=init)
+    extra = [render_youtube(out / "data", 1)] if args.cameras == "mixed" else []
+    model_path = train_row(row, root, names, args.budget, run, args.workers, seed, init=init, extra=extra)
     summary = json.loads((run / "summary.json").read_text())
     model = XVO.from_pretrained(model_path).eval()
     ev = evaluate_model(model, sets, train_rel)
     ev_mirror = evaluate_model(model, sets, train_rel, mirror=True)
     rec = {"preset": ROWS[row][0], "settings": ROWS[row][1], "seed": seed, "steps": summary["steps"],
-           "recipe": {"drives": args.drives, "busy_traffic": args.busy_traffic,
+           "recipe": {"drives": args.drives, "busy_traffic": args.busy_traffic, "cameras": args.cameras,
                       "even_crossings": args.even_crossings, "train_root": str(root)},
            "trained_s": summary["trained_s"], "threads": torch.get_num_threads(),
            "pairs_seen": summary["steps"] * ROWS[row][1].get("batch_size", 6),
            "collapsed": summary["collapsed"], "health": summary["health"]["last"],
            "parameters": sum(p.numel() for p in model.parameters()), "eval": ev, "eval_mirror": ev_mirror,
-           "curve": curve(run, sets, train_rel)}
+           "curve": curve(run, sets, train_rel), "real": real_benchmark(model, out)}
     if init:
         first = json.loads((init.parent / "summary.json").read_text())
         rec["init"] = {"run": args.init_run, "steps": first["steps"], "trained_s": first["trained_s"]}
@@ -468,6 +495,17 @@ def run_row(row: str, seed: int, args, root: Path, names: list[str], sets: dict,
     return rec
 
 
+def real_benchmark(model, out: Path) -> dict:
+    """benchmarks/real.py's figures of ``model`` (real KITTI 07, its crop, the dashcam videos'
+    speeds, decoded once into ``out/dashcam``); {} without ../shared/data/real."""
+    import real
+
+    if not real.KITTI07.is_dir():
+        return {}
+    dashcam = real.decode_dashcam(out / "dashcam") if real.DASHCAM.is_dir() else None
+    return real.evaluate(model, dashcam=dashcam)
+
+
 def print_figures(rec: dict) -> None:
     """One line per test set (and per test set with ``--mirror``): the model against constant motion."""
     for tag, e in [*rec["eval"].items(), *((f"{t}+mirror", e) for t, e in rec["eval_mirror"].items())]:
@@ -475,6 +513,12 @@ def print_figures(rec: dict) -> None:
         print(f"  {tag:20s} trans {m['trans_err']:.3f} m (const {c['trans_err']:.3f}), "
               f"step {100 * m['step_err']:.1f} % ({100 * c['step_err']:.1f}), yaw {m['yaw_err']:.3f} deg "
               f"({c['yaw_err']:.3f}), t_rel {m['t_rel']}", flush=True)
+    for tag in ("kitti07", "kitti07-crop"):
+        f = rec.get("real", {}).get(tag)
+        if f:
+            print(f"  real {tag:15s} trans {f['trans_err']:.3f} m ({f['trans_ratio']:.2f}x const), step "
+                  f"{100 * f['step_err']:.1f} %, scale {f['scale']:.2f}, yaw {f['yaw_err']:.3f} deg "
+                  f"({f['yaw_ratio']:.3f}x no rotation)", flush=True)
 
 
 def average_row(name: str, members: list[str], out: Path, sets: dict, train_rel: np.ndarray) -> dict:
@@ -506,7 +550,7 @@ def average_row(name: str, members: list[str], out: Path, sets: dict, train_rel:
            "recipe": recs[0]["recipe"], "trained_s": seconds, "averaged_from": members, "starts": sorted(starts),
            "parameters": sum(p.numel() for p in model.parameters()),
            "eval": evaluate_model(model, sets, train_rel), "eval_mirror": evaluate_model(model, sets, train_rel, True),
-           "curve": []}
+           "curve": [], "real": real_benchmark(model, out)}
     write_json(out / "rows" / f"{name}.json", rec)
     print_figures(rec)
     return rec
@@ -536,6 +580,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--average", nargs="+", metavar=("NAME", "RUN"),
                     help="average the weights of trained runs RUN ... (rows/<RUN>.json; fine-tunes of one start) "
                          "into runs/NAME and evaluate the soup as a row")
+    ap.add_argument("--cameras", choices=("kitti", "mixed"), default="kitti",
+                    help="mixed: train on the kitti-camera slices and the same slices through the youtube preset's "
+                         "random dashcam cameras (train-youtube; give it its own --tag)")
     ap.add_argument("--render-only", action="store_true")
     ap.add_argument("--report-only", action="store_true", help="only collect rows/*.json into the report")
     ap.add_argument("--add-missing", "--add-mirror", dest="add_missing", action="store_true",
@@ -561,6 +608,8 @@ def main(argv: list[str] | None = None) -> int:
         init_weights(out, args.init_run)  # a missing run fails here, before rendering or any row
     root, names, sets = render(out / "data", max(args.workers, 2), args.drives, args.busy_traffic,
                                args.even_crossings)
+    if args.cameras == "mixed":
+        render_youtube(out / "data", max(args.workers, 2))
     if args.render_only:
         return 0
     train_rel = np.concatenate([relative_poses(read_sequence(root, n).poses) for n in names])
@@ -595,7 +644,7 @@ def main(argv: list[str] | None = None) -> int:
             base = [sys.executable, __file__, "--out", args.out, "--budget", str(args.budget), f"--tag={args.tag}",
                     "--workers", str(args.workers), "--jobs", "1", "--drives", str(args.drives),
                     *(["--busy-traffic"] if args.busy_traffic else []),
-                    *(["--even-crossings"] if args.even_crossings else []),
+                    *(["--even-crossings"] if args.even_crossings else []), "--cameras", args.cameras,
                     *(["--init-run", args.init_run] if args.init_run else [])]
             pending = list(runs)
             running: list[subprocess.Popen] = []

@@ -92,7 +92,7 @@ def test_run_cli_on_an_image_folder_and_a_video(checkpoint, tmp_path, capsys):
     assert main(["run", str(folder), "--model", str(checkpoint), "--out", str(tmp_path / "o1"), "--no-plot"]) == 0
     assert read_kitti(tmp_path / "o1" / "frames.txt").shape == (8, 4, 4)  # named after the folder
     out = capsys.readouterr().out
-    assert "path length" in out and "times from 10 fps (no times.txt)" in out
+    assert "distance" in out and "m/s" in out and "times from 10 fps (no times.txt)" in out
 
     video = tmp_path / "clip.mp4"
     with av.open(str(video), "w") as c:

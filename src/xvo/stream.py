@@ -192,9 +192,14 @@ class Odometry:
     ``xvo.infer.predict_frames`` (and ``xvo run``) on the same frames.
 
     ``latency`` holds the running statistics of :attr:`OdometryStep.latency_s` (count, mean,
-    max, last) over the pairs, for reporting."""
+    max, last) over the pairs, for reporting. ``model=None``: the model the package ships
+    (:mod:`xvo.model.default`)."""
 
-    def __init__(self, model: XVO, precision: str = "auto", mirror: bool = False):
+    def __init__(self, model: XVO | None = None, precision: str = "auto", mirror: bool = False):
+        if model is None:
+            from .model import XVO
+
+            model = XVO.from_pretrained()
         self._stream = PairStream(model, precision, mirror=mirror)
         self.reset()
 

@@ -76,6 +76,19 @@ def test_other_configuration_or_tensors_is_a_clear_error(tmp_path, members):
     assert not (tmp_path / "soup.safetensors").exists()
 
 
+def test_a_foreign_file_beside_the_output_is_never_replaced_without_force(tmp_path, members, capsys):
+    from xvo.cli import main
+
+    foreign = tmp_path / "results.json"
+    foreign.write_text('{"mine": 1}\n')
+    args = ["average", str(members[0]), str(members[1]), "--out", str(tmp_path / "results.safetensors")]
+    assert main(args) == 2
+    assert "not an xvo checkpoint" in capsys.readouterr().err and foreign.read_text() == '{"mine": 1}\n'
+    assert not (tmp_path / "results.safetensors").exists()
+    assert main([*args, "--force"]) == 0 and "xvo-checkpoint" in foreign.read_text()
+    assert main(args) == 0  # a soup it wrote is replaced as any rerun would
+
+
 def test_a_checkpoint_with_nan_weights_is_refused(tmp_path, members):
     model = _perturbed(1)
     with torch.no_grad():

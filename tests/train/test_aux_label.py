@@ -202,9 +202,13 @@ def test_unsafe_or_foreign_weights_files_are_refused(tmp_path):
         load_into(torch.nn.Linear(2, 2), other, "L")
 
 
+def test_label_without_a_model_or_tasks_uses_the_shipped_teacher(pool, capsys):
+    assert main(["label", "--data", str(pool), "--quiet"]) == 0
+    assert "the shipped default model" in capsys.readouterr().out
+    assert (pool / "pseudo" / "00" / "labels.npz").is_file()
+
+
 def test_cli_errors_are_one_line(pool, capsys):
-    assert main(["label", "--data", str(pool)]) == 2
-    assert "nothing to label" in capsys.readouterr().err
     assert main(["label", "--data", str(pool), "--aux", "flow,sky"]) == 2
     assert "subset of seg, flow, depth" in capsys.readouterr().err
     assert main(["label", "--data", str(pool), "--aux", "depth", "--quiet"]) == 2

@@ -61,6 +61,23 @@ def test_grid_mistakes_are_one_line_errors(tmp_path):
     assert r.returncode == 2 and "grid.yaml" in r.stderr and "Traceback" not in r.stderr
 
 
+@pytest.mark.parametrize("row", ["../../victim/x", "/abs/path", ".."])
+def test_a_grid_row_name_that_escapes_out_is_refused_before_anything_runs(tmp_path, row):
+    import yaml
+
+    from xvo.train.recipe_config import grid_path
+
+    grid = yaml.safe_load(grid_path("toy").read_text())
+    grid["rows"][row] = grid["rows"].pop(next(n for n in grid["rows"] if n != "teacher"))
+    bad = tmp_path / "grid.yaml"
+    bad.write_text(yaml.safe_dump(grid))
+    out = tmp_path / "deep" / "er" / "o"
+    r = subprocess.run([sys.executable, "-m", "xvo", "experiment", "recipe", "--out", str(out),
+                        "--grid", str(bad)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "cannot be used as a folder name" in r.stderr and r.stderr.count("\n") == 1
+    assert not (tmp_path / "deep" / "victim").exists() and not out.exists()
+
+
 def test_effect_verdicts_follow_the_spread():
     assert effect_verdict([1.0, 1.1, 0.9], [0.5, 0.6, 0.45])["verdict"] == "there"
     assert effect_verdict([0.5, 0.6, 0.45], [1.0, 1.1, 0.9])["verdict"] == "there, the other way"

@@ -16,9 +16,10 @@ import torch
 from ..model.checkpoint import check_finite_weights
 
 
-def load_model_checked(path: str | Path, device: torch.device | str = "cpu") -> torch.nn.Module:
-    """The model of checkpoint ``path`` on ``device`` in eval mode, after the checks above
-    (:func:`xvo.model.checkpoint.read_sidecar` and ``load_weights`` make them)."""
+def load_model_checked(path: str | Path | None, device: torch.device | str = "cpu") -> torch.nn.Module:
+    """The model of checkpoint ``path`` (None: the shipped default model) on ``device`` in eval
+    mode, after the checks above (:func:`xvo.model.checkpoint.read_sidecar` and ``load_weights``
+    make them)."""
     from ..model import XVO
 
     return XVO.from_pretrained(path).to(device).eval()

@@ -22,6 +22,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                               "run).", epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("models", nargs="+", metavar="CKPT", help="checkpoints (.safetensors, its .json, or a run folder)")
     p.add_argument("--out", required=True, metavar="FILE", help="output checkpoint (.safetensors; its .json beside it)")
+    p.add_argument("--force", action="store_true",
+                   help="replace files at --out (or its .json) that are not an xvo checkpoint")
     p.set_defaults(func=run)
 
 
@@ -36,6 +38,6 @@ def run(args: argparse.Namespace) -> int:
     if out.is_dir():
         raise InputError("--out must be a checkpoint file name (e.g. soup.safetensors), but a folder is there", out)
     check_out_dir(checkpoint_paths(out)[0].parent, "--out's folder")
-    weights = average_checkpoints(args.models, out)
+    weights = average_checkpoints(args.models, out, force=args.force)
     print(f"wrote {weights} (the average of {len(args.models)} checkpoints) and {weights.with_suffix('.json').name}")
     return 0

@@ -7,7 +7,10 @@
    flow-pretrained encoder shipped with xvo),
 3. predicts a long held-out drive's trajectory with per-frame uncertainty,
 4. evaluates it (no alignment: metric scale), plots it, and prints a verdict against the
-   constant-motion baseline (the training mean step for every pair).
+   constant-motion baseline (the training mean step for every pair),
+5. predicts a REAL clip with ground truth (the real KITTI 07 frames of ../shared/data when that
+   folder is there, or ``--real-clip FOLDER --real-gt FILE``) with the demo's model and the shipped
+   default model, and prints their real figures beside the synthetic ones.
 
 Every step is resumable: rerunning the command reuses what is already there. Defaults take
 about 15 minutes on 2 CPU cores; ``--quick`` about 2-4.
@@ -39,6 +42,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", default=None, help="model preset: plain-cnn (default), small or small-paper")
     p.add_argument("--seed", type=int, default=None, help=f"seed of the drives and the training (default {d.seed})")
     p.add_argument("--device", default=None, help="auto (default), cpu or cuda")
+    p.add_argument("--real-clip", metavar="FOLDER",
+                   help="a real clip to predict too: a folder of frames at 10 fps (default: the real KITTI 07 frames "
+                        "of ../shared/data when present)")
+    p.add_argument("--real-gt", metavar="FILE", help="the real clip's ground-truth trajectory (KITTI or TUM file)")
     p.add_argument("--quiet", action="store_true", help="no progress bars (the stage lines and the verdict still print)")
     p.set_defaults(func=run)
 
@@ -49,7 +56,8 @@ def run(args: argparse.Namespace) -> int:
 
     given = {"train_sequences": args.train_sequences, "frames": args.frames, "test_frames": args.test_frames,
              "scale": args.scale, "budget_s": args.budget, "batch_size": args.batch, "model": args.model,
-             "seed": args.seed, "device": args.device, "out": args.out}
+             "seed": args.seed, "device": args.device, "out": args.out, "real_clip": args.real_clip,
+             "real_gt": args.real_gt}
     given = {k: v for k, v in given.items() if v is not None}
     cfg = DemoConfig.quick(**given) if args.quick else DemoConfig(**given)
     if args.budget is not None and args.quick:

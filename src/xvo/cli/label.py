@@ -4,6 +4,7 @@ filtered by confidence) and the auxiliary labels of pretrained models (``--aux s
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -17,7 +18,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "label every frame with pretrained models and write the layout's mask/, flow/ and depth/ folders at "
         "the student decoder's size (resumable; see docs/training.md, 'Auxiliary pseudo-labels').",
     )
-    p.add_argument("--model", help="teacher checkpoint (.safetensors): pose pseudo-labels")
+    p.add_argument("--model", help="teacher checkpoint (.safetensors): pose pseudo-labels (default without --aux: "
+                   "the model the package ships)")
     p.add_argument("--data", required=True, help="dataset root to label")
     p.add_argument("--seqs", nargs="*", help="sequences (default: all)")
     g = p.add_mutually_exclusive_group()
@@ -45,8 +47,11 @@ def run(args: argparse.Namespace) -> int:
     from ..device import resolve_device
     from ..errors import InputError
 
-    if args.model is None and args.aux is None:
-        raise InputError("nothing to label: give --model (teacher poses) and/or --aux TASKS (seg, flow, depth)")
+    if args.model is None and args.aux is None:  # pose labels of the shipped default model
+        from ..model.default import default_model_path
+
+        args.model = str(default_model_path(check=True))
+        print(f"teacher: the shipped default model ({Path(args.model).name}; docs/model-card.md)")
     if args.batch < 1:
         raise InputError(f"--batch must be at least 1, got {args.batch}")
     tasks = _aux_tasks(args.aux) if args.aux is not None else []

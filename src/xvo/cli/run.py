@@ -13,6 +13,7 @@ so that `xvo evaluate --gt POSES --pred OUT` finds NAME.txt. With --gt: metrics.
 Times: a sequence's times.txt; a video decoded at --fps (default 10); an image folder: frame k at
 k / --fps when given, else times.txt in or beside the folder, else 10 fps.
 Examples:
+  xvo run dashcam.mp4 --out runs/dashcam             (the shipped default model)
   xvo run data/sequences/07 --model m.safetensors --out runs/ --gt data/poses
   xvo run data --seqs 00 01 --model m.safetensors --out runs/ && xvo evaluate --gt data/poses --pred runs/
   xvo run frames/ --glob '*-color.png' --fps 10 --model m.safetensors --out runs/
@@ -32,7 +33,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("input", help="video file, image folder, <root>/sequences/<seq>, or a dataset <root>")
-    p.add_argument("--model", required=True, help="checkpoint (.safetensors)")
+    p.add_argument("--model", default=None,
+                   help="checkpoint (.safetensors; default: the model the package ships, docs/model-card.md)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--seqs", nargs="+", metavar="SEQ", help="sequences of a dataset root (default: all of them)")
     p.add_argument("--name", help="output name of a single input (default: its sequence, video or folder name)")
@@ -104,6 +106,11 @@ def run(args: argparse.Namespace) -> int:
     from ..device import resolve_device
     from ._model import load_model_checked
 
+    if args.model is None:
+        from ..model.default import default_model_path
+
+        args.model = str(default_model_path(check=True))
+        print(f"model: the shipped default ({Path(args.model).name}; docs/model-card.md)")
     model = load_model_checked(args.model, resolve_device(args.device))  # a bad checkpoint fails first
     # (name, frame files, times) of every sequence to predict; a video is decoded first
     jobs: list[tuple[str, list[Path], np.ndarray | None]] = []
@@ -148,15 +155,28 @@ def run(args: argparse.Namespace) -> int:
         gt = gt_poses.get(name)
         paths = write_prediction(pred, out, name=name, gt=gt if gt is not None and len(gt) == len(pred) else None,
                                  plot=not args.no_plot, plot_format=args.plot_format)
-        length = float(np.linalg.norm(pred.relative[:, :3, 3], axis=1).sum())
-        print(f"{name}: {len(pred)} frames, path length {length:.1f} m, "
-              f"median rotation entropy {float(np.median(pred.entropy)):.3f} nats")
+        print(f"{name}: {_summary(pred)}")
         for kind, p in paths.items():
             print(f"  {kind:12s} {p}")
         preds[name] = pred
     if args.gt:
         _evaluate(args, out, preds)
     return 0
+
+
+def _summary(pred) -> str:
+    """One line: frames, distance, speed range (where the frames have times), mean entropy."""
+    import numpy as np
+
+    from ..eval.pairs import speed_figures
+
+    line = f"{len(pred)} frames, distance {float(np.linalg.norm(pred.relative[:, :3, 3], axis=1).sum()):.1f} m"
+    times = pred.times
+    if times is not None and len(times) > 1 and bool(np.all(np.diff(times) > 0)):
+        f = speed_figures(pred.relative, times)
+        line += (f", speed {f['p5']:.1f}-{f['p95']:.1f} m/s (5th-95th percentile; median {f['median']:.1f}, "
+                 f"{3.6 * f['median']:.0f} km/h)")
+    return line + f", mean rotation entropy {float(np.mean(pred.entropy)):.3f} nats"
 
 
 def _predict_checked(model, args: argparse.Namespace, name: str, frames, n: int, times, live: bool = False):

@@ -56,6 +56,7 @@ precedence.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -125,6 +126,22 @@ class Window:
 
 
 FULL = Window()
+
+
+def fit_window(win: Window, H: int, W: int, size: tuple[int, int]) -> Window:
+    """``win`` taken inside the centred band of an (H, W) frame that has the aspect ratio of
+    ``size`` = (h, w): how a network with ``input_fit: crop`` sees a frame of another shape (the
+    pixels stay square, so a 16:9 dashcam frame keeps its field of view's geometry instead of
+    being squashed; a frame of the network's own shape is unchanged).
+
+    >>> fit_window(FULL, 90, 160, (96, 320)).height  # a 16:9 frame: its middle 0.53 in height
+    0.533...
+    """
+    h, w = size
+    band_h, band_w = min(1.0, (W * h / w) / H), min(1.0, (H * w / h) / W)
+    top, left = (1.0 - band_h) / 2, (1.0 - band_w) / 2
+    return dataclasses.replace(win, top=top + win.top * band_h, left=left + win.left * band_w,
+                               height=win.height * band_h, width=win.width * band_w)
 
 
 def sample_window(rng: np.random.Generator, cfg: AugmentConfig | None) -> Window:

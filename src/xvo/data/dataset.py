@@ -70,6 +70,7 @@ from .augment import (
     mirror_fisher,
     mirror_relative_pose,
     photometric,
+    fit_window,
     sample_window,
     warp_flow,
     warp_image,
@@ -108,6 +109,8 @@ class SequenceDataset(Dataset):
         uint8_images: give ``img1``/``img2`` as uint8 (3, H, W) instead of float in [0, 1]: a
             quarter of the bytes between loader processes; convert on the device with
             ``x.float().div_(255)``.
+        fit: ``stretch`` resizes whole frames to ``size``; ``crop`` first takes their centred band
+            of ``size``'s aspect ratio (the model's ``input_fit``, :func:`~xvo.data.augment.fit_window`).
 
     Every sequence is validated up front (contiguous frames, one time and at most one pose per
     frame); errors name the sequence and file.
@@ -121,7 +124,7 @@ class SequenceDataset(Dataset):
                  size: tuple[int, int] | None = (384, 640), augment: AugmentConfig | None = None,
                  audio_len: int | None = DEFAULT_AUDIO_LEN, labels: Sequence[str] = LABELS,
                  label_size: tuple[int, int] | None = None, require_poses: bool = False,
-                 pseudo: bool = True, seed: int = 0, uint8_images: bool = False):
+                 pseudo: bool = True, seed: int = 0, uint8_images: bool = False, fit: str = "stretch"):
         if stride < 1:
             raise ValueError(f"stride must be >= 1, got {stride}")
         unknown = set(labels) - set(LABELS)
@@ -136,6 +139,9 @@ class SequenceDataset(Dataset):
         self.labels = tuple(labels)
         self.seed = int(seed)
         self.uint8_images = bool(uint8_images)
+        if fit not in ("stretch", "crop"):
+            raise ValueError(f"fit must be 'stretch' or 'crop', got {fit!r}")
+        self.fit = fit
         self.epoch = 0
         available = list_sequences(self.root)
         names = list(seqs) if seqs is not None else available
@@ -217,6 +223,8 @@ class SequenceDataset(Dataset):
                              info.frame_path(j))
         size = self.size or im1.shape[:2]
         lsize = self.label_size or size
+        if self.fit == "crop":
+            win = fit_window(win, *im1.shape[:2], size)
         out: dict[str, Any] = {"seq": info.seq, "i": i, "j": j}
         # the camera rotation needs intrinsics: sequences without calib.txt are not turned
         rot = CameraRotation(seq.K, win.rotation) if (win.rotates and seq.K is not None) else None

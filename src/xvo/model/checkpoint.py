@@ -146,7 +146,24 @@ def check_finite_weights(state: dict[str, torch.Tensor] | torch.nn.Module, weigh
                          "this checkpoint cannot be used (retrain, or take an earlier checkpoint)", weights)
 
 
-def average_checkpoints(paths: list[str | Path], out: str | Path) -> Path:
+def _check_replaceable(weights: Path, sidecar: Path) -> None:
+    """Refuse to replace files that are not an xvo checkpoint (a foreign ``results.json`` beside
+    ``results.safetensors``, weights without their sidecar): a writer never replaces what it did not write."""
+    import json
+
+    if not (weights.exists() or sidecar.exists()):
+        return
+    try:
+        ours = json.loads(sidecar.read_text()).get("format") == FORMAT if sidecar.is_file() else False
+    except (OSError, UnicodeDecodeError, ValueError, AttributeError):
+        ours = False
+    if not ours:
+        taken = sidecar if sidecar.exists() else weights
+        raise InputError("a file that is not an xvo checkpoint is in the way of the output; choose another --out "
+                         "or pass --force to replace it", taken)
+
+
+def average_checkpoints(paths: list[str | Path], out: str | Path, force: bool = False) -> Path:
     """Write the uniform average of the weights of ``paths`` to ``out`` (a "model soup").
 
     Fine-tunes of one start land in one basin of the loss, and their average is usually better
@@ -156,6 +173,7 @@ def average_checkpoints(paths: list[str | Path], out: str | Path) -> Path:
     statistics included) are averaged in float64 and stored in their own dtype, integer tensors
     (BatchNorm's batch counters) are taken from the first. The sidecar keeps the first's
     configuration and lists every source with its training record. Returns the weights path.
+    An earlier xvo checkpoint at ``out`` is replaced; any other file there only with ``force``.
 
     >>> average_checkpoints(["runs/a/model.safetensors", "runs/b"], "soup.safetensors")  # doctest: +SKIP
     """
@@ -166,6 +184,8 @@ def average_checkpoints(paths: list[str | Path], out: str | Path) -> Path:
     out_weights, out_sidecar = checkpoint_paths(out)
     if out_weights.resolve() in {checkpoint_paths(p)[0].resolve() for p in paths}:
         raise InputError("the output would overwrite one of the averaged checkpoints", out_weights)
+    if not force:
+        _check_replaceable(out_weights, out_sidecar)
     metas, states, files = [], [], []
     for path in paths:
         meta, state, weights = _read_checkpoint(path)

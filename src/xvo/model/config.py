@@ -154,8 +154,17 @@ class ModelConfig:
     cnn_channels: list[int] = field(default_factory=lambda: [32, 64, 128, 256])
     """Stage widths of the ``plain-cnn`` peer (each stage: a stride-2 and a stride-1 conv block);
     unused by ``xvo``. Half widths train 4x faster per step (``xvo demo --quick``)."""
+    cnn_input: Literal["frames", "flow"] = "frames"
+    """What the ``plain-cnn`` body reads: ``frames``, the stacked RGB pair (6 channels); ``flow``,
+    OpenCV's DIS optical flow between the two grey frames at ``input_size`` plus two channels of
+    pixel coordinates (4 channels; preset ``flow-cnn``): an input that looks alike in the synthetic
+    world and on real video. Unused by ``xvo``."""
     input_size: tuple[int, int] = (384, 640)
     """Network input (rows, cols); frames of any size are resized to it."""
+    input_fit: Literal["stretch", "crop"] = "stretch"
+    """How a frame of another aspect ratio becomes ``input_size``: ``stretch`` resizes the whole
+    frame (the paper); ``crop`` takes its centred band of the input's aspect ratio first, so that
+    pixels stay square and a 16:9 dashcam frame is not squashed (in training and inference alike)."""
     aux: list[str] = field(default_factory=list)
     """Auxiliary tasks, any subset of ``audio``, ``seg``, ``flow``, ``depth`` (empty: teacher)."""
     euler_unit: Literal["deg", "rad"] = "deg"
@@ -215,6 +224,12 @@ class ModelConfig:
             raise InputError("model.encoder.variant: maskflownet is the released two-stage encoder; it needs stages: 2")
         if self.pair_stem and len(self.pair_stem) != 2:
             raise InputError(f"model.pair_stem: two stage widths [c1, c2] or [], got {self.pair_stem}")
+        if self.input_fit not in ("stretch", "crop"):
+            raise InputError(f"model.input_fit: 'stretch' or 'crop', got {self.input_fit!r}")
+        if self.cnn_input not in ("frames", "flow"):
+            raise InputError(f"model.cnn_input: 'frames' or 'flow', got {self.cnn_input!r}")
+        if self.cnn_input == "flow" and self.architecture != "plain-cnn":
+            raise InputError("model.cnn_input: flow is an input of the plain-cnn architecture")
         if self.architecture == "plain-cnn":  # no encoder map, tokens or decoders to fit
             if not self.cnn_channels or min(self.cnn_channels) < 1:
                 raise InputError(f"model.cnn_channels: one positive width per stage, got {self.cnn_channels}")
@@ -294,8 +309,16 @@ def _plain_cnn() -> ModelConfig:
     return cfg
 
 
+def _flow_cnn() -> ModelConfig:
+    """The plain CNN on DIS flow at 96 x 320 (KITTI's aspect ratio): the default model of ``xvo run``."""
+    cfg = _plain_cnn()
+    cfg.name, cfg.cnn_input, cfg.input_size = "flow-cnn", "flow", (96, 320)
+    cfg.cnn_channels = [32, 64, 96, 128, 192]
+    return cfg
+
+
 PRESETS = {"paper": _paper, "released": _released, "small": _small, "small-paper": _small_paper,
-           "plain-cnn": _plain_cnn}
+           "plain-cnn": _plain_cnn, "flow-cnn": _flow_cnn}
 
 
 def model_config(

@@ -253,7 +253,15 @@ def export_onnx(model: nn.Module, path: str | Path, opset: int = 18, batch: int 
     the bare network) to ``path`` atomically, with its metadata; returns the path."""
     import onnx
 
+    from ..errors import InputError
+
     path = Path(path)
+    if getattr(model.config, "cnn_input", "frames") == "flow":
+        raise InputError("this model reads OpenCV's DIS optical flow, which ONNX cannot express; run it with "
+                         "xvo run or xvo.stream.Odometry (export works for the xvo and plain-cnn networks)")
+    if preprocess and model.config.input_fit != "stretch":
+        raise InputError("the exported preprocessing resizes whole frames; this model takes their centred band "
+                         "(input_fit: crop): export it with preprocess=False and crop frames yourself")
     h, w = model.config.input_size
     if preprocess:
         graph = FullGraph(model).eval()

@@ -1,9 +1,16 @@
-"""The learning benchmark's peer: a plain CNN on the stacked frame pair (no flow, no tokens).
+"""The learning benchmark's peer: a plain CNN on the stacked frame pair (no flow, no tokens),
+and the same CNN on classical optical flow (``flow-cnn``, ``cnn_input: flow``).
 
 Four stride-2 stages of two 3x3 conv + BatchNorm + ReLU blocks (``cnn_channels``, by default
 32 -> 256), adaptive average pooling to 3 x 5, then the same :class:`~xvo.model.heads.VOHead`
 as XVO (pose + matrix Fisher). It is what a new model has to beat: if XVO, with its flow encoder, is no better than
 this at the same budget, the flow encoder is not earning its cost.
+
+With ``cnn_input: flow`` the body reads OpenCV's DIS flow between the two grey frames (computed
+in :meth:`PlainCNN.features`, no gradient flows into it) and two channels of pixel coordinates,
+so that a convolution knows where in the picture a flow vector lies (the focus of expansion, the
+road below the horizon). Flow looks alike on synthetic and real pixels where the frames do not,
+which is what carries rotation from the synthetic world to real video (docs/method.md).
 
 >>> import torch
 >>> from xvo.model import XVO, model_config
@@ -14,6 +21,7 @@ this at the same budget, the flow encoder is not earning its cost.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn as nn
 
@@ -22,6 +30,8 @@ from .heads import VOHead
 from .xvo import XVO
 
 POOL = (3, 5)
+FLOW_UNIT = 4.0
+"""Pixels of flow that make one unit of the network's input (a typical driving step at 96 x 320)."""
 
 
 def _block(cin: int, cout: int, stride: int) -> list[nn.Module]:
@@ -33,7 +43,7 @@ class PlainCNN(XVO):
         nn.Module.__init__(self)
         config.validate()
         self.config = config
-        layers, c = [], 6
+        layers, c = [], 6 if config.cnn_input == "frames" else 4
         for ch in config.cnn_channels:
             layers += _block(c, ch, 2) + _block(ch, ch, 1)
             c = ch
@@ -45,7 +55,9 @@ class PlainCNN(XVO):
         self.decoders = nn.ModuleDict()
 
     def features(self, pair: torch.Tensor) -> torch.Tensor:
-        """(B, 6, H, W) in [0, 1] -> (B, 3840) pooled features (centred input)."""
+        """(B, 6, H, W) in [0, 1] -> (B, C * 15) pooled features (centred input, or its flow)."""
+        if self.config.cnn_input == "flow":
+            return self.body(flow_input(pair))
         return self.body(pair - 0.5)
 
     def parameter_counts(self) -> dict[str, int]:
@@ -55,4 +67,20 @@ class PlainCNN(XVO):
         return {"body": n(self.body), "head": n(self.head), "teacher": n(self), "total": n(self)}
 
 
-__all__ = ["PlainCNN"]
+def flow_input(pair: torch.Tensor) -> torch.Tensor:
+    """(B, 6, H, W) RGB pair in [0, 1] -> (B, 4, H, W): DIS flow (dx, dy) / FLOW_UNIT from frame 1
+    to frame 2, then x and y in [-1, 1]. The flow is computed on the CPU without gradient."""
+    from .dis import dis_flow
+
+    B, _, H, W = pair.shape
+    grey = pair.detach().float().cpu().reshape(B, 2, 3, H, W)
+    weights = torch.tensor([0.299, 0.587, 0.114]).view(1, 1, 3, 1, 1)
+    g = (grey * weights).sum(2).mul_(255.0).round_().clamp_(0, 255).to(torch.uint8).numpy()
+    flow = torch.from_numpy(dis_flow(np.ascontiguousarray(g[:, 0]), np.ascontiguousarray(g[:, 1])))
+    flow = flow.permute(0, 3, 1, 2).div_(FLOW_UNIT)
+    ys = torch.linspace(-1.0, 1.0, H).view(1, 1, H, 1).expand(B, 1, H, W)
+    xs = torch.linspace(-1.0, 1.0, W).view(1, 1, 1, W).expand(B, 1, H, W)
+    return torch.cat((flow, xs, ys), 1).to(device=pair.device, dtype=pair.dtype)
+
+
+__all__ = ["FLOW_UNIT", "PlainCNN", "flow_input"]

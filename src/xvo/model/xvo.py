@@ -179,7 +179,7 @@ class XVO(nn.Module):
         a = _as_frames(frames)
         h, w = self.config.input_size
         p = next(self.parameters())
-        return torch.from_numpy(_resize(a, h, w)).to(p.device).permute(0, 3, 1, 2).to(p.dtype).div_(255.0)
+        return torch.from_numpy(_resize(a, h, w, self.config.input_fit)).to(p.device).permute(0, 3, 1, 2).to(p.dtype).div_(255.0)
 
     def pair_arrays(self, out: XVOOutput, aux: bool = False) -> dict[str, np.ndarray]:
         """Network outputs -> float64 arrays: ``pose6`` (B, 6) translation + Euler degrees, ``fisher``
@@ -205,7 +205,8 @@ class XVO(nn.Module):
         if a.shape != b.shape:
             raise ValueError(f"predict: frames differ in shape: {a.shape} vs {b.shape}")
         h, w = self.config.input_size
-        x = np.concatenate([_resize(a, h, w), _resize(b, h, w)], axis=-1)  # (N, h, w, 6)
+        fit = self.config.input_fit
+        x = np.concatenate([_resize(a, h, w, fit), _resize(b, h, w, fit)], axis=-1)  # (N, h, w, 6)
         p = next(self.parameters())
         return torch.from_numpy(x).to(p.device).permute(0, 3, 1, 2).to(p.dtype).div_(255.0)
 
@@ -241,13 +242,18 @@ class XVO(nn.Module):
 
     # ------------------------------------------------------------------ checkpoints
     @classmethod
-    def from_pretrained(cls, path: str | Path, config: ModelConfig | None = None,
+    def from_pretrained(cls, path: str | Path | None = None, config: ModelConfig | None = None,
                         map_location: str | torch.device = "cpu") -> XVO:
-        """Load a checkpoint written by :meth:`save` (``.safetensors`` + ``.json``, or their folder).
+        """Load a checkpoint written by :meth:`save` (``.safetensors`` + ``.json``, or their folder);
+        ``path=None``: the model the package ships (:mod:`xvo.model.default`).
 
         With ``config`` given, a checkpoint of another configuration is an error listing the
         differing keys.
         """
+        if path is None:
+            from .default import default_model_path
+
+            path = default_model_path(check=True)
         meta = read_sidecar(path)
         weights, sidecar = checkpoint_paths(path)
         stored = config_from_dict(meta["config"])
@@ -345,17 +351,23 @@ def _as_frames(x: Any) -> np.ndarray:
     return x
 
 
-def _resize(frames: np.ndarray, h: int, w: int) -> np.ndarray:
+def _resize(frames: np.ndarray, h: int, w: int, fit: str = "stretch") -> np.ndarray:
+    """(N, H, W, 3) -> (N, h, w, 3); ``fit="crop"`` takes each frame's centred band of the aspect
+    ratio of (h, w) first (square pixels, as :func:`xvo.data.augment.fit_window` in training)."""
     import cv2
 
     n, fh, fw, _ = frames.shape
+    if fit == "crop":
+        bh, bw = min(fh, int(round(fw * h / w))), min(fw, int(round(fh * w / h)))
+        y0, x0 = (fh - bh) // 2, (fw - bw) // 2
+        frames, fh, fw = frames[:, y0 : y0 + bh, x0 : x0 + bw], bh, bw
     if (fh, fw) == (h, w):
         return frames
     interp = cv2.INTER_AREA if fh * fw > h * w else cv2.INTER_LINEAR
     return np.stack([cv2.resize(f, (w, h), interpolation=interp) for f in frames])
 
 
-def load_model(path: str | Path, config: ModelConfig | None = None,
+def load_model(path: str | Path | None = None, config: ModelConfig | None = None,
                map_location: str | torch.device = "cpu") -> XVO:
     """:meth:`XVO.from_pretrained` as a function: the checkpoint's model, weights loaded, in eval mode."""
     return XVO.from_pretrained(path, config=config, map_location=map_location)

@@ -4,21 +4,8 @@ and rendering of a fixed synthetic data recipe (the learning benchmark, ``xvo de
 A model that ignores its input predicts one motion for every pair; the best such model is
 the training set's mean step. Every learning figure of the project is reported next to it.
 
-Per-pair figures of predicted relative poses against the ground truth (both (N, 4, 4)):
-
-- ``trans_err``: mean ||t_pred - t_gt|| in metres;
-- ``step_err``: relative step-length error sum |(||t_pred|| - ||t_gt||)| / sum ||t_gt|| (over
-  the distance driven, so standing still does not divide by zero);
-- ``yaw_err``: mean |yaw_pred - yaw_gt| in degrees, yaw = rotation about the camera's y axis.
-
->>> import numpy as np
->>> gt = np.tile(np.eye(4), (4, 1, 1)); gt[:, 2, 3] = [0.5, 1.0, 1.0, 1.5]
->>> e = pair_errors(gt, gt)
->>> float(e["trans_err"]), float(e["step_err"]), float(e["yaw_err"])
-(0.0, 0.0, 0.0)
->>> c = constant_prediction(gt, len(gt))  # the mean step, 1 m forward, for every pair
->>> round(float(pair_errors(c, gt)["trans_err"]), 3)
-0.25
+The per-pair figures (``trans_err``, ``step_err``, ``yaw_err``) and the baseline live in
+:mod:`xvo.eval.pairs`; they are re-exported here.
 """
 
 from __future__ import annotations
@@ -30,43 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..geometry import (
-    euler_to_rotation,
-    integrate_relative,
-    make_pose,
-    relative_poses,
-    rotation_to_euler,
-)
-
-
-def pair_errors(pred_rel: np.ndarray, gt_rel: np.ndarray) -> dict[str, float]:
-    """Per-pair error figures (module docstring) of (N, 4, 4) relative poses."""
-    pred_rel, gt_rel = np.asarray(pred_rel, np.float64), np.asarray(gt_rel, np.float64)
-    if pred_rel.shape != gt_rel.shape or pred_rel.ndim != 3 or len(gt_rel) == 0:
-        raise ValueError(f"pair_errors: expected two equal (N, 4, 4) arrays, got {pred_rel.shape} and {gt_rel.shape}")
-    tp, tg = pred_rel[:, :3, 3], gt_rel[:, :3, 3]
-    lp, lg = np.linalg.norm(tp, axis=1), np.linalg.norm(tg, axis=1)
-    yaw_p = rotation_to_euler(pred_rel[:, :3, :3], degrees=True)[:, 1]
-    yaw_g = rotation_to_euler(gt_rel[:, :3, :3], degrees=True)[:, 1]
-    return {
-        "trans_err": float(np.linalg.norm(tp - tg, axis=1).mean()),
-        "step_err": float(np.abs(lp - lg).sum() / max(lg.sum(), 1e-9)),
-        "yaw_err": float(np.abs(yaw_p - yaw_g).mean()),
-        "pairs": int(len(gt_rel)),
-    }
-
-
-def mean_motion(train_rel: np.ndarray) -> np.ndarray:
-    """(4, 4): the training set's mean step (mean translation, mean Euler angles)."""
-    train_rel = np.asarray(train_rel, np.float64)
-    t = train_rel[:, :3, 3].mean(0)
-    e = rotation_to_euler(train_rel[:, :3, :3], degrees=True).mean(0)
-    return make_pose(euler_to_rotation(e, degrees=True), t)
-
-
-def constant_prediction(train_rel: np.ndarray, n: int) -> np.ndarray:
-    """(n, 4, 4): the constant-motion baseline, the training mean step for every pair."""
-    return np.tile(mean_motion(train_rel), (n, 1, 1))
+from ..eval.pairs import constant_prediction, mean_motion, pair_errors
+from ..geometry import integrate_relative, relative_poses
 
 
 def ratio_verdict(model: dict[str, float], baseline: dict[str, float]) -> str:
@@ -187,6 +139,11 @@ class DemoConfig:
     seed: int = 0
     device: str = "auto"
     workers: int = 2
+    real_clip: str | None = None
+    """A real clip to predict as well: a folder of frames (10 fps) whose ground truth is ``real_gt``.
+    None: the real KITTI 07 frames of ``../shared/data`` when that folder is there (:func:`find_real_clip`)."""
+    real_gt: str | None = None
+    """The clip's ground-truth trajectory (KITTI or TUM file; its first poses are the clip's)."""
 
     @classmethod
     def quick(cls, **kw) -> DemoConfig:
@@ -217,6 +174,48 @@ def train_config_for(cfg: DemoConfig, root: Path, seqs: list[str], run: Path):
         seed=cfg.seed, device=cfg.device, log_every=10, ckpt_every=100, unc_start_step=100)
 
 
+REAL_KITTI07 = ("real/kitti07/image_0", "trajectories/kitti/07.txt")
+"""Where the real KITTI 07 frames and their ground truth lie below a ``shared/data`` folder."""
+
+
+def find_real_clip(cfg: DemoConfig) -> tuple[Path, Path] | None:
+    """(frame folder, ground truth) of the demo's real clip: the configured one, else the real
+    KITTI 07 frames of ``../shared/data`` (beside the current folder) when present, else None."""
+    from ..errors import InputError
+
+    if cfg.real_clip or cfg.real_gt:
+        if not (cfg.real_clip and cfg.real_gt):
+            raise InputError("a real clip needs both its frames (--real-clip FOLDER) and its ground truth (--real-gt FILE)")
+        return Path(cfg.real_clip), Path(cfg.real_gt)
+    data = Path.cwd().parent / "shared" / "data"
+    frames, gt = data / REAL_KITTI07[0], data / REAL_KITTI07[1]
+    return (frames, gt) if frames.is_dir() and gt.is_file() else None
+
+
+def real_clip_report(models: dict, folder: Path, gt_file: Path, train_rel: np.ndarray) -> dict:
+    """{name: :func:`xvo.eval.pairs.real_clip_figures`} of each model on a real clip (metric, no
+    alignment; the baseline is the training mean step)."""
+    from ..errors import InputError
+    from ..eval.pairs import real_clip_figures
+    from ..infer import image_folder_frames, predict_frames, read_frames
+    from ..trajectory import read_trajectory
+
+    files = image_folder_frames(folder)
+    gt = read_trajectory(gt_file).poses
+    if len(gt) < len(files):
+        raise InputError(f"the ground truth has {len(gt)} poses for the clip's {len(files)} frames", gt_file)
+    gt_rel = relative_poses(gt[: len(files)])
+    base = constant_prediction(train_rel, len(gt_rel))
+    return {name: real_clip_figures(predict_frames(m, read_frames(files), batch_size=16).relative, gt_rel, base)
+            for name, m in models.items()}
+
+
+def _real_line(name: str, f: dict) -> str:
+    return (f"  {name:22s} translation {f['trans_err']:.3f} m a pair ({f['trans_ratio']:.2f}x constant motion), "
+            f"step length {100 * f['step_err']:.0f} % off, scale {f['scale']:.2f}, yaw {f['yaw_err']:.3f} deg "
+            f"a pair ({f['yaw_ratio']:.2f}x predicting no rotation)")
+
+
 def run_demo(cfg: DemoConfig, say=print, progress: bool = True) -> dict:
     """Render, train, predict the held-out drive, evaluate, compare with the constant baseline.
 
@@ -235,6 +234,7 @@ def run_demo(cfg: DemoConfig, say=print, progress: bool = True) -> dict:
 
     out = Path(cfg.out)
     data = out / "data"
+    clip = find_real_clip(cfg)  # a half-named clip fails here, before the long work
     times: dict[str, float] = {}
     t = time.perf_counter()
     train_jobs = procedural_jobs("train", cfg.train_sequences, cfg.frames, cfg.seed)
@@ -291,8 +291,24 @@ def run_demo(cfg: DemoConfig, say=print, progress: bool = True) -> dict:
         "collapsed": bool(trained.health and trained.health.get("collapse")), "times": times,
         "config": {k: v for k, v in vars(cfg).items()},
     }
+    if clip is not None:
+        t = time.perf_counter()
+        from ..model.default import default_model_path
+
+        models = {f"demo {cfg.model}": model}
+        if default_model_path().is_file():
+            models["shipped default model"] = XVO.from_pretrained().to(resolve_device(cfg.device)).eval()
+        summary["real"] = {"frames": str(clip[0]), "gt": str(clip[1]),
+                           "models": real_clip_report(models, clip[0], clip[1], train_rel)}
+        times["real_s"] = time.perf_counter() - t
     write_json(out / "verdict.json", summary)
     say(f"held-out drive {test_seq}, {len(gt_rel)} pairs: {ratio_verdict(model_err, const_err)}")
+    if clip is not None:
+        say(f"real frames {clip[0]} (metric, no alignment):")
+        for name, f in summary["real"]["models"].items():
+            say(_real_line(name, f))
+    else:
+        say("real frames: none found (../shared/data/real/kitti07 is absent; name a clip with --real-clip and --real-gt)")
     say(f"VERDICT: {verdict}")
     say("times: " + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in times.items()))
     say(f"trajectory {paths['kitti']}, uncertainty {paths['uncertainty']}, plots {paths['plot']} and {out / 'eval'}")

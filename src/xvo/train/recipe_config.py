@@ -142,6 +142,10 @@ class RecipeConfig:
             raise InputError(f"{where}: rows needs a 'teacher' row (it labels the pool); rows: {sorted(self.rows)}")
         if self.rows["teacher"].labels != "none":
             raise InputError(f"{where}: rows.teacher.labels must be 'none' (the teacher trains on the source only)")
+        from ..layout import check_name
+
+        for name in [*self.rows, *self.targets, *self.real, self.name]:  # each becomes a folder below --out
+            check_name(name, f"{where}: name", None)
         for name, row in self.rows.items():
             if not row.config:
                 raise InputError(f"{where}: rows.{name}.config: a training config is needed")

@@ -113,7 +113,7 @@ def build_dataset(splits: list[SplitConfig], model_cfg, cfg: TrainConfig, train:
         parts.append(SequenceDataset(s.root, seqs=s.seqs, stride=s.stride, size=tuple(model_cfg.input_size),
                                      augment=augment, audio_len=model_cfg.audio.length if "audio" in aux else 0,
                                      labels=labels, label_size=tuple(model_cfg.dense_out_size), pseudo=s.pseudo,
-                                     seed=cfg.seed, uint8_images=True))
+                                     seed=cfg.seed, uint8_images=True, fit=model_cfg.input_fit))
     ds = parts[0] if len(parts) == 1 else ConcatPairs(parts)
     if len(ds) == 0:
         raise InputError("the training data has no frame pairs")

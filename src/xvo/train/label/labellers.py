@@ -103,25 +103,17 @@ class DISFlow(FlowLabeller):
     preset: str = "medium"
 
     def __post_init__(self) -> None:
-        import cv2
+        from ...model.dis import dis_instance
 
-        presets = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
-                   "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
-        if self.preset not in presets:
-            raise InputError(f"DIS preset {self.preset!r}: use one of {sorted(presets)}")
-        self._dis = cv2.DISOpticalFlow_create(presets[self.preset])
+        dis_instance(self.preset)  # an unknown preset fails here, naming the known ones
 
     def record(self) -> dict[str, Any]:
         return {**super().record(), "preset": self.preset}
 
     def flow(self, im1: np.ndarray, im2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        import cv2
+        from ...model.dis import dis_flow, rgb_to_grey
 
-        out = np.empty(im1.shape[:3] + (2,), np.float32)
-        for b in range(len(im1)):
-            g1 = cv2.cvtColor(np.ascontiguousarray(im1[b]), cv2.COLOR_RGB2GRAY)
-            g2 = cv2.cvtColor(np.ascontiguousarray(im2[b]), cv2.COLOR_RGB2GRAY)
-            out[b] = self._dis.calc(g1, g2, None)
+        out = dis_flow(rgb_to_grey(im1), rgb_to_grey(im2), self.preset)
         return out, inside_valid(out)
 
 

@@ -1,0 +1,270 @@
+"""The real-data benchmark: how well a model reads motion from REAL frames, at metric scale.
+
+    .venv/bin/python benchmarks/real.py --model runs/a/model.safetensors --model runs/b/model.safetensors
+    .venv/bin/python benchmarks/real.py --default                 # the model the package ships
+    .venv/bin/python benchmarks/real.py --model M --mirror --no-dashcam --no-classical
+
+Three real test sets (../shared/data/real):
+
+- KITTI 07, frames 0-159 (grey camera, ground truth from trajectories/kitti/07.txt): 90.6 m, a
+  slow start, a 90 deg left turn and a right turn. Validation only: never trained on, never used
+  to pick settings frame by frame.
+- The same frames cropped to their central 60 % in width and height: the same drive seen
+  through a lens of 1.67x the focal length, the calibration-free claim on real pixels.
+- Seven dashcam videos without ground truth, decoded at 10 fps (longest side 640 px, as
+  ``xvo run`` decodes): the predicted speed over time (plot), its range, its largest jump from
+  one pair to the next, and how often it goes backwards.
+
+For the KITTI sets every figure is metric with no alignment (:func:`xvo.eval.pairs.real_clip_figures`):
+per-pair translation error, step-length error, scale (sum of predicted step lengths over the
+true), yaw error against predicting no rotation, ATE (none and sim3), next to the constant-motion
+baseline: the mean step of the real trajectories the learning benchmark's training drives follow
+(KITTI 00-06 and 08, nuScenes, Argoverse 2), 0.21 m a pair on KITTI 07.
+
+The classical reference: DIS optical flow at full resolution, then the essential matrix with the
+TRUE KITTI intrinsics (RANSAC, OpenCV). It is up to scale, so it gives rotation and the direction
+of travel only; the mean of its per-pair rotation and yaw errors is the bar a calibration-free
+network should reach. Writes results.json, results.md and speeds.png to --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared" / "data"
+KITTI07 = SHARED / "real" / "kitti07"
+DASHCAM = SHARED / "real" / "dashcam"
+CROP = 0.6
+FPS = 10.0
+MAX_SIDE = 640
+
+
+def kitti07() -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """The 160 real KITTI 07 frames (grey -> RGB, uint8), their ground-truth poses and the camera's K."""
+    from xvo.infer import read_frames
+    from xvo.trajectory import read_trajectory
+
+    frames = list(read_frames(sorted((KITTI07 / "image_0").glob("*.png"))))
+    gt = read_trajectory(SHARED / "trajectories" / "kitti" / "07.txt").poses[: len(frames)]
+    p0 = next(line for line in (KITTI07 / "calib.txt").read_text().splitlines() if line.startswith("P0"))
+    P = np.array(p0.split()[1:], np.float64).reshape(3, 4)
+    return frames, gt, P[:, :3]
+
+
+def centre_crop(frames: list[np.ndarray], K: np.ndarray, fraction: float = CROP) -> tuple[list[np.ndarray], np.ndarray]:
+    """The central ``fraction`` of each frame (width and height) and the intrinsics of the crop."""
+    h, w = frames[0].shape[:2]
+    ch, cw = int(round(h * fraction)), int(round(w * fraction))
+    y0, x0 = (h - ch) // 2, (w - cw) // 2
+    Kc = K.copy()
+    Kc[0, 2] -= x0
+    Kc[1, 2] -= y0
+    return [np.ascontiguousarray(f[y0 : y0 + ch, x0 : x0 + cw]) for f in frames], Kc
+
+
+def baseline_rel(n: int) -> np.ndarray:
+    """(n, 4, 4): the constant-motion baseline, the mean step of the learning benchmark's training
+    trajectories (real KITTI, nuScenes and Argoverse 2 slices; no rendering needed)."""
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    from learning import recipe
+
+    from xvo.eval.pairs import constant_prediction
+    from xvo.geometry import relative_poses
+
+    train, _, _ = recipe()
+    return constant_prediction(np.concatenate([relative_poses(j.trajectory) for j in train]), n)
+
+
+def classical(frames: list[np.ndarray], K: np.ndarray, gt: np.ndarray) -> dict[str, float]:
+    """DIS flow + essential matrix with the true intrinsics: per-pair rotation / yaw / direction errors."""
+    import cv2
+
+    from xvo.eval.metrics import rotation_angles
+    from xvo.geometry import relative_poses, rotation_to_euler
+    from xvo.model.dis import dis_flow, rgb_to_grey
+
+    gt_rel = relative_poses(gt)
+    grey = rgb_to_grey(np.stack(frames))
+    h, w = grey.shape[1:]
+    ys, xs = np.mgrid[8 : h - 8 : 6, 8 : w - 8 : 6]
+    pts1 = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
+    rot, yaw, direction = [], [], []
+    for i in range(len(gt_rel)):
+        flow = dis_flow(grey[i : i + 1], grey[i + 1 : i + 2])[0]
+        pts2 = pts1 + flow[pts1[:, 1].astype(int), pts1[:, 0].astype(int)]
+        E, inl = cv2.findEssentialMat(pts1, pts2, K, method=cv2.RANSAC, prob=0.999, threshold=0.5)
+        if E is None or E.shape != (3, 3):
+            R, t = np.eye(3), np.array([0.0, 0.0, 1.0])
+        else:
+            _, R, t, _ = cv2.recoverPose(E, pts1, pts2, K, mask=inl)
+            t = t.ravel()
+        # recoverPose gives x2 = R x1 + t (frame 1 -> frame 2 coordinates); the relative pose
+        # camera 1 -> camera 2 (camera-to-world convention) is its inverse.
+        R_rel, t_rel = R.T, -R.T @ t
+        g = gt_rel[i]
+        rot.append(float(np.degrees(rotation_angles((R_rel.T @ g[:3, :3])[None])[0])))
+        yaw.append(abs(float(rotation_to_euler(R_rel[None], degrees=True)[0, 1]
+                             - rotation_to_euler(g[None, :3, :3], degrees=True)[0, 1])))
+        gl = np.linalg.norm(g[:3, 3])
+        if gl > 0.05:  # a direction needs motion
+            c = float(np.clip(t_rel @ g[:3, 3] / (np.linalg.norm(t_rel) * gl), -1, 1))
+            direction.append(float(np.degrees(np.arccos(c))))
+    return {"rot_err_mean": float(np.mean(rot)),
+            "rot_err_median": float(np.median(rot)), "yaw_err": float(np.mean(yaw)),
+            "yaw_err_median": float(np.median(yaw)), "direction_err_median": float(np.median(direction)),
+            "pairs": len(gt_rel)}
+
+
+def decode_dashcam(cache: Path) -> dict[str, tuple[list[Path], np.ndarray]]:
+    """name -> (frame files, times) of every dashcam video, decoded once into ``cache``."""
+    from xvo.data.ingest import IngestOptions, ingest_video
+    from xvo.infer import sequence_frames
+
+    out = {}
+    for video in sorted(DASHCAM.glob("*.mp4")):
+        res = ingest_video(video, cache, options=IngestOptions(fps=FPS, max_side=MAX_SIDE, audio=False))
+        out[video.stem] = sequence_frames(cache, res.seq)
+    return out
+
+
+def evaluate(model, mirror: bool = False, dashcam: dict | None = None) -> dict:
+    """The real benchmark of one model: {"kitti07": figures, "kitti07-crop": figures,
+    "dashcam": {video: speed figures and speeds}} (the last where ``dashcam`` is given)."""
+    from xvo.eval.pairs import real_clip_figures, speed_figures, speeds
+    from xvo.geometry import relative_poses
+    from xvo.infer import predict_frames, read_frames
+
+    frames, gt, K = kitti07()
+    gt_rel = relative_poses(gt)
+    base = baseline_rel(len(gt_rel))
+    out: dict = {}
+    for tag, fr in (("kitti07", frames), ("kitti07-crop", centre_crop(frames, K)[0])):
+        pred = predict_frames(model, fr, batch_size=16, mirror=mirror)
+        out[tag] = {**real_clip_figures(pred.relative, gt_rel, base),
+                    "mean_entropy": float(np.mean(pred.entropy))}
+    if dashcam:
+        out["dashcam"] = {}
+        for name, (files, times) in dashcam.items():
+            pred = predict_frames(model, read_frames(files), batch_size=16, mirror=mirror, times=times)
+            out["dashcam"][name] = {**speed_figures(pred.relative, times),
+                                    "speeds": [round(v, 3) for v in speeds(pred.relative, times).tolist()],
+                                    "times": [round(t, 3) for t in times[1:].tolist()]}
+    return out
+
+
+def plot_speeds(results: dict, path: Path) -> None:
+    """One panel per dashcam video: each model's predicted speed over time."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    videos = sorted({v for r in results["models"].values() for v in r.get("dashcam", {})})
+    if not videos:
+        return
+    cols = 2
+    rows = (len(videos) + cols - 1) // cols
+    fig = Figure(figsize=(12, 2.6 * rows))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(rows, cols, squeeze=False).ravel()
+    for ax, video in zip(axes, videos, strict=False):
+        for name, r in results["models"].items():
+            d = r.get("dashcam", {}).get(video)
+            if d:
+                ax.plot(d["times"], d["speeds"], lw=1.2, label=name)
+        ax.set_title(video, fontsize=9)
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel("speed (m/s)")
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+    for ax in axes[len(videos):]:
+        ax.set_visible(False)
+    axes[0].legend(fontsize=7)
+    fig.suptitle("Predicted speed on real dashcam videos (no ground truth; 10 fps)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def markdown(results: dict) -> str:
+    lines = ["| model | test | trans err (m) | const (m) | ratio | step err (%) | scale | step corr | "
+             "yaw err (deg) | no-rot (deg) | yaw ratio | ATE (m) | ATE sim3 (m) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, r in results["models"].items():
+        for tag in ("kitti07", "kitti07-crop"):
+            f = r[tag]
+            lines.append(f"| {name} | {tag} | {f['trans_err']:.3f} | {f['trans_err_const']:.3f} | "
+                         f"{f['trans_ratio']:.2f} | {100 * f['step_err']:.1f} | {f['scale']:.2f} | "
+                         f"{f['step_corr']:.2f} | {f['yaw_err']:.3f} | {f['yaw_err_zero']:.3f} | "
+                         f"{f['yaw_ratio']:.3f} | {f['ate']:.2f} | {f['ate_sim3']:.2f} |")
+    for tag, c in results.get("classical", {}).items():
+        lines.append(f"| classical (DIS + E, true K) | {tag} | - | - | - | - | - | - | {c['yaw_err']:.3f} | "
+                     f"- | - | - | - |  (rotation {c['rot_err_median']:.3f} deg median, direction "
+                     f"{c['direction_err_median']:.1f} deg median)")
+    videos = sorted({v for r in results["models"].values() for v in r.get("dashcam", {})})
+    if videos:
+        lines += ["", "| model | video | median speed (m/s) | p5-p95 (m/s) | max jump (m/s) | jumps > 3 m/s | backwards |",
+                  "|---|---|---|---|---|---|---|"]
+        for name, r in results["models"].items():
+            for v in videos:
+                d = r.get("dashcam", {}).get(v)
+                if d:
+                    lines.append(f"| {name} | {v} | {d['median']:.1f} | {d['p5']:.1f}-{d['p95']:.1f} | "
+                                 f"{d['max_jump']:.2f} | {100 * d['jumps_over_limit']:.1f} % | "
+                                 f"{100 * d['backwards']:.1f} % |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", action="append", default=[], metavar="CKPT", help="a checkpoint (repeatable)")
+    ap.add_argument("--name", action="append", default=[], help="a display name per --model")
+    ap.add_argument("--default", action="store_true", help="also the model the package ships")
+    ap.add_argument("--mirror", action="store_true", help="average each pair with its mirror (xvo run --mirror)")
+    ap.add_argument("--no-dashcam", action="store_true")
+    ap.add_argument("--no-classical", action="store_true")
+    ap.add_argument("--out", default=str(REPO / "out" / "bench-real"))
+    args = ap.parse_args(argv)
+    if not KITTI07.is_dir():
+        print(f"skipped: {KITTI07} (the real KITTI 07 frames) is absent", file=sys.stderr)
+        return 0
+    import torch
+
+    from xvo.model import XVO
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    models = [(args.name[i] if i < len(args.name) else Path(m).parent.name or Path(m).stem, m)
+              for i, m in enumerate(args.model)]
+    if args.default:
+        from xvo.model.default import default_model_path
+
+        models.append(("default", str(default_model_path())))
+    dashcam = None if args.no_dashcam or not DASHCAM.is_dir() else decode_dashcam(out / "dashcam")
+    results: dict = {"machine": f"{platform.processor() or platform.machine()}, torch {torch.__version__}, "
+                                f"{torch.get_num_threads()} threads",
+                     "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "mirror": args.mirror,
+                     "models": {}}
+    if not args.no_classical:
+        frames, gt, K = kitti07()
+        crop, Kc = centre_crop(frames, K)
+        results["classical"] = {"kitti07": classical(frames, K, gt), "kitti07-crop": classical(crop, Kc, gt)}
+    for name, path in models:
+        t = time.perf_counter()
+        model = XVO.from_pretrained(path).eval()
+        results["models"][name] = {"checkpoint": str(path), **evaluate(model, args.mirror, dashcam)}
+        print(f"[{name}] evaluated in {time.perf_counter() - t:.0f} s", flush=True)
+    (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+    (out / "results.md").write_text(markdown(results) + "\n")
+    plot_speeds(results, out / "speeds.png")
+    print(markdown(results))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,56 @@
+"""Per-pair figures: errors, the real-clip figures (scale, yaw against no rotation, ATE) and the
+speed plausibility of predictions without ground truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from xvo.eval.pairs import constant_prediction, pair_errors, real_clip_figures, speed_figures, speeds
+from xvo.geometry import euler_to_rotation, make_pose
+
+
+def _drive(n: int, step: float = 1.0, yaw_deg: float = 0.0, dtype=np.float64) -> np.ndarray:
+    R = euler_to_rotation(np.array([0.0, yaw_deg, 0.0]), degrees=True)
+    return np.stack([make_pose(R, np.array([0.0, 0.0, step]))] * n).astype(dtype)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("n", [2, 7])
+def test_a_prediction_twice_too_long_reads_scale_two_and_half_the_steps_wrong(dtype, n):
+    gt = _drive(n, 0.5, 1.0, dtype)
+    pred = _drive(n, 1.0, 1.0, dtype)
+    f = real_clip_figures(pred, gt, constant_prediction(gt, n))
+    assert f["scale"] == pytest.approx(2.0) and f["step_err"] == pytest.approx(1.0)
+    assert f["trans_err"] == pytest.approx(0.5) and f["yaw_err"] == pytest.approx(0.0, abs=1e-5)
+    assert f["yaw_err_zero"] == pytest.approx(1.0, rel=1e-5) and f["yaw_ratio"] == pytest.approx(0.0, abs=1e-5)
+    # the constant baseline is the truth here (every step alike): a perfect baseline
+    assert f["trans_err_const"] == pytest.approx(0.0, abs=1e-6)
+    assert f["ate_sim3"] == pytest.approx(0.0, abs=1e-4) and f["ate"] > 0
+
+
+def test_predicting_no_rotation_has_yaw_ratio_one_and_speed_correlation_is_measured():
+    gt = np.concatenate([_drive(5, 0.2, 2.0), _drive(5, 1.0, -1.0)])
+    pred = gt.copy()
+    pred[:, :3, :3] = np.eye(3)
+    f = real_clip_figures(pred, gt, constant_prediction(gt, 10))
+    assert f["yaw_ratio"] == pytest.approx(1.0) and f["step_corr"] == pytest.approx(1.0)
+    assert f["trans_ratio"] < 1e-9  # translations exact, the constant baseline is not
+    assert pair_errors(pred, gt)["yaw_err"] == pytest.approx(1.5)
+
+
+def test_speed_figures_find_a_jump_and_a_reversal():
+    rel = _drive(6, 1.0)
+    rel[3, 2, 3] = -0.5  # one pair moving backwards, 15 m/s slower at 10 fps
+    times = np.arange(7) / 10.0
+    f = speed_figures(rel, times)
+    assert f["backwards"] == pytest.approx(1 / 6) and f["max_jump"] == pytest.approx(5.0)
+    assert f["jumps_over_limit"] == pytest.approx(2 / 5) and f["median"] == pytest.approx(10.0)
+    np.testing.assert_allclose(speeds(rel, times), [10, 10, 10, 5, 10, 10])
+    assert f["distance"] == pytest.approx(5.5)
+
+
+@pytest.mark.parametrize("times", [np.arange(3) / 10.0, np.array([0.0, 0.1, 0.1, 0.2])])
+def test_speed_figures_need_one_increasing_time_per_frame(times):
+    with pytest.raises(ValueError, match="times"):
+        speed_figures(_drive(3), times)

@@ -1,0 +1,116 @@
+"""The ``flow-cnn`` network: a plain CNN on DIS optical flow (and pixel coordinates)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from xvo.errors import InputError
+from xvo.model import XVO, model_config
+from xvo.model.dis import dis_flow, rgb_to_grey
+from xvo.model.peer import FLOW_UNIT, flow_input
+
+SMALL = ["input_size=[48,160]", "cnn_channels=[8,16,16,16,16]"]
+
+
+def _textured_pair(shift: int, h: int = 48, w: int = 160, seed: int = 0) -> torch.Tensor:
+    """(1, 6, h, w): a smooth random texture and the same texture moved ``shift`` px to the right."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    big = cv2.GaussianBlur(rng.integers(0, 255, (h, w + 40, 3)).astype(np.uint8), (5, 5), 1.5)
+    a = big[:, 20 : 20 + w]
+    b = big[:, 20 - shift : 20 - shift + w]
+    pair = np.concatenate([a, b], -1).astype(np.float32) / 255.0
+    return torch.from_numpy(pair).permute(2, 0, 1)[None]
+
+
+@pytest.mark.parametrize("shift", [0, 2, -3])
+def test_flow_input_reads_the_motion_of_the_picture(shift):
+    x = flow_input(_textured_pair(shift))
+    assert x.shape == (1, 4, 48, 160)
+    dx = x[0, 0, 8:-8, 8:-8] * FLOW_UNIT
+    assert float(dx.median()) == pytest.approx(shift, abs=0.25)
+    assert float(x[0, 1, 8:-8, 8:-8].abs().median()) < 0.1  # no vertical motion
+    # coordinates: x from -1 (left) to 1 (right), y from -1 (top) to 1 (bottom)
+    assert float(x[0, 2, 0, 0]) == -1.0 and float(x[0, 2, 0, -1]) == 1.0 and float(x[0, 3, -1, 0]) == 1.0
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("batch", [1, 3])
+def test_flow_cnn_predicts_a_pose_per_pair_and_trains_its_body(dtype, batch):
+    torch.manual_seed(0)
+    net = XVO(model_config("flow-cnn", overrides=SMALL)).to(dtype)
+    assert type(net).__name__ == "PlainCNN" and net.config.cnn_input == "flow"
+    pair = torch.cat([_textured_pair(k, seed=k) for k in range(batch)]).to(dtype)
+    out = net(pair)
+    assert out.pose.shape == (batch, 6) and out.pose.dtype == dtype
+    out.pose.sum().backward()
+    assert net.body[0].weight.grad is not None and net.body[0].weight.grad.abs().sum() > 0
+    assert net.body[0].weight.shape[1] == 4  # flow (2) + coordinates (2)
+
+
+def test_flow_cnn_sees_the_motion_not_the_picture():
+    """Two different textures moved alike give one input; one texture moved differently does not."""
+    a, b, c = flow_input(_textured_pair(2, seed=1)), flow_input(_textured_pair(2, seed=2)), flow_input(_textured_pair(-2, seed=1))
+    inner = (slice(None), slice(None), slice(8, -8), slice(8, -8))
+    assert float((a - b)[inner].abs().mean()) < 0.1 < float((a - c)[inner].abs().mean())
+
+
+def test_the_preset_is_kittis_aspect_and_flow_belongs_to_the_cnn():
+    cfg = model_config("flow-cnn")
+    assert cfg.input_size == (96, 320) and cfg.cnn_input == "flow" and cfg.architecture == "plain-cnn"
+    with pytest.raises(InputError, match="cnn_input"):
+        model_config("small", overrides=["cnn_input=flow"])
+    with pytest.raises(InputError, match="cnn_input"):
+        model_config("plain-cnn", overrides=["cnn_input=pixels"])
+
+
+def test_dis_flow_checks_its_input_and_labeller_grey_is_opencvs():
+    import cv2
+
+    with pytest.raises(ValueError, match="uint8"):
+        dis_flow(np.zeros((1, 8, 8), np.float32), np.zeros((1, 8, 8), np.float32))
+    rgb = np.random.default_rng(0).integers(0, 255, (2, 9, 11, 3), dtype=np.uint8)
+    np.testing.assert_array_equal(rgb_to_grey(rgb)[1], cv2.cvtColor(rgb[1], cv2.COLOR_RGB2GRAY))
+    with pytest.raises(InputError, match="DIS preset"):
+        from xvo.model.dis import dis_instance
+
+        dis_instance("slowest")
+
+
+def test_export_of_a_flow_model_is_one_clear_error(tmp_path):
+    from xvo.model.export import export_onnx
+
+    with pytest.raises(InputError, match="DIS optical flow, which ONNX cannot express"):
+        export_onnx(XVO(model_config("flow-cnn", overrides=SMALL)), tmp_path / "m.onnx")
+    assert not (tmp_path / "m.onnx").exists()
+
+
+@pytest.mark.parametrize("shape", [(90, 160), (370, 1226), (60, 400)])
+def test_input_fit_crop_keeps_pixels_square_in_training_and_inference_alike(tmp_path, shape):
+    """A frame of another aspect ratio enters through its centred band of the input's ratio; the
+    training dataset and `prepare` cut the same band."""
+    from xvo.data.augment import FULL, fit_window
+    from xvo.data.dataset import SequenceDataset
+    from xvo.synth.generate import generate_sequence
+
+    win = fit_window(FULL, *shape, (96, 320))
+    band_h, band_w = win.height * shape[0], win.width * shape[1]
+    assert band_w / band_h == pytest.approx(320 / 96, rel=0.02) or (win.height == 1.0 and win.width == 1.0)
+    assert win.top == pytest.approx((1 - win.height) / 2) and win.left == pytest.approx((1 - win.width) / 2)
+
+    root = tmp_path / "data"
+    generate_sequence("youtube", 3, scale=0.1, seed=0, out_root=root, seq_name="00")  # 128 x 72: 16:9
+    net = XVO(model_config("flow-cnn", overrides=[*SMALL, "input_fit=crop"])).eval()
+    ds = SequenceDataset(root, size=net.config.input_size, audio_len=0, labels=(), fit="crop")
+    item = ds[0]
+    from xvo.layout import read_image, read_sequence
+
+    frame = read_image(read_sequence(root, "00").frame_path(0))
+    ours = net.prepare(frame, frame)[0, :3]
+    assert item["img1"].shape == ours.shape
+    assert float((item["img1"] - ours).abs().mean()) < 0.02  # the same band (interpolation aside)
+    stretched = XVO(model_config("flow-cnn", overrides=SMALL)).eval().prepare(frame, frame)[0, :3]
+    assert float((stretched - ours).abs().mean()) > 0.02  # a squashed frame is another input
