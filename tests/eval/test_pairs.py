@@ -6,7 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from xvo.eval.pairs import constant_prediction, pair_errors, real_clip_figures, speed_figures, speeds
+from xvo.eval.pairs import (
+    constant_prediction,
+    pair_errors,
+    real_clip_figures,
+    speed_figures,
+    speeds,
+)
 from xvo.geometry import euler_to_rotation, make_pose
 
 

@@ -28,6 +28,7 @@ import numpy as np
 
 from ..geometry import euler_to_rotation, integrate_relative, make_pose, rotation_to_euler
 
+
 def pair_errors(pred_rel: np.ndarray, gt_rel: np.ndarray) -> dict[str, float]:
     """Per-pair error figures (module docstring) of (N, 4, 4) relative poses."""
     pred_rel, gt_rel = np.asarray(pred_rel, np.float64), np.asarray(gt_rel, np.float64)
