@@ -240,6 +240,14 @@ ROWS = {
     # Frames of another shape enter through their centred band of the input's aspect ratio
     # (input_fit: crop; square pixels, a 16:9 dashcam frame not squashed), flips only.
     "flow-cnn-fit": ("flow-cnn", {**COMMON, "augment": NO_CROP, "model_overrides": ["input_fit=crop"]}),
+    # The world's exact flow instead of DIS's in all / half of the pairs (exact_flow_prob): DIS reads
+    # 0.6-0.9 of the motion on the flat-coloured synthetic surfaces and nearly all of it on real texture.
+    "flow-cnn-exact": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 1.0}),
+    "flow-cnn-exact50": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5}),
+    "flow-cnn-fit-exact": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 1.0,
+                                        "model_overrides": ["input_fit=crop"]}),
+    "flow-cnn-fit-exact50": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
+                                          "model_overrides": ["input_fit=crop"]}),
     "xvo": ("small", {**COMMON, **PRETRAINED}),
     "xvo-end-to-end": ("small", {**COMMON, **PRETRAINED, "freeze": []}),
     "xvo-tanh-head": ("small-paper", {**COMMON, **PRETRAINED}),

@@ -114,3 +114,25 @@ def test_input_fit_crop_keeps_pixels_square_in_training_and_inference_alike(tmp_
     assert float((item["img1"] - ours).abs().mean()) < 0.02  # the same band (interpolation aside)
     stretched = XVO(model_config("flow-cnn", overrides=SMALL)).eval().prepare(frame, frame)[0, :3]
     assert float((stretched - ours).abs().mean()) > 0.02  # a squashed frame is another input
+
+
+def test_exact_flow_replaces_dis_where_given_and_only_there():
+    pair = _textured_pair(2)
+    exact = torch.full((1, 2, 48, 160), float("nan"))
+    exact[:, :, :24] = 5.0  # the top half: a given flow of 5 px
+    x, dis = flow_input(pair, exact), flow_input(pair)
+    assert torch.all(x[:, :2, :24] == 5.0 / FLOW_UNIT)
+    torch.testing.assert_close(x[:, :, 24:], dis[:, :, 24:])
+    net = XVO(model_config("flow-cnn", overrides=SMALL)).eval()
+    assert not torch.allclose(net(pair, flow=exact).pose, net(pair).pose)
+
+
+def test_exact_flow_prob_is_a_probability_for_flow_networks_only(tmp_path):
+    from xvo.train.config import SplitConfig, TrainConfig
+    from xvo.train.trainer import build_dataset
+
+    with pytest.raises(InputError, match="exact_flow_prob"):
+        TrainConfig(exact_flow_prob=1.5)
+    with pytest.raises(InputError, match="cnn_input: flow"):
+        build_dataset([SplitConfig(root=str(tmp_path))], model_config("small"), TrainConfig(exact_flow_prob=0.5),
+                      train=True)

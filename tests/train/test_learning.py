@@ -8,6 +8,7 @@ well below the constant-motion baseline's: a model that ignores its input cannot
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -141,6 +142,19 @@ def test_issue9_quick_demo_reads_motion_from_pixels(tmp_path):
     assert not s["collapsed"]
     assert (tmp_path / "demo" / "prediction" / "test00.png").is_file()
     assert (tmp_path / "demo" / "eval" / "metrics.json").is_file()
+    if (Path.cwd().parent / "shared" / "data" / "real" / "kitti07").is_dir():  # the real clip beside the repo
+        real = s["real"]["models"]
+        assert set(real) == {"demo plain-cnn", "shipped default model"}
+        # the shipped model reads the real turns; the demo's procedural drives barely turn
+        assert real["shipped default model"]["yaw_ratio"] < 0.5 * real["demo plain-cnn"]["yaw_ratio"], real
+
+
+def test_demo_real_clip_needs_its_ground_truth_before_any_work(tmp_path):
+    from xvo.errors import InputError
+
+    with pytest.raises(InputError, match="--real-gt"):
+        run_demo(DemoConfig.quick(out=str(tmp_path / "demo"), real_clip=str(tmp_path)), say=lambda *_: None)
+    assert not (tmp_path / "demo").exists()
 
 
 def test_freeze_fixes_the_named_parameters_and_rejects_unknown_prefixes():

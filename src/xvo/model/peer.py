@@ -54,6 +54,15 @@ class PlainCNN(XVO):
         self.head = VOHead(config.head, c * POOL[0] * POOL[1])
         self.decoders = nn.ModuleDict()
 
+    def forward(self, pair: torch.Tensor, aux: bool = True, flow: torch.Tensor | None = None):
+        """:meth:`XVO.forward`; ``flow`` (B, 2, H, W) pixels, NaN where DIS's should be used: a flow
+        to read instead of DIS's (training on the synthetic world's exact flow, ``exact_flow_prob``)."""
+        if flow is None:
+            return super().forward(pair, aux)
+        if self.config.cnn_input != "flow":
+            raise ValueError("PlainCNN: a flow input needs cnn_input: flow")
+        return self._outputs(self.body(flow_input(pair, flow)), aux)
+
     def features(self, pair: torch.Tensor) -> torch.Tensor:
         """(B, 6, H, W) in [0, 1] -> (B, C * 15) pooled features (centred input, or its flow)."""
         if self.config.cnn_input == "flow":
@@ -67,9 +76,10 @@ class PlainCNN(XVO):
         return {"body": n(self.body), "head": n(self.head), "teacher": n(self), "total": n(self)}
 
 
-def flow_input(pair: torch.Tensor) -> torch.Tensor:
+def flow_input(pair: torch.Tensor, exact: torch.Tensor | None = None) -> torch.Tensor:
     """(B, 6, H, W) RGB pair in [0, 1] -> (B, 4, H, W): DIS flow (dx, dy) / FLOW_UNIT from frame 1
-    to frame 2, then x and y in [-1, 1]. The flow is computed on the CPU without gradient."""
+    to frame 2, then x and y in [-1, 1]. The flow is computed on the CPU without gradient.
+    ``exact`` (B, 2, H, W) pixels replaces DIS's flow wherever it is not NaN."""
     from .dis import dis_flow
 
     B, _, H, W = pair.shape
@@ -77,7 +87,11 @@ def flow_input(pair: torch.Tensor) -> torch.Tensor:
     weights = torch.tensor([0.299, 0.587, 0.114]).view(1, 1, 3, 1, 1)
     g = (grey * weights).sum(2).mul_(255.0).round_().clamp_(0, 255).to(torch.uint8).numpy()
     flow = torch.from_numpy(dis_flow(np.ascontiguousarray(g[:, 0]), np.ascontiguousarray(g[:, 1])))
-    flow = flow.permute(0, 3, 1, 2).div_(FLOW_UNIT)
+    flow = flow.permute(0, 3, 1, 2)
+    if exact is not None:
+        exact = exact.detach().float().cpu()
+        flow = torch.where(torch.isnan(exact), flow, exact)
+    flow = flow.div_(FLOW_UNIT) if exact is None else flow / FLOW_UNIT
     ys = torch.linspace(-1.0, 1.0, H).view(1, 1, H, 1).expand(B, 1, H, W)
     xs = torch.linspace(-1.0, 1.0, W).view(1, 1, 1, W).expand(B, 1, H, W)
     return torch.cat((flow, xs, ys), 1).to(device=pair.device, dtype=pair.dtype)

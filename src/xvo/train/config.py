@@ -83,6 +83,11 @@ class TrainConfig:
     (0: every pair once an epoch, as without it; 1: every bin alike). Driving data is mostly
     cruising; a creeping car (0.05-0.3 m a step at 10 Hz) is rare, and a network unsure of a
     step reads it towards the common speed (:func:`xvo.data.dataset.speed_balance_weights`)."""
+    exact_flow_prob: float = 0.0
+    """Networks on optical flow (``cnn_input: flow``): the probability that a training pair's input
+    is the synthetic world's exact flow (the sequence's flow labels) instead of DIS's estimate. On
+    the world's flat-coloured surfaces DIS reads about 0.6-0.9 of the true motion, on real texture
+    nearly all of it; a network fitted to DIS's synthetic flow alone reads real motion too long."""
     unc_start_step: int = 0
     """Switch the matrix-Fisher term on at this step (let the pose fit first)."""
     collapse_threshold: float = 0.05
@@ -121,6 +126,8 @@ class TrainConfig:
             raise InputError(f"batch_size must be >= 1, got {self.batch_size}")
         if self.epochs < 1:
             raise InputError(f"epochs must be >= 1, got {self.epochs}")
+        if not 0.0 <= self.exact_flow_prob <= 1.0:
+            raise InputError(f"exact_flow_prob must lie in [0, 1], got {self.exact_flow_prob}")
         if not 0.0 <= self.speed_balance <= 1.0:
             raise InputError(f"speed_balance must lie in [0, 1], got {self.speed_balance}")
 

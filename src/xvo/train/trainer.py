@@ -105,6 +105,11 @@ def build_dataset(splits: list[SplitConfig], model_cfg, cfg: TrainConfig, train:
         raise InputError("no training data: set data (a list of {root, seqs}) in the config")
     aux = set(model_cfg.aux)
     labels = [name for name, task in (("mask", "seg"), ("flow", "flow"), ("depth", "depth")) if task in aux]
+    exact_flow = train and cfg.exact_flow_prob > 0
+    if exact_flow:  # the flow labels are the network's input: at its input size (it has no decoders)
+        if model_cfg.cnn_input != "flow":
+            raise InputError("exact_flow_prob: only a network on optical flow (model cnn_input: flow) reads flow")
+        labels = ["flow"]
     augment = cfg.augment if train else None
     parts = []
     for s in splits:
@@ -112,7 +117,8 @@ def build_dataset(splits: list[SplitConfig], model_cfg, cfg: TrainConfig, train:
             raise InputError("data: every entry needs a root")
         parts.append(SequenceDataset(s.root, seqs=s.seqs, stride=s.stride, size=tuple(model_cfg.input_size),
                                      augment=augment, audio_len=model_cfg.audio.length if "audio" in aux else 0,
-                                     labels=labels, label_size=tuple(model_cfg.dense_out_size), pseudo=s.pseudo,
+                                     labels=labels, pseudo=s.pseudo,
+                                     label_size=tuple(model_cfg.input_size if exact_flow else model_cfg.dense_out_size),
                                      seed=cfg.seed, uint8_images=True, fit=model_cfg.input_fit))
     ds = parts[0] if len(parts) == 1 else ConcatPairs(parts)
     if len(ds) == 0:
@@ -664,6 +670,21 @@ class _Loop:
                     break
             self._end_epoch(epoch, step_in_epoch)
 
+    def _exact_flow(self, batch, device) -> torch.Tensor | None:
+        """(B, 2, H, W) exact flow for the pairs drawn to read it (``exact_flow_prob``), NaN for
+        the others (they read DIS's); None when no pair of the batch does."""
+        p = self.cfg.exact_flow_prob
+        if p <= 0 or "flow" not in batch:
+            return None
+        g = torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + self.global_step)
+        use = (torch.rand(len(batch["flow"]), generator=g) < p) & batch["flow_valid"].bool()
+        if not bool(use.any()):
+            return None
+        flow = batch["flow"].float().clone()
+        flow[~batch["flow_mask"].bool().unsqueeze(1).expand_as(flow)] = float("nan")  # off the frame: DIS there
+        flow[~use] = float("nan")
+        return flow.to(device)
+
     def _step(self, batch, epoch: int) -> bool:
         """One optimiser step on ``batch``; False when it was skipped (a non-finite loss or gradient)."""
         from ..model.losses import xvo_loss
@@ -679,8 +700,9 @@ class _Loop:
             x = to_channels_last(x)
         targets = loss_targets(batch, device)
         ctx = torch.autocast(device.type, dtype=self.amp_dtype) if self.amp_dtype is not None else nullcontext()
+        exact = self._exact_flow(batch, device)
         with ctx:
-            out = self.net(x)
+            out = self.net(x) if exact is None else self.net(x, flow=exact)
         loss_cfg = model.config.loss
         if self.global_step < cfg.unc_start_step:
             loss_cfg = dataclasses.replace(loss_cfg, lambda_u=0.0)
