@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-ROW = "flow-cnn"
-STEPS = 2400
+ROW = "flow-cnn-exact50"
+STEPS = 2000
 SEED = 0
 
 

@@ -244,6 +244,7 @@ ROWS = {
     # 0.6-0.9 of the motion on the flat-coloured synthetic surfaces and nearly all of it on real texture.
     "flow-cnn-exact": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 1.0}),
     "flow-cnn-exact50": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5}),
+    "flow-cnn-exact75": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.75}),
     "flow-cnn-fit-exact": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 1.0,
                                         "model_overrides": ["input_fit=crop"]}),
     "flow-cnn-fit-exact50": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
@@ -645,6 +646,10 @@ def main(argv: list[str] | None = None) -> int:
                         write_json(f, rec)
                         print(f"[{row} seed {seed}] {key}: {', '.join(sorted(missing))} added", flush=True)
     elif not args.report_only:
+        import real
+
+        if real.DASHCAM.is_dir():  # decoded once here, not by rows finishing side by side
+            real.decode_dashcam(out / "dashcam")
         runs = [(row, seed) for seed in args.seeds for row in args.models]
         if args.jobs > 1 and len(runs) > 1:
             # One process per run, one torch thread each, the runs side by side on the cores.
