@@ -46,6 +46,8 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"
+if str(REPO / "benchmarks") not in sys.path:  # benchmarks/real.py, also when this file is loaded by path
+    sys.path.insert(0, str(REPO / "benchmarks"))
 SCALE = 0.26  # kitti preset at 0.26: 323 x 98 frames, the small model reads 96 x 160
 TRAIN_FRAMES = 40
 HELD_FRAMES = 200

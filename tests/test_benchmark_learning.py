@@ -201,6 +201,12 @@ def test_soup_row_counts_every_member_and_their_shared_start_once(tmp_path, monk
     learning = _learning()
     monkeypatch.setattr(learning, "evaluate_model", lambda model, sets, train_rel, mirror=False: _row(
         {"held-out": 0.07 if mirror else 0.08})["eval"])
+    from xvo.eval.pairs import constant_prediction, real_clip_figures
+
+    gt = np.tile(np.eye(4), (3, 1, 1))
+    gt[:, 2, 3] = [0.5, 1.0, 1.5]
+    real = {"kitti07": real_clip_figures(gt, gt, constant_prediction(gt, 3))}
+    monkeypatch.setattr(learning, "real_benchmark", lambda model, out: real)
     start = {"run": "lead-7200", "steps": 4720, "trained_s": 7200.0}
     for name, steps, seconds in (("ft-a", 2225, 3600.0), ("ft-b", 1072, 1800.0)):
         torch.manual_seed(steps)
@@ -214,6 +220,7 @@ def test_soup_row_counts_every_member_and_their_shared_start_once(tmp_path, monk
     assert rec["averaged_from"] == ["ft-a", "ft-b"] and rec["starts"] == ["lead-7200"]
     assert rec["eval"]["held-out"]["model"]["trans_err"] == 0.08
     assert rec["eval_mirror"]["held-out"]["model"]["trans_err"] == 0.07
+    assert rec["real"] is real  # every row reports the real benchmark
     assert json.loads((tmp_path / "rows" / "soup.json").read_text())["steps"] == rec["steps"]
     assert learning.init_weights(tmp_path, "soup") == tmp_path / "runs" / "soup" / "model.safetensors"
     with pytest.raises(SystemExit, match=r"--average ft-c: .*not found"):

@@ -1,0 +1,50 @@
+"""benchmarks/real.py: the crop's intrinsics, the classical reference and the speed panel, on the real frames."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+from realdata import shared_file
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _real():
+    spec = importlib.util.spec_from_file_location("bench_real", ROOT / "benchmarks" / "real.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("fraction", [0.6, 1.0])
+def test_a_centre_crop_keeps_the_focal_length_and_moves_the_principal_point(fraction):
+    real = _real()
+    frames = [np.zeros((370, 1226, 3), np.uint8)]
+    K = np.array([[707.0, 0, 601.9], [0, 707.0, 183.1], [0, 0, 1]])
+    crop, Kc = real.centre_crop(frames, K, fraction)
+    h, w = crop[0].shape[:2]
+    assert (h, w) == (round(370 * fraction), round(1226 * fraction))
+    assert Kc[0, 0] == K[0, 0] and Kc[0, 2] == pytest.approx(K[0, 2] - (1226 - w) // 2)
+    assert Kc[1, 2] == pytest.approx(K[1, 2] - (370 - h) // 2)
+
+
+def test_the_classical_reference_reads_real_kitti_rotation_with_the_true_intrinsics():
+    shared_file("real/kitti07/image_0")
+    real = _real()
+    frames, gt, K = real.kitti07()
+    c = real.classical(frames[60:72], K, gt[60:72])  # a stretch with the car moving
+    assert c["pairs"] == 11 and c["rot_err_median"] < 0.3 and c["direction_err_median"] < 5.0, c
+    wrong = K.copy()
+    wrong[0, 0] = wrong[1, 1] = 0.5 * K[0, 0]  # half the focal length: the geometry no longer fits
+    assert real.classical(frames[60:72], wrong, gt[60:72])["rot_err_median"] > c["rot_err_median"]
+
+
+def test_the_speed_panel_draws_every_video(tmp_path):
+    real = _real()
+    results = {"models": {"m": {"dashcam": {v: {"times": [0.1, 0.2, 0.3], "speeds": [5.0, 6.0, 5.5]}
+                                            for v in ("a", "b", "c")}}}}
+    real.plot_speeds(results, tmp_path / "speeds.png")
+    assert (tmp_path / "speeds.png").stat().st_size > 10_000
