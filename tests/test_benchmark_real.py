@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from realdata import shared_file
 
 ROOT = Path(__file__).resolve().parents[1]
