@@ -7,12 +7,27 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
 from ..data.augment import AugmentConfig
 from ..errors import InputError
+
+
+def check_range(name: str, value: float | int | None, low: float, high: float = math.inf, *,
+                low_open: bool = False, optional: bool = False) -> None:
+    """Raise :class:`InputError` naming ``name`` unless ``value`` is a finite number in [low, high]
+    (``(low, high]`` with ``low_open``; None allowed with ``optional``): NaN, infinities and absurd
+    magnitudes stop a config when it is built, not as a traceback or a silent no-op later."""
+    if value is None and optional:
+        return
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) \
+        and (value > low if low_open else value >= low) and value <= high
+    if not ok:
+        bound = f"({low:g}, {high:g}]" if low_open else f"[{low:g}, {high:g}]"
+        raise InputError(f"{name} must be a finite number in {bound}, got {value!r}")
 
 
 @dataclass
@@ -26,6 +41,9 @@ class SplitConfig:
     """Frame gap of a pair."""
     pseudo: bool = True
     """Use kept pseudo-labels of ``root/pseudo/`` where the sequence has no ground truth."""
+
+    def __post_init__(self) -> None:
+        check_range("data.stride", self.stride, 1, 10_000)
 
 
 @dataclass
@@ -45,6 +63,15 @@ class OptimConfig:
     """Clip the global gradient norm (0: off)."""
     encoder_lr_scale: float = 1.0
     """Learning-rate factor of the flow encoder (e.g. 0.3 to keep flow-pretrained features)."""
+
+    def __post_init__(self) -> None:
+        check_range("optim.lr", self.lr, 0.0, 10.0, low_open=True)
+        check_range("optim.momentum", self.momentum, 0.0, 1.0)
+        check_range("optim.weight_decay", self.weight_decay, 0.0, 10.0)
+        check_range("optim.lr_decay", self.lr_decay, 0.0, 1.0, low_open=True)
+        check_range("optim.warmup_steps", self.warmup_steps, 0, 10**9)
+        check_range("optim.grad_clip", self.grad_clip, 0.0, 1e9)
+        check_range("optim.encoder_lr_scale", self.encoder_lr_scale, 0.0, 100.0)
 
 
 @dataclass
@@ -126,6 +153,17 @@ class TrainConfig:
             raise InputError(f"batch_size must be >= 1, got {self.batch_size}")
         if self.epochs < 1:
             raise InputError(f"epochs must be >= 1, got {self.epochs}")
+        check_range("max_steps", self.max_steps, 1, 10**12, optional=True)
+        check_range("time_budget_s", self.time_budget_s, 0.0, 1e9, low_open=True, optional=True)
+        for name in ("log_every", "val_every", "max_bad_steps"):
+            check_range(name, getattr(self, name), 1, 10**12)
+        check_range("ckpt_every", self.ckpt_every, 0, 10**12)
+        check_range("keep_every_s", self.keep_every_s, 0.0, 1e9)
+        check_range("unc_start_step", self.unc_start_step, 0, 10**12)
+        check_range("collapse_start_step", self.collapse_start_step, 0, 10**12, optional=True)
+        check_range("collapse_threshold", self.collapse_threshold, 0.0, 1.0)
+        check_range("seed", self.seed, 0, 2**32 - 1)
+        check_range("workers", self.workers, 0, 1024)
         if not 0.0 <= self.exact_flow_prob <= 1.0:
             raise InputError(f"exact_flow_prob must lie in [0, 1], got {self.exact_flow_prob}")
         if not 0.0 <= self.speed_balance <= 1.0:
