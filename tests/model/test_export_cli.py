@@ -42,6 +42,23 @@ def test_export_cli_and_onnx_parity(tmp_path, small_teacher, capsys):
     np.testing.assert_allclose(H2, mf.entropy(torch.from_numpy(A2).double()).numpy(), atol=1e-9)
 
 
+def test_the_demo_plain_cnn_exports_and_matches_pytorch(tmp_path, capsys):
+    """The model `xvo demo` trains by default: its pooling once failed inside the ONNX exporter."""
+    ort = pytest.importorskip("onnxruntime")
+    from xvo.model import XVO, model_config
+
+    torch.manual_seed(0)
+    net = XVO(model_config("plain-cnn", overrides=["cnn_channels=[8,8,8,8]"])).eval()
+    ck = net.save(tmp_path / "cnn.safetensors")
+    out = tmp_path / "cnn.onnx"
+    assert main(["export", "--model", str(ck), "--out", str(out)]) == 0
+    sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(3)
+    a, b = (rng.integers(0, 256, (2, 96, 160, 3), dtype=np.uint8) for _ in range(2))
+    (t,) = sess.run(["translation"], {"image1": a, "image2": b})
+    np.testing.assert_allclose(t, net.predict_pairs(a, b).translation, atol=1e-4)
+
+
 def test_export_missing_checkpoint_exits_2(tmp_path, capsys):
     assert main(["export", "--model", str(tmp_path / "none.safetensors"), "--out", str(tmp_path / "m.onnx")]) == 2
     err = capsys.readouterr().err

@@ -47,7 +47,7 @@ class PlainCNN(XVO):
         for ch in config.cnn_channels:
             layers += _block(c, ch, 2) + _block(ch, ch, 1)
             c = ch
-        self.body = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(POOL), nn.Flatten(1))
+        self.body = nn.Sequential(*layers, _pool(config.input_size, len(config.cnn_channels)), nn.Flatten(1))
         for m in self.body.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
@@ -74,6 +74,17 @@ class PlainCNN(XVO):
             return sum(p.numel() for p in m.parameters())
 
         return {"body": n(self.body), "head": n(self.head), "teacher": n(self), "total": n(self)}
+
+
+def _pool(input_size: tuple[int, int], stages: int) -> nn.Module:
+    """Average pooling of the body's map to POOL: a fixed window where the map divides evenly (the
+    same windows as adaptive pooling, and ONNX can export it), adaptive pooling otherwise."""
+    h, w = input_size
+    for _ in range(stages):  # a 3 x 3 stride-2 convolution with padding 1 halves, rounding up
+        h, w = (h + 1) // 2, (w + 1) // 2
+    if h % POOL[0] == 0 and w % POOL[1] == 0:
+        return nn.AvgPool2d((h // POOL[0], w // POOL[1]))
+    return nn.AdaptiveAvgPool2d(POOL)
 
 
 def flow_input(pair: torch.Tensor, exact: torch.Tensor | None = None) -> torch.Tensor:
