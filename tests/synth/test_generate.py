@@ -86,7 +86,7 @@ def test_cli_trajectory_folder(tmp_path):
 
 @pytest.mark.parametrize("argv,msg", [
     (["--preset", "carla", "--frames", "3"], "unknown preset"),
-    (["--preset", "kitti", "--frames", "1"], "--frames must be at least 2"),
+    (["--preset", "kitti", "--frames", "1"], "--frames must lie in 2-1000000, got 1"),
     (["--preset", "kitti"], "--frames is required"),
     (["--preset", "kitti", "--frames", "3", "--scale", "0"], "--scale must be in [0.01, 4], got 0"),
     (["--preset", "kitti", "--frames", "3", "--sequences", "0"], "--sequences must be at least 1"),

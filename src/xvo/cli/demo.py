@@ -63,8 +63,8 @@ def run(args: argparse.Namespace) -> int:
     if args.budget is not None and args.quick:
         cfg.steps = None  # an explicit budget replaces the quick variant's step count
     if (cfg.train_sequences < 1 or cfg.frames < 2 or cfg.test_frames < 10 or cfg.batch_size < 1
-            or (cfg.budget_s is not None and cfg.budget_s <= 0)):
+            or (cfg.budget_s is not None and not 0 < cfg.budget_s <= 1e6)):
         raise InputError("demo needs --train-sequences >= 1, --frames >= 2, --test-frames >= 10, "
-                         "--budget > 0 and --batch >= 1")
+                         "--budget in (0, 1e6] seconds and --batch >= 1")
     run_demo(cfg, progress=not args.quiet)
     return 0

@@ -16,6 +16,10 @@ Example:
 """
 
 
+MAX_OPSET = 21
+"""The newest ONNX opset torch.onnx writes for these graphs (newer ones it cannot emit)."""
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("export", help="export a model's teacher graph to ONNX",
                               description="Export the teacher graph (preprocessing, pose, matrix-Fisher A and its "
@@ -31,6 +35,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import math
     import sys
     from pathlib import Path
 
@@ -40,6 +45,10 @@ def run(args: argparse.Namespace) -> int:
     from ._model import load_model_checked
 
     need = 17 if args.raw else 18
+    if not (math.isfinite(args.tolerance) and args.tolerance > 0):
+        raise InputError(f"--tolerance must be a positive finite number, got {args.tolerance}")
+    if args.opset > MAX_OPSET:
+        raise XvoError(f"--opset {args.opset}: this exporter writes opsets {need}-{MAX_OPSET}")
     if args.opset < need:
         raise XvoError(f"--opset {args.opset}: need {need} or newer "
                        f"({'grid_sample, layer norm' if args.raw else 'antialiased Resize'})")

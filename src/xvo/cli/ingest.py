@@ -39,7 +39,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--max-side must be >= 0, got {args.max_side}")
     opts = IngestOptions(fps=args.fps, max_side=args.max_side or None, jpeg_quality=args.jpeg_quality,
                          audio=not args.no_audio)
-    results = ingest_many(args.inputs, args.out, opts, workers=max(1, args.workers),
+    if args.workers < 1:
+        raise InputError(f"--workers must be at least 1, got {args.workers}")
+    results = ingest_many(args.inputs, args.out, opts, workers=args.workers,
                           overwrite=args.overwrite, progress=not args.quiet)
     failed = [r for r in results if r.status == "failed"]
     done = sum(r.status == "done" for r in results)

@@ -92,6 +92,8 @@ def run(args: argparse.Namespace) -> int:
     out = check_out_dir(args.out)
     if args.batch < 1:
         raise InputError(f"--batch must be at least 1, got {args.batch}")
+    if args.fps is not None and not (0 < args.fps <= 1000):  # NaN fails this too
+        raise InputError(f"--fps must be a frame rate in (0, 1000], got {args.fps}")
     if not src.exists():
         raise InputError("no such file or folder", src)
     if args.seqs and not _is_dataset_root(src):

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 
+MAX_FRAMES = 1_000_000
+"""Frames of one synthetic sequence at most (a day of driving at 10 Hz is 864,000)."""
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -101,8 +104,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.frames is None and args.trajectory is None:
         raise InputError("--frames is required without --trajectory")
-    if args.frames is not None and args.frames < 2:
-        raise InputError(f"--frames must be at least 2, got {args.frames}")
+    if args.frames is not None and not 2 <= args.frames <= MAX_FRAMES:
+        raise InputError(f"--frames must lie in 2-{MAX_FRAMES}, got {args.frames}")
     if not SCALE_RANGE[0] <= args.scale <= SCALE_RANGE[1]:
         raise InputError(f"--scale must be in [{SCALE_RANGE[0]:g}, {SCALE_RANGE[1]:g}], got {args.scale}")
     if args.sequences is not None and args.sequences < 1:

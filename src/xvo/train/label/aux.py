@@ -54,6 +54,10 @@ class AuxSummary:
     label_size: tuple[int, int] | None = None
 
 
+MAX_LABEL_SIDE = 8192
+"""The longest label side ``--label-size`` takes (larger than any camera this project reads)."""
+
+
 def parse_size(text: str) -> tuple[int, int] | None:
     """``"96x160"`` -> (96, 160); ``"full"`` -> None (each frame's own size).
 
@@ -66,9 +70,9 @@ def parse_size(text: str) -> tuple[int, int] | None:
     try:
         h, w = (int(p) for p in parts)
     except ValueError:
-        raise InputError(f"label size {text!r}: expected HxW (e.g. 96x160) or 'full'") from None
-    if h < 1 or w < 1:
-        raise InputError(f"label size {text!r}: both sides must be positive")
+        raise InputError(f"--label-size {text!r}: expected HxW (e.g. 96x160) or 'full'") from None
+    if not (1 <= h <= MAX_LABEL_SIDE and 1 <= w <= MAX_LABEL_SIDE):
+        raise InputError(f"--label-size {text!r}: both sides must lie in 1-{MAX_LABEL_SIDE} pixels")
     return h, w
 
 
