@@ -35,3 +35,16 @@ def test_wheel_from_a_clean_clone_ships_configs_weights_and_py_typed(tmp_path):
     weights = {f"xvo/weights/{p.name}" for p in (clone / "src/xvo/weights").iterdir() if p.is_file()}
     assert weights and weights <= names, f"weights missing from the wheel: {sorted(weights - names)}"
     assert not any(n.startswith(("tests/", "benchmarks/")) for n in names)
+
+
+def test_the_readme_two_commands_are_make_targets_and_ci_runs_the_test_one():
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    quick = root.joinpath("README.md").read_text().split("## Quick start", 1)[1].split("```")[1]
+    commands = re.findall(r"^(make \w+)", quick, re.M)
+    assert commands == ["make demo", "make test"]
+    targets = re.findall(r"^(\w+):", root.joinpath("Makefile").read_text(), re.M)
+    assert {"demo", "test"} <= set(targets)
+    assert re.search(r"^make test$", root.joinpath(".ci", "run").read_text(), re.M)
