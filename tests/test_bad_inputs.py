@@ -566,7 +566,7 @@ def _synth_cases() -> list:
         return argv(ws, "--frames", "2"), [str(ws.out), "must be a folder"]
 
     def frames_one(ws):
-        return argv(ws, "--frames", "1"), ["--frames must be at least 2"]
+        return argv(ws, "--frames", "1"), ["--frames must lie in 2-1000000, got 1"]
 
     def sequences_zero(ws):
         return argv(ws, "--frames", "2", "--sequences", "0"), ["--sequences must be at least 1"]
