@@ -21,3 +21,13 @@ def shared_file(relative: str) -> Path:
     if not p.exists():
         pytest.skip(f"real data file not found: {p}")
     return p
+
+
+def benchmark_module(name: str):
+    """``benchmarks/<name>.py`` loaded as a module (the scripts are not a package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", REPO / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

@@ -8,14 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from realdata import benchmark_module
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _learning():
-    spec = importlib.util.spec_from_file_location("bench_learning", ROOT / "benchmarks" / "learning.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return benchmark_module("learning")
 
 
 def _figures(trans: float) -> dict:
