@@ -335,11 +335,10 @@ def train_row(row: str, root: Path, names: list[str], budget: float, out: Path, 
 
 
 def kitti07_frames() -> tuple[list[np.ndarray], np.ndarray]:
-    """The 160 real KITTI 07 frames (grey -> RGB) and their ground-truth poses."""
-    from xvo.infer import read_frames
+    """The 160 real KITTI 07 frames (grey -> RGB) and their ground-truth poses (benchmarks/real.py's)."""
+    import real
 
-    frames = list(read_frames(sorted((SHARED / "real" / "kitti07" / "image_0").glob("*.png"))))
-    gt = _traj(SHARED / "trajectories" / "kitti" / "07.txt")[: len(frames)]
+    frames, gt, _ = real.kitti07()
     return frames, gt
 
 

@@ -172,13 +172,15 @@ def _summary(pred) -> str:
 
     from ..eval.pairs import speed_figures
 
-    line = f"{len(pred)} frames, distance {float(np.linalg.norm(pred.relative[:, :3, 3], axis=1).sum()):.1f} m"
+    distance = float(np.linalg.norm(pred.relative[:, :3, 3], axis=1).sum())
+    speed = ""
     times = pred.times
     if times is not None and len(times) > 1 and bool(np.all(np.diff(times) > 0)):
         f = speed_figures(pred.relative, times)
-        line += (f", speed {f['p5']:.1f}-{f['p95']:.1f} m/s (5th-95th percentile; median {f['median']:.1f}, "
+        speed = (f", speed {f['p5']:.1f}-{f['p95']:.1f} m/s (5th-95th percentile; median {f['median']:.1f}, "
                  f"{3.6 * f['median']:.0f} km/h)")
-    return line + f", mean rotation entropy {float(np.mean(pred.entropy)):.3f} nats"
+    return (f"{len(pred)} frames, distance {distance:.1f} m{speed}, "
+            f"mean rotation entropy {float(np.mean(pred.entropy)):.3f} nats")
 
 
 def _predict_checked(model, args: argparse.Namespace, name: str, frames, n: int, times, live: bool = False):

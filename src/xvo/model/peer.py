@@ -102,7 +102,7 @@ def flow_input(pair: torch.Tensor, exact: torch.Tensor | None = None) -> torch.T
     if exact is not None:
         exact = exact.detach().float().cpu()
         flow = torch.where(torch.isnan(exact), flow, exact)
-    flow = flow.div_(FLOW_UNIT) if exact is None else flow / FLOW_UNIT
+    flow = flow / FLOW_UNIT
     ys = torch.linspace(-1.0, 1.0, H).view(1, 1, H, 1).expand(B, 1, H, W)
     xs = torch.linspace(-1.0, 1.0, W).view(1, 1, 1, W).expand(B, 1, H, W)
     return torch.cat((flow, xs, ys), 1).to(device=pair.device, dtype=pair.dtype)
