@@ -27,6 +27,8 @@ REPO = Path(__file__).resolve().parents[1]
 ROW = "flow-cnn-exact50"
 STEPS = 2000
 SEED = 0
+WORLD: dict = {}
+"""The learning benchmark's training-world options (``learning.render``: texture, busy_traffic, ...)."""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -53,18 +55,19 @@ def main(argv: list[str] | None = None) -> int:
     from xvo.train.trainer import train
 
     out = Path(args.out)
-    root, names, sets = learning.render(REPO / "out" / "bench-learning" / "data", args.workers)
+    root, names, sets = learning.render(REPO / "out" / "bench-learning" / "data", args.workers, **WORLD)
     preset, settings = learning.ROWS[args.row]
-    cfg = from_dict(TrainConfig, {"name": DEFAULT_NAME, "out": str(out / "run"), "model": preset,
-                                  "data": [{"root": str(root), "seqs": names}], "epochs": 100000,
-                                  "max_steps": args.steps, "workers": 1, "log_every": 10, "ckpt_every": 200,
-                                  "seed": args.seed, **settings}, where=args.row)
+    cfg = from_dict(TrainConfig, {**learning.row_config(args.row, root, names), "name": DEFAULT_NAME,
+                                  "out": str(out / "run"), "epochs": 100000, "max_steps": args.steps,
+                                  "workers": 1, "log_every": 10, "ckpt_every": 200, "seed": args.seed},
+                    where=args.row)
     t = time.perf_counter()
     res = train(cfg)
     print(f"trained {res.steps} steps in {time.perf_counter() - t:.0f} s", flush=True)
     model = XVO.from_pretrained(res.model_path).eval()
     train_rel = np.concatenate([relative_poses(read_sequence(root, n).poses) for n in names])
-    figures = {"row": args.row, "preset": preset, "settings": settings, "steps": res.steps, "seed": args.seed,
+    figures = {"row": args.row, "preset": preset, "settings": settings, "world": WORLD, "steps": res.steps,
+               "seed": args.seed,
                "train_sequences": len(names), "train_pairs": int(len(train_rel)),
                "synthetic": learning.evaluate_model(model, sets, train_rel),
                "real": learning.real_benchmark(model, out)}

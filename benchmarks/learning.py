@@ -55,6 +55,10 @@ HELD_FRAMES = 200
 # motion the model must tell apart from its own (learning_breakdown.py --traffic measures how much
 # they mislead it).
 BUSY_TRAFFIC = (0.5, 4.0)
+# Surface-detail contrast of the textured training worlds (SceneSettings.texture), uniform per slice:
+# from the plain world (0; about as smooth as compressed dashcam video) to past the point where DIS
+# stops reading more of the synthetic motion (measured by benchmarks/dis_fidelity.py: ~2).
+TEXTURE = (0.0, 3.0)
 # Intersections per km of the --even-crossings training worlds: about the density the generator's
 # original rule gives a long world (one per whole 250 m), for every slice length. Under that rule a
 # world under 250 m has none, and a 40-frame slice slower than about 1 m a frame drives through a
@@ -69,7 +73,7 @@ def _traj(path: Path) -> np.ndarray:
     return read_trajectory(path).poses
 
 
-def recipe(drives: int = 1, busy_traffic: bool = False, even_crossings: bool = False
+def recipe(drives: int = 1, busy_traffic: bool = False, even_crossings: bool = False, texture: bool = False
            ) -> tuple[list, list, dict[str, list]]:
     """(training jobs, held-out jobs, {test set: jobs}) of the fixed data recipe.
 
@@ -82,7 +86,8 @@ def recipe(drives: int = 1, busy_traffic: bool = False, even_crossings: bool = F
     pedestrians), uniform between BUSY_TRAFFIC[0] and BUSY_TRAFFIC[1] times the preset's (the
     same slices, worlds and test drives otherwise). ``even_crossings``: every training world with
     EVEN_CROSSINGS_PER_KM intersections per km whatever its length (the same slices and test
-    drives; new training worlds)."""
+    drives; new training worlds). ``texture``: every training world with fine surface detail of
+    its own contrast, uniform in TEXTURE (the test drives keep the plain world)."""
     from xvo.synth.generate import sequence_seed
     from xvo.train.learning import SequenceJob
 
@@ -132,6 +137,9 @@ def recipe(drives: int = 1, busy_traffic: bool = False, even_crossings: bool = F
     if even_crossings:
         for j in train:
             j.crossings_per_km = EVEN_CROSSINGS_PER_KM
+    if texture:
+        for j, c in zip(train, np.random.default_rng(2028).uniform(*TEXTURE, len(train)), strict=True):
+            j.texture = float(c)
 
     held: list[SequenceJob] = []
     k09, k10 = _traj(tr / "kitti" / "09.txt"), _traj(tr / "kitti" / "10.txt")
@@ -178,14 +186,14 @@ def render_youtube(out: Path, workers: int) -> tuple[Path, list[str]]:
     return root, render_jobs(youtube_jobs(), root, SCALE, workers=workers)
 
 
-def render(out: Path, workers: int, drives: int = 1, busy_traffic: bool = False, even_crossings: bool = False
-           ) -> tuple[Path, list[str], dict[str, tuple[Path, list[str]]]]:
+def render(out: Path, workers: int, drives: int = 1, busy_traffic: bool = False, even_crossings: bool = False,
+           texture: bool = False) -> tuple[Path, list[str], dict[str, tuple[Path, list[str]]]]:
     from xvo.train.learning import render_jobs
 
-    train, _, sets = recipe(drives, busy_traffic, even_crossings)
+    train, _, sets = recipe(drives, busy_traffic, even_crossings, texture)
     t = time.perf_counter()
     train_root = out / (("train" if drives == 1 else f"train-x{drives}") + ("-busy" if busy_traffic else "")
-                        + ("-crossings" if even_crossings else ""))
+                        + ("-crossings" if even_crossings else "") + ("-texture" if texture else ""))
     names = render_jobs(train, train_root, SCALE, workers=workers)
     roots = {}
     for tag, jobs in sets.items():
@@ -247,6 +255,17 @@ ROWS = {
     "flow-cnn-exact": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 1.0}),
     "flow-cnn-exact50": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5}),
     "flow-cnn-exact75": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.75}),
+    # Faster training motion: every slice also as pairs two (and three) frames apart, a 10 Hz camera at
+    # twice (three times) the speed. The slices' 95th percentile is 1.35 m a frame (13.5 m/s); highway
+    # dashcams drive 20-30 m/s. Those pairs read DIS's flow (the exact flow is a one-frame label).
+    "flow-cnn-exact50-speed": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5, "strides": [1, 2]}),
+    "flow-cnn-exact50-speed3": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
+                                             "strides": [1, 2, 3]}),
+    # DIS only, with the texture channel (flow_texture: where flow can be trusted), faster pairs too;
+    # meant for the textured training worlds (--texture).
+    "flow-cnn-tex-speed": ("flow-cnn", {**COMMON, "augment": NO_CROP, "strides": [1, 2],
+                                        "model_overrides": ["flow_texture=true"]}),
+    "flow-cnn-tex": ("flow-cnn", {**COMMON, "augment": NO_CROP, "model_overrides": ["flow_texture=true"]}),
     "flow-cnn-fit-exact": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 1.0,
                                         "model_overrides": ["input_fit=crop"]}),
     "flow-cnn-fit-exact50": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
@@ -316,21 +335,33 @@ ROWS = {
 }
 
 
+def row_config(row: str, root: Path, names: list[str], extra: list[tuple[Path, list[str]]] = ()) -> dict:
+    """The TrainConfig fields of ``row``: its model preset, its settings and its data (the training
+    sequences under ``root`` plus ``extra``, once per frame gap of the row's ``strides``)."""
+    preset, settings = ROWS[row]
+    settings = dict(settings)
+    strides = settings.pop("strides", [1])
+    data = [{"root": str(r), "seqs": n, "stride": k} for k in strides for r, n in [(root, names), *extra]]
+    return {"model": preset, "data": data, **settings}
+
+
 def train_row(row: str, root: Path, names: list[str], budget: float, out: Path, workers: int, seed: int = 0,
-              snapshots: int = 6, init: Path | None = None, extra: list[tuple[Path, list[str]]] = ()) -> Path:
+              snapshots: int = 6, init: Path | None = None, extra: list[tuple[Path, list[str]]] = (),
+              steps: int | None = None) -> Path:
+    """Train ``row`` for ``budget`` seconds, or for ``steps`` steps when given (a count that other
+    work on the machine does not shorten; ``budget`` then only spaces the snapshots)."""
     from xvo.config import from_dict
     from xvo.train.config import TrainConfig
     from xvo.train.trainer import train
 
-    preset, settings = ROWS[row]
-    cfg = from_dict(TrainConfig, {"name": f"bench-{row}", "out": str(out), "model": preset,
-                                  "data": [{"root": str(r), "seqs": n} for r, n in [(root, names), *extra]],
-                                  "epochs": 100000, "time_budget_s": budget, "workers": workers, "log_every": 10,
+    cfg = from_dict(TrainConfig, {**row_config(row, root, names, extra), "name": f"bench-{row}", "out": str(out),
+                                  "epochs": 100000, "workers": workers, "log_every": 10,
+                                  **({"max_steps": steps} if steps else {"time_budget_s": budget}),
                                   "ckpt_every": 200, "keep_every_s": budget / snapshots, "seed": seed,
-                                  **settings, **({"init": str(init)} if init else {})},
+                                  **({"init": str(init)} if init else {})},
                    where=row)
     res = train(cfg)
-    print(f"[{row} seed {seed}] {res.steps} steps in {budget:.0f} s; collapsed: {res.health['collapse'] is not None}", flush=True)
+    print(f"[{row} seed {seed}] {res.steps} steps; collapsed: {res.health['collapse'] is not None}", flush=True)
     return res.model_path
 
 
@@ -483,14 +514,15 @@ def run_row(row: str, seed: int, args, root: Path, names: list[str], sets: dict,
     t = time.perf_counter()
     init = init_weights(out, args.init_run)
     extra = [render_youtube(out / "data", 1)] if args.cameras == "mixed" else []
-    model_path = train_row(row, root, names, args.budget, run, args.workers, seed, init=init, extra=extra)
+    model_path = train_row(row, root, names, args.budget, run, args.workers, seed, init=init, extra=extra,
+                           steps=args.steps)
     summary = json.loads((run / "summary.json").read_text())
     model = XVO.from_pretrained(model_path).eval()
     ev = evaluate_model(model, sets, train_rel)
     ev_mirror = evaluate_model(model, sets, train_rel, mirror=True)
     rec = {"preset": ROWS[row][0], "settings": ROWS[row][1], "seed": seed, "steps": summary["steps"],
            "recipe": {"drives": args.drives, "busy_traffic": args.busy_traffic, "cameras": args.cameras,
-                      "even_crossings": args.even_crossings, "train_root": str(root)},
+                      "even_crossings": args.even_crossings, "texture": args.texture, "train_root": str(root)},
            "trained_s": summary["trained_s"], "threads": torch.get_num_threads(),
            "pairs_seen": summary["steps"] * ROWS[row][1].get("batch_size", 6),
            "collapsed": summary["collapsed"], "health": summary["health"]["last"],
@@ -571,6 +603,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=str(REPO / "out" / "bench-learning"))
     ap.add_argument("--workers", type=int, default=1, help="rendering / loading processes per row")
     ap.add_argument("--budget", type=float, default=600.0, help="training seconds per model (default 600)")
+    ap.add_argument("--steps", type=int, default=None,
+                    help="train every model for this many steps instead of --budget seconds (a fair comparison "
+                         "on a loaded machine; the shipped model is trained so, benchmarks/default_model.py)")
     ap.add_argument("--models", nargs="+", default=["xvo", "cnn"], choices=sorted(ROWS))
     ap.add_argument("--seeds", nargs="+", type=int, default=[0],
                     help="training seeds, one run each (default 0); the report gives their mean +- std")
@@ -590,6 +625,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--average", nargs="+", metavar=("NAME", "RUN"),
                     help="average the weights of trained runs RUN ... (rows/<RUN>.json; fine-tunes of one start) "
                          "into runs/NAME and evaluate the soup as a row")
+    ap.add_argument("--texture", action="store_true",
+                    help=f"training worlds with fine surface detail of contrast {TEXTURE[0]:g}-{TEXTURE[1]:g} "
+                         "(SceneSettings.texture), so that DIS reads their motion as it reads real frames (its own --tag)")
     ap.add_argument("--cameras", choices=("kitti", "mixed"), default="kitti",
                     help="mixed: train on the kitti-camera slices and the same slices through the youtube preset's "
                          "random dashcam cameras (train-youtube; give it its own --tag)")
@@ -617,7 +655,7 @@ def main(argv: list[str] | None = None) -> int:
     if not (args.report_only or args.add_missing):
         init_weights(out, args.init_run)  # a missing run fails here, before rendering or any row
     root, names, sets = render(out / "data", max(args.workers, 2), args.drives, args.busy_traffic,
-                               args.even_crossings)
+                               args.even_crossings, args.texture)
     if args.cameras == "mixed":
         render_youtube(out / "data", max(args.workers, 2))
     if args.render_only:
@@ -656,9 +694,11 @@ def main(argv: list[str] | None = None) -> int:
             # One process per run, one torch thread each, the runs side by side on the cores.
             env = {**os.environ, "OMP_NUM_THREADS": "1"}
             base = [sys.executable, __file__, "--out", args.out, "--budget", str(args.budget), f"--tag={args.tag}",
+                    *(["--steps", str(args.steps)] if args.steps else []),
                     "--workers", str(args.workers), "--jobs", "1", "--drives", str(args.drives),
                     *(["--busy-traffic"] if args.busy_traffic else []),
                     *(["--even-crossings"] if args.even_crossings else []), "--cameras", args.cameras,
+                    *(["--texture"] if args.texture else []),
                     *(["--init-run", args.init_run] if args.init_run else [])]
             pending = list(runs)
             running: list[subprocess.Popen] = []

@@ -224,3 +224,27 @@ def test_soup_row_counts_every_member_and_their_shared_start_once(tmp_path, monk
     assert learning.init_weights(tmp_path, "soup") == tmp_path / "runs" / "soup" / "model.safetensors"
     with pytest.raises(SystemExit, match=r"--average ft-c: .*not found"):
         learning.average_row("soup2", ["ft-a", "ft-c"], tmp_path, {}, np.zeros((0, 4, 4)))
+
+
+def test_texture_recipe_changes_only_the_training_surfaces():
+    learning = _learning()
+    if not (learning.SHARED / "trajectories").is_dir():
+        pytest.skip(f"{learning.SHARED} (the real trajectories) is absent")
+    plain, tex = learning.recipe(1), learning.recipe(1, texture=True)
+    for a, b in zip(plain[0], tex[0], strict=True):  # the same slices, worlds and traffic
+        assert (a.name, a.seed, a.traffic_scale, a.texture) == (b.name, b.seed, b.traffic_scale, 0.0)
+        assert (a.trajectory == b.trajectory).all()
+    values = np.array([j.texture for j in tex[0]])
+    lo, hi = learning.TEXTURE
+    assert lo <= values.min() and values.max() <= hi and values.std() > 0.3
+    for jobs in (tex[1], *tex[2].values()):  # every test drive in the plain world
+        assert all(j.texture == 0.0 for j in jobs)
+
+
+def test_rows_with_strides_train_on_every_gap(tmp_path):
+    learning = _learning()
+    cfg = learning.row_config("flow-cnn-exact50-speed3", tmp_path, ["a", "b"])
+    assert [(d["stride"], d["seqs"]) for d in cfg["data"]] == [(1, ["a", "b"]), (2, ["a", "b"]), (3, ["a", "b"])]
+    assert "strides" not in cfg and cfg["model"] == "flow-cnn"
+    plain = learning.row_config("flow-cnn", tmp_path, ["a"], extra=[(tmp_path / "y", ["c"])])
+    assert [(d["root"], d["stride"]) for d in plain["data"]] == [(str(tmp_path), 1), (str(tmp_path / "y"), 1)]

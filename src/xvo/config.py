@@ -12,6 +12,7 @@ Opt(lr=0.0005, tasks=['audio', 'seg'])
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 import types
 import typing
@@ -28,6 +29,34 @@ T = TypeVar("T")
 # exponent), so number fields also take strings written as decimal literals.
 _FLOAT = re.compile(r"[-+]?(?:\d[\d_]*\.?[\d_]*|\.\d[\d_]*)(?:[eE][-+]?\d+)?")
 _INT = re.compile(r"[-+]?\d[\d_]*")
+
+
+def check_range(name: str, value: float | int | None, low: float, high: float = math.inf, *,
+                low_open: bool = False, optional: bool = False) -> None:
+    """Raise :class:`InputError` naming ``name`` unless ``value`` is a finite number in [low, high]
+    (``(low, high]`` with ``low_open``; None allowed with ``optional``): NaN, infinities and absurd
+    magnitudes stop a config when it is built, not as a traceback or a silent no-op later."""
+    if value is None and optional:
+        return
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) \
+        and (value > low if low_open else value >= low) and value <= high
+    if not ok:
+        bound = f"({low:g}, {high:g}]" if low_open else f"[{low:g}, {high:g}]"
+        raise InputError(f"{name} must be a finite number in {bound}, got {value!r}")
+
+
+
+def check_int(name: str, value: int, low: int, high: int) -> None:
+    """``value`` an integer in [low, high] (a bool or a float is not one)."""
+    check_range(name, value, low, high)
+    if not isinstance(value, int):
+        raise InputError(f"{name} must be an integer, got {value!r}")
+
+
+def check_ints(name: str, values, low: int, high: int) -> None:
+    """Every entry of the sequence ``values`` an integer in [low, high], named ``name[k]``."""
+    for k, v in enumerate(values):
+        check_int(f"{name}[{k}]", v, low, high)
 
 
 def _coerce(value: Any, tp: Any, where: str) -> Any:

@@ -131,6 +131,8 @@ def read_json(path: str | Path, what: str = "JSON file", expect: type | None = N
         raise InputError(f"invalid JSON ({e.msg}, column {e.colno}): not a valid {what}", path, e.lineno) from None
     except RecursionError:
         raise InputError(f"JSON nested too deeply: not a valid {what}", path) from None
+    except ValueError as e:  # an integer of more digits than Python converts (4,300 by default)
+        raise InputError(f"a number with too many digits ({str(e).split(';')[0]}): not a valid {what}", path) from None
     if expect is not None and not isinstance(obj, expect):
         want = {dict: "a JSON object", list: "a JSON array"}.get(expect, expect.__name__)
         raise InputError(f"expected {want} at the top level, got {_json_type(obj)}: not a valid {what}", path)

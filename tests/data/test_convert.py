@@ -378,3 +378,95 @@ def test_argoverse2_other_camera_and_errors(tmp_path):
     (log / "sensors/cameras/ring_front_center/not-a-time.jpg").unlink()
     with pytest.raises(InputError, match=r"intrinsics\.feather: unreadable feather table"):
         convert_argoverse2(tmp_path / "av2", tmp_path / "o")
+
+
+def _spoil_av2(log: Path, table: str, column: str, value: float, row: int = 1) -> None:
+    """Set one cell of an AV2 table (``table`` relative to the log) to ``value``."""
+    import pyarrow.feather as feather
+
+    path = log / table
+    cols = {c: feather.read_table(str(path)).column(c).to_numpy(zero_copy_only=False).copy()
+            for c in feather.read_table(str(path)).column_names}
+    cols[column] = cols[column].astype(np.float64) if column != "sensor_name" else cols[column]
+    cols[column][row] = value
+    if column in ("qw", "qx", "qy", "qz") and value == 0.0:
+        for q in ("qw", "qx", "qy", "qz"):
+            cols[q] = cols[q].astype(np.float64)
+            cols[q][row] = 0.0
+    _write_feather(path, cols)
+
+
+# Poses and intrinsics that cannot be right: one line naming the table and the row, exit 2,
+# nothing written (they were written as they were, or crashed an SVD).
+AV2_IMPOSSIBLE = [
+    ("ego quaternion of norm 5", "city_SE3_egovehicle.feather", "qw", 5.0, 1, "row 1: quaternion (qw, qx, qy, qz) of norm 5"),
+    ("zero ego quaternion", "city_SE3_egovehicle.feather", "qw", 0.0, 2, "row 2: quaternion (qw, qx, qy, qz) of norm 0"),
+    ("zero extrinsic quaternion", "calibration/egovehicle_SE3_sensor.feather", "qw", 0.0, 0, "row 0: quaternion"),
+    ("1e300 m translation", "city_SE3_egovehicle.feather", "tx_m", 1e300, 3, "row 3: translation"),
+    ("zero focal length", "calibration/intrinsics.feather", "fx_px", 0.0, 0, "row 0: fx 0"),
+    ("negative focal length", "calibration/intrinsics.feather", "fy_px", -1773.5, 0, "all must be positive"),
+    ("principal point off the image", "calibration/intrinsics.feather", "cx_px", 5000.0, 0, "principal point (5000, 1020)"),
+]
+
+
+@pytest.mark.parametrize("table, column, value, row, fragment", [c[1:] for c in AV2_IMPOSSIBLE],
+                         ids=[c[0] for c in AV2_IMPOSSIBLE])
+def test_argoverse2_impossible_poses_and_intrinsics_are_refused(tmp_path, capsys, table, column, value, row, fragment):
+    pytest.importorskip("pyarrow")
+    log = write_av2_log(tmp_path / "av2")
+    _spoil_av2(log, table, column, value, row)
+    rc = main(["convert", "argoverse2", "--dataroot", str(tmp_path / "av2"), "--out", str(tmp_path / "o"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and fragment in err and table.split("/")[-1] in err and "Traceback" not in err, err
+    assert err.count("\n") == 1
+    assert not list((tmp_path / "o").glob("sequences/*/image_2/*"))
+
+
+def _ns_equal_times(vdir: Path, tables: dict) -> None:
+    for r in tables["sample_data"]:
+        r["timestamp"] = 1532402927612460
+    (vdir / "sample_data.json").write_text(json.dumps(tables["sample_data"]))
+
+
+def _ns_long_integer(vdir: Path, tables: dict) -> None:
+    text = (vdir / "ego_pose.json").read_text()
+    (vdir / "ego_pose.json").write_text(re.sub(r'"timestamp": \d+', '"timestamp": ' + "9" * 5000, text, count=1))
+
+
+def _ns_long_float(vdir: Path, tables: dict) -> None:
+    text = (vdir / "ego_pose.json").read_text()
+    (vdir / "ego_pose.json").write_text(re.sub(r'"translation": \[\s*[-\d.]+', '"translation": [' + "1" * 5000 + ".5",
+                                               text, count=1))
+
+
+# Tables that cannot be right: one line naming the file, exit 2 (they crashed a reduction or the JSON parser).
+NUSCENES_IMPOSSIBLE = [
+    ("every frame at one timestamp", _ns_equal_times, "sample_data.json: scene scene-0001: its 4 CAM_FRONT frames share 1 timestamp"),
+    ("a 5,000-digit integer", _ns_long_integer, "ego_pose.json: a number with too many digits"),
+    ("a 5,000-digit decimal", _ns_long_float, "ego_pose.json: record 0: field 'translation' must be a list of 3 finite numbers"),
+]
+
+
+@pytest.mark.parametrize("spoil, fragment", [c[1:] for c in NUSCENES_IMPOSSIBLE], ids=[c[0] for c in NUSCENES_IMPOSSIBLE])
+def test_nuscenes_impossible_tables_are_one_line(tmp_path, capsys, spoil, fragment):
+    tables = write_nuscenes(tmp_path / "ns")
+    spoil(tmp_path / "ns" / "v1.0-mini", tables)
+    rc = main(["convert", "nuscenes", "--dataroot", str(tmp_path / "ns"), "--version", "v1.0-mini",
+               "--out", str(tmp_path / "o"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and fragment in err and err.count("\n") == 1 and "Traceback" not in err, err
+
+
+def test_kitti_without_poses_is_written_with_a_warning(tmp_path, capsys):
+    """KITTI's test sequences have no poses: the view is usable (inference, pseudo-labels), and
+    the user is told that it carries no ground truth; a --poses folder that is not there is an error."""
+    write_kitti(tmp_path / "kitti")
+    (tmp_path / "kitti" / "poses" / "00.txt").unlink()
+    assert main(["convert", "kitti", "--dataroot", str(tmp_path / "kitti"), "--out", str(tmp_path / "view")]) == 0
+    err = capsys.readouterr().err
+    assert "warning: no pose file in" in err and "sequence(s) 00: written without ground truth" in err
+    assert layout.read_sequence(tmp_path / "view", "00").poses is None
+    rc = main(["convert", "kitti", "--dataroot", str(tmp_path / "kitti"), "--out", str(tmp_path / "v2"),
+               "--poses", str(tmp_path / "nowhere")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "nowhere: poses_dir: no such folder" in err and err.count("\n") == 1

@@ -136,3 +136,32 @@ def test_exact_flow_prob_is_a_probability_for_flow_networks_only(tmp_path):
     with pytest.raises(InputError, match="cnn_input: flow"):
         build_dataset([SplitConfig(root=str(tmp_path))], model_config("small"), TrainConfig(exact_flow_prob=0.5),
                       train=True)
+
+
+def test_texture_channel_marks_where_flow_can_be_read():
+    """flow_texture: a fifth channel, high on texture, zero on a flat patch and along a straight
+    edge (the aperture problem), before the coordinates; the body reads five channels."""
+    pair = _textured_pair(2)
+    flat = pair.clone()
+    flat[:, :, :, :80] = 0.5  # the left half flat in both frames
+    x = flow_input(flat, texture=True)
+    assert x.shape == (1, 5, 48, 160)
+    tex = x[0, 2]
+    assert float(tex[8:-8, 8:70].max()) == 0.0 and float(tex[8:-8, 90:-8].median()) > 0.3
+    edge = torch.zeros(1, 6, 48, 160)
+    edge[:, :, :, 80:] = 1.0  # one vertical edge: texture in one direction only
+    assert float(flow_input(edge, texture=True)[0, 2].max()) < 0.05
+    assert torch.equal(x[:, :2], flow_input(flat)[:, :2]) and torch.equal(x[:, 3:], flow_input(flat)[:, 2:])
+    net = XVO(model_config("flow-cnn", overrides=[*SMALL, "flow_texture=true"])).eval()
+    assert net.body[0].weight.shape[1] == 5 and net(pair).pose.shape == (1, 6)
+    with pytest.raises(InputError, match="flow_texture"):
+        model_config("plain-cnn", overrides=["flow_texture=true"])
+
+
+def test_texture_channel_model_saves_and_loads(tmp_path):
+    torch.manual_seed(0)
+    net = XVO(model_config("flow-cnn", overrides=[*SMALL, "flow_texture=true"])).eval()
+    net.save(tmp_path / "m.safetensors")
+    back = XVO.from_pretrained(tmp_path / "m.safetensors").eval()
+    pair = _textured_pair(1)
+    assert back.config.flow_texture and torch.equal(back(pair).pose, net(pair).pose)

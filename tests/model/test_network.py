@@ -95,11 +95,48 @@ def test_batch_independence(small_teacher):
         (["dense.out_size=[50,40]"], "integer multiple"),
         (["transformer.heads=3"], "multiple of heads"),
         (["pair_stem=[16,32,64]"], "two stage widths"),
+        # sizes that build no network, or one of terabytes, and weights that mean nothing
+        (["input_size=[0,160]"], r"model.input_size\[0\] must be a finite number in \[8, 8192\]"),
+        (["input_size=[-96,160]"], r"model.input_size\[0\]"),
+        (["input_size=[96,160,3]"], "input_size: expected 2 items, got 3"),
+        (["transformer.patch=[0,8]"], r"model.transformer.patch\[0\]"),
+        (["transformer.heads=0"], "model.transformer.heads"),
+        (["transformer.heads=-4"], "model.transformer.heads"),
+        (["transformer.width=1000000000"], r"model.transformer.width must be a finite number in \[1, 65536\]"),
+        (["transformer.depth=-1"], "model.transformer.depth"),
+        (["transformer.dropout=1.0"], "model.transformer.dropout must be below 1"),
+        (["transformer.dropout=-0.1"], "model.transformer.dropout"),
+        (["transformer.norm_eps=-1e-5"], "model.transformer.norm_eps"),
+        (["encoder.pyramid=[16,-32,64,96,128,196]"], r"model.encoder.pyramid\[1\]"),
+        (["cnn_channels=[8,0]"], r"model.cnn_channels\[1\]"),
+        (["head.hidden=0"], "model.head.hidden"),
+        (["loss.lambda_u=-1"], "model.loss.lambda_u"),
+        (["loss.step_eps=0"], "model.loss.step_eps"),
+        (["audio.length=0"], "model.audio.length"),
+        (["input_size=[96,a]"], "input_size: expected an integer"),
+        (["transformer.dropout=nan"], "transformer.dropout: expected a number"),
     ],
 )
 def test_config_errors(override, match):
     with pytest.raises(InputError, match=match):
         model_config("small", overrides=override)
+
+
+def test_checkpoint_sidecar_with_an_impossible_width_is_one_error_naming_the_field(tmp_path):
+    """A sidecar's configuration is validated before a single tensor is allocated (a width of 1e9
+    asked for terabytes)."""
+    import json
+
+    from xvo.model import XVO
+
+    net = XVO(model_config("plain-cnn", overrides=["cnn_channels=[4,4,4,4]"]))
+    path = net.save(tmp_path / "m.safetensors")
+    side = path.with_suffix(".json")
+    meta = json.loads(side.read_text())
+    meta["config"]["cnn_channels"] = [4, 1_000_000_000, 4, 4]
+    side.write_text(json.dumps(meta))
+    with pytest.raises(InputError, match=r"model.cnn_channels\[1\]"):
+        XVO.from_pretrained(path)
 
 
 @pytest.mark.parametrize("widths", [[16, 32, 64, 128], [8, 16]])

@@ -223,3 +223,60 @@ def test_sequences_rendered_before_the_crossing_rate_are_complete_for_the_origin
     generate_sequence("kitti", None, 0.03, 0, tmp_path, "00", trajectory=T, audio=False)  # skipped, no error
     with pytest.raises(InputError, match="crossings_per_km=None"):
         generate_sequence("kitti", None, 0.03, 0, tmp_path, "00", trajectory=T, audio=False, crossings_per_km=4.0)
+
+
+def _ground_frames(texture: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Frame 0 (linear radiance, grey), its depth and its flow of one straight kitti drive at ``texture``."""
+    from xvo.synth import build_scene
+
+    scene = build_scene("kitti", None, 0.26, seed=3, trajectory=_straight(3, 1.0), sensor=False,
+                        time_of_day="day", weather="clear", texture=texture)
+    fr = scene.renderer.render(0)
+    return fr.linear.mean(-1).numpy(), fr.depth.numpy(), fr.flow.numpy()
+
+
+def test_texture_adds_fine_detail_and_changes_no_geometry():
+    """Surface detail is albedo only: depth and flow stay bit for bit; 0 is the original world; the
+    road ahead (lower half) gains local contrast, more at a higher setting."""
+    import cv2
+
+    plain, depth0, flow0 = _ground_frames(0.0)
+    again, _, _ = _ground_frames(0.0)
+    assert np.array_equal(plain, again)
+    contrast = []
+    for tex in (1.0, 3.0):
+        img, depth, flow = _ground_frames(tex)
+        assert np.array_equal(depth, depth0) and np.array_equal(flow, flow0)
+        lower = img[img.shape[0] // 2 :]
+        high_pass = lower - cv2.GaussianBlur(lower, (0, 0), 2.0)
+        contrast.append(float(np.abs(high_pass).mean() / lower.mean()))
+    lower0 = plain[plain.shape[0] // 2 :]
+    base = float(np.abs(lower0 - cv2.GaussianBlur(lower0, (0, 0), 2.0)).mean() / lower0.mean())
+    assert base * 1.3 < contrast[0] < contrast[1]
+
+
+@pytest.mark.parametrize("texture", [-0.5, 5.0, float("nan")])
+def test_texture_out_of_range_is_refused(tmp_path, capsys, texture):
+    with pytest.raises(InputError, match=r"texture must be in \[0, 4\]"):
+        generate_sequence("kitti", 3, 0.05, 0, tmp_path, "00", texture=texture)
+    rc = main(["synth", "--preset", "kitti", "--frames", "3", "--texture", str(texture), "--out",
+               str(tmp_path / "o"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--texture must be in [0, 4]" in err and "Traceback" not in err
+
+
+def test_sequence_rendered_without_texture_is_not_reused_for_another(tmp_path):
+    """meta.json records the texture; a cached plain render is complete for 0 only (renders from
+    before the setting existed count as 0)."""
+    import json
+
+    T = _straight(3, 0.5)
+    generate_sequence("kitti", None, 0.03, 0, tmp_path, "00", trajectory=T, audio=False)
+    meta = tmp_path / "sequences" / "00" / "meta.json"
+    m = json.loads(meta.read_text())
+    assert m["generation"]["texture"] == 0.0
+    del m["generation"]["texture"]
+    meta.write_text(json.dumps(m))
+    generate_sequence("kitti", None, 0.03, 0, tmp_path, "00", trajectory=T, audio=False)  # skipped, no error
+    with pytest.raises(InputError, match="texture=0.0"):
+        generate_sequence("kitti", None, 0.03, 0, tmp_path, "00", trajectory=T, audio=False, texture=2.0)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -64,6 +66,7 @@ def _check_names(names: list[str] | None, what: str) -> None:
 
 def run_kitti(args: argparse.Namespace) -> int:
     from ..data.convert.kitti import check_kitti, convert_kitti
+    from ..layout import SequencePaths, read_meta
 
     _check_names(args.seqs, "--seqs: sequence name")
     if args.out:
@@ -71,6 +74,11 @@ def run_kitti(args: argparse.Namespace) -> int:
         written = convert_kitti(args.dataroot, args.out, args.seqs, camera=args.camera, poses_dir=args.poses,
                                 mode=args.link, overwrite=args.overwrite)
         print(f"wrote {len(written)} KITTI sequence(s) to {args.out}: {' '.join(written) or '(all complete already)'}")
+        unposed = [s for s in written if read_meta(SequencePaths(Path(args.out), s).meta).get("poses") is False]
+        if unposed:
+            where = args.poses or str(Path(args.dataroot) / "poses")
+            print(f"xvo convert: warning: no pose file in {where} for sequence(s) {' '.join(unposed)}: written without "
+                  "ground truth (fine for xvo run and xvo label, not for training a teacher)", file=sys.stderr)
         return 0
     for info in check_kitti(args.dataroot, args.seqs):
         print(f"{info.seq}: {info.num_frames} frames, {'poses' if info.poses is not None else 'no poses'}, "

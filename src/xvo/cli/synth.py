@@ -39,6 +39,9 @@ def register(subparsers) -> None:
                    help="with --trajectory: intersections per km of road, a Poisson draw for any path length "
                         "(default: the original rule, one per whole 250 m of the world, so a short or slow "
                         "path gets none)")
+    p.add_argument("--texture", type=float, default=0.0, metavar="CONTRAST",
+                   help="fine surface detail (asphalt grain, stains, wall detail) over every material: 0 the "
+                        "flat-coloured world (default), 1 about as contrasted as real frames")
     p.add_argument("--workers", type=int, default=1,
                    help="sequences rendered in parallel processes (default 1; up to the CPU cores)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -100,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
     from ..layout import check_name
     from ..synth import generate
     from ..synth.generate import SCALE_RANGE, load_trajectory, plan
-    from ..synth.presets import check_crossings_per_km
+    from ..synth.presets import check_crossings_per_km, check_texture
 
     if args.frames is None and args.trajectory is None:
         raise InputError("--frames is required without --trajectory")
@@ -113,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
     if not 0.0 <= args.traffic_scale <= 10.0:
         raise InputError(f"--traffic-scale must be in [0, 10], got {args.traffic_scale}")
     check_crossings_per_km(args.crossings_per_km, "--crossings-per-km")
+    check_texture(args.texture, "--texture")
     if args.workers < 1:
         raise InputError(f"--workers must be at least 1, got {args.workers}")
     device = check_device(args.device)
@@ -127,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
         args.preset, sequences, args.frames, args.scale, args.seed, out, args.trajectory,
         show_progress=not args.quiet, workers=args.workers, device=device, sensor=not args.no_sensor,
         exact=args.exact, audio=not args.no_audio, time_of_day=args.time_of_day, weather=args.weather,
-        traffic_scale=args.traffic_scale, crossings_per_km=args.crossings_per_km,
+        traffic_scale=args.traffic_scale, crossings_per_km=args.crossings_per_km, texture=args.texture,
     )
     print(f"{len(names)} sequence(s) in {args.out}: {', '.join(names)}")
     return 0

@@ -19,11 +19,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from ..config import apply_overrides, from_dict, load_config
+from ..config import apply_overrides, check_int, check_ints, check_range, from_dict, load_config
 from ..constants import AUDIO_RATE, RHO
 from ..errors import InputError
 
 AUX_TASKS = ("audio", "seg", "flow", "depth")
+MAX_SIDE = 8192  # pixels: an input, a patch or a decoder output side
+MAX_WIDTH = 65536  # channels of one layer
 
 
 @dataclass
@@ -159,6 +161,11 @@ class ModelConfig:
     OpenCV's DIS optical flow between the two grey frames at ``input_size`` plus two channels of
     pixel coordinates (4 channels; preset ``flow-cnn``): an input that looks alike in the synthetic
     world and on real video. Unused by ``xvo``."""
+    flow_texture: bool = False
+    """With ``cnn_input: flow``: a fifth channel, the local texture strength of frame 1 (the
+    smaller eigenvalue of its structure tensor, log-compressed): where a patch-matching flow can
+    be trusted. On smooth asphalt, blur or compression DIS reads little of the true motion; with
+    this channel the network can tell flow that is small from flow that is missing."""
     input_size: tuple[int, int] = (384, 640)
     """Network input (rows, cols); frames of any size are resized to it."""
     input_fit: Literal["stretch", "crop"] = "stretch"
@@ -205,6 +212,48 @@ class ModelConfig:
     def dense_out_size(self) -> tuple[int, int]:
         return tuple(self.dense.out_size) if self.dense.out_size is not None else self.encoder_size
 
+    def _check_sizes(self) -> None:
+        """Sizes, widths and weights a network can be built from: positive integers of sane
+        magnitude (a width of 1e9 would ask for terabytes), finite non-negative weights."""
+        if len(self.input_size) != 2:
+            raise InputError(f"model.input_size: [rows, cols], got {self.input_size}")
+        check_ints("model.input_size", self.input_size, 8, MAX_SIDE)
+        check_ints("model.cnn_channels", self.cnn_channels, 1, MAX_WIDTH)
+        check_ints("model.pair_stem", self.pair_stem, 1, MAX_WIDTH)
+        enc, tr, head, audio = self.encoder, self.transformer, self.head, self.audio
+        for name in ("pyramid", "dense", "context"):
+            check_ints(f"model.encoder.{name}", getattr(enc, name), 1, MAX_WIDTH)
+        for name in ("upfeat", "md1", "md2"):
+            check_int(f"model.encoder.{name}", getattr(enc, name), 1, MAX_WIDTH)
+        if len(tr.patch) != 2:
+            raise InputError(f"model.transformer.patch: [rows, cols], got {tr.patch}")
+        check_ints("model.transformer.patch", tr.patch, 1, MAX_SIDE)
+        for name in ("width", "heads", "mlp"):
+            check_int(f"model.transformer.{name}", getattr(tr, name), 1, MAX_WIDTH)
+        check_int("model.transformer.depth", tr.depth, 0, 256)
+        check_range("model.transformer.dropout", tr.dropout, 0.0, 1.0)
+        if tr.dropout >= 1.0:
+            raise InputError(f"model.transformer.dropout must be below 1 (1 drops everything), got {tr.dropout}")
+        check_range("model.transformer.norm_eps", tr.norm_eps, 0.0, 1.0, low_open=True)
+        check_int("model.head.hidden", head.hidden, 1, MAX_WIDTH)
+        check_range("model.head.fisher_init_std", head.fisher_init_std, 0.0, 10.0)
+        check_ints("model.dense.channels", self.dense.channels, 1, MAX_WIDTH)
+        if self.dense.out_size is not None:
+            check_ints("model.dense.out_size", self.dense.out_size, 1, MAX_SIDE)
+        check_int("model.audio.length", audio.length, 1, 10**7)
+        for name in ("adapter", "heads"):
+            check_int(f"model.audio.{name}", getattr(audio, name), 1, MAX_WIDTH)
+        check_ints("model.audio.unet", audio.unet, 1, MAX_WIDTH)
+        check_ints("model.audio.up", audio.up, 1, MAX_WIDTH)
+        loss = self.loss
+        for f in dataclasses.fields(loss):
+            v = getattr(loss, f.name)
+            if f.name.startswith("lambda_") or f.name in ("rho", "stft_weight", "dice_smooth"):
+                check_range(f"model.loss.{f.name}", v, 0.0, 1e6)
+        check_range("model.loss.step_eps", loss.step_eps, 0.0, 1e3, low_open=True)
+        for name in ("stft_n_fft", "stft_hop"):
+            check_int(f"model.loss.{name}", getattr(loss, name), 1, 1 << 16)
+
     def validate(self) -> None:
         bad = [t for t in self.aux if t not in AUX_TASKS]
         if bad:
@@ -212,6 +261,7 @@ class ModelConfig:
         if len(set(self.aux)) != len(self.aux):
             raise InputError(f"model.aux: repeated task in {self.aux}")
         self.aux = [t for t in AUX_TASKS if t in self.aux]  # canonical order
+        self._check_sizes()
         if self.encoder.stages not in (1, 2):
             raise InputError(f"model.encoder.stages: 1 or 2, got {self.encoder.stages}")
         if len(self.encoder.pyramid) != 6:
@@ -230,6 +280,8 @@ class ModelConfig:
             raise InputError(f"model.cnn_input: 'frames' or 'flow', got {self.cnn_input!r}")
         if self.cnn_input == "flow" and self.architecture != "plain-cnn":
             raise InputError("model.cnn_input: flow is an input of the plain-cnn architecture")
+        if self.flow_texture and self.cnn_input != "flow":
+            raise InputError("model.flow_texture: a channel of the flow input (cnn_input: flow)")
         if self.architecture == "plain-cnn":  # no encoder map, tokens or decoders to fit
             if not self.cnn_channels or min(self.cnn_channels) < 1:
                 raise InputError(f"model.cnn_channels: one positive width per stage, got {self.cnn_channels}")
@@ -251,8 +303,6 @@ class ModelConfig:
             raise InputError(
                 f"model.dense.out_size: {oh}x{ow} is not an integer multiple of the {gh}x{gw} token grid"
             )
-        if self.audio.length < 1:
-            raise InputError("model.audio.length must be positive")
 
     def with_aux(self, aux: list[str] | tuple[str, ...]) -> ModelConfig:
         return dataclasses.replace(self, aux=list(aux))

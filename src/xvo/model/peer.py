@@ -43,7 +43,7 @@ class PlainCNN(XVO):
         nn.Module.__init__(self)
         config.validate()
         self.config = config
-        layers, c = [], 6 if config.cnn_input == "frames" else 4
+        layers, c = [], 6 if config.cnn_input == "frames" else 4 + int(config.flow_texture)
         for ch in config.cnn_channels:
             layers += _block(c, ch, 2) + _block(ch, ch, 1)
             c = ch
@@ -61,12 +61,12 @@ class PlainCNN(XVO):
             return super().forward(pair, aux)
         if self.config.cnn_input != "flow":
             raise ValueError("PlainCNN: a flow input needs cnn_input: flow")
-        return self._outputs(self.body(flow_input(pair, flow)), aux)
+        return self._outputs(self.body(flow_input(pair, flow, self.config.flow_texture)), aux)
 
     def features(self, pair: torch.Tensor) -> torch.Tensor:
         """(B, 6, H, W) in [0, 1] -> (B, C * 15) pooled features (centred input, or its flow)."""
         if self.config.cnn_input == "flow":
-            return self.body(flow_input(pair))
+            return self.body(flow_input(pair, texture=self.config.flow_texture))
         return self.body(pair - 0.5)
 
     def parameter_counts(self) -> dict[str, int]:
@@ -87,10 +87,11 @@ def _pool(input_size: tuple[int, int], stages: int) -> nn.Module:
     return nn.AdaptiveAvgPool2d(POOL)
 
 
-def flow_input(pair: torch.Tensor, exact: torch.Tensor | None = None) -> torch.Tensor:
+def flow_input(pair: torch.Tensor, exact: torch.Tensor | None = None, texture: bool = False) -> torch.Tensor:
     """(B, 6, H, W) RGB pair in [0, 1] -> (B, 4, H, W): DIS flow (dx, dy) / FLOW_UNIT from frame 1
     to frame 2, then x and y in [-1, 1]. The flow is computed on the CPU without gradient.
-    ``exact`` (B, 2, H, W) pixels replaces DIS's flow wherever it is not NaN."""
+    ``exact`` (B, 2, H, W) pixels replaces DIS's flow wherever it is not NaN. ``texture``: a fifth
+    channel (B, 5, H, W), :func:`texture_strength` of frame 1, before the coordinates."""
     from .dis import dis_flow
 
     B, _, H, W = pair.shape
@@ -102,10 +103,36 @@ def flow_input(pair: torch.Tensor, exact: torch.Tensor | None = None) -> torch.T
     if exact is not None:
         exact = exact.detach().float().cpu()
         flow = torch.where(torch.isnan(exact), flow, exact)
-    flow = flow / FLOW_UNIT
+    channels = [flow / FLOW_UNIT]
+    if texture:
+        channels.append(torch.from_numpy(texture_strength(g[:, 0]))[:, None])
     ys = torch.linspace(-1.0, 1.0, H).view(1, 1, H, 1).expand(B, 1, H, W)
     xs = torch.linspace(-1.0, 1.0, W).view(1, 1, 1, W).expand(B, 1, H, W)
-    return torch.cat((flow, xs, ys), 1).to(device=pair.device, dtype=pair.dtype)
+    return torch.cat((*channels, xs, ys), 1).to(device=pair.device, dtype=pair.dtype)
 
 
-__all__ = ["FLOW_UNIT", "PlainCNN", "flow_input"]
+TEXTURE_BLOCK = 5
+"""Window (px) of the structure tensor: about DIS's patch at the input size."""
+
+
+def texture_strength(grey: np.ndarray) -> np.ndarray:
+    """(B, H, W) uint8 grey -> (B, H, W) float32 local texture: log(1 + lambda_min) / 10, with lambda_min the
+    smaller eigenvalue of the structure tensor over TEXTURE_BLOCK px (OpenCV's cornerMinEigenVal on
+    [0, 255] grey). 0 on a flat or one-directional patch (the aperture problem: no flow can be read
+    there), about 0.4-0.8 on a textured one.
+
+    >>> flat = np.full((1, 16, 16), 128, np.uint8)
+    >>> noisy = np.random.default_rng(0).integers(0, 255, (1, 16, 16), dtype=np.uint8)
+    >>> float(texture_strength(flat).max()), bool(texture_strength(noisy)[0, 4:-4, 4:-4].min() > 0.3)
+    (0.0, True)
+    """
+    import cv2
+
+    out = np.empty(grey.shape, np.float32)
+    for b in range(len(grey)):
+        lam = cv2.cornerMinEigenVal(np.ascontiguousarray(grey[b]).astype(np.float32), TEXTURE_BLOCK, 3)
+        out[b] = np.log1p(np.maximum(lam, 0.0)) / 10.0
+    return out
+
+
+__all__ = ["FLOW_UNIT", "PlainCNN", "flow_input", "texture_strength"]

@@ -107,6 +107,10 @@ class SceneSettings:
     crossings_per_km: float | None = None
     """Intersections along a given trajectory: a Poisson draw at this rate per km of the world's
     road (None: the original rule, one per whole 250 m, which gives a world under 250 m none)."""
+    texture: float = 0.0
+    """Contrast of the fine surface detail laid over every material (0: the original flat-coloured
+    world; 1: asphalt grain, stains and wall detail about as contrasted as on real frames, where a
+    patch-matching flow such as DIS reads nearly all of the motion)."""
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -123,7 +127,7 @@ def _choice(rng: np.random.Generator, table: dict[str, float]) -> str:
 def draw_settings(
     preset: Preset, scale: float, rng: np.random.Generator, *, time_of_day: str | None = None,
     weather: str | None = None, focal_scale: float = 1.0, traffic_scale: float = 1.0,
-    crossings_per_km: float | None = None,
+    crossings_per_km: float | None = None, texture: float = 0.0,
 ) -> SceneSettings:
     """Draw one sequence's settings; ``scale`` resizes the image and the intrinsics.
 
@@ -133,7 +137,7 @@ def draw_settings(
     (vehicles and pedestrians per 100 m): busier streets, whose moving objects a model must learn
     to tell apart from its own motion. ``crossings_per_km``: see
     :attr:`SceneSettings.crossings_per_km` (only with a rate do slow drives see intersections
-    as often per metre as fast ones)."""
+    as often per metre as fast ones). ``texture``: see :attr:`SceneSettings.texture`."""
     if not (0.01 <= scale <= 4.0):
         raise InputError(f"scale must be in [0.01, 4], got {scale}")
     if not (0.2 <= focal_scale <= 5.0):
@@ -141,6 +145,7 @@ def draw_settings(
     if not (0.0 <= traffic_scale <= 10.0):
         raise InputError(f"traffic_scale must be in [0, 10], got {traffic_scale}")
     check_crossings_per_km(crossings_per_km)
+    check_texture(texture)
     w = max(8, int(round(preset.width * scale)))
     h = max(8, int(round(preset.height * scale)))
     sx, sy = w / preset.width, h / preset.height
@@ -169,14 +174,21 @@ def draw_settings(
         roll_deg=u(preset.roll_deg), yaw_deg=u(preset.yaw_deg), speed_range=preset.speed_range,
         vehicles_per_100m=preset.vehicles_per_100m * traffic_scale, parked_per_100m=preset.parked_per_100m,
         pedestrians_per_100m=preset.pedestrians_per_100m * traffic_scale, building_height=preset.building_height,
-        time_of_day=tod, weather=wea, crossings_per_km=crossings_per_km,
+        time_of_day=tod, weather=wea, crossings_per_km=crossings_per_km, texture=float(texture),
     )
 
 
 MAX_CROSSINGS_PER_KM = 50.0
+MAX_TEXTURE = 4.0
 
 
 def check_crossings_per_km(rate: float | None, name: str = "crossings_per_km") -> None:
     """Refuse a rate outside [0, MAX_CROSSINGS_PER_KM]; ``name`` is what the message calls it."""
     if rate is not None and not (0.0 <= rate <= MAX_CROSSINGS_PER_KM):
         raise InputError(f"{name} must be in [0, {MAX_CROSSINGS_PER_KM:g}], got {rate}")
+
+
+def check_texture(texture: float, name: str = "texture") -> None:
+    """Refuse a surface-detail contrast outside [0, MAX_TEXTURE] (NaN included)."""
+    if not (isinstance(texture, (int, float)) and 0.0 <= texture <= MAX_TEXTURE):
+        raise InputError(f"{name} must be in [0, {MAX_TEXTURE:g}], got {texture}")

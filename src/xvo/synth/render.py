@@ -113,6 +113,11 @@ class Frame:
     moving: torch.Tensor  # (H, W) bool, the pixel shows a moving object
 
 
+# The surface detail of SceneSettings.texture: wavelengths (m) and contrast at texture 1.
+DETAIL_SCALES = (1.1, 0.4, 0.15, 0.06)
+DETAIL_CONTRAST = 1.2
+
+
 def _noise_texture(seed: int = 12345, n: int = 256) -> torch.Tensor:
     """A periodic random texture (1, 1, n + 1, n + 1): the last row and column repeat the first,
     so bilinear sampling with align_corners wraps seamlessly."""
@@ -257,6 +262,17 @@ class Renderer(Caster):
         n = self._tex((x[None] * inv + off).reshape(-1), (y[None] * inv + 1.618 * off).reshape(-1)).view(n_oct, -1)
         fade = (1.0 / (3.0 * inv * fp[None]) - 1.0).clamp(0, 1)
         return (amp * fade * (2 * n - 1)).sum(0)
+
+    def _detail(self, u: torch.Tensor, v: torch.Tensor, fp: torch.Tensor, seed: float | torch.Tensor = 0.0
+                ) -> torch.Tensor | None:
+        """The albedo factor (n,) of the fine surface detail at surface coordinates (u, v) (metres),
+        or None when the sequence has none (``SceneSettings.texture`` 0). Grain, stains and wear at
+        6 cm to 1.1 m, faded out below ~3 pixel footprints ``fp`` like every other pattern, so
+        that a patch-matching flow finds on the synthetic surfaces about what it finds on real ones."""
+        if self.st.texture <= 0:
+            return None
+        n = self._fbm(u, v, fp, DETAIL_SCALES, seed + 71.3)
+        return (1.0 + DETAIL_CONTRAST * self.st.texture * n).clamp_(min=0.2)
 
     def _shade(self, i: int, c: CastResult, is_prim: torch.Tensor, is_ground: torch.Tensor) -> torch.Tensor:
         """Linear RGB radiance (P, 3) of the cast ``c`` of frame ``i``; ``is_prim`` and ``is_ground``
@@ -431,7 +447,8 @@ class Renderer(Caster):
             w_verge = (alo > SIDEWALK).float()[:, None] * (1 - w_kerb)
             mixed = col.index_select(0, off) * w_road + kerb * w_kerb + paving * w_side + verge * w_verge
             col.index_copy_(0, off, mixed)
-        return col
+        detail = self._detail(x, z, fp)
+        return col if detail is None else col * detail[:, None]
 
     def _prim_albedo(self, c: CastResult, pi: torch.Tensor, t: torch.Tensor, dn: torch.Tensor,
                      fx: float) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
@@ -502,6 +519,14 @@ class Renderer(Caster):
         surf = Surface(q, half, color, seed, mat, axis, box, cap, fp, a, h, top)
         cx = Context(self.look.night, self.look.lights, f32, self._tex, self._fbm)
         shade_materials(cx, surf, seg, alb, emit)
+        # Detail in face coordinates (boxes), across the top (axis 1), or wrapped round a cylinder
+        # or sphere: object-local, so it moves with a moving object.
+        flat = box & (axis == 1)
+        u = torch.where(flat, q0, torch.where(box, a, q0 + q2))
+        v = torch.where(flat, q2, torch.where(box, h, q1))
+        detail = self._detail(u, v, fp, seed)
+        if detail is not None:
+            alb = alb * detail[:, None]
         return alb.clamp(min=0), emit, nrm
 
 

@@ -7,27 +7,13 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from ..config import check_range
 from ..data.augment import AugmentConfig
 from ..errors import InputError
-
-
-def check_range(name: str, value: float | int | None, low: float, high: float = math.inf, *,
-                low_open: bool = False, optional: bool = False) -> None:
-    """Raise :class:`InputError` naming ``name`` unless ``value`` is a finite number in [low, high]
-    (``(low, high]`` with ``low_open``; None allowed with ``optional``): NaN, infinities and absurd
-    magnitudes stop a config when it is built, not as a traceback or a silent no-op later."""
-    if value is None and optional:
-        return
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) \
-        and (value > low if low_open else value >= low) and value <= high
-    if not ok:
-        bound = f"({low:g}, {high:g}]" if low_open else f"[{low:g}, {high:g}]"
-        raise InputError(f"{name} must be a finite number in {bound}, got {value!r}")
 
 
 @dataclass

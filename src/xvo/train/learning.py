@@ -49,6 +49,8 @@ class SequenceJob:
     """Moving traffic (vehicles, pedestrians) relative to the preset's."""
     crossings_per_km: float | None = None
     """Intersections along the trajectory per km (None: the generator's original rule)."""
+    texture: float = 0.0
+    """Contrast of the fine surface detail (``xvo.synth.presets.SceneSettings.texture``)."""
 
 
 def procedural_jobs(prefix: str, count: int, frames: int, seed: int, preset: str = "kitti",
@@ -76,7 +78,7 @@ def render_jobs(jobs: Sequence[SequenceJob], root: str | Path, scale: float, wor
         for j in jobs:
             generate_sequence(j.preset, j.frames, scale, j.seed, root, j.name, j.trajectory,
                               focal_scale=j.focal_scale, traffic_scale=j.traffic_scale,
-                              crossings_per_km=j.crossings_per_km, **kwargs)
+                              crossings_per_km=j.crossings_per_km, texture=j.texture, **kwargs)
             bar.update(1)
     else:
         import multiprocessing as mp
@@ -84,7 +86,7 @@ def render_jobs(jobs: Sequence[SequenceJob], root: str | Path, scale: float, wor
         with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
             futures = [ex.submit(generate_sequence, j.preset, j.frames, scale, j.seed, root, j.name,
                                  j.trajectory, focal_scale=j.focal_scale, traffic_scale=j.traffic_scale,
-                                 crossings_per_km=j.crossings_per_km,
+                                 crossings_per_km=j.crossings_per_km, texture=j.texture,
                                  **kwargs) for j in jobs]
             for f in futures:
                 f.result()

@@ -76,10 +76,38 @@ def read_feather(path: Path, columns: Sequence[str]) -> dict[str, np.ndarray]:
     return out
 
 
-def _poses_from(cols: dict[str, np.ndarray], rows: np.ndarray | slice = slice(None)) -> np.ndarray:
+MAX_TRANSLATION_M = 1e7  # a city frame spans kilometres; beyond this a pose is corrupt
+QUATERNION_NORM_TOLERANCE = 1e-3  # the tables store unit quaternions in float64
+
+
+def _poses_from(cols: dict[str, np.ndarray], path: Path, rows: np.ndarray | slice = slice(None)) -> np.ndarray:
+    """(N, 4, 4) poses of the table rows ``rows``; a quaternion that is not a unit one or a
+    translation beyond MAX_TRANSLATION_M is an :class:`InputError` naming the table and row."""
     q = np.stack([cols["qx"][rows], cols["qy"][rows], cols["qz"][rows], cols["qw"][rows]], -1).astype(np.float64)
     t = np.stack([cols["tx_m"][rows], cols["ty_m"][rows], cols["tz_m"][rows]], -1).astype(np.float64)
+    index = np.arange(len(cols["qw"]))[rows]
+    norm = np.linalg.norm(q, axis=-1)
+    bad = np.flatnonzero(np.abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE)
+    if len(bad):
+        raise InputError(f"row {int(index[bad[0]])}: quaternion (qw, qx, qy, qz) of norm {norm[bad[0]]:.6g}, expected "
+                         f"a unit quaternion ({len(bad)} such row(s))", path)
+    far = np.flatnonzero(np.abs(t).max(-1) > MAX_TRANSLATION_M)
+    if len(far):
+        raise InputError(f"row {int(index[far[0]])}: translation {t[far[0]].tolist()} m is beyond "
+                         f"{MAX_TRANSLATION_M:g} m ({len(far)} such row(s))", path)
     return make_pose(quaternion_to_rotation(q), t)
+
+
+def _intrinsics(intr: dict[str, np.ndarray], row: int, path: Path) -> np.ndarray:
+    """K (3, 3) of the intrinsics row; focal lengths and image size must be positive, the
+    principal point inside the image."""
+    fx, fy, cx, cy = (float(intr[k][row]) for k in ("fx_px", "fy_px", "cx_px", "cy_px"))
+    w, h = float(intr["width_px"][row]), float(intr["height_px"][row])
+    if fx <= 0 or fy <= 0 or w <= 0 or h <= 0:
+        raise InputError(f"row {row}: fx {fx:g}, fy {fy:g}, width {w:g}, height {h:g} px: all must be positive", path)
+    if not (0 <= cx <= w and 0 <= cy <= h):
+        raise InputError(f"row {row}: principal point ({cx:g}, {cy:g}) px lies outside the {w:g} x {h:g} image", path)
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
 def interpolate_poses(times_ns: np.ndarray, poses: np.ndarray, query_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -148,11 +176,11 @@ def camera_track(log_dir: Path, camera: str = "ring_front_center", fps: float = 
     ext = read_feather(ext_path, EXTRINSIC_COLUMNS)
     intr_path = log_dir / "calibration" / "intrinsics.feather"
     intr = read_feather(intr_path, INTRINSIC_COLUMNS)
-    T_ego_cam = _poses_from(ext, np.array([_sensor_row(ext, camera, ext_path)]))[0]
+    T_ego_cam = _poses_from(ext, ext_path, np.array([_sensor_row(ext, camera, ext_path)]))[0]
     r = _sensor_row(intr, camera, intr_path)
-    K = np.array([[intr["fx_px"][r], 0.0, intr["cx_px"][r]], [0.0, intr["fy_px"][r], intr["cy_px"][r]], [0.0, 0.0, 1.0]])
+    K = _intrinsics(intr, r, intr_path)
     ego_ts = ego["timestamp_ns"].astype(np.int64)
-    T_city_ego, inside = interpolate_poses(ego_ts, _poses_from(ego), ts)
+    T_city_ego, inside = interpolate_poses(ego_ts, _poses_from(ego, pose_path), ts)
     if not inside.any():
         raise InputError(f"log {log_dir.name}: no {camera} image lies within the pose table's time span", pose_path)
     ts, files, T_city_ego = ts[inside], [f for f, ok in zip(files, inside, strict=True) if ok], T_city_ego[inside]

@@ -49,12 +49,16 @@ def convert_kitti(dataroot: str | Path, out: str | Path, seqs: Sequence[str] | N
                   poses_dir: str | Path | None = None, mode: str = "symlink", overwrite: bool = False) -> list[str]:
     """Write a view of KITTI odometry at ``out``: ``image_2`` taken from ``camera`` (image_0 ...
     image_3), times, calib and poses (from ``poses_dir``, default ``dataroot/poses``) placed by
-    ``mode`` (symlink, hardlink or copy), plus meta.json. Returns the sequences written."""
+    ``mode`` (symlink, hardlink or copy), plus meta.json. Returns the sequences written. A
+    sequence without a pose file (KITTI's test sequences 11-21) is written without ground truth:
+    usable for inference and pseudo-labels, not as a teacher's training data."""
     root, out = Path(dataroot), check_out_dir(out)
     if root.resolve() == out.resolve():
         raise InputError("out must differ from dataroot (KITTI is read in place; no conversion needed)", out)
     check_name(camera, "camera: camera folder")
     pdir = Path(poses_dir) if poses_dir else root / "poses"
+    if poses_dir and not pdir.is_dir():
+        raise InputError("poses_dir: no such folder (expected <seq>.txt files in the KITTI pose format)", pdir)
     names = _names(root, seqs)
     written = []
     for seq in names:

@@ -204,6 +204,9 @@ class NuScenesTables:
                              self.version_dir / "sample_data.json")
         ts = np.array([r["timestamp"] for r in recs], dtype=np.int64)
         keep = drop_repeated_times(ts)
+        if len(keep) < 2:
+            raise InputError(f"scene {scene['name']}: its {len(recs)} {CHANNEL} frames share {len(keep)} timestamp "
+                             "(need at least 2 distinct ones: no motion can be timed)", self.version_dir / "sample_data.json")
         recs = [recs[k] for k in keep]
         poses, paths = [], []
         for r in recs:
