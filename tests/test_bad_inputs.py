@@ -967,6 +967,24 @@ def test_run_bad_input(case, tmp_path, capsys, checkpoint):
 # --------------------------------------------------------------------------- unreadable files
 
 
+def test_broken_png_header_is_one_line_without_opencvs_own_log(tmp_path, capfd, monkeypatch):
+    """The bug: OpenCV wrote "[ WARN:0@0.3] ... PNG input buffer is incomplete" and "[ERROR:0@0.3]
+    ... readHeader" to the terminal (fd 2, past Python's sys.stderr) before the project's line."""
+    from cv2.utils import logging as cv_logging
+
+    monkeypatch.delenv("OPENCV_LOG_LEVEL", raising=False)
+    cv_logging.setLogLevel(cv_logging.LOG_LEVEL_WARNING)  # OpenCV's default, as a fresh process has it
+    seq = tmp_path / "ds" / "sequences" / "00"
+    for i in range(3):
+        layout.write_image(seq / "image_2" / layout.frame_name(i), np.full((16, 24, 3), 40 * i, np.uint8))
+    (seq / "times.txt").write_text("0\n0.1\n0.2\n")
+    (seq / "image_2" / "000001.png").write_bytes(b"\x89PNG\r\n\x1a\n\0\0\0\rIHDR")
+    capfd.readouterr()
+    assert main(["label", "--data", str(tmp_path / "ds"), "--aux", "flow", "--quiet"]) == 2
+    err = capfd.readouterr().err
+    assert err.count("\n") == 1 and "000001.png: unreadable or corrupt image" in err and "WARN" not in err, err
+
+
 @pytest.mark.skipif(ROOT, reason="file permissions do not stop root")
 def test_unreadable_input_file_is_one_line(tmp_path, capsys):
     ws = Workspace(tmp_path)

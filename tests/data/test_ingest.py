@@ -127,6 +127,23 @@ def test_truncated_video_clear_error_nothing_left(tmp_path, make_video):
     assert not (tmp_path / "out/.ingest-tmp").exists()
 
 
+def test_video_cut_short_is_kept_with_a_warning(tmp_path, make_video, capsys):
+    """The bug: a video cut to 95 % of its bytes ingested "successfully" with no word that its
+    last frames were missing (within the truncation tolerance, so usable)."""
+    src = make_video(tmp_path / "full.mkv", n=100, fps=25, size=(64, 48))
+    data = src.read_bytes()
+    cut = tmp_path / "cut.mkv"
+    cut.write_bytes(data[: int(len(data) * 0.95)])
+    assert main(["ingest", str(cut), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: " in err and "cut.mkv: the video ends" in err and "before its declared duration" in err, err
+    meta = json.loads((tmp_path / "out/sequences/cut/meta.json").read_text())
+    assert 0.08 < meta["ended_early_s"] < 1.0 and meta["frames"] < 40
+    assert main(["ingest", str(src), "--out", str(tmp_path / "out2"), "--quiet"]) == 0
+    assert "warning" not in capsys.readouterr().err  # a whole file: no warning
+    assert json.loads((tmp_path / "out2/sequences/full/meta.json").read_text())["ended_early_s"] == 0.0
+
+
 def test_truncated_real_clip(tmp_path, dashcam):
     src = dashcam
     cut = tmp_path / "cut.mp4"

@@ -183,6 +183,18 @@ def test_a_zip_with_foreign_members_or_a_damaged_zip_is_one_line(tmp_path):
         load_checkpoint(damaged)
 
 
+@pytest.mark.parametrize("command", ["xvo-official", "maskflownet"])
+def test_truncated_zip_checkpoint_names_the_file(tmp_path, command, capsys):
+    """The bug: a checkpoint cut in half said only "Invalid argument" (the zip reader's errno)."""
+    plain = tmp_path / "plain.pt"
+    torch.save({"w": torch.zeros(10_000)}, plain)
+    half = tmp_path / "half.pt"
+    half.write_bytes(plain.read_bytes()[: plain.stat().st_size // 2])
+    assert main(["import", command, str(half), "--out", str(tmp_path / "m.safetensors")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "half.pt: not a readable PyTorch checkpoint: a truncated zip" in err, err
+
+
 def test_maskflownet_weights_start_a_released_teacher(tmp_path, teacher_state):
     from xvo.train.pretrain import load_encoder
 

@@ -161,3 +161,27 @@ def test_issue10_toy_recipe_runs_end_to_end_and_resumes(toy_run):
     # other settings in the same folder are refused
     with pytest.raises(InputError, match="other settings"):
         run_recipe(load_recipe_config("toy", ["source.sequences=3"]), out, progress=False, say=lambda *_: None)
+
+
+# A plan that could never run is refused before it is printed (it printed and exited 0).
+RECIPE_NEVER_RUNS = [
+    ("--out is a file", lambda tmp: ["--out", str(tmp / "afile")], "--out must be a folder, but a file is there"),
+    ("a train override that is no key=value", lambda tmp: ["--out", str(tmp / "e"), "train=[garbage]"],
+     "rows.teacher (config teacher_nuscenes, the grid's train overrides): override 'garbage': expected key=value"),
+    ("an unknown training key", lambda tmp: ["--out", str(tmp / "e"), "train=[max_stepz=3]"], "max_stepz"),
+    ("an impossible step count", lambda tmp: ["--out", str(tmp / "e"), "train=[max_steps=-3]"],
+     "max_steps must be a finite number"),
+    ("a student override that is wrong", lambda tmp: ["--out", str(tmp / "e"), "student_train=[optim.lr=nan]"],
+     "rows.student"),
+]
+
+
+@pytest.mark.parametrize("args, fragment", [c[1:] for c in RECIPE_NEVER_RUNS], ids=[c[0] for c in RECIPE_NEVER_RUNS])
+def test_a_recipe_that_could_never_run_is_one_line_before_its_plan(tmp_path, capsys, args, fragment):
+    from xvo.cli import main
+
+    (tmp_path / "afile").write_text("mine\n")
+    assert main(["experiment", "recipe", "--grid", "toy", "--plan", *args(tmp_path)]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err.count("\n") == 1 and fragment in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]

@@ -92,7 +92,20 @@ def parse_args(parser: argparse.ArgumentParser, argv: list[str] | None = None) -
     return args
 
 
+def _quiet_opencv() -> None:
+    """OpenCV's own log lines ("[ WARN:0@0.04] ... PNG input buffer is incomplete") would come
+    before the one-line error the CLI prints for the same file; a user's OPENCV_LOG_LEVEL wins."""
+    if "OPENCV_LOG_LEVEL" in os.environ:
+        return
+    os.environ["OPENCV_LOG_LEVEL"] = "OFF"  # read when cv2 is first imported
+    if "cv2" in sys.modules:  # imported already (xvo.cli.main called from Python)
+        from cv2.utils import logging as cv_logging
+
+        cv_logging.setLogLevel(cv_logging.LOG_LEVEL_SILENT)
+
+
 def main(argv: list[str] | None = None) -> int:
+    _quiet_opencv()
     parser = build_parser()
     args = parse_args(parser, argv)
     if getattr(args, "func", None) is None:

@@ -37,6 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run_recipe(args: argparse.Namespace) -> int:
     from ..errors import InputError
+    from ..fileio import check_out_dir
     from ..train.recipe import Paths, plan, run_recipe
     from ..train.recipe_config import load_recipe_config
 
@@ -46,6 +47,7 @@ def run_recipe(args: argparse.Namespace) -> int:
     if args.seeds is not None:
         overrides.append(f"seeds={args.seeds}")
     cfg = load_recipe_config(args.grid, overrides)
+    check_out_dir(args.out, "--out")
     if args.plan:
         paths = Paths(args.out)
         for s in plan(cfg, args.rows):

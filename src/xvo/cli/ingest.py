@@ -48,6 +48,11 @@ def run(args: argparse.Namespace) -> int:
     skipped = sum(r.status == "skipped" for r in results)
     for r in failed:
         print(f"xvo ingest: error: {r.error}", file=sys.stderr)
+    for r in results:
+        early = (r.meta or {}).get("ended_early_s", 0.0) if r.status == "done" else 0.0
+        if early:
+            print(f"xvo ingest: warning: {r.source}: the video ends {early:g} s before its declared duration "
+                  f"(kept {r.frames} frames; the file may have been cut short)", file=sys.stderr)
     print(f"ingested {done}, skipped {skipped} (already complete), failed {len(failed)}; "
           f"{sum(r.frames for r in results if r.status != 'failed')} frames in {args.out}")
     return 2 if failed else 0

@@ -59,6 +59,9 @@ PRODUCER = "xvo ingest"
 # A stream that ends this much before its declared duration is treated as truncated.
 TRUNCATION_TOLERANCE_S = 1.0
 TRUNCATION_TOLERANCE_FRAC = 0.05
+# A shorter shortfall than that, but more than this many frames, is kept with a warning (meta
+# ``ended_early_s``): the tail of a file cut while it was copied.
+EARLY_END_FRAMES = 2
 
 
 @dataclass
@@ -380,11 +383,14 @@ def _decode_into(source: Path, paths: SequencePaths, options: IngestOptions) -> 
             frame_dt = 1 / Fraction(rate) if rate else Fraction(0)
         duration = last_t - origin + frame_dt
         declared = _stream_duration(vstream, container)
+        ended_early = 0.0
         if declared is not None and declared > 0:
             missing = declared - duration
             if missing > max(TRUNCATION_TOLERANCE_S, TRUNCATION_TOLERANCE_FRAC * float(declared)):
                 raise InputError(f"truncated video: decoded {float(duration):.2f} s of the declared "
                                  f"{float(declared):.2f} s", source)
+            if missing > EARLY_END_FRAMES * frame_dt:  # usable, but the user should know
+                ended_early = round(float(missing), 3)
         write_times(paths.times, np.array([float(t) for t in times]))
         has_audio = audio is not None and audio.start is not None
         if has_audio:
@@ -396,6 +402,7 @@ def _decode_into(source: Path, paths: SequencePaths, options: IngestOptions) -> 
             "producer": PRODUCER,
             "version": __version__,
             "duration": round(float(duration), 6),
+            "ended_early_s": ended_early,
             "frames": len(times),
             "fps": float(fps),
             "frame_selection": "nearest frame to each tick k/fps; true timestamps kept",

@@ -136,11 +136,19 @@ def check_torch_archive(path: str | Path) -> None:
     path = Path(path)
     try:
         if not zipfile.is_zipfile(path):
-            return
-        with zipfile.ZipFile(path) as archive:
-            names = archive.namelist()
+            with path.open("rb") as f:
+                truncated = f.read(4) == b"PK\x03\x04"  # a zip's first member, but no directory at its end
+            names = None
+        else:
+            with zipfile.ZipFile(path) as archive:
+                names = archive.namelist()
     except (OSError, zipfile.BadZipFile, ValueError) as e:
         raise InputError(f"not a readable PyTorch checkpoint (a damaged zip: {e})", path) from None
+    if names is None:
+        if truncated:
+            raise InputError("not a readable PyTorch checkpoint: a truncated zip (its directory at the end is "
+                             "missing; download or copy it again)", path)
+        return
     tops = {n.split("/", 1)[0] for n in names}
     pickles = [n for n in names if n.count("/") == 1 and n.endswith("/data.pkl")]
     if len(tops) != 1 or len(pickles) != 1:
@@ -173,7 +181,7 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> Any:
         return torch.load(str(path), map_location=map_location, pickle_module=restricted_pickle, weights_only=False)
     except UnsafeCheckpointError as e:
         raise UnsafeCheckpointError(str(e), path) from None
-    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, AttributeError, TypeError) as e:
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, AttributeError, TypeError, OSError) as e:
         raise InputError(f"not a readable PyTorch checkpoint ({type(e).__name__}: {e})", path) from None
 
 

@@ -204,8 +204,7 @@ def train_config(cfg: RecipeConfig, paths: Paths, row: str, seed: int, rnd: int)
     from .config import SplitConfig, TrainConfig, experiment_path
 
     spec = cfg.rows[row]
-    overrides = [*cfg.train, *(cfg.student_train if row != "teacher" else []), *spec.overrides]
-    tcfg = load_config(TrainConfig, experiment_path(spec.config), overrides)
+    tcfg = load_config(TrainConfig, experiment_path(spec.config), cfg.row_overrides(row))
     sources = [SplitConfig(root=str(paths.domain("source")))]
     if row == "teacher":
         tcfg.data, tcfg.init = sources, None

@@ -134,6 +134,10 @@ class RecipeConfig:
         if self.rounds < 1:
             raise InputError(f"rounds must be >= 1, got {self.rounds}")
 
+    def row_overrides(self, row: str) -> list[str]:
+        """The training-config overrides of ``row``: the grid's, the students' and its own."""
+        return [*self.train, *(self.student_train if row != "teacher" else []), *self.rows[row].overrides]
+
     def validate(self, where: str = "recipe") -> None:
         """Cross-field checks (after every override)."""
         from ..synth.presets import check_crossings_per_km
@@ -146,11 +150,18 @@ class RecipeConfig:
 
         for name in [*self.rows, *self.targets, *self.real, self.name]:  # each becomes a folder below --out
             check_name(name, f"{where}: name", None)
+        from ..config import load_config
+        from .config import TrainConfig, experiment_path
+
         for name, row in self.rows.items():
             if not row.config:
                 raise InputError(f"{where}: rows.{name}.config: a training config is needed")
             if name != "teacher" and row.labels == "none":
                 raise InputError(f"{where}: rows.{name}: only the teacher trains without pseudo-labels")
+            try:  # every row's training config builds, with every override: before any step runs
+                load_config(TrainConfig, experiment_path(row.config), self.row_overrides(name))
+            except InputError as e:
+                raise InputError(f"{where}: rows.{name} (config {row.config}, the grid's train overrides): {e}") from None
         if not self.targets:
             raise InputError(f"{where}: targets: at least one target domain is needed")
         if self.home and self.home not in self.targets:
