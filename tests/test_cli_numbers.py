@@ -34,3 +34,9 @@ def test_an_impossible_number_is_one_line_and_exit_2(tmp_path, capsys, args, fra
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and fragment in err and "Traceback" not in err, err
     assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing was written
+
+
+def test_an_unknown_label_preset_names_the_flag(tmp_path, capsys):
+    assert main(["label", "--data", str(tmp_path), "--aux", "flow", "--preset", "nope"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "error: --preset: unknown model config 'nope'" in err, err

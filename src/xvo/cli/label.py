@@ -89,13 +89,17 @@ def _aux_labellers(args: argparse.Namespace, tasks: list[str], device) -> dict:
 
 
 def _aux(args: argparse.Namespace, labellers: dict) -> None:
+    from ..errors import InputError
     from ..model import model_config
     from ..train.label.aux import label_aux, parse_size
 
     if args.label_size is not None:
         size = parse_size(args.label_size)
     else:
-        size = tuple(model_config(args.preset).dense_out_size)
+        try:
+            size = tuple(model_config(args.preset).dense_out_size)
+        except InputError as e:
+            raise InputError(f"--preset: {e}") from None
     tasks = list(labellers)
     s = label_aux(args.data, labellers, seqs=args.seqs, label_size=size, batch_size=args.batch,
                   progress=not args.quiet)
