@@ -97,10 +97,7 @@ def run_nuscenes(args: argparse.Namespace) -> int:
 
 def run_argoverse2(args: argparse.Namespace) -> int:
     from ..data.convert.argoverse2 import convert_argoverse2
-    from ..errors import InputError
 
-    if args.fps <= 0:
-        raise InputError(f"--fps must be positive, got {args.fps}")
     _check_names(args.logs, "--logs: log id")
     written = convert_argoverse2(args.dataroot, args.out, args.split, args.logs, camera=args.camera, fps=args.fps,
                                  mode=args.link, overwrite=args.overwrite, progress=not args.quiet)

@@ -34,11 +34,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..errors import InputError
     from ..train.pretrain import PretrainConfig, pretrain_encoder
 
-    if args.steps < 1 or args.batch < 1 or args.sequences < 1 or args.frames < 2:
-        raise InputError("--steps, --batch and --sequences must be >= 1 and --frames >= 2")
     cfg = PretrainConfig(preset=args.preset, out=args.out, data=args.data, sequences_per_preset=args.sequences,
                          frames=args.frames, steps=args.steps, batch_size=args.batch, lr=args.lr, seed=args.seed,
                          workers=args.workers, time_budget_s=args.budget)

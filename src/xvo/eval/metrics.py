@@ -407,7 +407,8 @@ class RPESettings:
     def __post_init__(self) -> None:
         if self.unit not in DELTA_UNITS:
             raise ValueError(f"unknown RPE delta unit {self.unit!r} (expected one of: {', '.join(DELTA_UNITS)})")
-        if not self.delta > 0 or (self.unit == "frames" and float(self.delta) != int(self.delta)):
+        if not (math.isfinite(self.delta) and self.delta > 0) or (
+                self.unit == "frames" and float(self.delta) != int(self.delta)):
             raise ValueError(f"RPE delta must be > 0 (a whole number of frames), got {self.delta} {self.unit}")
         if self.pairs_from not in ("pred", "gt"):
             raise ValueError(f"RPE pairs_from must be 'pred' or 'gt', got {self.pairs_from!r}")

@@ -366,6 +366,8 @@ def generate(preset: str, sequences: int | None, frames: int | None, scale: floa
     to :func:`generate_sequence` (device, sensor, exact, audio, time_of_day, weather,
     focal_scale, traffic_scale, crossings_per_km, texture)."""
     get_preset(preset)  # fail early on a bad name
+    if not (isinstance(seed, int) and 0 <= seed < 2**63):
+        raise InputError(f"seed must be an integer in [0, 2**63), got {seed}")
     if trajectory is None and (frames is None or frames < 2):
         raise InputError(f"frames must be at least 2, got {frames}")
     if not (SCALE_RANGE[0] <= scale <= SCALE_RANGE[1]):

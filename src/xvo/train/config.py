@@ -181,6 +181,18 @@ class PretrainConfig:
     coarse_weight: float = 1.0
     """Weight of the coarse levels' EPE (1/64 ... 1/8, the mean over levels) in the loss."""
 
+    def __post_init__(self) -> None:
+        check_range("sequences_per_preset", self.sequences_per_preset, 1, 10**6)
+        check_range("frames", self.frames, 2, 10**6)
+        check_range("steps", self.steps, 1, 10**12)
+        check_range("batch_size", self.batch_size, 1, 65536)
+        check_range("lr", self.lr, 0.0, 10.0, low_open=True)
+        check_range("weight_decay", self.weight_decay, 0.0, 10.0)
+        check_range("seed", self.seed, 0, 2**63 - 1)
+        check_range("workers", self.workers, 0, 1024)
+        check_range("time_budget_s", self.time_budget_s, 0.0, 1e9, low_open=True, optional=True)
+        check_range("coarse_weight", self.coarse_weight, 0.0, 1e6)
+
 
 SHIPPED_CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 """The experiments shipped with xvo (``xvo/configs``: in a checkout, a link to the repository's ``configs/``)."""

@@ -20,6 +20,7 @@ AV2 camera frames are x right, y down, z forward: already the KITTI convention. 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from fractions import Fraction
 from pathlib import Path
@@ -202,6 +203,8 @@ def convert_argoverse2(dataroot: str | Path, out: str | Path, split: str = "test
 
     if camera not in CAMERAS:
         raise InputError(f"unknown camera {camera!r}; choose from {', '.join(CAMERAS)}")
+    if not (math.isfinite(fps) and 0 < fps <= 1000):
+        raise InputError(f"fps must be a finite rate in (0, 1000], got {fps}")
     out = check_out_dir(out)
     available = list_logs(dataroot, split)
     names = [check_name(n, "logs: log id") for n in logs] if logs else available
