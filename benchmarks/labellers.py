@@ -6,7 +6,7 @@ labeller on it one frame (pair) at a time and reports, per labeller, frames per 
 labeller's call only, after one warm-up call) and its error:
 
 - flow: end-point error (pixels) against the exact flow, at the frame size and at the label size
-  (both resampled by the rules of ``xvo.train.label.aux``), beside the error of a zero flow;
+  (both resampled by the rules of ``xvo.train.label.dense``), beside the error of a zero flow;
 - seg: IoU of the dynamic-object pixels (vehicle or pedestrian) against the exact mask;
 - depth: AbsRel against the exact depth, raw and after median scaling (GLPDepth NYU is metric
   indoors only).
@@ -68,7 +68,7 @@ def main() -> None:
 
     from xvo.layout import read_image, read_mask
     from xvo.synth.generate import generate_sequence
-    from xvo.train.label.aux import parse_size, resize_depth, resize_flow
+    from xvo.train.label.dense import parse_size, resize_depth, resize_flow
     from xvo.train.label.labellers import DISFlow
 
     size = parse_size(args.label_size)

@@ -1,4 +1,4 @@
-"""Bad inputs for every command, in the spirit of a fuzzing corpus (issue 16).
+"""Bad inputs for every command, in the spirit of a fuzzing corpus.
 
 Every case builds a small workspace, breaks one thing, runs the command in-process and checks
 the contract of docs/robustness.md:

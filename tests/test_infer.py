@@ -122,7 +122,7 @@ def test_run_cli_errors_are_one_line(tmp_path, args, message):
     assert len(out.stderr.strip().splitlines()) == 1
 
 
-# ----------------------------------------------------------------------------- issue 12
+# ----------------------------------------------------------------------------- evaluation defects
 
 
 @pytest.fixture

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from xvo.errors import InputError
-from xvo.eval import METRIC_KEYS, STAT_KEYS, STATS_KEYS, evaluate, evaluate_detailed
+from xvo.eval import METRIC_KEYS, STAT_KEYS, STATS_METRICS, evaluate, evaluate_detailed
 from xvo.trajectory import orthonormalize, read_kitti, write_kitti, write_tum
 
 ORB = "reference/kitti00_orbslam2_stereo.txt"
@@ -132,11 +132,11 @@ def test_structure_of_the_result(traj):
     m = evaluate({"00": gt}, {"00": traj.noisy(gt)}, align="sim3", protocol="devkit")
     assert list(m) == ["evaluator", "protocol", "align", "settings", "inputs", "sequences", "mean"]
     assert (m["protocol"], m["align"]) == ("devkit", "sim3")
-    keys = [*METRIC_KEYS, "rpe_pairs", *STATS_KEYS]
+    keys = [*METRIC_KEYS, "rpe_pairs", *STATS_METRICS]
     assert list(m["sequences"]["00"]) == keys == list(m["mean"])
     assert isinstance(m["sequences"]["00"]["frames"], int) and m["mean"]["rpe_pairs"] == 299
     assert all(isinstance(m["mean"][k], float) for k in METRIC_KEYS if k != "frames")
-    for k in STATS_KEYS:
+    for k in STATS_METRICS:
         assert list(m["mean"][k]) == list(STAT_KEYS) and all(isinstance(v, float) for v in m["mean"][k].values())
 
 

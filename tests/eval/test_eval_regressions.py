@@ -1,4 +1,4 @@
-"""Regression tests of issue 12, one per measured defect (named after it), and the wanted features.
+"""Evaluation regressions, one per measured defect (named after it), and the wanted features.
 
 Real-data tests use ../shared/data and skip naming the missing file; the rest run anywhere."""
 

@@ -20,7 +20,7 @@ from xvo.cli import main
 from xvo.data.dataset import SequenceDataset
 from xvo.errors import InputError, MissingFileError
 from xvo.layout import read_flow, read_sequence
-from xvo.train.label.aux import label_aux, resize_depth, resize_flow, resize_mask
+from xvo.train.label.dense import label_aux, resize_depth, resize_flow, resize_mask
 from xvo.train.label.labellers import DISFlow, make_labeller
 
 from .conftest import TINY_MODEL
@@ -89,7 +89,7 @@ def test_another_label_size_and_foreign_labels(tiny_dataset, pool, tmp_path):
 _SLOW_LABELLER = """
 import sys, time
 sys.path.insert(0, {src!r})
-from xvo.train.label.aux import label_aux
+from xvo.train.label.dense import label_aux
 from xvo.train.label.labellers import DISFlow
 
 class Slow(DISFlow):

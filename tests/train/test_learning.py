@@ -99,8 +99,8 @@ def _cfg(root, out, **kw) -> TrainConfig:
     return TrainConfig(**base)
 
 
-def test_issue9_collapsed_run_is_flagged(tiny_dataset, tmp_path, monkeypatch, capsys):
-    """Regression (issue 9): a model whose output ignores its input is reported, in one warning
+def test_collapsed_run_is_flagged(tiny_dataset, tmp_path, monkeypatch, capsys):
+    """Regression: a model whose output ignores its input is reported, in one warning
     line and in the run summary. The collapse is forced: the network sees a blank pair."""
     from xvo.model import XVO
 
@@ -129,10 +129,10 @@ def test_standardised_head_starts_at_the_training_mean_step(tiny_dataset, tmp_pa
 
 
 @pytest.mark.slow
-def test_issue9_quick_demo_reads_motion_from_pixels(tmp_path):
+def test_quick_demo_reads_motion_from_pixels(tmp_path):
     """The CI learning test: `xvo demo --quick` (500 steps of the half-width plain-CNN peer at
     64 x 112 on 48 short drives, through the trainer, data loader, inference and evaluation)
-    beats the constant-motion baseline on a held-out drive by the issue's margins. A model that
+    beats the constant-motion baseline on a held-out drive by clear margins. A model that
     ignores its input scores ~1.0x the baseline on both figures. Measured: 0.44x / 0.29x
     (docs/benchmarks.md, "The demo")."""
     s = run_demo(DemoConfig.quick(out=str(tmp_path / "demo"), device="cpu"), say=lambda *_: None, progress=False)

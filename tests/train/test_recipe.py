@@ -96,7 +96,7 @@ def toy_run(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_issue10_toy_recipe_runs_end_to_end_and_resumes(toy_run):
+def test_toy_recipe_runs_end_to_end_and_resumes(toy_run):
     out, report, first_s = toy_run
     cfg = load_recipe_config("toy")
 

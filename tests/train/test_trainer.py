@@ -178,7 +178,7 @@ def test_torchrun_two_processes_on_cpu(tiny_dataset, tmp_path):
 
 
 def test_missing_dataset_leaves_no_empty_run_folder(tmp_path):
-    """Regression (issue 13 review): train() made runs/<name>/ before checking the data."""
+    """Regression: train() made runs/<name>/ before checking the data."""
     from xvo.errors import MissingFileError
 
     (tmp_path / "empty").mkdir()

@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _aux_tasks(text: str) -> list[str]:
     from ..errors import InputError
-    from ..train.label.aux import ORDER
+    from ..train.label.dense import ORDER
 
     tasks = [t.strip() for t in text.split(",") if t.strip()]
     bad = [t for t in tasks if t not in ORDER]
@@ -91,7 +91,7 @@ def _aux_labellers(args: argparse.Namespace, tasks: list[str], device) -> dict:
 def _aux(args: argparse.Namespace, labellers: dict) -> None:
     from ..errors import InputError
     from ..model import model_config
-    from ..train.label.aux import label_aux, parse_size
+    from ..train.label.dense import label_aux, parse_size
 
     if args.label_size is not None:
         size = parse_size(args.label_size)

@@ -30,7 +30,7 @@ from .metrics import (
 from .pipeline import (
     METRIC_KEYS,
     PROTOCOLS,
-    STATS_KEYS,
+    STATS_METRICS,
     Comparison,
     Evaluation,
     SequenceResult,
@@ -46,7 +46,7 @@ __all__ = [
     "METRIC_KEYS",
     "PROTOCOLS",
     "SEGMENT_LENGTHS",
-    "STATS_KEYS",
+    "STATS_METRICS",
     "STAT_KEYS",
     "Comparison",
     "Evaluation",

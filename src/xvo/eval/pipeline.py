@@ -72,7 +72,7 @@ METRIC_KEYS: tuple[str, ...] = (
 )
 """Scalar keys of every row of metrics.json (and columns of metrics.csv), in table order:
 ate is the ATE RMSE, rpe_t and rpe_r the RPE means; every statistic is in ``*_stats``."""
-STATS_KEYS: tuple[str, ...] = ("ate_stats", "rpe_t_stats", "rpe_r_stats")
+STATS_METRICS: tuple[str, ...] = ("ate_stats", "rpe_t_stats", "rpe_r_stats")
 """Keys of the statistics dicts of a row: ATE (m), RPE translation (m), RPE rotation (deg)."""
 
 Source = str | os.PathLike | Mapping[str, Any]
@@ -299,7 +299,7 @@ def evaluate_sequence(
         "frames": len(gt),
         "length_m": float(path_distances(gt)[-1]),
         "rpe_pairs": other["rpe_pairs"],
-        **{k: other[k] for k in STATS_KEYS},
+        **{k: other[k] for k in STATS_METRICS},
     }
     return SequenceResult(seq, gt, pred, seg, row, errors, times)
 
@@ -319,7 +319,7 @@ def summarise(results: Sequence[SequenceResult], protocol: str) -> dict[str, Any
     mean["frames"] = int(sum(row["frames"] for row in rows))
     mean["length_m"] = float(sum(row["length_m"] for row in rows))
     mean["rpe_pairs"] = int(sum(row["rpe_pairs"] for row in rows))
-    for key in STATS_KEYS:
+    for key in STATS_METRICS:
         mean[key] = {s: _mean([row[key][s] for row in rows]) for s in STAT_KEYS}
     return mean
 

@@ -7,7 +7,7 @@ the RPE columns the means unless ``stat`` picks another of rmse, mean, median, s
 max, sse. Files are written atomically; ``None`` (undefined) is ``null`` in JSON, an empty
 cell in CSV and ``-`` in the tables.
 
->>> row = {**dict.fromkeys(METRIC_KEYS, 1.0), "rpe_pairs": 1, **{k: dict.fromkeys(STAT_KEYS, 1.0) for k in STATS_KEYS}}
+>>> row = {**dict.fromkeys(METRIC_KEYS, 1.0), "rpe_pairs": 1, **{k: dict.fromkeys(STAT_KEYS, 1.0) for k in STATS_METRICS}}
 >>> m = {"protocol": "xvo", "align": "none", "sequences": {"00": row}, "mean": row}
 >>> print(format_table(m).splitlines()[-1])
 mean   1.000  1.000       1.000        1.0000         1.0000   1.0000       1       1.0
@@ -25,7 +25,7 @@ from typing import Any
 from ..errors import InputError
 from ..fileio import write_text_atomic
 from .metrics import STAT_KEYS
-from .pipeline import METRIC_KEYS, STATS_KEYS
+from .pipeline import METRIC_KEYS, STATS_METRICS
 
 TABLE_STATS: tuple[str, ...] = STAT_KEYS
 _DEFAULT_STAT = {"ate": "rmse", "rpe_t": "mean", "rpe_r": "mean"}
@@ -128,12 +128,12 @@ def format_stats(metrics: dict[str, Any]) -> str:
 
 
 def _flat_keys() -> list[str]:
-    return [*METRIC_KEYS, "rpe_pairs", *(f"{k[:-6]}_{s}" for k in STATS_KEYS for s in STAT_KEYS)]
+    return [*METRIC_KEYS, "rpe_pairs", *(f"{k[:-6]}_{s}" for k in STATS_METRICS for s in STAT_KEYS)]
 
 
 def _flat_row(row: dict[str, Any]) -> list[str]:
     vals = [row.get(k) for k in (*METRIC_KEYS, "rpe_pairs")]
-    vals += [(row.get(k) or {}).get(s) for k in STATS_KEYS for s in STAT_KEYS]
+    vals += [(row.get(k) or {}).get(s) for k in STATS_METRICS for s in STAT_KEYS]
     return ["" if v is None else repr(v) for v in vals]
 
 

@@ -85,7 +85,7 @@ class HeadConfig:
     """Normalisation before each hidden activation. ``batch`` (BatchNorm) removes what every pair
     shares (the position embeddings, the mean motion) and scales what differs between pairs to
     unit variance; ``layer`` (LayerNorm) only fixes the scale. Without either, a tanh head's
-    pre-activations grow until every unit saturates and no gradient passes (issue 9)."""
+    pre-activations grow until every unit saturates and no gradient passes."""
     standardize: bool = False
     """Regress z-scores of the pose, ``pose = pose_mean + pose_std * raw`` with the training
     labels' statistics (buffers, set by the trainer): every axis weighs the same in the loss

@@ -1,7 +1,7 @@
 """Training health: does the network's output still depend on its input?
 
-A pose network can settle on the training set's mean step and stop reading the pixels (the
-collapse of issue 9: a saturated tanh head passes no gradient, the encoder never learns, and
+A pose network can settle on the training set's mean step and stop reading the pixels (a
+collapse: a saturated tanh head passes no gradient, the encoder never learns, and
 every pair gets the same prediction). The loss alone hides it: a constant mean prediction has
 a small, flat loss. Three figures, logged with the losses, show it:
 

@@ -32,7 +32,6 @@ Layout of ``out/``::
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import time
 from collections.abc import Callable
@@ -466,7 +465,3 @@ def run_recipe(cfg: RecipeConfig, out: str | Path, rows: list[str] | None = None
     summary = read_json(out / "report.json", "recipe report", expect=dict)
     say(f"recipe done in {time.perf_counter() - t0:.0f} s: {out / 'report.md'}")
     return summary
-
-
-def steps_json(cfg: RecipeConfig, rows: list[str] | None = None) -> str:
-    return json.dumps([dataclasses.asdict(s) for s in plan(cfg, rows)], indent=1)

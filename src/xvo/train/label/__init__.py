@@ -7,7 +7,7 @@
   :mod:`.weights`.
 """
 
-from .aux import AuxSummary, label_aux
+from .dense import AuxSummary, label_aux
 from .pose import LabelSummary, pseudo_label, teacher_fingerprint, torch_linalg_error
 
 __all__ = ["AuxSummary", "LabelSummary", "label_aux", "pseudo_label", "teacher_fingerprint", "torch_linalg_error"]

@@ -1,4 +1,4 @@
-"""Regression tests of issue 16, each named after the bug it pins (data loss, silent reuse, wrong
+"""Data safety: regression tests, each named after the bug it pins (data loss, silent reuse, wrong
 answers with exit 0). The bad-input corpus is in test_bad_inputs.py."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Issue 16, training: the resume point is atomic as a whole, a changed resume is refused before
+"""Training resumes safely: the resume point is atomic as a whole, a changed resume is refused before
 anything of the run is rewritten, log.jsonl survives a kill, a finished run says so."""
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ def uninterrupted(tiny_dataset, tmp_path_factory) -> Path:
     return res.model_path
 
 
-def test_issue16_kill_between_checkpoint_halves_resumes_cleanly(tiny_dataset, tmp_path, monkeypatch, uninterrupted):
+def test_kill_between_checkpoint_halves_resumes_cleanly(tiny_dataset, tmp_path, monkeypatch, uninterrupted):
     """Killed after the weights of step 4 were written but before its optimiser state: the
     previous complete checkpoint (step 3) stays the resume point, and the resumed run ends with
     the very model of an uninterrupted run."""
@@ -83,7 +83,7 @@ def test_issue16_kill_between_checkpoint_halves_resumes_cleanly(tiny_dataset, tm
     assert _steps(out) == list(range(1, STEPS + 1))  # steps 4 (logged before the kill) not repeated
 
 
-def test_issue16_kill_between_the_two_renames_resumes_from_the_newer_complete_folder(
+def test_kill_between_the_two_renames_resumes_from_the_newer_complete_folder(
         tiny_dataset, tmp_path, monkeypatch, uninterrupted):
     """Killed after last/ was moved aside and before the new folder took its place: no last/,
     two complete folders; the newer (step 4) is taken, verified by its manifest."""
@@ -109,7 +109,7 @@ def test_issue16_kill_between_the_two_renames_resumes_from_the_newer_complete_fo
     assert (out / "last").is_dir() and not list(out.glob(".last.*"))
 
 
-def test_issue16_damaged_resume_point_is_a_clear_error_and_keeps_config_yaml(tiny_dataset, tmp_path):
+def test_damaged_resume_point_is_a_clear_error_and_keeps_config_yaml(tiny_dataset, tmp_path):
     out = tmp_path / "run"
     train(_cfg(tiny_dataset, out, max_steps=2), progress=False)
     state = out / "last" / "state.pt"
@@ -124,7 +124,7 @@ def test_issue16_damaged_resume_point_is_a_clear_error_and_keeps_config_yaml(tin
     assert train(_cfg(tiny_dataset, out, max_steps=2, resume=False), progress=False).steps == 2
 
 
-def test_issue16_truncated_or_foreign_training_state_is_one_line_naming_the_file(tmp_path):
+def test_truncated_or_foreign_training_state_is_one_line_naming_the_file(tmp_path):
     good = tmp_path / "good.pt"
     torch.save({"optimizer": {}, "epoch": 0, "step_in_epoch": 0, "global_step": 0}, good)
     cases = {"truncated.pt": good.read_bytes()[:50], "empty.pt": b"", "text.pt": b"not a checkpoint\n"}
@@ -139,7 +139,7 @@ def test_issue16_truncated_or_foreign_training_state_is_one_line_naming_the_file
         trainer._load_state(tmp_path / "other.pt", "cpu")
 
 
-def test_issue16_old_run_folder_torn_between_its_two_files_is_refused(tiny_dataset, tmp_path):
+def test_old_run_folder_torn_between_its_two_files_is_refused(tiny_dataset, tmp_path):
     """An old run folder (last.safetensors, then last_state.pt) killed between the writes: the
     steps of the two files differ, which is said instead of resuming with a stale optimiser."""
     out = tmp_path / "run"
@@ -156,7 +156,7 @@ def test_issue16_old_run_folder_torn_between_its_two_files_is_refused(tiny_datas
         train(_cfg(tiny_dataset, out), progress=False)
 
 
-def test_issue16_changed_batch_size_on_resume_is_refused_unless_forced(tiny_dataset, tmp_path):
+def test_changed_batch_size_on_resume_is_refused_unless_forced(tiny_dataset, tmp_path):
     out = tmp_path / "run"
     train(_cfg(tiny_dataset, out, max_steps=2), progress=False)
     config = (out / "config.yaml").read_bytes()
@@ -174,7 +174,7 @@ def test_issue16_changed_batch_size_on_resume_is_refused_unless_forced(tiny_data
     assert "batch_size: 3" in (out / "config.yaml").read_text()
 
 
-def test_issue16_torn_log_line_neither_crashes_the_plot_nor_is_appended_to(tiny_dataset, tmp_path):
+def test_torn_log_line_neither_crashes_the_plot_nor_is_appended_to(tiny_dataset, tmp_path):
     out = tmp_path / "run"
     train(_cfg(tiny_dataset, out, max_steps=4), progress=False)  # checkpoint at step 4
     log = out / "log.jsonl"
@@ -192,7 +192,7 @@ def test_issue16_torn_log_line_neither_crashes_the_plot_nor_is_appended_to(tiny_
     assert (out / "training.png").is_file()
 
 
-def test_issue16_epoch_count_when_max_steps_stops_a_run(tiny_dataset, tmp_path):
+def test_epoch_count_when_max_steps_stops_a_run(tiny_dataset, tmp_path):
     res = train(_cfg(tiny_dataset, tmp_path / "a", max_steps=4), progress=False)
     assert (res.epochs, res.epoch_steps) == (1, 1)  # 3 steps an epoch: one complete, one step into the next
     summary = json.loads((tmp_path / "a" / "summary.json").read_text())
@@ -201,7 +201,7 @@ def test_issue16_epoch_count_when_max_steps_stops_a_run(tiny_dataset, tmp_path):
     assert (res.epochs, res.epoch_steps) == (1, 0)
 
 
-def test_issue16_rerun_of_a_finished_run_says_it_is_complete(tiny_dataset, tmp_path, capsys):
+def test_rerun_of_a_finished_run_says_it_is_complete(tiny_dataset, tmp_path, capsys):
     from xvo.cli import main
 
     out = tmp_path / "run"
@@ -218,7 +218,7 @@ def test_issue16_rerun_of_a_finished_run_says_it_is_complete(tiny_dataset, tmp_p
     assert (out / "model.json").read_bytes() == model_json and (out / "summary.json").read_bytes() == summary
 
 
-def test_issue16_missing_tensorboard_is_said_once(tmp_path, monkeypatch, capsys):
+def test_missing_tensorboard_is_said_once(tmp_path, monkeypatch, capsys):
     import sys
 
     monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)  # import fails as when not installed

@@ -1,5 +1,5 @@
-"""Regression tests of issue 16 for the library calls behind the bad-input cases of
-test_bad_inputs.py (the commands check first; the functions must refuse on their own too)."""
+"""The library calls behind the bad-input cases of test_bad_inputs.py refuse on their own too
+(the commands check first; the functions must refuse without them)."""
 
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ def tiny_checkpoint(tmp_path_factory) -> Path:
     return XVO(model_config("small", overrides=TINY_MODEL)).eval().save(tmp_path_factory.mktemp("c") / "m.safetensors")
 
 
-def test_issue16_predict_frames_batch_zero_is_refused_not_one_huge_batch(tiny_checkpoint):
+def test_predict_frames_batch_zero_is_refused_not_one_huge_batch(tiny_checkpoint):
     from xvo.infer import predict_frames
 
     net = XVO.from_pretrained(tiny_checkpoint)
@@ -35,7 +35,7 @@ def test_issue16_predict_frames_batch_zero_is_refused_not_one_huge_batch(tiny_ch
         predict_frames(net, frames, batch_size=0)
 
 
-def test_issue16_checkpoint_without_sidecar_says_the_sidecar_is_missing(tiny_checkpoint, tmp_path):
+def test_checkpoint_without_sidecar_says_the_sidecar_is_missing(tiny_checkpoint, tmp_path):
     from xvo.model.checkpoint import read_sidecar
 
     w = tmp_path / "m.safetensors"
@@ -47,7 +47,7 @@ def test_issue16_checkpoint_without_sidecar_says_the_sidecar_is_missing(tiny_che
     assert "not found" not in msg
 
 
-def test_issue16_binary_sidecar_is_named(tiny_checkpoint, tmp_path):
+def test_binary_sidecar_is_named(tiny_checkpoint, tmp_path):
     from xvo.model.checkpoint import read_sidecar
 
     w = tmp_path / "m.safetensors"
@@ -57,7 +57,7 @@ def test_issue16_binary_sidecar_is_named(tiny_checkpoint, tmp_path):
         read_sidecar(w)
 
 
-def test_issue16_nan_weights_are_refused_by_every_load(tiny_checkpoint, tmp_path):
+def test_nan_weights_are_refused_by_every_load(tiny_checkpoint, tmp_path):
     """load_weights itself checks: from_pretrained, resume and init all go through it."""
     from xvo.model.checkpoint import load_weights
 
@@ -71,7 +71,7 @@ def test_issue16_nan_weights_are_refused_by_every_load(tiny_checkpoint, tmp_path
         load_weights(XVO(model_config("small", overrides=TINY_MODEL)), bad)
 
 
-def test_issue16_metrics_json_never_holds_infinity(tmp_path):
+def test_metrics_json_never_holds_infinity(tmp_path):
     from xvo.eval.report import write_metrics
 
     row = {"ate": math.inf}
@@ -80,7 +80,7 @@ def test_issue16_metrics_json_never_holds_infinity(tmp_path):
     assert not (tmp_path / "metrics.json").exists()
 
 
-def test_issue16_huge_positions_are_refused_naming_the_prediction():
+def test_huge_positions_are_refused_naming_the_prediction():
     from xvo.eval import evaluate
 
     gt = np.tile(np.eye(4), (4, 1, 1))
@@ -92,7 +92,7 @@ def test_issue16_huge_positions_are_refused_naming_the_prediction():
 
 
 @pytest.mark.parametrize(("times", "what"), [([0.0, 0.2, 0.1], "decreasing"), ([0.0, 0.1, 0.1], "duplicate")])
-def test_issue16_tum_unsorted_or_duplicate_timestamps_name_the_line(tmp_path, times, what):
+def test_tum_unsorted_or_duplicate_timestamps_name_the_line(tmp_path, times, what):
     from xvo.trajectory import read_tum
 
     p = tmp_path / "t.tum"
@@ -101,7 +101,7 @@ def test_issue16_tum_unsorted_or_duplicate_timestamps_name_the_line(tmp_path, ti
         read_tum(p)
 
 
-def test_issue16_run_metrics_json_is_valid_json(tmp_path, tiny_checkpoint):
+def test_run_metrics_json_is_valid_json(tmp_path, tiny_checkpoint):
     """A normal run with --gt writes JSON without NaN / Infinity tokens."""
     from xvo.cli import main
 
@@ -112,7 +112,7 @@ def test_issue16_run_metrics_json_is_valid_json(tmp_path, tiny_checkpoint):
     json.loads((tmp_path / "o" / "metrics.json").read_text(), parse_constant=lambda c: pytest.fail(c))
 
 
-def test_issue16_synth_does_not_delete_a_pose_file_it_did_not_write(tmp_path, capsys):
+def test_synth_does_not_delete_a_pose_file_it_did_not_write(tmp_path, capsys):
     """poses/<seq>.txt beside no sequence (or an empty folder) is someone else's: refused, kept."""
     from test_bad_inputs import Workspace, check_rejected
 
@@ -126,7 +126,7 @@ def test_issue16_synth_does_not_delete_a_pose_file_it_did_not_write(tmp_path, ca
     assert poses.read_text() == "the user's own poses\n"
 
 
-def test_issue16_synth_redoes_its_own_interrupted_sequence_with_its_pose_file(tmp_path):
+def test_synth_redoes_its_own_interrupted_sequence_with_its_pose_file(tmp_path):
     from xvo.synth.generate import generate_sequence
 
     sp = layout.SequencePaths(tmp_path, "00")
