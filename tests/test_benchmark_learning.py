@@ -160,9 +160,10 @@ def test_every_row_is_a_valid_training_config():
     from xvo.config import from_dict
     from xvo.train.config import TrainConfig
 
-    rows = _learning().ROWS
-    for row, (preset, settings) in rows.items():
-        cfg = from_dict(TrainConfig, {"model": preset, "data": [{"root": "unused"}], **settings}, where=row)
+    learning = _learning()
+    rows = learning.ROWS
+    for row in rows:
+        cfg = from_dict(TrainConfig, learning.row_config(row, Path("unused"), None), where=row)
         assert (cfg.augment.still_prob > 0) == ("still" in row), row
     assert rows["xvo-no-crop-wd-still"][1]["augment"]["crop_prob"] == 0.0
 

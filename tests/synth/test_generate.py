@@ -237,8 +237,13 @@ def _ground_frames(texture: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def test_texture_adds_fine_detail_and_changes_no_geometry():
     """Surface detail is albedo only: depth and flow stay bit for bit; 0 is the original world; the
-    road ahead (lower half) gains local contrast, more at a higher setting."""
+    road ahead (lower half) gains fine local contrast (the median of a 1-px high-pass over the
+    mean level), more at a higher setting."""
     import cv2
+
+    def fine_contrast(img: np.ndarray) -> float:
+        lower = img[img.shape[0] // 2 :]
+        return float(np.median(np.abs(lower - cv2.GaussianBlur(lower, (0, 0), 1.0))) / np.median(lower))
 
     plain, depth0, flow0 = _ground_frames(0.0)
     again, _, _ = _ground_frames(0.0)
@@ -247,12 +252,8 @@ def test_texture_adds_fine_detail_and_changes_no_geometry():
     for tex in (1.0, 3.0):
         img, depth, flow = _ground_frames(tex)
         assert np.array_equal(depth, depth0) and np.array_equal(flow, flow0)
-        lower = img[img.shape[0] // 2 :]
-        high_pass = lower - cv2.GaussianBlur(lower, (0, 0), 2.0)
-        contrast.append(float(np.abs(high_pass).mean() / lower.mean()))
-    lower0 = plain[plain.shape[0] // 2 :]
-    base = float(np.abs(lower0 - cv2.GaussianBlur(lower0, (0, 0), 2.0)).mean() / lower0.mean())
-    assert base * 1.3 < contrast[0] < contrast[1]
+        contrast.append(fine_contrast(img))
+    assert fine_contrast(plain) * 1.1 < contrast[0] < contrast[1] / 1.2, (fine_contrast(plain), contrast)
 
 
 @pytest.mark.parametrize("texture", [-0.5, 5.0, float("nan")])

@@ -43,7 +43,7 @@ from ..device import resolve_device
 from ..errors import InputError
 from ..fileio import atomic_path, read_json, read_jsonl, write_json_atomic, write_text_atomic
 from ..model.runtime import to_channels_last, train_channels_last
-from ..model.safeload import check_torch_archive
+from ..model.safeload import UnsafeCheckpointError, check_torch_archive
 from .config import SplitConfig, TrainConfig
 from .monitor import HealthMonitor
 from .targets import loss_targets, model_input
@@ -407,11 +407,14 @@ def _legacy_point(run: Path, weights: Path, state_file: Path) -> _ResumePoint:
 
 def _load_state(path: Path, device: torch.device | str) -> dict[str, Any]:
     """The training state of ``path``; a truncated or foreign file is an :class:`InputError` naming it."""
-    check_torch_archive(path)
     try:
+        check_torch_archive(path)
         state = torch.load(path, map_location=device, weights_only=True)
     except (OSError, EOFError, pickle.UnpicklingError, RuntimeError, ValueError) as e:
+        if isinstance(e, UnsafeCheckpointError):
+            raise
         why = (str(e).strip().splitlines() or [type(e).__name__])[0][:160]
+        why = why.removeprefix(f"{path}: ")
         raise InputError(f"cannot read the training state ({why}): truncated, or not written by xvo train; "
                          "start over with resume=false (or use another out)", path) from None
     missing = [k for k in _STATE_KEYS if k not in state] if isinstance(state, dict) else list(_STATE_KEYS)
