@@ -27,8 +27,8 @@ REPO = Path(__file__).resolve().parents[1]
 ROW = "flow-cnn-exact50"
 STEPS = 2000
 SEED = 0
-WORLD: dict = {}
-"""The learning benchmark's training-world options (``learning.render``: texture, busy_traffic, ...)."""
+TEXTURE = False
+"""Train in the learning benchmark's textured worlds (``learning.py --texture``)."""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -38,6 +38,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=SEED)
     ap.add_argument("--workers", type=int, default=2, help="rendering processes")
     ap.add_argument("--out", default=str(REPO / "out" / "default-model"))
+    ap.add_argument("--texture", action=argparse.BooleanOptionalAction, default=TEXTURE,
+                    help=f"the textured training worlds (default {'on' if TEXTURE else 'off'})")
     ap.add_argument("--install", action="store_true", help="copy the weights into src/xvo/weights/ (the package)")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(REPO / "benchmarks"))
@@ -55,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     from xvo.train.trainer import train
 
     out = Path(args.out)
-    root, names, sets = learning.render(REPO / "out" / "bench-learning" / "data", args.workers, **WORLD)
+    root, names, sets = learning.render(REPO / "out" / "bench-learning" / "data", args.workers, texture=args.texture)
     preset, settings = learning.ROWS[args.row]
     cfg = from_dict(TrainConfig, {**learning.row_config(args.row, root, names), "name": DEFAULT_NAME,
                                   "out": str(out / "run"), "epochs": 100000, "max_steps": args.steps,
@@ -66,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"trained {res.steps} steps in {time.perf_counter() - t:.0f} s", flush=True)
     model = XVO.from_pretrained(res.model_path).eval()
     train_rel = np.concatenate([relative_poses(read_sequence(root, n).poses) for n in names])
-    figures = {"row": args.row, "preset": preset, "settings": settings, "world": WORLD, "steps": res.steps,
+    figures = {"row": args.row, "preset": preset, "settings": settings, "texture": args.texture, "steps": res.steps,
                "seed": args.seed,
                "train_sequences": len(names), "train_pairs": int(len(train_rel)),
                "synthetic": learning.evaluate_model(model, sets, train_rel),

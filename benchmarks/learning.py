@@ -266,6 +266,8 @@ ROWS = {
     "flow-cnn-tex-speed": ("flow-cnn", {**COMMON, "augment": NO_CROP, "strides": [1, 2],
                                         "model_overrides": ["flow_texture=true"]}),
     "flow-cnn-tex": ("flow-cnn", {**COMMON, "augment": NO_CROP, "model_overrides": ["flow_texture=true"]}),
+    "flow-cnn-tex-exact50": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
+                                          "model_overrides": ["flow_texture=true"]}),
     "flow-cnn-fit-exact": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 1.0,
                                         "model_overrides": ["input_fit=crop"]}),
     "flow-cnn-fit-exact50": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
