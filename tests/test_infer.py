@@ -251,3 +251,40 @@ def test_colour_bars_have_no_offset_notation(checkpoint, tmp_path, monkeypatch):
     assert seen["offsets"] and all(o == "" for o in seen["offsets"]), seen
     plot_prediction(pred, tmp_path / "p.pdf", fmt="pdf")
     assert (tmp_path / "p.pdf").read_bytes()[:4] == b"%PDF"
+
+
+def _prediction(n: int = 4, bad_key: str | None = None, bad_pair: int = 2):
+    from xvo.infer import TrajectoryPrediction
+
+    rel = np.tile(np.eye(4), (n, 1, 1))
+    fisher, entropy = np.tile(np.eye(3) * 50, (n, 1, 1)), np.full(n, -6.0)
+    arrays = {"pose": rel, "fisher": fisher, "entropy": entropy}
+    if bad_key:
+        arrays[bad_key].reshape(n, -1)[bad_pair, 0] = np.nan
+    return TrajectoryPrediction(np.tile(np.eye(4), (n + 1, 1, 1)), rel, fisher, entropy, np.zeros((n, 3)))
+
+
+@pytest.mark.parametrize("key", ["pose", "fisher", "entropy"])
+def test_checked_prediction_names_the_checkpoint_and_the_first_bad_pair(key):
+    """One check of the model's outputs for xvo run, xvo label and the library alike."""
+    from xvo.errors import InputError
+    from xvo.infer import checked_prediction
+
+    good = _prediction()
+    assert checked_prediction(lambda: good, "clip.mp4", "m.safetensors") is good
+    assert checked_prediction(lambda: (good, {"ms": 1.0}), "clip.mp4", "m.safetensors")[1] == {"ms": 1.0}
+    with pytest.raises(InputError, match=rf"m\.safetensors: the model gives a non-finite {key} on clip\.mp4, pair 2 "
+                                         r"\(1 of 4 pairs\)"):
+        checked_prediction(lambda: _prediction(bad_key=key), "clip.mp4", "m.safetensors")
+
+
+def test_checked_prediction_turns_a_failed_svd_into_one_line():
+    from xvo.errors import InputError
+    from xvo.infer import checked_prediction
+
+    def svd_of_nan():
+        np.linalg.svd(np.full((3, 3), np.nan))
+        raise np.linalg.LinAlgError("SVD did not converge")  # NumPy may return NaN instead of raising
+
+    with pytest.raises(InputError, match=r"t\.pt: teacher t gives non-finite outputs on sequence 00 \(LinAlgError\)"):
+        checked_prediction(svd_of_nan, "sequence 00", "t.pt", "teacher t")

@@ -37,6 +37,33 @@ DEFAULT_FPS = 10.0
 """Frame rate assumed for an image folder without times.txt and without --fps."""
 
 
+
+def _linalg_errors() -> tuple[type[Exception], ...]:
+    """NumPy's and torch's linear-algebra errors (an SVD of NaN), importing torch only when asked."""
+    import torch
+
+    return np.linalg.LinAlgError, getattr(torch.linalg, "LinAlgError", RuntimeError)
+
+
+def checked_prediction(predict, what: str, source: str | Path | None, model_name: str = "the model"):
+    """``predict()``'s :class:`TrajectoryPrediction`, with non-finite outputs (NaN weights slip through
+    as an overflow, or as a failed SVD of the Fisher parameters) an :class:`InputError` naming the
+    checkpoint ``source``, ``what`` was predicted and the first bad pair, instead of a LinAlgError or
+    a trajectory of NaN. ``predict`` may return (prediction, extra); the same shape is returned."""
+    try:
+        out = predict()
+    except _linalg_errors() as e:
+        raise InputError(f"{model_name} gives non-finite outputs on {what} ({type(e).__name__}); "
+                         "check the checkpoint's weights", source) from None
+    pred = out[0] if isinstance(out, tuple) else out
+    k = len(pred.relative)
+    for key, arr in (("pose", pred.relative), ("fisher", pred.fisher), ("entropy", pred.entropy)):
+        bad = np.nonzero(~np.isfinite(np.asarray(arr).reshape(k, -1)).all(1))[0]
+        if bad.size:
+            raise InputError(f"{model_name} gives a non-finite {key} on {what}, pair {int(bad[0])} ({bad.size} of {k} "
+                             "pairs); check the checkpoint's weights", source)
+    return out
+
 @dataclass
 class TrajectoryPrediction:
     """Prediction over N frames (N - 1 pairs)."""

@@ -184,33 +184,17 @@ def _summary(pred) -> str:
 
 
 def _predict_checked(model, args: argparse.Namespace, name: str, frames, n: int, times, live: bool = False):
-    """predict_frames (``live``: predict_live, and its latency statistics), with non-finite outputs
-    (NaN weights slip through as an overflow) an error naming the checkpoint instead of a
-    LinAlgError or a trajectory of NaN. Returns (prediction, latency or None)."""
-    import numpy as np
+    """predict_frames (``live``: predict_live, and its latency statistics), checked for non-finite
+    outputs (:func:`xvo.infer.checked_prediction`). Returns (prediction, latency or None)."""
+    from ..infer import checked_prediction, predict_frames, predict_live
 
-    from ..errors import InputError
-    from ..infer import predict_frames, predict_live
-    from ..train.label import torch_linalg_error
-
-    latency = None
-    try:
-        if live:
-            pred, latency = predict_live(model, frames, times, progress=not args.quiet, total=n,
-                                         precision=args.precision, mirror=args.mirror)
-        else:
-            pred = predict_frames(model, frames, batch_size=args.batch, progress=not args.quiet, total=n, times=times,
-                                  precision=args.precision, mirror=args.mirror)
-    except (np.linalg.LinAlgError, torch_linalg_error()) as e:
-        raise InputError(f"the model gives non-finite outputs on {name} ({type(e).__name__}); "
-                         "check the checkpoint's weights", args.model) from None
-    k = len(pred.relative)
-    for key, arr in (("pose", pred.relative), ("fisher", pred.fisher), ("entropy", pred.entropy)):
-        bad = np.nonzero(~np.isfinite(np.asarray(arr).reshape(k, -1)).all(1))[0]
-        if bad.size:
-            raise InputError(f"the model gives a non-finite {key} on {name}, pair {int(bad[0])} ({bad.size} of {k} "
-                             "pairs); check the checkpoint's weights", args.model)
-    return pred, latency
+    if live:
+        return checked_prediction(lambda: predict_live(model, frames, times, progress=not args.quiet, total=n,
+                                                       precision=args.precision, mirror=args.mirror), name, args.model)
+    pred = checked_prediction(lambda: predict_frames(model, frames, batch_size=args.batch, progress=not args.quiet,
+                                                     total=n, times=times, precision=args.precision,
+                                                     mirror=args.mirror), name, args.model)
+    return pred, None
 
 
 def _read_gt(gt: Path, names: list[str]) -> dict:

@@ -8,6 +8,6 @@
 """
 
 from .dense import AuxSummary, label_aux
-from .pose import LabelSummary, pseudo_label, teacher_fingerprint, torch_linalg_error
+from .pose import LabelSummary, pseudo_label, teacher_fingerprint
 
-__all__ = ["AuxSummary", "LabelSummary", "label_aux", "pseudo_label", "teacher_fingerprint", "torch_linalg_error"]
+__all__ = ["AuxSummary", "LabelSummary", "label_aux", "pseudo_label", "teacher_fingerprint"]

@@ -66,7 +66,7 @@ def pseudo_label(model: XVO, root: str | Path, seqs: list[str] | None = None, ru
     from ...data.pseudo import pseudo_path, read_pseudo_labels, write_pseudo_labels
     from ...fisher import TAU_U
     from ...geometry import pose_to_vector
-    from ...infer import predict_sequence
+    from ...infer import checked_prediction, predict_sequence
     from ...layout import list_sequences, read_sequence
 
     root = Path(root)
@@ -103,19 +103,11 @@ def pseudo_label(model: XVO, root: str | Path, seqs: list[str] | None = None, ru
                 raise InputError(f"labelled by another teacher ({old.teacher}); remove {root / 'pseudo'} first", path)
             entropies[seq] = old.entropy
             continue
-        try:
-            pred = predict_sequence(model, root, seq, batch_size=batch_size)
-        except (np.linalg.LinAlgError, torch_linalg_error()) as e:
-            raise InputError(f"{source} gives non-finite outputs on sequence {seq} ({type(e).__name__}); "
-                             "check the checkpoint's weights", teacher_source or None) from None
+        pred = checked_prediction(lambda: predict_sequence(model, root, seq, batch_size=batch_size),  # noqa: B023
+                                  f"sequence {seq}", teacher_source or None, source)
         n = len(pred.relative)
         pairs = np.stack([np.arange(n), np.arange(1, n + 1)], 1)
         pose = pose_to_vector(pred.relative, degrees=True)
-        for key, arr in (("pose", pose), ("fisher", pred.fisher), ("entropy", pred.entropy)):
-            bad = np.nonzero(~np.isfinite(np.asarray(arr).reshape(n, -1)).all(1))[0]
-            if bad.size:
-                raise InputError(f"{source} gives a non-finite {key} on sequence {seq}, pair {int(bad[0])} "
-                                 f"({bad.size} of {n} pairs); check the checkpoint's weights", teacher_source or None)
         write_pseudo_labels(root, seq, pairs, pose, pred.fisher.reshape(n, 9), pred.entropy,
                             keep=pred.entropy < tau, teacher=teacher_id)
         entropies[seq] = pred.entropy
@@ -139,10 +131,3 @@ def pseudo_label(model: XVO, root: str | Path, seqs: list[str] | None = None, ru
         "entropy_quantiles": {str(q): float(np.quantile(every, q)) for q in (0.05, 0.25, 0.5, 0.75, 0.95)},
     })
     return summary
-
-
-def torch_linalg_error() -> type[Exception]:
-    """torch's linear-algebra error (an SVD of NaN), without importing torch at module load."""
-    import torch
-
-    return getattr(torch.linalg, "LinAlgError", RuntimeError)
