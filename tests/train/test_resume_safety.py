@@ -11,7 +11,7 @@ import torch
 
 from xvo.errors import InputError
 from xvo.model import XVO
-from xvo.train import trainer
+from xvo.train import resume, trainer
 from xvo.train.config import OptimConfig, SplitConfig, TrainConfig
 from xvo.train.trainer import train
 
@@ -61,14 +61,14 @@ def test_kill_between_checkpoint_halves_resumes_cleanly(tiny_dataset, tmp_path, 
     previous complete checkpoint (step 3) stays the resume point, and the resumed run ends with
     the very model of an uninterrupted run."""
     out = tmp_path / "run"
-    real = trainer._write_state
+    real = resume.write_state
 
     def kill_at_step_4(state, path):
         if state["global_step"] == 4:
             raise Killed
         real(state, path)
 
-    monkeypatch.setattr(trainer, "_write_state", kill_at_step_4)
+    monkeypatch.setattr(resume, "write_state", kill_at_step_4)
     with pytest.raises(Killed):
         train(_cfg(tiny_dataset, out), progress=False)
     monkeypatch.undo()
@@ -88,7 +88,7 @@ def test_kill_between_the_two_renames_resumes_from_the_newer_complete_folder(
     """Killed after last/ was moved aside and before the new folder took its place: no last/,
     two complete folders; the newer (step 4) is taken, verified by its manifest."""
     out = tmp_path / "run"
-    real = trainer.os.rename
+    real = resume.os.rename
 
     def kill_before_swap(src, dst):
         src, dst = Path(src), Path(dst)
@@ -96,7 +96,7 @@ def test_kill_between_the_two_renames_resumes_from_the_newer_complete_folder(
             raise Killed
         real(src, dst)
 
-    monkeypatch.setattr(trainer.os, "rename", kill_before_swap)
+    monkeypatch.setattr(resume.os, "rename", kill_before_swap)
     with pytest.raises(Killed):
         train(_cfg(tiny_dataset, out), progress=False)
     monkeypatch.undo()
@@ -131,29 +131,12 @@ def test_truncated_or_foreign_training_state_is_one_line_naming_the_file(tmp_pat
     for name, data in cases.items():
         (tmp_path / name).write_bytes(data)
         with pytest.raises(InputError) as info:
-            trainer._load_state(tmp_path / name, "cpu")
+            resume.load_state(tmp_path / name, "cpu")
         msg = str(info.value)
         assert msg.startswith(f"{tmp_path / name}: cannot read the training state") and "\n" not in msg, msg
     torch.save({"epoch": 1}, tmp_path / "other.pt")
     with pytest.raises(InputError, match=r"other\.pt: not a training state of xvo train \(missing optimizer"):
-        trainer._load_state(tmp_path / "other.pt", "cpu")
-
-
-def test_old_run_folder_torn_between_its_two_files_is_refused(tiny_dataset, tmp_path):
-    """An old run folder (last.safetensors, then last_state.pt) killed between the writes: the
-    steps of the two files differ, which is said instead of resuming with a stale optimiser."""
-    out = tmp_path / "run"
-    train(_cfg(tiny_dataset, out, max_steps=2), progress=False)
-    first = _manifest(out / "last")
-    model = XVO.from_pretrained(out / "last")
-    model.save(out / "last.safetensors", training={"global_step": 3})
-    (out / "last" / "state.pt").rename(out / "last_state.pt")
-    import shutil
-
-    shutil.rmtree(out / "last")
-    assert first["global_step"] == 2
-    with pytest.raises(InputError, match=r"last_state\.pt: the weights are of step 3 but the optimiser state of step 2"):
-        train(_cfg(tiny_dataset, out), progress=False)
+        resume.load_state(tmp_path / "other.pt", "cpu")
 
 
 def test_changed_batch_size_on_resume_is_refused_unless_forced(tiny_dataset, tmp_path):

@@ -131,7 +131,7 @@ class TrainConfig:
     resume: bool | Literal["force"] = True
     """Continue from ``out/last/`` when it exists. A resume whose settings differ from the
     checkpoint's in what changes the run (anything but the keys of
-    :data:`xvo.train.trainer.RESUME_MAY_DIFFER`) is refused, listing the keys; ``force``
+    :data:`xvo.train.resume.RESUME_MAY_DIFFER`) is refused, listing the keys; ``force``
     continues anyway with the new settings; ``false`` starts over."""
 
     def __post_init__(self) -> None:

@@ -23,13 +23,9 @@ rank reads its share of every epoch's pairs, rank 0 logs and saves.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 import os
-import pickle
-import secrets
-import shutil
 import time
 from contextlib import nullcontext
 from dataclasses import dataclass
@@ -41,11 +37,18 @@ import torch
 
 from ..device import resolve_device
 from ..errors import InputError
-from ..fileio import atomic_path, read_json, read_jsonl, write_json_atomic, write_text_atomic
+from ..fileio import read_jsonl, write_text_atomic
 from ..model.runtime import to_channels_last, train_channels_last
-from ..model.safeload import UnsafeCheckpointError, check_torch_archive
 from .config import SplitConfig, TrainConfig
 from .monitor import HealthMonitor
+from .resume import (
+    find_resume_point,
+    load_state,
+    nested_get,
+    resume_changes,
+    save_point,
+    trim_log,
+)
 from .targets import loss_targets, model_input
 
 if TYPE_CHECKING:
@@ -259,205 +262,6 @@ def load_encoder_init(model: XVO, spec: str) -> Path:
     return path
 
 
-# --------------------------------------------------------------------------- the resume point
-
-RESUME_DIR = "last"
-RESUME_FORMAT = "xvo-resume/1"
-_RESUME_FILES = ("model.safetensors", "model.json", "state.pt")
-_STATE_KEYS = ("optimizer", "epoch", "step_in_epoch", "global_step")
-
-RESUME_MAY_DIFFER: tuple[str, ...] = (
-    "out", "name", "resume", "device", "workers", "log_every", "ckpt_every", "keep_every_s", "val_every",
-    "epochs", "max_steps", "time_budget_s", "collapse_threshold", "collapse_start_step", "max_bad_steps",
-)
-"""Keys a resumed run may change: where it runs, what it logs and how long it goes on. Every
-other key changes what is trained (a resume with one changed is refused unless ``resume: force``).
-With ``optim.schedule: cosine`` a changed length rescales the rest of the decay."""
-
-
-@dataclass
-class _ResumePoint:
-    folder: Path
-    weights: Path
-    state: Path
-    step: int
-    config: dict[str, Any] | None
-    """The configuration the checkpoint was trained with (None: unknown, an old run folder)."""
-    world: int = 1
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def _save(model: XVO, optim, run: Path, epoch: int, step_in_epoch: int, global_step: int, cfg: TrainConfig,
-          trained_s: float = 0.0, world: int = 1) -> Path:
-    """Write the resume point atomically as a whole: weights and optimiser state go into a fresh
-    folder whose manifest (written last) holds the step, the configuration and every file's
-    SHA-256; the folder then replaces ``last/``. A kill before the swap leaves the previous
-    ``last/`` untouched; a kill between its two renames leaves both folders complete (the newer
-    is taken on resume, :func:`_find_resume_point`)."""
-    info = {"name": cfg.name, "epoch": epoch, "step_in_epoch": step_in_epoch, "global_step": global_step,
-            "data": [dataclasses.asdict(s) for s in cfg.data]}
-    tmp = run / f".{RESUME_DIR}.{os.getpid()}-{secrets.token_hex(4)}.part"  # mkdir: the umask's modes, unlike mkdtemp
-    tmp.mkdir()
-    model.save(tmp / "model.safetensors", training=info)
-    state = {"optimizer": optim.state_dict(), "epoch": epoch, "step_in_epoch": step_in_epoch,
-             "global_step": global_step, "trained_s": float(trained_s)}
-    _write_state(state, tmp / "state.pt")
-    write_json_atomic(tmp / "manifest.json", {
-        "format": RESUME_FORMAT, "global_step": global_step, "epoch": epoch, "step_in_epoch": step_in_epoch,
-        "world_size": world, "config": dataclasses.asdict(cfg),
-        "files": {name: _sha256(tmp / name) for name in _RESUME_FILES}})
-    final = run / RESUME_DIR
-    old = tmp.with_suffix(".old")
-    if final.exists():
-        os.rename(final, old)
-    os.rename(tmp, final)
-    # what killed saves left (incomplete .part folders, a superseded .old) and an old run
-    # folder's pair of files: all written by this trainer, now replaced by last/
-    for p in run.glob(f".{RESUME_DIR}.*"):
-        shutil.rmtree(p, ignore_errors=True)
-    for name in ("last.safetensors", "last.json", "last_state.pt"):
-        (run / name).unlink(missing_ok=True)
-    return final
-
-
-def _write_state(state: dict[str, Any], path: Path) -> None:
-    torch.save(state, path)
-
-
-def _verify(folder: Path) -> _ResumePoint | str:
-    """The resume point in ``folder``, or why it cannot be used."""
-    manifest = folder / "manifest.json"
-    if not manifest.is_file():
-        return "no manifest.json (the save did not finish)"
-    try:
-        m = read_json(manifest, "resume manifest", expect=dict)
-    except InputError as e:
-        return str(e)
-    files = m.get("files")
-    if m.get("format") != RESUME_FORMAT or not isinstance(files, dict) or not isinstance(m.get("global_step"), int):
-        return f"{manifest}: not a resume manifest of xvo train (expected format {RESUME_FORMAT!r})"
-    for name in _RESUME_FILES:
-        f = folder / name
-        if not f.is_file():
-            return f"{f}: missing"
-        if files.get(name) != _sha256(f):
-            return f"{f}: its SHA-256 differs from the manifest's (truncated or replaced)"
-    config = m.get("config") if isinstance(m.get("config"), dict) else None
-    return _ResumePoint(folder, folder / "model.safetensors", folder / "state.pt", m["global_step"], config,
-                        int(m.get("world_size", 1)))
-
-
-def _find_resume_point(run: Path) -> _ResumePoint | None:
-    """The newest complete, verified resume point of ``run`` (None: there is none to resume).
-
-    Candidates: ``last/``, the folders a killed save left (a ``.last.*.part`` with its manifest,
-    a ``.last.*.old``), and an old run folder's ``last.safetensors`` + ``last_state.pt``. When
-    none verifies but some exist, an :class:`InputError` says why the first cannot be used."""
-    found: list[_ResumePoint] = []
-    problems: list[str] = []
-    for folder in [run / RESUME_DIR, *sorted(run.glob(f".{RESUME_DIR}.*"))]:
-        if not folder.is_dir() or (folder.suffix == ".part" and not (folder / "manifest.json").is_file()):
-            continue  # a save killed before its manifest: never a resume point, removed by the next save
-        got = _verify(folder)
-        if isinstance(got, _ResumePoint):
-            found.append(got)
-        else:
-            problems.append(got)
-    legacy = run / "last.safetensors", run / "last_state.pt"
-    if not found and legacy[0].is_file() and legacy[1].is_file():
-        found.append(_legacy_point(run, *legacy))
-    if found:
-        return max(found, key=lambda r: r.step)
-    if problems:
-        raise InputError(f"the resume point is incomplete or damaged ({problems[0]}) and no earlier complete "
-                         "checkpoint is left; start over with resume=false (or use another out)", run / RESUME_DIR)
-    return None
-
-
-def _legacy_point(run: Path, weights: Path, state_file: Path) -> _ResumePoint:
-    """An old run folder's two files, written one after the other: usable only when their steps agree."""
-    from ..model.checkpoint import read_sidecar
-
-    step = read_sidecar(weights).get("training", {}).get("global_step")
-    state = _load_state(state_file, "cpu")
-    if step != state["global_step"]:
-        raise InputError(f"the weights are of step {step} but the optimiser state of step {state['global_step']}: "
-                         "a kill between the two writes; start over with resume=false (or use another out)",
-                         state_file)
-    config = None
-    if (run / "config.yaml").is_file():
-        import yaml
-
-        from ..fileio import read_text
-
-        try:
-            loaded = yaml.safe_load(read_text(run / "config.yaml", "config.yaml"))
-            config = loaded if isinstance(loaded, dict) else None
-        except (InputError, yaml.YAMLError):
-            config = None
-    return _ResumePoint(run, weights, state_file, int(step), config)
-
-
-def _load_state(path: Path, device: torch.device | str) -> dict[str, Any]:
-    """The training state of ``path``; a truncated or foreign file is an :class:`InputError` naming it."""
-    try:
-        check_torch_archive(path)
-        state = torch.load(path, map_location=device, weights_only=True)
-    except (OSError, EOFError, pickle.UnpicklingError, RuntimeError, ValueError) as e:
-        if isinstance(e, UnsafeCheckpointError):
-            raise
-        why = (str(e).strip().splitlines() or [type(e).__name__])[0][:160]
-        why = why.removeprefix(f"{path}: ")
-        raise InputError(f"cannot read the training state ({why}): truncated, or not written by xvo train; "
-                         "start over with resume=false (or use another out)", path) from None
-    missing = [k for k in _STATE_KEYS if k not in state] if isinstance(state, dict) else list(_STATE_KEYS)
-    if missing:
-        raise InputError(f"not a training state of xvo train (missing {', '.join(missing)})", path)
-    return state
-
-
-def _nested(d: dict[str, Any], key: str) -> Any:
-    for part in key.split("."):
-        d = d.get(part) if isinstance(d, dict) else None  # type: ignore[assignment]
-    return d
-
-
-def _resume_changes(point: _ResumePoint, cfg: TrainConfig, world: int) -> list[str]:
-    """``key (old -> new)`` for every setting that differs from the checkpoint's and changes the run."""
-    from ..model.checkpoint import config_diff
-
-    changes = []
-    if point.config is not None:
-        new = dataclasses.asdict(cfg)
-        for key in config_diff(point.config, new):
-            if key.split(".")[0] not in RESUME_MAY_DIFFER:
-                a, b = repr(_nested(point.config, key)), repr(_nested(new, key))
-                changes.append(f"{key} ({a[:40]} -> {b[:40]})")
-    if point.world != world:
-        changes.append(f"processes ({point.world} -> {world}, the global batch)")
-    return changes
-
-
-def _trim_log(path: Path, last_step: int) -> None:
-    """Keep the records of ``log.jsonl`` up to the resume point's step: a killed run may have
-    logged steps past its checkpoint (the resumed run logs them again) and may have left a torn
-    last line (new records must not be appended onto it)."""
-    if not path.is_file():
-        return
-    keep = [rec for rec in read_jsonl(path) if isinstance(rec.get("step"), int | float) and rec["step"] <= last_step]
-    data = "".join(json.dumps(rec) + "\n" for rec in keep).encode()  # as _Logger wrote them
-    if data != path.read_bytes():
-        with atomic_path(path) as tmp:
-            tmp.write_bytes(data)
-
-
 # --------------------------------------------------------------------------- the loop
 
 
@@ -542,11 +346,11 @@ def _restore(cfg: TrainConfig, proc: _Process, run: Path, model: XVO, ds) -> tup
     """Resume from the run's resume point (weights, optimiser state, counters) or start afresh
     (``init`` / ``init_encoder``, the pose statistics); freeze, move to the device and build the
     optimiser. A resume whose configuration changes the run is refused unless ``resume: force``."""
-    point = _find_resume_point(run) if cfg.resume else None
+    point = find_resume_point(run) if cfg.resume else None
     if point is not None:
         from ..model.checkpoint import load_weights
 
-        changes = _resume_changes(point, cfg, proc.world)
+        changes = resume_changes(point, cfg, proc.world)
         if changes and cfg.resume != "force":
             raise InputError(f"the configuration differs from the checkpoint's (step {point.step}) in what changes "
                              f"the run: {'; '.join(changes)}; to continue with the new settings set resume=force, "
@@ -567,8 +371,8 @@ def _restore(cfg: TrainConfig, proc: _Process, run: Path, model: XVO, ds) -> tup
     optim = _optimizer(cfg, model)
     if point is None:
         return optim, _Start()
-    state = _load_state(point.state, proc.device)
-    same_optim = point.config is None or _nested(point.config, "optim.name") == cfg.optim.name
+    state = load_state(point.state, proc.device)
+    same_optim = point.config is None or nested_get(point.config, "optim.name") == cfg.optim.name
     if same_optim:
         try:
             optim.load_state_dict(state["optimizer"])
@@ -586,7 +390,7 @@ def _record_start(cfg: TrainConfig, run: Path, global_step: int) -> None:
     import yaml
 
     write_text_atomic(run / "config.yaml", yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False))
-    _trim_log(run / "log.jsonl", global_step)
+    trim_log(run / "log.jsonl", global_step)
 
 
 class _Loop:
@@ -777,7 +581,7 @@ class _Loop:
             self.model.save(self.run / f"step_{step:06d}.safetensors",
                             training={"global_step": step, "trained_s": self.trained_s})
         if main and cfg.ckpt_every and step % cfg.ckpt_every == 0:
-            _save(self.model, self.optim, self.run, epoch, step_in_epoch + 1, step, cfg, trained_s=self.trained_s)
+            save_point(self.model, self.optim, self.run, epoch, step_in_epoch + 1, step, cfg, trained_s=self.trained_s)
 
     def _end_epoch(self, epoch: int, step_in_epoch: int) -> None:
         """The resume point at the end of an epoch (or where the run stopped in it), then validation."""
@@ -787,9 +591,9 @@ class _Loop:
         self.trained_s = time.perf_counter() - self.t_start
         if self.proc.main:
             if epoch_finished:
-                _save(self.model, self.optim, self.run, epoch + 1, 0, self.global_step, cfg, trained_s=self.trained_s)
+                save_point(self.model, self.optim, self.run, epoch + 1, 0, self.global_step, cfg, trained_s=self.trained_s)
             else:
-                _save(self.model, self.optim, self.run, epoch, step_in_epoch + 1, self.global_step, cfg,
+                save_point(self.model, self.optim, self.run, epoch, step_in_epoch + 1, self.global_step, cfg,
                       trained_s=self.trained_s)
             if cfg.val and ((epoch + 1) % cfg.val_every == 0 or self.done):
                 self.val_result = validate(self.model, cfg.val, self.run, epoch, self.logger, self.global_step)
