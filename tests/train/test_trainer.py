@@ -215,3 +215,17 @@ def test_channels_last_auto_means_the_cpu():
     assert train_channels_last("on", "cuda:0") and not train_channels_last("off", "cpu")
     with pytest.raises(InputError, match="auto, on or off"):
         train_channels_last("yes", "cpu")
+
+
+@pytest.mark.parametrize("text, fragment", [("{not json", "invalid JSON"), ('{"score": "low"}', "field 'score'"),
+                                            ('{"score": NaN}', "field 'score'"), ("[1]", "expected a JSON object")])
+def test_damaged_best_score_is_one_line_naming_the_file(tmp_path, text, fragment):
+    """best_score.json is read through the checked JSON reader (it was json.loads: a traceback)."""
+    from xvo.train.validate import _best_score
+
+    path = tmp_path / "best_score.json"
+    path.write_text(text)
+    with pytest.raises(InputError, match="best_score.json") as e:
+        _best_score(path)
+    assert fragment in str(e.value) and "\n" not in str(e.value)
+    assert _best_score(tmp_path / "none.json") is None

@@ -50,6 +50,7 @@ from .resume import (
     trim_log,
 )
 from .targets import loss_targets, model_input
+from .validate import validate
 
 if TYPE_CHECKING:
     from ..model import XVO
@@ -659,37 +660,3 @@ def _float_output(out):
         if isinstance(v, torch.Tensor) and v.is_floating_point() and v.dtype != torch.float32:
             setattr(out, f.name, v.float())
     return out
-
-
-@torch.no_grad()
-def validate(model: XVO, splits: list[SplitConfig], run: Path, epoch: int, logger: _Logger | None = None,
-             step: int = 0) -> dict[str, Any]:
-    """Predict every validation sequence, evaluate it against its ground truth (no alignment)."""
-    from ..eval import evaluate
-    from ..infer import predict_sequence
-    from ..layout import list_sequences, read_sequence
-
-    gt, pred = {}, {}
-    for s in splits:
-        for seq in s.seqs or list_sequences(s.root):
-            info = read_sequence(s.root, seq)
-            if info.poses is None:
-                continue
-            key = f"{Path(s.root).name}/{seq}" if len(splits) > 1 else seq
-            gt[key] = info.poses
-            pred[key] = predict_sequence(model, s.root, seq).poses
-    if not gt:
-        raise InputError("val: no validation sequence has ground-truth poses")
-    res = evaluate(gt, pred, align="none", protocol="xvo")
-    mean = res["mean"]
-    rec = {"epoch": epoch, "step": step, **{f"val/{k}": v for k, v in mean.items() if isinstance(v, (int, float))}}
-    if logger is not None:
-        logger.log(rec, step)
-    best_file = run / "best_score.json"
-    t_rel = mean.get("t_rel")
-    score = t_rel if t_rel is not None else mean.get("ate")
-    best = json.loads(best_file.read_text()) if best_file.is_file() else None
-    if score is not None and (best is None or score < best["score"]):
-        model.save(run / "best.safetensors", training={"epoch": epoch, "step": step, "val": mean})
-        write_text_atomic(best_file, json.dumps({"score": score, "epoch": epoch, "step": step, "val": mean}, indent=2))
-    return res
