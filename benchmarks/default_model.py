@@ -24,10 +24,10 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-ROW = "flow-cnn-exact50"
+ROW = "flow-cnn-tex-exact50"
 STEPS = 2000
 SEED = 0
-TEXTURE = False
+TEXTURE = True
 """Train in the learning benchmark's textured worlds (``learning.py --texture``)."""
 
 

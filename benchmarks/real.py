@@ -149,7 +149,8 @@ def evaluate(model, mirror: bool = False, dashcam: dict | None = None) -> dict:
     for tag, fr in (("kitti07", frames), ("kitti07-crop", centre_crop(frames, K)[0])):
         pred = predict_frames(model, fr, batch_size=16, mirror=mirror)
         out[tag] = {**real_clip_figures(pred.relative, gt_rel, base),
-                    "mean_entropy": float(np.mean(pred.entropy))}
+                    "mean_entropy": float(np.mean(pred.entropy)),
+                    "path_xz": np.round(pred.poses[:, [0, 2], 3], 3).tolist()}  # top-down, for the plot
     if dashcam:
         out["dashcam"] = {}
         for name, (files, times) in dashcam.items():
@@ -187,6 +188,33 @@ def plot_speeds(results: dict, path: Path) -> None:
         ax.set_visible(False)
     axes[0].legend(fontsize=7)
     fig.suptitle("Predicted speed on real dashcam videos (no ground truth; 10 fps)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def plot_paths(results: dict, path: Path) -> None:
+    """KITTI 07 and its crop seen from above: the ground truth and each model's path (metric, no
+    alignment: a path too long or turned too sharply shows as such)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    _, gt, _ = kitti07()
+    fig = Figure(figsize=(11, 5))
+    FigureCanvasAgg(fig)
+    for ax, (tag, title) in zip(fig.subplots(1, 2), (("kitti07", "KITTI 07, frames 0-159"),
+                                                     ("kitti07-crop", "the same, centre 60 % crop")), strict=True):
+        ax.plot(gt[:, 0, 3], gt[:, 2, 3], "k-", lw=2.5, alpha=0.6, label="ground truth")
+        for name, r in results["models"].items():
+            xz = np.asarray(r[tag].get("path_xz", []))
+            if len(xz):
+                ax.plot(xz[:, 0], xz[:, 1], lw=1.4, label=f"{name} (scale {r[tag]['scale']:.2f})")
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("z (m)")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle("Predicted paths on real frames (metric, no alignment)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
@@ -262,6 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
     (out / "results.md").write_text(markdown(results) + "\n")
     plot_speeds(results, out / "speeds.png")
+    plot_paths(results, out / "paths.png")
     print(markdown(results))
     return 0
 

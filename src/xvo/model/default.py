@@ -19,7 +19,7 @@ from ..errors import MissingFileError
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 DEFAULT_NAME = "default-vo"
-REBUILD = "benchmarks/default_model.py --install (in the xvo repository; about 25 minutes on 2 CPU cores)"
+REBUILD = "benchmarks/default_model.py --install (in the xvo repository; about 30 minutes on 2 CPU cores)"
 
 
 def default_model_path(check: bool = False) -> Path:
