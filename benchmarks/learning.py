@@ -508,8 +508,8 @@ def run_row(row: str, seed: int, args, root: Path, names: list[str], sets: dict,
     """Train one row with one seed for the budget, evaluate it, write ``rows/<run_name>.json``."""
     import torch
 
+    from xvo.fileio import write_json_atomic
     from xvo.model import XVO
-    from xvo.train.learning import write_json
 
     out = Path(args.out)
     run = out / "runs" / run_name(row, args.tag, seed)
@@ -533,7 +533,7 @@ def run_row(row: str, seed: int, args, root: Path, names: list[str], sets: dict,
     if init:
         first = json.loads((init.parent / "summary.json").read_text())
         rec["init"] = {"run": args.init_run, "steps": first["steps"], "trained_s": first["trained_s"]}
-    write_json(out / "rows" / f"{run_name(row, args.tag, seed)}.json", rec)
+    write_json_atomic(out / "rows" / f"{run_name(row, args.tag, seed)}.json", rec, allow_nan=False)
     print(f"[{row} seed {seed}] done in {time.perf_counter() - t:.0f} s", flush=True)
     print_figures(rec)
     return rec
@@ -569,9 +569,9 @@ def average_row(name: str, members: list[str], out: Path, sets: dict, train_rel:
     """Average the weights of trained runs (a model soup) into ``runs/<name>/``, evaluate it like a
     trained row, write ``rows/<name>.json``. The soup's summary counts every member's steps and
     seconds, so ``--init-run <name>`` starts a fine-tune from it with the full cost on record."""
+    from xvo.fileio import write_json_atomic
     from xvo.model import XVO
     from xvo.model.checkpoint import average_checkpoints
-    from xvo.train.learning import write_json
 
     recs, sums = [], []
     for m in members:
@@ -587,15 +587,15 @@ def average_row(name: str, members: list[str], out: Path, sets: dict, train_rel:
     starts = {r["init"]["run"]: r["init"] for r in recs if r.get("init")}
     steps = sum(s["steps"] for s in sums) + sum(i["steps"] for i in starts.values())
     seconds = sum(s["trained_s"] for s in sums) + sum(i["trained_s"] for i in starts.values())
-    write_json(run / "summary.json", {"name": name, "steps": steps, "trained_s": seconds, "averaged_from": members,
-                                      "starts": sorted(starts), "collapsed": False})
+    write_json_atomic(run / "summary.json", {"name": name, "steps": steps, "trained_s": seconds, "averaged_from": members,
+                                      "starts": sorted(starts), "collapsed": False}, allow_nan=False)
     model = XVO.from_pretrained(weights).eval()
     rec = {"preset": recs[0]["preset"], "settings": recs[0]["settings"], "seed": None, "steps": steps,
            "recipe": recs[0]["recipe"], "trained_s": seconds, "averaged_from": members, "starts": sorted(starts),
            "parameters": sum(p.numel() for p in model.parameters()),
            "eval": evaluate_model(model, sets, train_rel), "eval_mirror": evaluate_model(model, sets, train_rel, True),
            "curve": [], "real": real_benchmark(model, out)}
-    write_json(out / "rows" / f"{name}.json", rec)
+    write_json_atomic(out / "rows" / f"{name}.json", rec, allow_nan=False)
     print_figures(rec)
     return rec
 
@@ -647,9 +647,9 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
+    from xvo.fileio import write_json_atomic
     from xvo.geometry import relative_poses
     from xvo.layout import read_sequence
-    from xvo.train.learning import write_json
 
     out = Path(args.out)
     if args.average is not None and len(args.average) < 3:
@@ -684,7 +684,7 @@ def main(argv: list[str] | None = None) -> int:
                             model = XVO.from_pretrained(
                                 out / "runs" / run_name(row, args.tag, seed) / "model.safetensors").eval()
                         rec[key] = {**rec.get(key, {}), **evaluate_model(model, sets, train_rel, mirror, missing)}
-                        write_json(f, rec)
+                        write_json_atomic(f, rec, allow_nan=False)
                         print(f"[{row} seed {seed}] {key}: {', '.join(sorted(missing))} added", flush=True)
     elif not args.report_only:
         import real
@@ -729,7 +729,7 @@ def main(argv: list[str] | None = None) -> int:
                           f"torch {torch.__version__}",
                "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "budget_s": args.budget,
                "train_pairs": int(len(train_rel)), "seeds": seeds}
-    write_json(out / f"results{args.tag}.json", results)
+    write_json_atomic(out / f"results{args.tag}.json", results, allow_nan=False)
     if seeds:
         plot_curves(results, out / f"learning{args.tag}.png")
         (out / f"results{args.tag}.md").write_text(markdown(results) + "\n")

@@ -32,8 +32,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from xvo.config import from_dict
+    from xvo.fileio import write_json_atomic
     from xvo.train.config import TrainConfig
-    from xvo.train.learning import procedural_jobs, render_jobs, write_json
+    from xvo.train.learning import procedural_jobs, render_jobs
     from xvo.train.trainer import train
 
     out = Path(args.out)
@@ -61,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
             print("   step {step:3d}  spread {sp:.3f}  saturated {sat:.3f}  grad encoder {ge:.3g}  head {gh:.3g}".format(
                 step=w["step"], sp=w.get("health/spread", float("nan")), sat=w["health/saturated"],
                 ge=w.get("health/grad/encoder", float("nan")), gh=w.get("health/grad/head", float("nan"))))
-        write_json(out / "results.json", results)
+        write_json_atomic(out / "results.json", results, allow_nan=False)
     return 0
 
 

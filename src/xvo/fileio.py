@@ -56,8 +56,10 @@ def write_text_atomic(path: str | Path, text: str) -> None:
         tmp.write_text(text)
 
 
-def write_json_atomic(path: str | Path, obj: Any) -> None:
-    write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
+def write_json_atomic(path: str | Path, obj: Any, allow_nan: bool = True) -> None:
+    """``obj`` as indented JSON at ``path``, atomically; ``allow_nan=False`` refuses NaN and
+    infinities (a ValueError) instead of writing tokens that strict JSON readers reject."""
+    write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=False, allow_nan=allow_nan) + "\n")
 
 
 def save_figure_atomic(fig: Any, path: str | Path, fmt: str = "png", dpi: int = 150) -> Path:

@@ -10,7 +10,6 @@ The per-pair figures (``trans_err``, ``step_err``, ``yaw_err``) and the baseline
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..eval.pairs import constant_prediction, mean_motion, pair_errors
+from ..fileio import write_json_atomic
 from ..geometry import integrate_relative, relative_poses
 
 
@@ -93,12 +93,6 @@ def render_jobs(jobs: Sequence[SequenceJob], root: str | Path, scale: float, wor
                 bar.update(1)
     bar.close()
     return [j.name for j in jobs]
-
-
-def write_json(path: str | Path, data: dict) -> None:
-    from ..fileio import write_text_atomic
-
-    write_text_atomic(Path(path), json.dumps(data, indent=2, allow_nan=False) + "\n")
 
 
 __all__ = ["SequenceJob", "constant_prediction", "mean_motion", "pair_errors", "procedural_jobs",
@@ -303,7 +297,7 @@ def run_demo(cfg: DemoConfig, say=print, progress: bool = True) -> dict:
         summary["real"] = {"frames": str(clip[0]), "gt": str(clip[1]),
                            "models": real_clip_report(models, clip[0], clip[1], train_rel)}
         times["real_s"] = time.perf_counter() - t
-    write_json(out / "verdict.json", summary)
+    write_json_atomic(out / "verdict.json", summary, allow_nan=False)
     say(f"held-out drive {test_seq}, {len(gt_rel)} pairs: {ratio_verdict(model_err, const_err)}")
     if clip is not None:
         say(f"real frames {clip[0]} (metric, no alignment):")
