@@ -56,6 +56,21 @@ def write_text_atomic(path: str | Path, text: str) -> None:
         tmp.write_text(text)
 
 
+def file_sha256(path: str | Path, what: str = "file") -> str:
+    """The SHA-256 (hex) of a file, read in 1 MiB blocks; an unreadable file is an
+    :class:`InputError` naming it and ``what`` it is."""
+    import hashlib
+
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    except OSError as e:
+        raise InputError(f"cannot read the {what}: {os_reason(e)}", path) from None
+    return h.hexdigest()
+
+
 def write_json_atomic(path: str | Path, obj: Any, allow_nan: bool = True) -> None:
     """``obj`` as indented JSON at ``path``, atomically; ``allow_nan=False`` refuses NaN and
     infinities (a ValueError) instead of writing tokens that strict JSON readers reject."""

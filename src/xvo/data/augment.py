@@ -61,7 +61,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-F3 = np.diag([-1.0, 1.0, 1.0])
+from ..geometry import MIRROR
 
 
 @dataclass
@@ -316,4 +316,4 @@ def mirror_relative_pose(T: np.ndarray) -> np.ndarray:
 
 def mirror_fisher(A: np.ndarray) -> np.ndarray:
     """Matrix-Fisher parameter (..., 3, 3) of the mirrored rotation: tr(A^T R) = tr((F A F)^T F R F)."""
-    return F3 @ A @ F3
+    return MIRROR @ A @ MIRROR

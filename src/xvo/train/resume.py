@@ -9,7 +9,6 @@ leaves a complete resume point behind (docs/robustness.md).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import pickle
@@ -22,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from ..errors import InputError
-from ..fileio import atomic_path, read_json, read_jsonl, write_json_atomic
+from ..fileio import atomic_path, file_sha256, read_json, read_jsonl, write_json_atomic
 from ..model.safeload import UnsafeCheckpointError, check_torch_archive
 from .config import TrainConfig
 
@@ -54,14 +53,6 @@ class ResumePoint:
     world: int = 1
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def save_point(model: XVO, optim, run: Path, epoch: int, step_in_epoch: int, global_step: int, cfg: TrainConfig,
           trained_s: float = 0.0, world: int = 1) -> Path:
     """Write the resume point atomically as a whole: weights and optimiser state go into a fresh
@@ -80,7 +71,7 @@ def save_point(model: XVO, optim, run: Path, epoch: int, step_in_epoch: int, glo
     write_json_atomic(tmp / "manifest.json", {
         "format": RESUME_FORMAT, "global_step": global_step, "epoch": epoch, "step_in_epoch": step_in_epoch,
         "world_size": world, "config": dataclasses.asdict(cfg),
-        "files": {name: _sha256(tmp / name) for name in _RESUME_FILES}})
+        "files": {name: file_sha256(tmp / name) for name in _RESUME_FILES}})
     final = run / RESUME_DIR
     old = tmp.with_suffix(".old")
     if final.exists():
@@ -113,7 +104,7 @@ def verify_point(folder: Path) -> ResumePoint | str:
         f = folder / name
         if not f.is_file():
             return f"{f}: missing"
-        if files.get(name) != _sha256(f):
+        if files.get(name) != file_sha256(f):
             return f"{f}: its SHA-256 differs from the manifest's (truncated or replaced)"
     config = m.get("config") if isinstance(m.get("config"), dict) else None
     return ResumePoint(folder, folder / "model.safetensors", folder / "state.pt", m["global_step"], config,

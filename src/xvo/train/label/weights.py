@@ -14,7 +14,6 @@ object: an untrusted file cannot run code.
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 from typing import Any
 
@@ -25,16 +24,9 @@ from ...model.safeload import check_torch_archive
 def file_sha256(path: str | Path, what: str = "weights file") -> str:
     """``sha256:<hex>`` of a file: what identifies a teacher or a labeller's weights; an
     unreadable file is an :class:`InputError` naming it and ``what`` it is."""
-    from ...fileio import os_reason
+    from ...fileio import file_sha256 as hex_sha256
 
-    h = hashlib.sha256()
-    try:
-        with open(path, "rb") as f:
-            for chunk in iter(lambda: f.read(1 << 20), b""):
-                h.update(chunk)
-    except OSError as e:
-        raise InputError(f"cannot read the {what}: {os_reason(e)}", path) from None
-    return "sha256:" + h.hexdigest()
+    return "sha256:" + hex_sha256(path, what)
 
 
 def hub_cache_dir() -> Path:
