@@ -17,6 +17,15 @@ def _learning():
     return benchmark_module("learning")
 
 
+@pytest.fixture
+def recipe_learning():
+    """benchmarks/learning.py, for tests of its data recipe (skipped without the real trajectories)."""
+    learning = _learning()
+    if not (learning.SHARED / "trajectories").is_dir():
+        pytest.skip(f"{learning.SHARED} (the real trajectories) is absent")
+    return learning
+
+
 def _figures(trans: float) -> dict:
     return {"trans_err": trans, "step_err": 0.2, "yaw_err": 0.1, "t_rel": 10.0, "r_rel": 5.0, "ate": 3.0}
 
@@ -40,10 +49,8 @@ def test_report_of_rows_without_the_validation_set():
     assert sum(c[0] == "constant motion" for c in cells) == 2
 
 
-def test_validation_drives_touch_neither_training_nor_held_out_frames():
-    learning = _learning()
-    if not (learning.SHARED / "trajectories").is_dir():
-        pytest.skip(f"{learning.SHARED} (the real trajectories) is absent")
+def test_validation_drives_touch_neither_training_nor_held_out_frames(recipe_learning):
+    learning = recipe_learning
     train, held, sets = learning.recipe(drives=4)
     val = sets["validation"]
     assert len(val) == 5 and all(len(j.trajectory) == learning.HELD_FRAMES for j in val)
@@ -56,10 +63,8 @@ def test_validation_drives_touch_neither_training_nor_held_out_frames():
     assert len({j.seed for j in val} | {j.seed for j in held}) == len(val) + len(held)
 
 
-def test_larger_recipes_keep_the_smaller_ones_and_give_every_slice_its_own_world():
-    learning = _learning()
-    if not (learning.SHARED / "trajectories").is_dir():
-        pytest.skip(f"{learning.SHARED} (the real trajectories) is absent")
+def test_larger_recipes_keep_the_smaller_ones_and_give_every_slice_its_own_world(recipe_learning):
+    learning = recipe_learning
     recipes = {d: learning.recipe(drives=d) for d in (1, 2, 4)}
     sizes = [len(recipes[d][0]) for d in (1, 2, 4)]
     assert sizes == [289, 578, 1156]
@@ -76,10 +81,8 @@ def test_larger_recipes_keep_the_smaller_ones_and_give_every_slice_its_own_world
         assert all(same(recipes[d][2][tag], jobs) for tag, jobs in recipes[4][2].items())
 
 
-def test_busy_traffic_recipe_changes_only_the_training_traffic():
-    learning = _learning()
-    if not (learning.SHARED / "trajectories").is_dir():
-        pytest.skip(f"{learning.SHARED} (the real trajectories) is absent")
+def test_busy_traffic_recipe_changes_only_the_training_traffic(recipe_learning):
+    learning = recipe_learning
     plain, busy, busy4 = learning.recipe(1), learning.recipe(1, busy_traffic=True), learning.recipe(4, busy_traffic=True)
     for a, b in zip(plain[0], busy[0], strict=True):  # the same slices in the same worlds, more traffic
         assert (a.name, a.seed, a.traffic_scale) == (b.name, b.seed, 1.0) and (a.trajectory == b.trajectory).all()
@@ -92,10 +95,8 @@ def test_busy_traffic_recipe_changes_only_the_training_traffic():
     assert [j.seed for j in busy[1]] == [j.seed for j in plain[1]]
 
 
-def test_even_crossings_recipe_changes_only_the_training_worlds():
-    learning = _learning()
-    if not (learning.SHARED / "trajectories").is_dir():
-        pytest.skip(f"{learning.SHARED} (the real trajectories) is absent")
+def test_even_crossings_recipe_changes_only_the_training_worlds(recipe_learning):
+    learning = recipe_learning
     plain, even = learning.recipe(4), learning.recipe(4, even_crossings=True)
     for a, b in zip(plain[0], even[0], strict=True):  # the same slices, seeds and traffic
         assert (a.name, a.seed, a.traffic_scale, a.crossings_per_km) == (b.name, b.seed, b.traffic_scale, None)
@@ -112,10 +113,8 @@ def _breakdown(monkeypatch):
     return breakdown
 
 
-def test_held_out_probe_changes_the_traffic_or_the_world_and_keeps_the_trajectory(monkeypatch):
-    learning = _learning()
-    if not (learning.SHARED / "trajectories").is_dir():
-        pytest.skip(f"{learning.SHARED} (the real trajectories) is absent")
+def test_held_out_probe_changes_the_traffic_or_the_world_and_keeps_the_trajectory(monkeypatch, recipe_learning):
+    learning = recipe_learning
     jobs = _breakdown(monkeypatch).held_out_probe_jobs([0.0, 3.0], worlds=2)
     train, held, sets = learning.recipe(4)
     n = len(held)
@@ -132,10 +131,8 @@ def test_held_out_probe_changes_the_traffic_or_the_world_and_keeps_the_trajector
     assert len({j.seed for j in new}) == 2 * n and not {j.seed for j in new} & known
 
 
-def test_world_probe_drives_new_worlds_and_pairs_slow_with_fast(monkeypatch):
-    learning = _learning()
-    if not (learning.SHARED / "trajectories").is_dir():
-        pytest.skip(f"{learning.SHARED} (the real trajectories) is absent")
+def test_world_probe_drives_new_worlds_and_pairs_slow_with_fast(monkeypatch, recipe_learning):
+    learning = recipe_learning
     breakdown = _breakdown(monkeypatch)
     jobs, triples = breakdown.world_probe_jobs(8)
     train = {j.name: j for j in learning.recipe()[0]}
@@ -227,10 +224,8 @@ def test_soup_row_counts_every_member_and_their_shared_start_once(tmp_path, monk
         learning.average_row("soup2", ["ft-a", "ft-c"], tmp_path, {}, np.zeros((0, 4, 4)))
 
 
-def test_texture_recipe_changes_only_the_training_surfaces():
-    learning = _learning()
-    if not (learning.SHARED / "trajectories").is_dir():
-        pytest.skip(f"{learning.SHARED} (the real trajectories) is absent")
+def test_texture_recipe_changes_only_the_training_surfaces(recipe_learning):
+    learning = recipe_learning
     plain, tex = learning.recipe(1), learning.recipe(1, texture=True)
     for a, b in zip(plain[0], tex[0], strict=True):  # the same slices, worlds and traffic
         assert (a.name, a.seed, a.traffic_scale, a.texture) == (b.name, b.seed, b.traffic_scale, 0.0)
