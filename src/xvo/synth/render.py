@@ -519,14 +519,13 @@ class Renderer(Caster):
         surf = Surface(q, half, color, seed, mat, axis, box, cap, fp, a, h, top)
         cx = Context(self.look.night, self.look.lights, f32, self._tex, self._fbm)
         shade_materials(cx, surf, seg, alb, emit)
-        # Detail in face coordinates (boxes), across the top (axis 1), or wrapped round a cylinder
-        # or sphere: object-local, so it moves with a moving object.
-        flat = box & (axis == 1)
-        u = torch.where(flat, q0, torch.where(box, a, q0 + q2))
-        v = torch.where(flat, q2, torch.where(box, h, q1))
-        detail = self._detail(u, v, fp, seed)
-        if detail is not None:
-            alb = alb * detail[:, None]
+        if self.st.texture > 0:
+            # Detail in face coordinates (boxes), across the top (axis 1), or wrapped round a
+            # cylinder or sphere: object-local, so it moves with a moving object.
+            flat = box & (axis == 1)
+            u = torch.where(flat, q0, torch.where(box, a, q0 + q2))
+            v = torch.where(flat, q2, torch.where(box, h, q1))
+            alb = alb * self._detail(u, v, fp, seed)[:, None]
         return alb.clamp(min=0), emit, nrm
 
 
