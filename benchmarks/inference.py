@@ -9,6 +9,12 @@ Euler angles (deg) and rotation entropy (nats) over the sequence's pairs.
 Settings (``--only`` picks some by name):
 
   eager-nchw        float32, NCHW, each pair on its own (the reference)
+  released          the authors' released architecture (the ``released`` preset: MaskFlownet
+                    stage 2, random init) run as their public code runs it: float32, NCHW, each
+                    pair on its own; another network, so no accuracy columns, and every other
+                    setting of the same threads and batch gets ``speedup_vs_released``
+  default           what ``xvo run`` does with no option: the sequence path at ``--precision
+                    auto`` (bf16 + channels-last on a CPU with native bf16, float32 elsewhere)
   pairs             the default pair path, ``XVO.predict_pairs`` (channels-last on the CPU)
   sequence          the default sequence path, ``xvo.stream.PairStream`` (``xvo run``,
                     ``Odometry``): each frame's stage-1 pyramid once, channels-last on the CPU
@@ -42,7 +48,13 @@ import numpy as np
 import torch
 
 from xvo.model import XVO, model_config
-from xvo.model.runtime import channels_last_weights, inference_context, to_channels_last
+from xvo.model.runtime import (
+    channels_last_weights,
+    cpu_description,
+    inference_context,
+    resolve_precision,
+    to_channels_last,
+)
 from xvo.stream import PairStream
 
 
@@ -85,6 +97,18 @@ def run_eager(net, frames, batch, device, precision="float32", channels_last=Fal
                 outs.append(net(pairs[s : s + batch], aux=False))
         return _arrays(net, outs)
     return fn
+
+
+_RELEASED: dict[str, XVO] = {}
+
+
+def run_released(net, frames, batch, device, precision="float32"):
+    """The released architecture at ``net``'s input size, float32 NCHW pairwise (built once)."""
+    if "net" not in _RELEASED:
+        torch.manual_seed(0)
+        size = list(net.config.input_size)
+        _RELEASED["net"] = XVO(model_config("released", overrides=[f"input_size=[{size[0]},{size[1]}]"])).to(device).eval()
+    return run_eager(_RELEASED["net"], frames, batch, device, "float32")
 
 
 def run_pairs(net, frames, batch, device, precision="float32"):
@@ -205,8 +229,11 @@ def measure(fn, device, repeats: int, pairs: int, calls: int) -> dict:
 
 
 def settings(device: torch.device, args) -> list[tuple[str, str, object]]:
-    out = [("eager-nchw", "float32", run_eager), ("pairs", "float32", run_pairs),
-           ("sequence", "float32", run_sequence), ("sequence-bf16", "bf16", run_sequence)]
+    # the released architecture only at its own input size (its ViT's patch grid is fixed)
+    released = [("released", "float32", run_released)] if net_size(args) == tuple(model_config("released").input_size) else []
+    out = [*released, ("eager-nchw", "float32", run_eager),
+           ("default", resolve_precision("auto", device, net_size(args)), run_sequence),
+           ("pairs", "float32", run_pairs), ("sequence", "float32", run_sequence), ("sequence-bf16", "bf16", run_sequence)]
     if device.type == "cuda":
         out += [("channels-last", "float32", lambda *a, **k: run_eager(*a, **k, channels_last=True)),
                 ("channels-last-bf16", "bf16", lambda *a, **k: run_eager(*a, **k, channels_last=True)),
@@ -217,8 +244,12 @@ def settings(device: torch.device, args) -> list[tuple[str, str, object]]:
     if args.compile:
         out += [("compile", "float32", run_compile), ("compile-bf16", "bf16", run_compile)]
     if args.only:
-        out = [s for s in out if s[0] in args.only or s[0] == "eager-nchw"]
+        out = [s for s in out if s[0] in args.only or s[0] == "eager-nchw"]  # the reference stays
     return out
+
+
+def net_size(args) -> tuple[int, int]:
+    return tuple(args.input_size) if args.input_size else tuple(model_config(args.config).input_size)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -258,7 +289,8 @@ def main(argv: list[str] | None = None) -> int:
             sink.write(line + "\n")
 
     info = {"info": True, "torch": torch.__version__, "device": str(device), "config": cfg.name,
-            "input_size": [h, w], "frames": n_frames, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "input_size": [h, w], "frames": n_frames, "cpu": cpu_description(),
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(),
             "machine": platform.machine(), "processor": platform.processor() or platform.uname().machine,
             "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
@@ -269,7 +301,7 @@ def main(argv: list[str] | None = None) -> int:
         for threads in threads_list:
             torch.set_num_threads(threads)
             for batch in args.batches:
-                ref = None
+                ref = released = None
                 for name, precision, runner in settings(device, args):
                     row = {"setting": name, "precision": precision, "batch": batch, "threads": threads,
                            "device": str(device), "config": cfg.name, "input_size": [h, w], "pairs": n_pairs}
@@ -287,8 +319,12 @@ def main(argv: list[str] | None = None) -> int:
                         row.update(timing)
                         if name == "eager-nchw":
                             ref = result
-                        if ref is not None:
+                        if name == "released":
+                            released = timing["seconds_per_pair"]
+                        elif ref is not None:
                             row.update(accuracy(ref, result))
+                        if released is not None and name != "released":
+                            row["speedup_vs_released"] = round(released / timing["seconds_per_pair"], 3)
                     except Exception as e:  # noqa: BLE001 - one failing backend must not end the run
                         row["error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"
                     emit(row)

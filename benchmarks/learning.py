@@ -268,6 +268,12 @@ ROWS = {
     "flow-cnn-tex": ("flow-cnn", {**COMMON, "augment": NO_CROP, "model_overrides": ["flow_texture=true"]}),
     "flow-cnn-tex-exact50": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
                                           "model_overrides": ["flow_texture=true"]}),
+    # The shipped recipe in each precision (``precision: auto`` picks per machine): equal wall-clock
+    # budgets on a CPU with native bf16, where a bf16 step is faster (docs/benchmarks.md, "bf16").
+    "flow-cnn-tex-exact50-fp32": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
+                                               "model_overrides": ["flow_texture=true"], "precision": "float32"}),
+    "flow-cnn-tex-exact50-bf16": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
+                                               "model_overrides": ["flow_texture=true"], "precision": "bf16"}),
     "flow-cnn-fit-exact": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 1.0,
                                         "model_overrides": ["input_fit=crop"]}),
     "flow-cnn-fit-exact50": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,

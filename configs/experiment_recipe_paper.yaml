@@ -29,7 +29,7 @@ rows:
   student_flow: {config: student_flow, labels: filter}
   student_depth: {config: student_depth, labels: filter}
   student_all: {config: student_all, labels: filter}
-train: [amp=bf16]
+train: [precision=bf16]
 filter: {rule: entropy}      # H < tau_u = -5.668 nats
 rounds: 1                    # 2: the student_audio of round 1 labels the pool again
 next_teacher: student_audio

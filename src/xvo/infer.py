@@ -92,7 +92,8 @@ def predict_frames(model: XVO, frames: Iterable[np.ndarray], batch_size: int = 8
 
     Frames go through the network ``batch_size`` at a time (each frame's stage-1 features are
     computed once and shared by its two pairs: :class:`xvo.stream.PairStream`); ``precision``
-    as :func:`xvo.stream.resolve_precision`; ``mirror``: average each pair's prediction with
+    as :func:`xvo.model.runtime.resolve_precision` (``auto``: bf16 where the hardware computes it
+    natively); ``mirror``: average each pair's prediction with
     that of the pair mirrored left-right (twice the cost; :class:`xvo.stream.PairStream`)."""
     from tqdm import tqdm
 
@@ -268,11 +269,12 @@ def sequence_frames(root: str | Path, seq: str) -> tuple[list[Path], np.ndarray]
 
 
 def predict_sequence(model: XVO, root: str | Path, seq: str, batch_size: int = 8, progress: bool = False,
-                     mirror: bool = False) -> TrajectoryPrediction:
-    """Predict sequence ``seq`` of a dataset in the common layout (``mirror`` as :func:`predict_frames`)."""
+                     mirror: bool = False, precision: str = "auto") -> TrajectoryPrediction:
+    """Predict sequence ``seq`` of a dataset in the common layout (``mirror`` and ``precision`` as
+    :func:`predict_frames`)."""
     files, times = sequence_frames(root, seq)
     return predict_frames(model, read_frames(files), batch_size, progress, total=len(files), times=times,
-                          mirror=mirror)
+                          precision=precision, mirror=mirror)
 
 
 def write_prediction(pred: TrajectoryPrediction, out_dir: str | Path, name: str = "trajectory",

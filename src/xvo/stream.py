@@ -68,7 +68,7 @@ class PairStream:
         self.channels_last = use_channels_last(p.device, model.config.input_size)
         self.model = model
         self.device = p.device
-        self.precision = resolve_precision(precision, p.device)
+        self.precision = resolve_precision(precision, p.device, model.config.input_size)
         self.reuse = model.reuses_frame_features
         self.mirror = bool(mirror)
         self._layout: contextlib.ExitStack | None = None

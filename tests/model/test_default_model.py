@@ -81,7 +81,7 @@ def test_odometry_without_a_model_runs_the_shipped_one(default_model):
     rng = np.random.default_rng(1)
     frames = [rng.integers(0, 255, (60, 180, 3), dtype=np.uint8) for _ in range(3)]
     ref = default_model.predict_pairs(np.stack(frames[:2]), np.stack(frames[1:]))
-    live = Odometry()
+    live = Odometry(precision="float32")  # which model, not which precision (test_runtime.py)
     first = live.push(frames[0])
     assert first.relative is None  # the first frame has no pair
     for f in frames[1:]:

@@ -6,6 +6,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ._options import add_precision_argument
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     from ..constants import TAU_U
@@ -27,6 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--keep", type=float, default=None, metavar="Q", help="keep the most confident fraction Q instead")
     p.add_argument("--batch", type=int, default=8, help="frame pairs per forward pass (default 8)")
     p.add_argument("--device", default="auto", help="auto (default: a GPU when there is one), cpu, cuda or cuda:N")
+    add_precision_argument(p)
     a = p.add_argument_group("auxiliary labels")
     a.add_argument("--aux", metavar="TASKS", help="comma-separated subset of seg, flow, depth")
     a.add_argument("--flow", default="dis", metavar="NAME",
@@ -130,6 +133,6 @@ def _pose(args: argparse.Namespace, device) -> None:
     rule = "fraction" if args.keep is not None else "entropy"
     s = pseudo_label(model, args.data, seqs=args.seqs, rule=rule, tau=args.tau,
                      fraction=args.keep if args.keep is not None else 0.3, batch_size=args.batch,
-                     progress=not args.quiet, teacher_id=teacher_fingerprint(weights), teacher_source=str(weights))
+                     precision=args.precision, progress=not args.quiet, teacher_id=teacher_fingerprint(weights), teacher_source=str(weights))
     print(f"labelled {s.pairs} pairs in {s.sequences} sequences; kept {s.kept} ({100 * s.kept_fraction:.1f} %) "
           f"with entropy {'<' if rule == 'entropy' else '<='} {s.threshold:.4f}")

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ._options import add_precision_argument
+
 EPILOG = """\
 Outputs in OUT, for each sequence NAME (the sequence name, the video's or folder's name, or --name):
   NAME.txt (KITTI), NAME.tum (TUM, with the frames' times), NAME_uncertainty.csv, NAME.png,
@@ -49,9 +51,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batch", type=int, default=8,
                    help="frame pairs per forward pass of an image folder or a sequence (default 8); a video "
                    "streams one frame at a time through xvo.stream.Odometry, with its latency reported")
-    p.add_argument("--precision", choices=("auto", "float32", "bf16"), default="auto",
-                   help="auto (default: float32, the accurate path), or bf16 autocast (about 2x faster on a CPU, "
-                   "poses within ~1e-2 m / 0.1 deg: docs/inference.md)")
+    add_precision_argument(p)
     p.add_argument("--mirror", action="store_true",
                    help="also predict every pair mirrored left-right and average the two (twice the cost; "
                    "about 5 %% lower translation and 15 %% lower yaw error for models trained with flips)")
@@ -114,6 +114,10 @@ def run(args: argparse.Namespace) -> int:
         args.model = str(default_model_path(check=True))
         print(f"model: the shipped default ({Path(args.model).name}; docs/model-card.md)")
     model = load_model_checked(args.model, resolve_device(args.device))  # a bad checkpoint fails first
+    from ..model.runtime import resolve_precision
+
+    used = resolve_precision(args.precision, next(model.parameters()).device, model.config.input_size)
+    print(f"precision: {used}" + (" (auto: native bf16 here)" if args.precision == "auto" and used == "bf16" else ""))
     # (name, frame files, times) of every sequence to predict; a video is decoded first
     jobs: list[tuple[str, list[Path], np.ndarray | None]] = []
     decode_s = 0.0  # a video's decoding, counted in its frame rate

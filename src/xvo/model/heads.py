@@ -11,6 +11,7 @@ import torch
 import torch.nn as nn
 
 from .config import HeadConfig
+from .runtime import float32_block
 
 
 def _hidden(cfg: HeadConfig, cin: int) -> list[nn.Module]:
@@ -44,6 +45,7 @@ class VOHead(nn.Module):
         self.pose_mean.copy_(torch.as_tensor(mean, dtype=self.pose_mean.dtype))
         self.pose_std.copy_(torch.as_tensor(std, dtype=self.pose_std.dtype).clamp_min(1e-6))
 
+    @float32_block  # under autocast too: the last layers set the outputs' precision, at no cost
     def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, N, D) tokens or (B, F) features -> pose (B, 6) = (tx, ty, tz, ex, ey, ez), A (B, 3, 3)."""
         h = self.mlp(features)

@@ -1,17 +1,29 @@
 """The default inference path's runtime settings: precision and memory layout (docs/inference.md).
 
-Measured on this project's 2-core AVX-512 CPU (no AVX512-BF16 / AMX; docs/benchmarks.md,
-"Model inference"): channels-last activations and weights make the oneDNN convolutions and the
-correlation ~25 % faster at 384 x 640 with the same outputs (1e-7), slower at small inputs; bf16 autocast is 2.3x
-*slower* there (oneDNN emulates bf16) and moves the pose by ~1e-3 m, so the default stays
-float32 and channels-last; ONNX Runtime measured slower than eager PyTorch, torch.compile's
-first call takes minutes. ``precision="bf16"`` stays available for CPUs with native bf16.
+Precision. ``auto`` picks bf16 autocast where the hardware computes bf16 natively and float32
+elsewhere:
+
+- a CPU with ``avx512_bf16`` or ``amx_bf16`` among its flags (oneDNN then runs bf16 convolutions
+  natively; measured 2.2x faster than float32 for the ``paper`` teacher at 384 x 640 on a 2-core
+  AMD EPYC with AVX512-BF16), for inputs of at least :data:`BF16_MIN_PIXELS`;
+- a CUDA GPU of compute capability 8.0 or newer (Ampere: bf16 tensor cores).
+
+Without those flags oneDNN emulates bf16, 2.3-3.3x *slower* than float32 (measured on a 2-core
+Xeon with AVX-512 only), so ``auto`` never takes it there. The pose/uncertainty head always runs
+in float32 (:func:`float32_block`): the last layers set the output's precision, and they cost
+nothing. bf16 moves the pose by about 1e-3 m and 1e-3 deg a pair (docs/benchmarks.md, "bf16").
+Channels-last activations and weights make the oneDNN convolutions faster at large inputs with
+the same outputs (1e-7); ONNX Runtime measured slower than eager PyTorch, torch.compile's first
+call takes minutes.
 """
 
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+import functools
+import platform
+from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -20,14 +32,76 @@ import torch.nn as nn
 from ..errors import InputError
 
 PRECISIONS = ("auto", "float32", "bf16")
+BF16_CPU_FLAGS = frozenset({"avx512_bf16", "amx_bf16"})
+"""CPU flags (Linux /proc/cpuinfo names) under which oneDNN computes bf16 natively."""
+BF16_MIN_PIXELS = 128 * 128
+"""``auto`` takes bf16 on a native-bf16 CPU from about this input area (measured: docs/benchmarks.md,
+"bf16"): below it the casts between the layers cost about what the convolutions save."""
 
 
-def resolve_precision(precision: str, device: Any = "cpu") -> str:
-    """``auto`` -> ``float32`` on every device (bf16 costs ~1e-3 m of pose: see the module
-    docstring); ``float32`` and ``bf16`` (autocast) as asked."""
+@functools.lru_cache(maxsize=1)
+def cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags as Linux names them in /proc/cpuinfo (empty where there is none:
+    macOS, Windows; ``auto`` then stays float32 on the CPU)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text(errors="replace")
+    except OSError:
+        return frozenset()
+    for line in text.splitlines():
+        if line.startswith(("flags", "Features")):
+            return frozenset(line.split(":", 1)[-1].split())
+    return frozenset()
+
+
+@functools.lru_cache(maxsize=1)
+def cpu_model() -> str:
+    """The CPU's model name (/proc/cpuinfo), else what :mod:`platform` knows."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text(errors="replace").splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def cpu_description() -> str:
+    """One line naming the CPU and the flags its timings depend on, for benchmark records:
+    ``"AMD EPYC (avx512f avx512_bf16 avx512_vnni; no AMX)"``."""
+    flags = cpu_flags()
+    shown = [f for f in ("avx2", "avx512f", "avx512_bf16", "avx512_vnni", "amx_bf16", "amx_tile") if f in flags]
+    amx = "" if "amx_bf16" in flags else "; no AMX"
+    return f"{cpu_model()} ({' '.join(shown) or 'no AVX flags'}{amx if 'avx512f' in flags else ''})"
+
+
+def native_bf16(device: Any = "cpu") -> bool:
+    """Whether ``device`` computes bf16 natively: a CPU with one of :data:`BF16_CPU_FLAGS`, a CUDA
+    GPU of compute capability >= 8.0."""
+    dev = torch.device(device)
+    if dev.type == "cpu":
+        return bool(BF16_CPU_FLAGS & cpu_flags())
+    if dev.type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.get_device_capability(dev)[0] >= 8
+    return False
+
+
+def resolve_precision(precision: str, device: Any = "cpu", input_size: tuple[int, int] | list[int] | None = None) -> str:
+    """``float32`` and ``bf16`` as asked; ``auto`` -> ``bf16`` where :func:`native_bf16` and, on
+    the CPU, the input has at least :data:`BF16_MIN_PIXELS` (``input_size`` (H, W); None: large
+    enough), else ``float32``.
+
+    >>> resolve_precision("float32"), resolve_precision("bf16")
+    ('float32', 'bf16')
+    """
     if precision not in PRECISIONS:
         raise InputError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
-    return "float32" if precision == "auto" else precision
+    if precision != "auto":
+        return precision
+    if not native_bf16(device):
+        return "float32"
+    if torch.device(device).type == "cpu" and input_size is not None and input_size[0] * input_size[1] < BF16_MIN_PIXELS:
+        return "float32"
+    return "bf16"
 
 
 def inference_context(device: Any, precision: str) -> contextlib.AbstractContextManager:
@@ -39,6 +113,22 @@ def inference_context(device: Any, precision: str) -> contextlib.AbstractContext
     return stack
 
 
+def float32_block(forward: Callable[..., Any]) -> Callable[..., Any]:
+    """Decorate a module's ``forward`` to run in float32 inside an autocast region: floating
+    tensor arguments are cast up and autocast is off for the call (no-op outside autocast)."""
+
+    @functools.wraps(forward)
+    def run(self, *args, **kwargs):
+        device = next((a.device.type for a in args if isinstance(a, torch.Tensor)), "cpu")
+        if not torch.is_autocast_enabled(device):
+            return forward(self, *args, **kwargs)
+        args = tuple(a.float() if isinstance(a, torch.Tensor) and a.is_floating_point() else a for a in args)
+        with torch.autocast(device, enabled=False):
+            return forward(self, *args, **kwargs)
+
+    return run
+
+
 CHANNELS_LAST_MIN_PIXELS = 256 * 256
 """Channels-last pays on the CPU from about this input area: at ``paper``'s 384 x 640 it is ~25 %
 faster, at ``small``'s 96 x 160 ~25 % slower at batch 1 (oneDNN's layout overheads dominate)."""
@@ -48,6 +138,23 @@ def use_channels_last(device: Any, input_size: tuple[int, int] | list[int]) -> b
     """Whether the default path runs channels-last: on the CPU, for inputs of at least
     :data:`CHANNELS_LAST_MIN_PIXELS` (measured, docs/benchmarks.md)."""
     return torch.device(device).type == "cpu" and input_size[0] * input_size[1] >= CHANNELS_LAST_MIN_PIXELS
+
+
+TRAIN_PRECISIONS = ("auto", "float32", "bf16", "fp16")
+
+
+def train_precision(setting: str, device: Any, input_size: tuple[int, int] | list[int] | None = None) -> str:
+    """The autocast precision of training: ``float32``, ``bf16`` or ``fp16`` (CUDA only: with a
+    gradient scaler) as asked; ``auto`` as :func:`resolve_precision` decides for inference (bf16
+    where the hardware computes it natively, for inputs large enough to gain from it), so that a
+    model is trained in the precision it will run in. The losses always run in float32."""
+    if setting not in TRAIN_PRECISIONS:
+        raise InputError(f"precision must be one of {', '.join(TRAIN_PRECISIONS)}, got {setting!r}")
+    if setting == "fp16" and torch.device(device).type != "cuda":
+        raise InputError("precision fp16 needs a CUDA device (its gradient scaler); on the CPU use bf16 or float32")
+    if setting == "auto":
+        return resolve_precision("auto", device, input_size)
+    return setting
 
 
 def train_channels_last(setting: str, device: Any) -> bool:
@@ -86,5 +193,6 @@ def channels_last_weights(model: nn.Module, enabled: bool = True) -> Iterator[No
             w.data = w.data.contiguous()
 
 
-__all__ = ["CHANNELS_LAST_MIN_PIXELS", "PRECISIONS", "channels_last_weights", "inference_context", "resolve_precision", "to_channels_last",
-           "train_channels_last", "use_channels_last"]
+__all__ = ["BF16_CPU_FLAGS", "BF16_MIN_PIXELS", "CHANNELS_LAST_MIN_PIXELS", "PRECISIONS", "TRAIN_PRECISIONS", "channels_last_weights",
+           "cpu_description", "cpu_flags", "cpu_model", "float32_block", "inference_context", "native_bf16",
+           "resolve_precision", "to_channels_last", "train_channels_last", "train_precision", "use_channels_last"]

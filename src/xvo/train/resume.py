@@ -36,6 +36,7 @@ _STATE_KEYS = ("optimizer", "epoch", "step_in_epoch", "global_step")
 RESUME_MAY_DIFFER: tuple[str, ...] = (
     "out", "name", "resume", "device", "workers", "log_every", "ckpt_every", "keep_every_s", "val_every",
     "epochs", "max_steps", "time_budget_s", "collapse_threshold", "collapse_start_step", "max_bad_steps",
+    "precision", "amp",  # the arithmetic, not what is trained; ``auto`` differs between machines; amp: its old name
 )
 """Keys a resumed run may change: where it runs, what it logs and how long it goes on. Every
 other key changes what is trained (a resume with one changed is refused unless ``resume: force``).

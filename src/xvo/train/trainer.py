@@ -38,7 +38,7 @@ import torch
 from ..device import resolve_device
 from ..errors import InputError
 from ..fileio import read_jsonl, write_text_atomic
-from ..model.runtime import to_channels_last, train_channels_last
+from ..model.runtime import to_channels_last, train_channels_last, train_precision
 from .config import SplitConfig, TrainConfig
 from .monitor import HealthMonitor
 from .resume import (
@@ -424,8 +424,9 @@ class _Loop:
         self.total_steps = total_steps
 
         self.channels_last = train_channels_last(cfg.channels_last, proc.device)
-        self.amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(cfg.amp)
-        self.scaler = torch.amp.GradScaler("cuda", enabled=cfg.amp == "fp16" and proc.device.type == "cuda")
+        self.precision = train_precision(cfg.precision, proc.device, model.config.input_size)
+        self.amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(self.precision)
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.precision == "fp16")
         self.logger = _Logger(run, proc.main)
         collapse_start = cfg.collapse_start_step
         if collapse_start is None:  # a fifth of the run; a time-budgeted run has no known length: step 100
@@ -529,7 +530,7 @@ class _Loop:
             if cfg.optim.grad_clip > 0:
                 self.scaler.unscale_(optim)
                 norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip)
-                finite = bool(torch.isfinite(norm)) or cfg.amp == "fp16"  # fp16: the scaler skips
+                finite = bool(torch.isfinite(norm)) or self.precision == "fp16"  # fp16: the scaler skips
         if not finite:
             # Skip the update: one bad batch (a NaN label, an overflow) must not poison the weights.
             self.bad_steps += 1
@@ -623,7 +624,7 @@ class _Loop:
                        "epoch_steps": self.epoch_steps, "trained_s": self.trained_s,
                        "first_loss": _finite_or_none(first_loss), "last_loss": _finite_or_none(last_loss),
                        "model": str(final), "health": health, "collapsed": monitor.collapse is not None,
-                       "channels_last": self.channels_last}
+                       "channels_last": self.channels_last, "precision": self.precision}
             write_text_atomic(self.run / "summary.json", json.dumps(summary, indent=2) + "\n")
             from .plots import plot_training_log
 

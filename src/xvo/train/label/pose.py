@@ -56,11 +56,12 @@ class LabelSummary:
 
 def pseudo_label(model: XVO, root: str | Path, seqs: list[str] | None = None, rule: Literal["entropy", "fraction"] = "entropy",
                  tau: float | None = None, fraction: float = 0.3, batch_size: int = 8, teacher_id: str = "",
-                 progress: bool = True, teacher_source: str = "") -> LabelSummary:
+                 progress: bool = True, teacher_source: str = "", precision: str = "auto") -> LabelSummary:
     """Label every pair of ``root``'s sequences with ``model`` and apply the filter.
 
     ``teacher_id`` identifies the teacher (the CLI passes :func:`teacher_fingerprint`);
-    ``teacher_source`` (its path) is recorded and named in errors about its outputs."""
+    ``teacher_source`` (its path) is recorded and named in errors about its outputs; ``precision``
+    as :func:`xvo.model.runtime.resolve_precision`."""
     from tqdm import tqdm
 
     from ...data.pseudo import pseudo_path, read_pseudo_labels, write_pseudo_labels
@@ -103,7 +104,8 @@ def pseudo_label(model: XVO, root: str | Path, seqs: list[str] | None = None, ru
                 raise InputError(f"labelled by another teacher ({old.teacher}); remove {root / 'pseudo'} first", path)
             entropies[seq] = old.entropy
             continue
-        pred = checked_prediction(lambda: predict_sequence(model, root, seq, batch_size=batch_size),  # noqa: B023
+        pred = checked_prediction(lambda: predict_sequence(model, root, seq, batch_size=batch_size,  # noqa: B023
+                                                           precision=precision),
                                   f"sequence {seq}", teacher_source or None, source)
         n = len(pred.relative)
         pairs = np.stack([np.arange(n), np.arange(1, n + 1)], 1)
