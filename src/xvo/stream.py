@@ -49,17 +49,18 @@ class PairStream:
     Each :meth:`push` of K frames predicts the K pairs (previous frame, frames[0]), (frames[0],
     frames[1]), ... (K - 1 pairs on the first push), computing the K frames' stage-1 pyramids
     in one batch and reusing the previous frame's. Models without the flow encoder (the
-    plain-CNN peer) run on whole pairs instead. Outputs equal ``model.predict_pairs`` on the
-    same pairs (to float32 rounding: batching changes the order of sums).
+    plain-CNN peer) run on whole pairs instead. In float32, outputs equal ``model.predict_pairs``
+    on the same pairs (to float32 rounding: batching changes the order of sums).
 
-    ``mirror=True`` also predicts every pair mirrored left-right and averages the two
-    predictions (:func:`xvo.model.mirror_average`): a test-time augmentation for models trained
-    with mirrored flips, at twice the cost, that cancels the part of the error that is not
-    mirror-symmetric (measured: 3-8 % lower translation error, about 15 % lower yaw error;
-    docs/benchmarks.md). On the CPU, at
-    large inputs, the activations and the convolution weights are channels-last
-    (:mod:`xvo.model.runtime`: measured ~25 % faster, the same outputs); the weights stay so
-    from the first push until :meth:`close` (or the end of a ``with`` block)."""
+    ``precision``: ``auto`` (bf16 autocast where the hardware computes bf16 natively, float32
+    elsewhere), ``float32`` or ``bf16``, as :func:`xvo.model.runtime.resolve_precision` decides
+    for the model's input size; :attr:`precision` holds the choice. ``mirror=True`` also predicts
+    every pair mirrored left-right and averages the two predictions
+    (:func:`xvo.model.mirror_average`): a test-time augmentation for models trained with mirrored
+    flips, at twice the cost, that cancels the part of the error that is not mirror-symmetric. On
+    the CPU, at large inputs, the activations and the convolution weights are channels-last
+    (:mod:`xvo.model.runtime`: the same outputs, faster); the weights stay so from the first push
+    until :meth:`close` (or the end of a ``with`` block)."""
 
     def __init__(self, model: XVO, precision: str = "auto", mirror: bool = False):
         from .model.runtime import resolve_precision, use_channels_last

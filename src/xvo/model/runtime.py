@@ -1,20 +1,12 @@
-"""The default inference path's runtime settings: precision and memory layout (docs/inference.md).
+"""The default inference and training path's runtime settings: precision and memory layout.
 
-Precision. ``auto`` picks bf16 autocast where the hardware computes bf16 natively and float32
-elsewhere:
-
-- a CPU with ``avx512_bf16`` or ``amx_bf16`` among its flags (oneDNN then runs bf16 convolutions
-  natively; measured 2.2x faster than float32 for the ``paper`` teacher at 384 x 640 on a 2-core
-  AMD EPYC with AVX512-BF16), for inputs of at least :data:`BF16_MIN_PIXELS`;
-- a CUDA GPU of compute capability 8.0 or newer (Ampere: bf16 tensor cores).
-
-Without those flags oneDNN emulates bf16, 2.3-3.3x *slower* than float32 (measured on a 2-core
-Xeon with AVX-512 only), so ``auto`` never takes it there. The pose/uncertainty head always runs
-in float32 (:func:`float32_block`): the last layers set the output's precision, and they cost
-nothing. bf16 moves the pose by about 1e-3 m and 1e-3 deg a pair (docs/benchmarks.md, "bf16").
-Channels-last activations and weights make the oneDNN convolutions faster at large inputs with
-the same outputs (1e-7); ONNX Runtime measured slower than eager PyTorch, torch.compile's first
-call takes minutes.
+Precision: ``auto`` takes bf16 autocast where the hardware computes bf16 natively (a CPU with
+one of :data:`BF16_CPU_FLAGS`, for inputs of at least :data:`BF16_MIN_PIXELS`; a CUDA GPU of
+compute capability 8.0 or newer) and float32 elsewhere: where oneDNN has to emulate bf16 it is
+slower than float32. The pose/uncertainty head runs in float32 under autocast too
+(:func:`float32_block`). Layout: channels-last activations and weights on the CPU for inputs of
+at least :data:`CHANNELS_LAST_MIN_PIXELS` (the same values; faster oneDNN convolutions).
+docs/inference.md explains the choices, docs/benchmarks.md holds the measurements.
 """
 
 from __future__ import annotations
@@ -35,8 +27,8 @@ PRECISIONS = ("auto", "float32", "bf16")
 BF16_CPU_FLAGS = frozenset({"avx512_bf16", "amx_bf16"})
 """CPU flags (Linux /proc/cpuinfo names) under which oneDNN computes bf16 natively."""
 BF16_MIN_PIXELS = 128 * 128
-"""``auto`` takes bf16 on a native-bf16 CPU from about this input area (measured: docs/benchmarks.md,
-"bf16"): below it the casts between the layers cost about what the convolutions save."""
+"""``auto`` takes bf16 on a native-bf16 CPU from this input area: below it the casts between the
+layers cost about what the convolutions save."""
 
 
 @functools.lru_cache(maxsize=1)
@@ -130,13 +122,13 @@ def float32_block(forward: Callable[..., Any]) -> Callable[..., Any]:
 
 
 CHANNELS_LAST_MIN_PIXELS = 256 * 256
-"""Channels-last pays on the CPU from about this input area: at ``paper``'s 384 x 640 it is ~25 %
-faster, at ``small``'s 96 x 160 ~25 % slower at batch 1 (oneDNN's layout overheads dominate)."""
+"""Channels-last pays on the CPU from about this input area; below it oneDNN's layout overheads
+dominate at batch 1."""
 
 
 def use_channels_last(device: Any, input_size: tuple[int, int] | list[int]) -> bool:
     """Whether the default path runs channels-last: on the CPU, for inputs of at least
-    :data:`CHANNELS_LAST_MIN_PIXELS` (measured, docs/benchmarks.md)."""
+    :data:`CHANNELS_LAST_MIN_PIXELS`."""
     return torch.device(device).type == "cpu" and input_size[0] * input_size[1] >= CHANNELS_LAST_MIN_PIXELS
 
 
@@ -158,9 +150,8 @@ def train_precision(setting: str, device: Any, input_size: tuple[int, int] | lis
 
 
 def train_channels_last(setting: str, device: Any) -> bool:
-    """Whether training runs channels-last: ``on`` / ``off`` as asked; ``auto`` on the CPU
-    (training steps measured 1.25x faster for ``small`` and 1.10x for the plain CNN at batch 32,
-    one thread: docs/benchmarks.md); GPUs keep the default layout (not measured)."""
+    """Whether training runs channels-last: ``on`` / ``off`` as asked; ``auto`` on the CPU, where
+    oneDNN's training steps are faster in it; GPUs keep the default layout."""
     if setting not in ("auto", "on", "off"):
         raise InputError(f"channels_last must be auto, on or off, got {setting!r}")
     if setting != "auto":
