@@ -1,5 +1,5 @@
 """Data safety: regression tests, each named after the bug it pins (data loss, silent reuse, wrong
-answers with exit 0). The bad-input corpus is in test_bad_inputs.py."""
+answers with exit 0). The bad-input corpus is in bad_inputs/."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from xvo.errors import InputError
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from data.test_convert import write_kitti, write_nuscenes  # noqa: E402
-from test_bad_inputs import TINY_MODEL, build_seq  # noqa: E402
+from bad_inputs.corpus import TINY_MODEL, build_seq  # noqa: E402
 
 
 def _rename_scene(nus: Path, index: int, name: str) -> None:
