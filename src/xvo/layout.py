@@ -29,7 +29,7 @@ import numpy as np
 from .constants import AUDIO_RATE
 from .errors import InputError, MissingFileError
 from .fileio import atomic_path, read_json, read_text, write_json_atomic, write_text_atomic
-from .trajectory import read_kitti, write_kitti
+from .trajectory import read_kitti, read_times, write_kitti
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
 MASK_BACKGROUND, MASK_VEHICLE, MASK_PEDESTRIAN, MASK_UNKNOWN = 0, 1, 2, 255
@@ -276,33 +276,6 @@ def read_mask(path: str | Path) -> np.ndarray:
 def write_times(path: str | Path, times: np.ndarray) -> None:
     times = np.asarray(times, dtype=np.float64)
     write_text_atomic(path, "".join(f"{t:.6f}\n" for t in times))
-
-
-def read_times(path: str | Path) -> np.ndarray:
-    """times.txt -> (N,) seconds; must be finite and strictly increasing."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError("missing times.txt", path)
-    values = []
-    for i, line in enumerate(read_text(path, "times.txt").splitlines(), 1):
-        s = line.strip()
-        if not s:
-            continue
-        try:
-            v = float(s.split()[0])
-        except ValueError:
-            raise InputError(f"not a time in seconds: {s!r}", path, i) from None
-        if not np.isfinite(v):
-            raise InputError("NaN or infinite time", path, i)
-        values.append(v)
-    if not values:
-        raise InputError("empty times.txt", path)
-    t = np.array(values)
-    bad = np.nonzero(np.diff(t) <= 0)[0]
-    if bad.size:
-        i = int(bad[0]) + 1
-        raise InputError(f"times not strictly increasing at frame {i} ({t[i - 1]} then {t[i]})", path, i + 1)
-    return t
 
 
 def write_calib(path: str | Path, K: np.ndarray) -> None:

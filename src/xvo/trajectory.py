@@ -25,7 +25,7 @@ from typing import Literal
 import numpy as np
 
 from .errors import InputError
-from .fileio import atomic_path
+from .fileio import atomic_path, read_text
 from .geometry import quaternion_to_rotation, rotation_to_quaternion
 
 ORTHONORMAL_TOL = 1e-3
@@ -225,9 +225,29 @@ def read_times(path: str | Path) -> np.ndarray:
     """A times file (KITTI ``times.txt``: one time in seconds per line) -> (N,) float64.
 
     Times must be finite and strictly increasing; errors name the file and line."""
-    from .layout import read_times as _read_times  # layout imports this module
-
-    return _read_times(path)
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("missing times.txt", path)
+    values = []
+    for i, line in enumerate(read_text(path, "times.txt").splitlines(), 1):
+        s = line.strip()
+        if not s:
+            continue
+        try:
+            v = float(s.split()[0])
+        except ValueError:
+            raise InputError(f"not a time in seconds: {s!r}", path, i) from None
+        if not np.isfinite(v):
+            raise InputError("NaN or infinite time", path, i)
+        values.append(v)
+    if not values:
+        raise InputError("empty times.txt", path)
+    t = np.array(values)
+    bad = np.nonzero(np.diff(t) <= 0)[0]
+    if bad.size:
+        i = int(bad[0]) + 1
+        raise InputError(f"times not strictly increasing at frame {i} ({t[i - 1]} then {t[i]})", path, i + 1)
+    return t
 
 
 def read_trajectory(

@@ -42,7 +42,8 @@ import numpy as np
 
 from ..errors import InputError
 from ..fileio import read_json, write_json_atomic, write_text_atomic
-from .recipe_config import DomainSpec, RecipeConfig
+from .recipe_config import DomainSpec, RecipeConfig, model_tag, real_frames
+from .recipe_report import score, write_report
 
 RESUME_MAY_DIFFER = ("seeds", "rows", "device", "workers", "render_workers", "label_batch", "eval_batch")
 """Grid keys a rerun may change: more seeds or rows add steps; the rest do not change results."""
@@ -54,10 +55,6 @@ class Step:
     kind: str
     deps: list[str]
     args: dict
-
-
-def model_tag(row: str, rnd: int) -> str:
-    return row if rnd == 1 else f"{row}@r{rnd}"
 
 
 def plan(cfg: RecipeConfig, rows: list[str] | None = None) -> list[Step]:
@@ -295,34 +292,6 @@ def step_label(cfg: RecipeConfig, paths: Paths, seed: int, rnd: int, progress: b
 # --------------------------------------------------------------------------- evaluation
 
 
-def real_frames(cfg: RecipeConfig, name: str) -> tuple[list[np.ndarray], np.ndarray] | None:
-    """The frames (RGB) and ground-truth poses of a real recording, or None where it is absent."""
-    from ..infer import image_folder_frames, read_frames
-    from ..trajectory import read_trajectory
-
-    spec = cfg.real[name]
-    folder, poses = cfg.data_path(spec.images), cfg.data_path(spec.poses)
-    if not folder.is_dir() or not poses.is_file():
-        return None
-    frames = list(read_frames(image_folder_frames(folder)[: spec.frames]))
-    gt = read_trajectory(poses).poses
-    if len(gt) < len(frames):
-        raise InputError(f"{len(frames)} frames but only {len(gt)} poses", poses)
-    return frames, gt[: len(frames)]
-
-
-def score(gts: dict[str, np.ndarray], preds: dict[str, np.ndarray]) -> dict:
-    """t_rel, r_rel, ATE, scale error (no alignment: metric scale) and per-pair errors."""
-    from ..eval import evaluate
-    from ..geometry import relative_poses
-    from .learning import pair_errors
-
-    m = evaluate(gts, preds, align="none", protocol="xvo")["mean"]
-    g = np.concatenate([relative_poses(v) for v in gts.values()])
-    p = np.concatenate([relative_poses(preds[k]) for k in gts])
-    return {**{k: m.get(k) for k in ("t_rel", "r_rel", "ate", "scale_error", "length_m")}, **pair_errors(p, g)}
-
-
 def step_eval(cfg: RecipeConfig, paths: Paths, row: str, seed: int, rnd: int, progress: bool) -> dict:
     from ..device import resolve_device
     from ..infer import predict_frames, predict_sequence
@@ -374,8 +343,6 @@ def run_step(cfg_data: dict, out: str, step: dict, progress: bool, threads: int 
     elif kind == "eval":
         info = step_eval(cfg, paths, a["row"], a["seed"], a["round"], progress)
     elif kind == "report":
-        from .recipe_report import write_report
-
         info = write_report(cfg, paths, rows=step["args"].get("rows"))
     else:  # pragma: no cover - plan() makes only these
         raise ValueError(kind)

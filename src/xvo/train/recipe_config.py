@@ -14,9 +14,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from ..errors import InputError
+
+if TYPE_CHECKING:
+    import numpy as np
 
 GRIDS = ("toy", "quick", "paper")
 """The shipped grids: ``configs/experiment_recipe_<grid>.yaml``."""
@@ -198,3 +201,26 @@ def load_recipe_config(grid: str, overrides: list[str] | None = None) -> RecipeC
     cfg = load_config(RecipeConfig, path, overrides)
     cfg.validate(str(path))
     return cfg
+
+
+def model_tag(row: str, rnd: int) -> str:
+    """The name of ``row``'s model of round ``rnd``: the row's name in round 1, ``ROW@rN`` after."""
+    return row if rnd == 1 else f"{row}@r{rnd}"
+
+
+def real_frames(cfg: RecipeConfig, name: str) -> tuple[list[np.ndarray], np.ndarray] | None:
+    """The frames (RGB) and ground-truth poses of a real recording, or None where it is absent."""
+    from ..infer import image_folder_frames, read_frames
+    from ..trajectory import read_trajectory
+
+    spec = cfg.real[name]
+    folder, poses = cfg.data_path(spec.images), cfg.data_path(spec.poses)
+    if not folder.is_dir() or not poses.is_file():
+        return None
+    frames = list(read_frames(image_folder_frames(folder)[: spec.frames]))
+    gt = read_trajectory(poses).poses
+    if len(gt) < len(frames):
+        raise InputError(f"{len(frames)} frames but only {len(gt)} poses", poses)
+    return frames, gt[: len(frames)]
+
+

@@ -21,6 +21,7 @@ import math
 import numpy as np
 
 from ..fileio import read_json, write_json_atomic, write_text_atomic
+from .recipe_config import model_tag, real_frames
 
 METRICS = (("t_rel", "t_rel (%)", 2), ("r_rel", "r_rel (deg/100 m)", 2), ("ate", "ATE (m)", 2),
            ("scale_error", "scale error", 3), ("trans_err", "per-pair trans. err (m)", 3))
@@ -57,12 +58,23 @@ def effect_verdict(a: list[float], b: list[float]) -> dict:
     return {"diff": mean, "std": float(np.std(d, ddof=1)), "n": n, "relative": rel, "verdict": verdict}
 
 
+def score(gts: dict[str, np.ndarray], preds: dict[str, np.ndarray]) -> dict:
+    """t_rel, r_rel, ATE, scale error (no alignment: metric scale) and per-pair errors."""
+    from ..eval import evaluate
+    from ..geometry import relative_poses
+    from .learning import pair_errors
+
+    m = evaluate(gts, preds, align="none", protocol="xvo")["mean"]
+    g = np.concatenate([relative_poses(v) for v in gts.values()])
+    p = np.concatenate([relative_poses(preds[k]) for k in gts])
+    return {**{k: m.get(k) for k in ("t_rel", "r_rel", "ate", "scale_error", "length_m")}, **pair_errors(p, g)}
+
+
 def constant_baseline(cfg, paths) -> dict:
     """Per target: the constant-motion baseline (the source's mean step for every pair)."""
     from ..geometry import integrate_relative, relative_poses
     from ..layout import list_sequences, read_sequence
     from .learning import constant_prediction
-    from .recipe import real_frames, score
 
     src = paths.domain("source")
     train_rel = np.concatenate([relative_poses(read_sequence(src, s).poses) for s in list_sequences(src)])
@@ -96,7 +108,6 @@ def write_report(cfg, paths, rows: list[str] | None = None) -> dict:
     from ..config import to_dict
     from ..fisher import TAU_U
     from .plots import plot_pseudo_label_check, plot_recipe_rows
-    from .recipe import model_tag
 
     out = paths.out
     rows = rows or list(cfg.rows)

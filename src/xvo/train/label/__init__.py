@@ -1,10 +1,10 @@
 """Pseudo-labelling of unlabelled video, both kinds, behind one command (``xvo label``):
 
 - :mod:`.pose`: the teacher's pose labels, filtered by confidence (``pseudo/<seq>/labels.npz``);
-- :mod:`.aux`: the auxiliary labels of pretrained models (``mask/``, ``flow/``, ``depth/``),
-  with the labellers in :mod:`.labellers` (OpenCV DIS flow), :mod:`.vision` (torchvision's
-  Mask R-CNN and RAFT) and :mod:`.glpdepth` (GLPDepth), and their weights files in
-  :mod:`.weights`.
+- :mod:`.dense`: the auxiliary labels of pretrained models (``mask/``, ``flow/``, ``depth/``),
+  with the labellers in :mod:`.labellers` (their names and OpenCV DIS flow), :mod:`.vision`
+  (torchvision's Mask R-CNN and RAFT) and :mod:`.glpdepth` (GLPDepth) on the interfaces of
+  :mod:`.base`, and their weights files in :mod:`.weights`.
 """
 
 from .dense import AuxSummary, label_aux

@@ -35,7 +35,7 @@ import numpy as np
 
 from ...errors import InputError
 from ...fileio import read_json, write_json_atomic
-from .labellers import Labeller
+from .base import Labeller
 
 TMP_DIR = ".aux-tmp"
 FOLDERS = {"seg": "mask", "flow": "flow", "depth": "depth"}

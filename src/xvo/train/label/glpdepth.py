@@ -31,7 +31,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ...errors import MissingFileError
-from .labellers import DepthLabeller
+from .base import DepthLabeller
 from .weights import load_into
 
 MAX_DEPTH = 10.0

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from ...layout import MASK_BACKGROUND, MASK_PEDESTRIAN, MASK_VEHICLE
-from .labellers import FlowLabeller, SegLabeller, inside_valid
+from .base import FlowLabeller, SegLabeller, inside_valid
 from .weights import find_weights, load_into, require_torchvision
 
 COCO_TO_LAYOUT = {1: MASK_PEDESTRIAN, 2: MASK_VEHICLE, 3: MASK_VEHICLE, 4: MASK_VEHICLE, 6: MASK_VEHICLE,
