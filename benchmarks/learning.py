@@ -89,7 +89,7 @@ def recipe(drives: int = 1, busy_traffic: bool = False, even_crossings: bool = F
     drives; new training worlds). ``texture``: every training world with fine surface detail of
     its own contrast, uniform in TEXTURE (the test drives keep the plain world)."""
     from xvo.synth.generate import sequence_seed
-    from xvo.train.learning import SequenceJob
+    from xvo.synth.jobs import SequenceJob
 
     if drives not in (1, 2, 4):
         raise ValueError(f"drives must be 1, 2 or 4, got {drives}")
@@ -172,7 +172,7 @@ def youtube_jobs() -> list:
     field of view drawn from 50-110 deg, mounting height 1.1-2.2 m, pitch, roll and yaw of the
     mount, 16:9 frames (what dashcam videos look like); new worlds (their own seeds)."""
     from xvo.synth.generate import sequence_seed
-    from xvo.train.learning import SequenceJob
+    from xvo.synth.jobs import SequenceJob
 
     train, _, _ = recipe()
     return [SequenceJob(f"y{j.name}", "youtube", None, sequence_seed(8, i), j.trajectory) for i, j in enumerate(train)]
@@ -180,7 +180,7 @@ def youtube_jobs() -> list:
 
 def render_youtube(out: Path, workers: int) -> tuple[Path, list[str]]:
     """Render (cached) :func:`youtube_jobs` into ``out/train-youtube``."""
-    from xvo.train.learning import render_jobs
+    from xvo.synth.jobs import render_jobs
 
     root = out / "train-youtube"
     return root, render_jobs(youtube_jobs(), root, SCALE, workers=workers)
@@ -188,7 +188,7 @@ def render_youtube(out: Path, workers: int) -> tuple[Path, list[str]]:
 
 def render(out: Path, workers: int, drives: int = 1, busy_traffic: bool = False, even_crossings: bool = False,
            texture: bool = False) -> tuple[Path, list[str], dict[str, tuple[Path, list[str]]]]:
-    from xvo.train.learning import render_jobs
+    from xvo.synth.jobs import render_jobs
 
     train, _, sets = recipe(drives, busy_traffic, even_crossings, texture)
     t = time.perf_counter()
@@ -387,10 +387,10 @@ def evaluate_model(model, sets: dict[str, tuple[Path, list[str]]], train_rel: np
     (``mirror``: each pair's prediction averaged with its mirrored pair's, ``xvo run --mirror``;
     ``only``: these test sets, ``real-kitti07`` among them, instead of all)."""
     from xvo.eval import evaluate
+    from xvo.eval.pairs import constant_prediction, pair_errors
     from xvo.geometry import integrate_relative, relative_poses
     from xvo.infer import predict_frames, predict_sequence
     from xvo.layout import read_sequence
-    from xvo.train.learning import constant_prediction, pair_errors
 
     out = {}
     tests = {tag: [(read_sequence(r, n).poses, lambda r=r, n=n: predict_sequence(model, r, n, mirror=mirror).poses)
@@ -418,12 +418,12 @@ def _traj_metrics(m: dict) -> dict:
 
 def curve(run: Path, sets: dict, train_rel: np.ndarray, pairs_per_seq: int = 100) -> list[dict]:
     """Held-out per-pair errors of every kept snapshot (first ``pairs_per_seq`` pairs of each sequence)."""
+    from xvo.eval.pairs import pair_errors
     from xvo.geometry import relative_poses
     from xvo.infer import predict_frames, read_frames, sequence_frames
     from xvo.layout import read_sequence
     from xvo.model import XVO
     from xvo.model.checkpoint import read_sidecar
-    from xvo.train.learning import pair_errors
 
     root, names = sets["held-out"]
     gts, frames = [], []

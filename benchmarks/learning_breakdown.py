@@ -43,7 +43,7 @@ BINS = ((0.0, 0.1), (0.1, 0.5), (0.5, 1.0), (1.0, 1.5), (1.5, 10.0))  # true ste
 
 def drive_figures(pred_rel: np.ndarray, gt_rel: np.ndarray) -> dict:
     """Pair errors of one drive plus its true / predicted step length, bias and correlation."""
-    from xvo.train.learning import pair_errors
+    from xvo.eval.pairs import pair_errors
 
     lp, lg = (np.linalg.norm(x[:, :3, 3], axis=1) for x in (pred_rel, gt_rel))
     corr = float(np.corrcoef(lp, lg)[0, 1]) if lg.std() > 1e-9 and lp.std() > 1e-9 else None
@@ -110,7 +110,7 @@ def world_probe_jobs(count: int) -> tuple[list, list[tuple[str, str, str]]]:
     from learning import recipe
 
     from xvo.synth.generate import sequence_seed
-    from xvo.train.learning import SequenceJob
+    from xvo.synth.jobs import SequenceJob
 
     train, _, _ = recipe()
     speed = np.array([mean_step(j.trajectory) for j in train])
@@ -133,7 +133,7 @@ def world_probe(model, data: Path, count: int, workers: int = 2) -> dict:
     the faster half of the drives."""
     from learning import SCALE  # benchmarks/learning.py, beside this script
 
-    from xvo.train.learning import render_jobs
+    from xvo.synth.jobs import render_jobs
 
     jobs, triples = world_probe_jobs(count)
     probe_root = data / "world-probe"
@@ -160,7 +160,7 @@ def held_out_probe_jobs(traffic: list[float], worlds: int) -> list:
     from learning import recipe
 
     from xvo.synth.generate import sequence_seed
-    from xvo.train.learning import SequenceJob
+    from xvo.synth.jobs import SequenceJob
 
     _, held, _ = recipe()
     jobs = [SequenceJob(f"{j.name}_traffic{f:g}", j.preset, j.frames, j.seed, j.trajectory, j.focal_scale, float(f))
@@ -177,7 +177,7 @@ def held_out_probe(model, data: Path, held: dict[str, dict], traffic: list[float
     traffic, and through new worlds."""
     from learning import SCALE
 
-    from xvo.train.learning import render_jobs
+    from xvo.synth.jobs import render_jobs
 
     jobs = held_out_probe_jobs(traffic, worlds)
     probe_root = data / "held-out-probe"
@@ -317,7 +317,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from xvo.train.learning import write_json
+    from xvo.fileio import write_json_atomic as write_json
 
     for run in args.runs:
         res = breakdown(run, args.data, args.train_sample, args.probe, args.worlds, args.traffic, args.held_worlds)

@@ -33,8 +33,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from xvo.config import from_dict
     from xvo.fileio import write_json_atomic
+    from xvo.synth.jobs import procedural_jobs, render_jobs
     from xvo.train.config import TrainConfig
-    from xvo.train.learning import procedural_jobs, render_jobs
     from xvo.train.trainer import train
 
     out = Path(args.out)

@@ -16,8 +16,8 @@ from xvo.cli import main
 from xvo.errors import InputError
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from data.test_convert import write_kitti, write_nuscenes  # noqa: E402
 from bad_inputs.corpus import TINY_MODEL, build_seq  # noqa: E402
+from data.test_convert import write_kitti, write_nuscenes  # noqa: E402
 
 
 def _rename_scene(nus: Path, index: int, name: str) -> None:

@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 import torch
 
+from xvo.eval.pairs import constant_prediction, pair_errors
 from xvo.geometry import euler_to_rotation, make_pose
 from xvo.train.config import OptimConfig, SplitConfig, TrainConfig
-from xvo.train.learning import DemoConfig, constant_prediction, pair_errors, run_demo
+from xvo.train.demo import DemoConfig, run_demo
 from xvo.train.monitor import HealthMonitor, TanhSaturation, pose_spread
 from xvo.train.trainer import pose_statistics, train
 

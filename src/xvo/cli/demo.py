@@ -22,7 +22,7 @@ import argparse
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from ..train.learning import DemoConfig
+    from ..train.demo import DemoConfig
 
     d = DemoConfig()
     p = sub.add_parser(
@@ -52,7 +52,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..errors import InputError
-    from ..train.learning import DemoConfig, run_demo
+    from ..train.demo import DemoConfig, run_demo
 
     given = {"train_sequences": args.train_sequences, "frames": args.frames, "test_frames": args.test_frames,
              "scale": args.scale, "budget_s": args.budget, "batch_size": args.batch, "model": args.model,

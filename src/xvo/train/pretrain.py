@@ -125,7 +125,7 @@ def pyramid_epe(flows: list[torch.Tensor], label: torch.Tensor, valid: torch.Ten
 
 
 def render_pretrain_data(cfg: PretrainConfig, progress: bool = True) -> list[str]:
-    from .learning import procedural_jobs, render_jobs
+    from ..synth.jobs import procedural_jobs, render_jobs
 
     names = []
     for k, (preset, scale) in enumerate(PRETRAIN_PRESETS):

@@ -135,8 +135,8 @@ def domain_spec(cfg: RecipeConfig, name: str) -> DomainSpec:
 def domain_jobs(cfg: RecipeConfig, name: str) -> list:
     """The sequences of one domain: procedural drives, or slices of real trajectory files."""
     from ..synth.generate import sequence_seed
+    from ..synth.jobs import SequenceJob
     from ..trajectory import read_trajectory
-    from .learning import SequenceJob
 
     d = domain_spec(cfg, name)
     if d.trajectories is None:
@@ -171,7 +171,7 @@ def domain_jobs(cfg: RecipeConfig, name: str) -> list:
 
 
 def step_render(cfg: RecipeConfig, paths: Paths, domain: str, progress: bool) -> dict:
-    from .learning import render_jobs
+    from ..synth.jobs import render_jobs
 
     d = domain_spec(cfg, domain)
     root = paths.domain(domain)

@@ -61,8 +61,8 @@ def effect_verdict(a: list[float], b: list[float]) -> dict:
 def score(gts: dict[str, np.ndarray], preds: dict[str, np.ndarray]) -> dict:
     """t_rel, r_rel, ATE, scale error (no alignment: metric scale) and per-pair errors."""
     from ..eval import evaluate
+    from ..eval.pairs import pair_errors
     from ..geometry import relative_poses
-    from .learning import pair_errors
 
     m = evaluate(gts, preds, align="none", protocol="xvo")["mean"]
     g = np.concatenate([relative_poses(v) for v in gts.values()])
@@ -72,9 +72,9 @@ def score(gts: dict[str, np.ndarray], preds: dict[str, np.ndarray]) -> dict:
 
 def constant_baseline(cfg, paths) -> dict:
     """Per target: the constant-motion baseline (the source's mean step for every pair)."""
+    from ..eval.pairs import constant_prediction
     from ..geometry import integrate_relative, relative_poses
     from ..layout import list_sequences, read_sequence
-    from .learning import constant_prediction
 
     src = paths.domain("source")
     train_rel = np.concatenate([relative_poses(read_sequence(src, s).poses) for s in list_sequences(src)])
