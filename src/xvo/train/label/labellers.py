@@ -1,17 +1,8 @@
 """The auxiliary labellers: pretrained models that give unlabelled video the student's dense
 labels (docs/training.md, "Auxiliary pseudo-labels").
 
-Three interfaces, batch-first, on uint8 RGB frames at their own resolution (H, W):
-
-- :class:`FlowLabeller` ``flow(im1, im2)``: (B, H, W, 3) x 2 -> forward flow (B, H, W, 2) in
-  pixels (u right, v down) and its validity (B, H, W);
-- :class:`SegLabeller` ``masks(frames)``: (B, H, W, 3) -> layout class ids (B, H, W) uint8
-  (0 background, 1 vehicle, 2 pedestrian: :mod:`xvo.layout`);
-- :class:`DepthLabeller` ``depth(frames)``: (B, H, W, 3) -> depth in metres (B, H, W) and
-  its validity (B, H, W).
-
-The interfaces are in :mod:`.base`; the driver (:mod:`.dense`) brings the outputs to the label
-size and writes them. Labellers:
+The three interfaces (flow, seg, depth) are in :mod:`.base`; the driver (:mod:`.dense`) brings
+the outputs to the label size and writes them. Labellers:
 
 ==========  ==============  =====================================================  ===========
 task        name            model                                                  needs
