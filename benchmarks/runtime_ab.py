@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def train_ab(args) -> int:
     """Two identical models, one per setting, each with its own AdamW, stepped alternately."""
-    from xvo.train.trainer import freeze
+    from xvo.train.setup import freeze
 
     overrides = [f"input_size=[{args.size.replace('x', ',')}]"] if args.size else []
     torch.manual_seed(0)

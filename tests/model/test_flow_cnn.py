@@ -129,7 +129,7 @@ def test_exact_flow_replaces_dis_where_given_and_only_there():
 
 def test_exact_flow_prob_is_a_probability_for_flow_networks_only(tmp_path):
     from xvo.train.config import SplitConfig, TrainConfig
-    from xvo.train.trainer import build_dataset
+    from xvo.train.setup import build_dataset
 
     with pytest.raises(InputError, match="exact_flow_prob"):
         TrainConfig(exact_flow_prob=1.5)

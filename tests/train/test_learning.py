@@ -19,7 +19,8 @@ from xvo.geometry import euler_to_rotation, make_pose
 from xvo.train.config import OptimConfig, SplitConfig, TrainConfig
 from xvo.train.demo import DemoConfig, run_demo
 from xvo.train.monitor import HealthMonitor, TanhSaturation, pose_spread
-from xvo.train.trainer import pose_statistics, train
+from xvo.train.setup import pose_statistics
+from xvo.train.trainer import train
 
 from .conftest import TINY_MODEL
 
@@ -119,7 +120,7 @@ def test_collapsed_run_is_flagged(tiny_dataset, tmp_path, monkeypatch, capsys):
 
 def test_standardised_head_starts_at_the_training_mean_step(tiny_dataset, tmp_path):
     from xvo.model import XVO
-    from xvo.train.trainer import build_dataset
+    from xvo.train.setup import build_dataset
 
     cfg = _cfg(tiny_dataset, tmp_path / "run", max_steps=1, optim=OptimConfig(name="adamw", lr=1e-9))
     model = XVO.from_pretrained(train(cfg, progress=False).model_path)
@@ -161,7 +162,7 @@ def test_demo_real_clip_needs_its_ground_truth_before_any_work(tmp_path):
 def test_freeze_fixes_the_named_parameters_and_rejects_unknown_prefixes():
     from xvo.errors import InputError
     from xvo.model import XVO, model_config
-    from xvo.train.trainer import freeze
+    from xvo.train.setup import freeze
 
     net = XVO(model_config("small", overrides=TINY_MODEL))
     names = freeze(net, ["encoder.stage1"])

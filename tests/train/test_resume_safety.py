@@ -11,7 +11,7 @@ import torch
 
 from xvo.errors import InputError
 from xvo.model import XVO
-from xvo.train import resume, trainer
+from xvo.train import resume, setup
 from xvo.train.config import OptimConfig, SplitConfig, TrainConfig
 from xvo.train.trainer import train
 
@@ -205,8 +205,8 @@ def test_missing_tensorboard_is_said_once(tmp_path, monkeypatch, capsys):
     import sys
 
     monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)  # import fails as when not installed
-    monkeypatch.setattr(trainer, "_TB_NOTICE_SHOWN", False)
+    monkeypatch.setattr(setup, "_TB_NOTICE_SHOWN", False)
     for _ in range(2):
-        assert trainer._Logger(tmp_path, True).tb is None
+        assert setup._Logger(tmp_path, True).tb is None
     said = capsys.readouterr().out
     assert said.count("TensorBoard logging is off") == 1 and "pip install 'xvo[tensorboard]'" in said

@@ -12,8 +12,9 @@ import torch
 from xvo.errors import InputError
 from xvo.model import XVO, model_config
 from xvo.train.config import OptimConfig, SplitConfig, TrainConfig
+from xvo.train.setup import load_init
 from xvo.train.targets import loss_targets
-from xvo.train.trainer import load_init, train
+from xvo.train.trainer import train
 
 from .conftest import TINY_MODEL
 

@@ -39,7 +39,7 @@ from ..device import resolve_device
 from ..errors import InputError
 from ..fileio import read_jsonl, write_text_atomic
 from ..model.runtime import to_channels_last, train_channels_last, train_precision
-from .config import SplitConfig, TrainConfig
+from .config import TrainConfig
 from .monitor import HealthMonitor
 from .resume import (
     find_resume_point,
@@ -48,6 +48,18 @@ from .resume import (
     resume_changes,
     save_point,
     trim_log,
+)
+from .setup import (
+    _labelled_pairs,
+    _Logger,
+    _lr_at,
+    _optimizer,
+    _set_pose_statistics,
+    build_dataset,
+    build_model,
+    freeze,
+    load_encoder_init,
+    load_init,
 )
 from .targets import loss_targets, model_input
 from .validate import validate
@@ -71,196 +83,6 @@ class TrainResult:
     """Steps into an epoch that was not finished (``epochs`` counts complete epochs only)."""
     trained_steps: int = 0
     """Steps trained by this call: 0 when the run was already complete."""
-
-
-# --------------------------------------------------------------------------- set-up helpers
-
-
-def _dist_env() -> tuple[int, int, int]:
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    local = int(os.environ.get("LOCAL_RANK", "0"))
-    return world, rank, local
-
-
-def build_model(cfg: TrainConfig) -> XVO:
-    from ..model import XVO, model_config
-
-    return XVO(model_config(cfg.model, aux=cfg.aux, overrides=cfg.model_overrides))
-
-
-def load_init(model: XVO, path: str | Path) -> list[str]:
-    """Load a checkpoint into ``model``, allowing only decoders the checkpoint lacks (a teacher
-    initialising a student). Returns the names of the freshly initialised tensors."""
-    from safetensors import safe_open
-
-    from ..model.checkpoint import checkpoint_paths, load_weights
-
-    load_weights(model, path, allow_missing=("decoders.",))
-    with safe_open(str(checkpoint_paths(path)[0]), "pt") as f:
-        have = set(f.keys())
-    return sorted(k for k in model.state_dict() if k not in have)
-
-
-def build_dataset(splits: list[SplitConfig], model_cfg, cfg: TrainConfig, train: bool):
-    from ..data.dataset import ConcatPairs, SequenceDataset
-
-    if not splits:
-        raise InputError("no training data: set data (a list of {root, seqs}) in the config")
-    aux = set(model_cfg.aux)
-    labels = [name for name, task in (("mask", "seg"), ("flow", "flow"), ("depth", "depth")) if task in aux]
-    exact_flow = train and cfg.exact_flow_prob > 0
-    if exact_flow:  # the flow labels are the network's input: at its input size (it has no decoders)
-        if model_cfg.cnn_input != "flow":
-            raise InputError("exact_flow_prob: only a network on optical flow (model cnn_input: flow) reads flow")
-        labels = ["flow"]
-    augment = cfg.augment if train else None
-    parts = []
-    for s in splits:
-        if not s.root:
-            raise InputError("data: every entry needs a root")
-        parts.append(SequenceDataset(s.root, seqs=s.seqs, stride=s.stride, size=tuple(model_cfg.input_size),
-                                     augment=augment, audio_len=model_cfg.audio.length if "audio" in aux else 0,
-                                     labels=labels, pseudo=s.pseudo,
-                                     label_size=tuple(model_cfg.input_size if exact_flow else model_cfg.dense_out_size),
-                                     seed=cfg.seed, uint8_images=True, fit=model_cfg.input_fit))
-    ds = parts[0] if len(parts) == 1 else ConcatPairs(parts)
-    if len(ds) == 0:
-        raise InputError("the training data has no frame pairs")
-    return ds
-
-
-def _labelled_pairs(ds) -> int:
-    parts = getattr(ds, "datasets", [ds])
-    n = 0
-    for p in parts:
-        for s in p.seqs:
-            pairs = max(0, s.info.num_frames - p.stride)
-            n += pairs if s.info.poses is not None else len(s.pseudo)
-    return n
-
-
-_TB_NOTICE_SHOWN = False
-
-
-class _Logger:
-    def __init__(self, run_dir: Path, enabled: bool):
-        global _TB_NOTICE_SHOWN
-        self.enabled = enabled
-        self.path = run_dir / "log.jsonl"
-        self.tb = None
-        if enabled:
-            try:
-                from torch.utils.tensorboard import SummaryWriter
-            except ImportError:  # tensorboard is optional, but say so: a silent gap looks like a bug
-                if not _TB_NOTICE_SHOWN:
-                    _TB_NOTICE_SHOWN = True
-                    print("TensorBoard logging is off (tensorboard is not installed); to turn it on: "
-                          "pip install 'xvo[tensorboard]'. log.jsonl and training.png are written anyway.",
-                          flush=True)
-            else:
-                self.tb = SummaryWriter(str(run_dir / "tb"))
-
-    def log(self, record: dict[str, Any], step: int) -> None:
-        if not self.enabled:
-            return
-        with open(self.path, "a") as f:
-            f.write(json.dumps(record) + "\n")
-        if self.tb is not None:
-            for k, v in record.items():
-                if isinstance(v, (int, float)) and k not in ("step", "epoch"):
-                    self.tb.add_scalar(k, v, step)
-
-    def close(self) -> None:
-        if self.tb is not None:
-            self.tb.close()
-
-
-def _lr_at(cfg: TrainConfig, epoch: int, step: int, progress: float = 0.0) -> float:
-    """Learning rate at ``step``; ``progress`` in [0, 1] is the fraction of the run done (cosine)."""
-    o = cfg.optim
-    warm = min(1.0, (step + 1) / o.warmup_steps) if o.warmup_steps > 0 else 1.0
-    if o.schedule == "cosine":
-        return o.lr * warm * 0.5 * (1.0 + math.cos(math.pi * min(1.0, max(0.0, progress))))
-    return o.lr * (o.lr_decay**epoch) * warm
-
-
-def freeze(model: torch.nn.Module, prefixes: list[str]) -> list[str]:
-    """Fix the parameters whose names start with one of ``prefixes``; returns their names."""
-    names = [n for n, _ in model.named_parameters()]
-    unknown = [p for p in prefixes if not any(n == p or n.startswith(p + ".") for n in names)]
-    if unknown:
-        raise InputError(f"freeze: no parameter of the model starts with {unknown} "
-                         f"(top-level modules: {sorted({n.split('.')[0] for n in names})})")
-    frozen = []
-    for n, p in model.named_parameters():
-        if any(n == q or n.startswith(q + ".") for q in prefixes):
-            p.requires_grad_(False)
-            frozen.append(n)
-    return frozen
-
-
-def _optimizer(cfg: TrainConfig, model: torch.nn.Module) -> torch.optim.Optimizer:
-    """One parameter group per learning-rate factor (``lr_scale``: the encoder's may differ);
-    frozen parameters are left out."""
-    o = cfg.optim
-    enc = getattr(model, "encoder", None)
-    enc_ids = {id(p) for p in enc.parameters()} if enc is not None else set()
-    groups = [{"params": [p for p in model.parameters() if id(p) not in enc_ids and p.requires_grad],
-               "lr_scale": 1.0}]
-    enc_params = [p for p in enc.parameters() if p.requires_grad] if enc is not None else []
-    if enc_params:
-        groups.append({"params": enc_params, "lr_scale": o.encoder_lr_scale})
-    if o.name == "sgd":
-        return torch.optim.SGD(groups, lr=o.lr, momentum=o.momentum, nesterov=o.nesterov and o.momentum > 0,
-                               weight_decay=o.weight_decay)
-    return torch.optim.AdamW(groups, lr=o.lr, weight_decay=o.weight_decay)
-
-
-def pose_statistics(ds) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and std (6,) of the pose labels (translation m, Euler deg) of every labelled pair.
-
-    Ground truth where a sequence has it, else its kept pseudo-labels (what the loss will see)."""
-    from ..geometry import invert_pose, rotation_to_euler
-
-    rows = []
-    for p in getattr(ds, "datasets", [ds]):
-        for s in p.seqs:
-            if s.info.poses is not None:
-                T = s.info.poses
-                rel = invert_pose(T[: -p.stride]) @ T[p.stride :]  # the dataset's pair labels
-                rows.append(np.concatenate([rel[:, :3, 3], rotation_to_euler(rel[:, :3, :3], degrees=True)], 1))
-            elif s.pseudo_labels is not None and s.pseudo:
-                rows.append(s.pseudo_labels.pose[sorted(s.pseudo.values())])
-    y = np.concatenate(rows) if rows else np.zeros((0, 6))
-    if len(y) < 2:
-        raise InputError("fewer than 2 labelled pairs: cannot standardise the pose targets")
-    return y.mean(0), y.std(0)
-
-
-# Floors of the label std a standardising head divides by (m, m, m, deg, deg, deg): an axis that
-# hardly varies in the training data (a straight, level drive) must not blow its errors up.
-STD_FLOOR = np.array([0.01, 0.01, 0.01, 0.01, 0.01, 0.01])
-
-
-def _set_pose_statistics(model: XVO, ds, flip: float) -> None:
-    mean, std = pose_statistics(ds)
-    std = np.maximum(std, STD_FLOOR)
-    if flip:  # mirrored pairs negate tx, yaw and roll: their mean tends to 0
-        mean = mean.copy()
-        mean[[0, 4, 5]] *= 1.0 - 2.0 * min(1.0, max(0.0, flip))
-    if model.config.euler_unit == "rad":
-        mean[3:], std[3:] = np.radians(mean[3:]), np.radians(std[3:])
-    model.head.set_pose_statistics(torch.from_numpy(mean), torch.from_numpy(std))
-
-
-def load_encoder_init(model: XVO, spec: str) -> Path:
-    """Load flow-encoder weights (``builtin`` or a file of ``xvo pretrain-encoder``) into ``model``."""
-    from .pretrain import builtin_encoder_path, load_encoder
-
-    path = builtin_encoder_path(model.config) if spec == "builtin" else Path(spec)
-    load_encoder(model, path)
-    return path
 
 
 # --------------------------------------------------------------------------- the loop
@@ -287,6 +109,13 @@ def train(cfg: TrainConfig, progress: bool = True) -> TrainResult:
     if proc.distributed:
         torch.distributed.destroy_process_group()
     return result
+
+
+def _dist_env() -> tuple[int, int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    return world, rank, local
 
 
 @dataclass
