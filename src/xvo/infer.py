@@ -249,6 +249,88 @@ def folder_times(folder: str | Path, files: list[Path], fps: float | None = None
     return np.arange(n) / DEFAULT_FPS, f"{DEFAULT_FPS:g} fps (no times.txt)"
 
 
+@dataclass
+class InputFrames:
+    """One sequence of frames to predict: the name its outputs take, its frame files, their times
+    (s) and a line that says where the frames and times came from."""
+
+    name: str
+    files: list[Path]
+    times: np.ndarray | None
+    source: str = ""
+    video: bool = False
+    """Decoded from a video (``xvo run`` streams those through the live odometry)."""
+    decode_s: float = 0.0
+    """Seconds spent decoding the video."""
+
+
+def is_dataset_root(path: Path) -> bool:
+    """A folder in the common layout: ``<root>/sequences/<seq>/...``."""
+    return path.is_dir() and (path / "sequences").is_dir()
+
+
+def is_sequence_folder(path: Path) -> bool:
+    """One sequence of a dataset in the common layout: ``<root>/sequences/<seq>`` with its frames."""
+    return path.is_dir() and (path / "image_2").is_dir() and path.parent.name == "sequences"
+
+
+def check_input(src: str | Path, seqs: list[str] | None = None, glob: str | None = None, name: str | None = None) -> None:
+    """The checks of :func:`input_frames` that need no decoding: the path exists, and the options
+    fit what it names (``xvo run`` makes them before it loads a model)."""
+    from .layout import check_name
+
+    src = Path(src)
+    if not src.exists():
+        raise InputError("no such file or folder", src)
+    root = is_dataset_root(src)
+    if seqs and not root:
+        raise InputError("--seqs needs a dataset root (a folder with sequences/)", src)
+    if name is not None:
+        check_name(name, "--name")  # it becomes OUT/NAME.*: one file name, never a path
+        if root:
+            raise InputError("--name names a single input; a dataset root's outputs are named after its sequences", src)
+    if glob and (src.is_file() or root or is_sequence_folder(src)):
+        raise InputError("--glob filters the files of an image folder", src)
+
+
+def input_frames(src: str | Path, work_dir: str | Path, seqs: list[str] | None = None, glob: str | None = None,
+                 fps: float | None = None, max_side: int | None = None, name: str | None = None) -> list[InputFrames]:
+    """What a path names, as sequences of frames: a dataset root in the common layout (every
+    sequence, or ``seqs``), one sequence folder of it, a folder of PNG/JPEG frames (``glob``
+    picks some; times from ``fps``, else a ``times.txt``, else 10 fps: :func:`folder_times`), or a
+    video file, decoded at ``fps`` (default 10) with its longest side at most ``max_side`` into
+    ``work_dir/frames``. ``name``: the output name of a single input (default: the folder's or
+    the video's). The options that do not fit the input are errors naming the option."""
+    from .layout import list_sequences
+
+    src, work_dir = Path(src), Path(work_dir)
+    check_input(src, seqs, glob, name)
+    if is_dataset_root(src):
+        out = []
+        for seq in seqs or list_sequences(src):
+            if not (src / "sequences" / seq).is_dir():
+                raise InputError(f"no sequence {seq!r} in this dataset (has: {' '.join(list_sequences(src))})", src)
+            out.append(InputFrames(seq, *sequence_frames(src, seq)))
+        return out
+    if is_sequence_folder(src):
+        return [InputFrames(name or src.name, *sequence_frames(src.parent.parent, src.name))]
+    if src.is_dir():
+        files = image_folder_frames(src, glob)
+        times, where = folder_times(src, files, fps)
+        return [InputFrames(name or src.name, files, times, f"{len(files)} frames of {src}, times from {where}")]
+    import time
+
+    from .data.ingest import IngestOptions, ingest_video
+
+    t0 = time.perf_counter()
+    rate = 10.0 if fps is None else fps
+    res = ingest_video(src, work_dir / "frames", seq="video", options=IngestOptions(fps=rate, max_side=max_side))
+    files, times = sequence_frames(work_dir / "frames", res.seq)
+    took = time.perf_counter() - t0
+    return [InputFrames(name or src.stem, files, times, f"decoded {len(files)} frames of {src} at {rate:g} fps in "
+                        f"{took:.1f} s", video=True, decode_s=took)]
+
+
 def read_frames(files: Iterable[Path]) -> Iterator[np.ndarray]:
     """Decode image files one at a time; every frame must have the first one's size."""
     shape = None

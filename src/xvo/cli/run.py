@@ -63,49 +63,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _is_dataset_root(path: Path) -> bool:
-    return path.is_dir() and (path / "sequences").is_dir()
-
-
-def _is_sequence_folder(path: Path) -> bool:
-    return path.is_dir() and (path / "image_2").is_dir() and path.parent.name == "sequences"
-
-
 def run(args: argparse.Namespace) -> int:
     import time
 
-    import numpy as np
-
     from ..errors import InputError
     from ..fileio import check_out_dir
-    from ..infer import (
-        folder_times,
-        image_folder_frames,
-        read_frames,
-        sequence_frames,
-        write_prediction,
-    )
-    from ..layout import check_name
+    from ..infer import check_input, input_frames, read_frames, write_prediction
     from ..stream import prefetch
 
-    src = Path(args.input)
     out = check_out_dir(args.out)
     if args.batch < 1:
         raise InputError(f"--batch must be at least 1, got {args.batch}")
     if args.fps is not None and not (0 < args.fps <= 1000):  # NaN fails this too
         raise InputError(f"--fps must be a frame rate in (0, 1000], got {args.fps}")
-    if not src.exists():
-        raise InputError("no such file or folder", src)
-    if args.seqs and not _is_dataset_root(src):
-        raise InputError("--seqs needs a dataset root (a folder with sequences/)", src)
-    if args.name is not None:
-        check_name(args.name, "--name")  # it becomes OUT/NAME.*: one file name, never a path
-        if _is_dataset_root(src):
-            raise InputError("--name names a single input; a dataset root's outputs are named after its sequences", src)
-    if args.glob and (src.is_file() or _is_dataset_root(src) or _is_sequence_folder(src)):
-        raise InputError("--glob filters the files of an image folder", src)
+    src = Path(args.input)
+    check_input(src, args.seqs, args.glob, args.name)  # before the model loads: the cheaper mistakes first
 
     from ..device import resolve_device
+    from ..model.runtime import resolve_precision
     from ._model import load_model_checked
 
     if args.model is None:
@@ -114,45 +89,22 @@ def run(args: argparse.Namespace) -> int:
         args.model = str(default_model_path(check=True))
         print(f"model: the shipped default ({Path(args.model).name}; docs/model-card.md)")
     model = load_model_checked(args.model, resolve_device(args.device))  # a bad checkpoint fails first
-    from ..model.runtime import resolve_precision
-
     used = resolve_precision(args.precision, next(model.parameters()).device, model.config.input_size)
     print(f"precision: {used}" + (" (auto: native bf16 here)" if args.precision == "auto" and used == "bf16" else ""))
-    # (name, frame files, times) of every sequence to predict; a video is decoded first
-    jobs: list[tuple[str, list[Path], np.ndarray | None]] = []
-    decode_s = 0.0  # a video's decoding, counted in its frame rate
-    if _is_dataset_root(src):
-        from ..layout import list_sequences
-
-        for seq in args.seqs or list_sequences(src):
-            if not (src / "sequences" / seq).is_dir():
-                raise InputError(f"no sequence {seq!r} in this dataset (has: {' '.join(list_sequences(src))})", src)
-            jobs.append((seq, *sequence_frames(src, seq)))
-    elif _is_sequence_folder(src):
-        jobs.append((args.name or src.name, *sequence_frames(src.parent.parent, src.name)))
-    elif src.is_dir():
-        files = image_folder_frames(src, args.glob)
-        times, where = folder_times(src, files, args.fps)
-        print(f"{len(files)} frames of {src}, times from {where}")
-        jobs.append((args.name or src.name, files, times))
-    else:
-        from ..data.ingest import IngestOptions, ingest_video
-
-        t_start = time.perf_counter()
-        fps = 10.0 if args.fps is None else args.fps
-        res = ingest_video(src, out / "frames", seq="video", options=IngestOptions(fps=fps, max_side=args.max_side))
-        jobs.append((args.name or src.stem, *sequence_frames(out / "frames", res.seq)))
-        decode_s = time.perf_counter() - t_start
-        print(f"decoded {len(jobs[-1][1])} frames of {src} at {fps:g} fps in {decode_s:.1f} s")
+    jobs = input_frames(src, out, seqs=args.seqs, glob=args.glob, fps=args.fps, max_side=args.max_side, name=args.name)
+    for job in jobs:
+        if job.source:
+            print(job.source)
     # a missing or broken --gt is found before the (long) prediction, not after it
-    gt_poses = _read_gt(Path(args.gt), [name for name, _, _ in jobs]) if args.gt else {}
+    gt_poses = _read_gt(Path(args.gt), [job.name for job in jobs]) if args.gt else {}
 
     preds = {}
-    live = src.is_file()  # a video streams through the live odometry
-    for name, files, times in jobs:
+    for job in jobs:
+        name, files, times = job.name, job.files, job.times
         t0 = time.perf_counter()
-        pred, latency = _predict_checked(model, args, name, prefetch(read_frames(files)), len(files), times, live)
-        wall = time.perf_counter() - t0 + decode_s
+        # a video streams through the live odometry, one frame at a time
+        pred, latency = _predict_checked(model, args, name, prefetch(read_frames(files)), len(files), times, job.video)
+        wall = time.perf_counter() - t0 + job.decode_s
         rate = f"{len(pred) / wall:.2f} frames/s (decoding included)"
         if latency is not None:
             rate += (f"; latency per frame {1e3 * latency['mean_s']:.1f} ms mean, {1e3 * latency['max_s']:.1f} ms max "
