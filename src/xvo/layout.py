@@ -478,7 +478,8 @@ def read_sequence(root: str | Path, seq: str, require_poses: bool = False) -> Se
         image_ext=ext,
         times=times,
         poses=poses,
-        has_audio=paths.audio.is_file(),
+        # a track the camera recorded as digital silence carries no audio label (xvo ingest marks it)
+        has_audio=paths.audio.is_file() and not meta.get("audio_silent", False),
         has_mask=_check_label_dir(paths.mask_dir, n, seq, "mask", n),
         has_depth=_check_label_dir(paths.depth_dir, n, seq, "depth", n),
         has_flow=_check_label_dir(paths.flow_dir, n, seq, "flow", n - 1),

@@ -298,3 +298,34 @@ def test_regression_scratch_parent_removed_by_a_finishing_worker(tmp_path, make_
     assert res.status == "done" and res.frames == 6 and len(calls) == 2
     assert (tmp_path / "out/sequences/clip/meta.json").is_file()
     assert not (tmp_path / "out/.ingest-tmp").exists()
+
+
+@pytest.mark.parametrize(("onset", "silent"), [(None, False), (1e9, True)])
+def test_digitally_silent_audio_is_marked_and_gives_no_audio_label(tmp_path, make_video, onset, silent):
+    """A camera that recorded no sound writes a track of zeros: meta.json says so, the sequence
+    reads as having no audio, and the dataset's audio label is invalid; a real tone is kept."""
+    from xvo.data import SequenceDataset
+    from xvo.data.ingest import SILENT_PEAK
+
+    src = make_video(tmp_path / "clip.mp4", n=20, fps=10, audio_channels=2, onset=onset)
+    meta = ingest_video(src, tmp_path / "out", options=IngestOptions(fps=10)).meta
+    assert meta["audio"] is True and (tmp_path / "out" / "sequences" / "clip" / "audio.wav").is_file()
+    assert meta["audio_silent"] is silent
+    assert (meta["audio_peak"] < SILENT_PEAK) is silent and (silent or meta["audio_peak"] > 0.3)  # the tone's 0.5
+    info = read_sequence(tmp_path / "out", "clip")
+    assert info.has_audio is not silent
+    item = SequenceDataset(tmp_path / "out", size=(32, 48), audio_len=441)[3]
+    assert bool(item["audio_valid"]) is not silent
+
+
+def test_real_dashcam_clips_without_sound_are_found_silent(tmp_path, shared_data):
+    """Of the real dashcam clips, solidWhiteRight's track is zeros and vankata11's stays under
+    -90 dBFS; erinflee's has road noise (peak about 0.3)."""
+    folder = shared_data / "real" / "dashcam"
+    clips = {"solidWhiteRight": True, "vankata11__road": True, "erinflee__road": False}
+    missing = [c for c in clips if not (folder / f"{c}.mp4").is_file()]
+    if missing:
+        pytest.skip(f"real dashcam clips not found: {missing}")
+    for clip, silent in clips.items():
+        meta = ingest_video(folder / f"{clip}.mp4", tmp_path, options=IngestOptions(fps=2, max_side=64)).meta
+        assert meta["audio_silent"] is silent, (clip, meta["audio_peak"])

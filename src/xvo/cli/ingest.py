@@ -53,6 +53,9 @@ def run(args: argparse.Namespace) -> int:
         if early:
             print(f"xvo ingest: warning: {r.source}: the video ends {early:g} s before its declared duration "
                   f"(kept {r.frames} frames; the file may have been cut short)", file=sys.stderr)
+        if r.status == "done" and (r.meta or {}).get("audio_silent"):
+            print(f"{r.source}: its audio track is digitally silent (peak {r.meta['audio_peak']:g}); "
+                  "training gives it no audio label")
     print(f"ingested {done}, skipped {skipped} (already complete), failed {len(failed)}; "
           f"{sum(r.frames for r in results if r.status != 'failed')} frames in {args.out}")
     return 2 if failed else 0

@@ -9,7 +9,9 @@ One video becomes one sequence ``<out>/sequences/<name>/``:
 - ``times.txt``: the kept frames' true timestamps in seconds, 0 = first video frame;
 - ``audio.wav``: the soundtrack on the same clock, stereo 44.1 kHz 16-bit (mono is duplicated,
   more channels are down-mixed), trimmed or zero-padded to the video duration. A video without
-  an audio track gets *no* audio.wav and ``"audio": false`` in meta.json;
+  an audio track gets *no* audio.wav and ``"audio": false`` in meta.json; a digitally silent track
+  (peak under :data:`SILENT_PEAK`) is written and marked ``"audio_silent": true``: the dataset then
+  treats the sequence as having no audio;
 - ``meta.json``: source, duration, rates, resolutions, rotation, audio, producer, version.
 
 A sequence is written in a scratch folder ``<out>/.ingest-tmp/<name>.<random>.part/`` and moved
@@ -57,6 +59,10 @@ TMP_DIR = ".ingest-tmp"
 TMP_SUFFIX = ".part"
 PRODUCER = "xvo ingest"
 # A stream that ends this much before its declared duration is treated as truncated.
+SILENT_PEAK = 1e-4
+"""An audio track whose largest sample is below this (-80 dBFS) is digitally silent: a camera that
+recorded no sound (zeros, or a few 16-bit steps of dither). A microphone in a moving car records
+road and engine noise far above it. meta.json says ``audio_silent`` and the audio task skips it."""
 TRUNCATION_TOLERANCE_S = 1.0
 TRUNCATION_TOLERANCE_FRAC = 0.05
 # A shorter shortfall than that, but more than this many frames, is kept with a warning (meta
@@ -393,8 +399,11 @@ def _decode_into(source: Path, paths: SequencePaths, options: IngestOptions) -> 
                 ended_early = round(float(missing), 3)
         write_times(paths.times, np.array([float(t) for t in times]))
         has_audio = audio is not None and audio.start is not None
+        peak = None
         if has_audio:
-            write_audio(paths.audio, audio.finish(origin, duration))
+            samples = audio.finish(origin, duration)  # int16
+            peak = float(np.abs(samples.astype(np.int32)).max()) / 32768.0 if samples.size else 0.0
+            write_audio(paths.audio, samples)
         rate = vstream.average_rate or vstream.guessed_rate
         ow, oh = out_size if rot in (0, 180) else out_size[::-1]
         meta = {
@@ -418,6 +427,8 @@ def _decode_into(source: Path, paths: SequencePaths, options: IngestOptions) -> 
             "audio_duration": round(float(duration), 6) if has_audio else None,
             "source_audio_rate": int(astream.rate) if has_audio and astream.rate else None,
             "source_audio_channels": audio.source_channels if has_audio else None,
+            "audio_peak": round(peak, 6) if peak is not None else None,
+            "audio_silent": bool(peak is not None and peak < SILENT_PEAK),
             "complete": True,
         }
         write_meta(paths.meta, meta)
