@@ -13,9 +13,10 @@ compares them under the same load. Prints one JSON line per round and a summary 
     python benchmarks/runtime_ab.py --compare precision --threads 2 --rounds 5           # bf16 vs float32
     python benchmarks/runtime_ab.py --compare precision --config flow-cnn --train --batch 32 --threads 2
 
-``--compare precision`` runs both settings in the layout the default path picks
-(:func:`xvo.model.runtime.use_channels_last` for inference, channels-last for CPU training), the
-model's head in float32 as the default path runs it.
+``--compare precision`` runs each precision in the layout the default path picks for it
+(:func:`xvo.model.runtime.use_channels_last` for inference; for training
+:func:`xvo.model.runtime.train_channels_last`: channels-last on the CPU, except bf16 with dilated
+convolutions), the model's head in float32 as the default path runs it.
 """
 
 from __future__ import annotations
@@ -35,15 +36,19 @@ from xvo.model.runtime import (
     channels_last_weights,
     cpu_description,
     to_channels_last,
+    train_channels_last,
     use_channels_last,
 )
 
 
-def _variants(args, input_size) -> dict[str, tuple[bool, torch.dtype | None]]:
+def _variants(args, input_size, model=None) -> dict[str, tuple[bool, torch.dtype | None]]:
     """name -> (channels-last, autocast dtype or None)."""
     if args.compare == "layout":
         return {"nchw": (False, None), "channels_last": (True, None)}
-    layout = True if args.train else use_channels_last("cpu", input_size)
+    if args.train:  # each precision in the layout training picks for it
+        return {p: (train_channels_last("auto", "cpu", p, model), dtype)
+                for p, dtype in (("float32", None), ("bf16", torch.bfloat16))}
+    layout = use_channels_last("cpu", input_size)
     return {"float32": (layout, None), "bf16": (layout, torch.bfloat16)}
 
 
@@ -112,8 +117,9 @@ def train_ab(args) -> int:
 
     overrides = [f"input_size=[{args.size.replace('x', ',')}]"] if args.size else []
     torch.manual_seed(0)
-    h, w = XVO(model_config(args.config, overrides=overrides)).config.input_size
-    variants = _variants(args, (h, w))
+    probe = XVO(model_config(args.config, overrides=overrides))
+    h, w = probe.config.input_size
+    variants = _variants(args, (h, w), probe)
     nets, opts = {}, {}
     for name, (layout, _) in variants.items():
         torch.manual_seed(0)

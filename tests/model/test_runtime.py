@@ -116,3 +116,53 @@ def test_pair_stream_takes_bf16_on_a_bf16_cpu_for_large_inputs(flags):
     a = PairStream(big, "float32").push(frames)
     b = PairStream(big).push(frames)
     assert np.abs(a.translation - b.translation).max() < 5e-3  # bf16 moves the pose little
+
+
+def test_training_precision_takes_bf16_wherever_it_is_native(flags):
+    flags(EPYC_FLAGS)
+    assert runtime.train_precision("auto", "cpu") == "bf16"  # any input size: a batch has the work
+    flags(XEON_AVX512_FLAGS)
+    assert runtime.train_precision("auto", "cpu") == "float32"
+    assert runtime.train_precision("bf16", "cpu") == "bf16"
+    assert runtime.train_precision("float32", "cpu") == "float32"
+    with pytest.raises(InputError, match="fp16 needs a CUDA device"):
+        runtime.train_precision("fp16", "cpu")
+    with pytest.raises(InputError, match="precision must be one of auto, float32, bf16, fp16"):
+        runtime.train_precision("half", "cpu")
+
+
+def test_a_bf16_run_of_xvo_records_its_precision_and_trains_finite_steps(flags, tmp_path):
+    """summary.json says what ``auto`` chose; bf16 training steps update the weights like float32's."""
+    import json
+
+    from xvo.config import from_dict
+    from xvo.synth.generate import generate_sequence
+    from xvo.train.config import TrainConfig
+    from xvo.train.trainer import train
+
+    generate_sequence("kitti", 6, 0.2, 0, tmp_path / "data", "00", audio=False)
+    flags(EPYC_FLAGS)
+    runs = {}
+    for precision in ("auto", "float32"):
+        cfg = from_dict(TrainConfig, {"model": "small", "model_overrides": ["input_size=[144,160]"],
+                                      "data": [{"root": str(tmp_path / "data")}], "epochs": 1, "max_steps": 2,
+                                      "batch_size": 2, "workers": 0, "precision": precision,
+                                      "out": str(tmp_path / precision), "name": precision})
+        train(cfg, progress=False)
+        runs[precision] = json.loads((tmp_path / precision / "summary.json").read_text())
+    assert runs["auto"]["precision"] == "bf16" and runs["float32"]["precision"] == "float32"
+    assert abs(runs["auto"]["last_loss"] - runs["float32"]["last_loss"]) < 0.05 * abs(runs["float32"]["last_loss"]) + 0.05
+
+
+def test_bf16_training_keeps_dilated_convolutions_out_of_channels_last():
+    """oneDNN's bf16 channels-last weight gradient of a dilated convolution is NaN (or a crash), so
+    a model with one (XVO's context network) trains in the default layout in bf16 on the CPU."""
+    xvo_net = XVO(model_config("small", overrides=["input_size=[48,80]"]))
+    cnn = XVO(model_config("flow-cnn"))
+    assert runtime.has_dilated_convolution(xvo_net) and not runtime.has_dilated_convolution(cnn)
+    assert not runtime.train_channels_last("auto", "cpu", "bf16", xvo_net)
+    assert runtime.train_channels_last("auto", "cpu", "bf16", cnn)  # no dilation: channels-last stays
+    assert runtime.train_channels_last("auto", "cpu", "float32", xvo_net)
+    assert runtime.train_channels_last("off", "cpu", "bf16", xvo_net) is False
+    with pytest.raises(InputError, match="channels_last: on with precision bf16"):
+        runtime.train_channels_last("on", "cpu", "bf16", xvo_net)

@@ -135,28 +135,44 @@ def use_channels_last(device: Any, input_size: tuple[int, int] | list[int]) -> b
 TRAIN_PRECISIONS = ("auto", "float32", "bf16", "fp16")
 
 
-def train_precision(setting: str, device: Any, input_size: tuple[int, int] | list[int] | None = None) -> str:
+def train_precision(setting: str, device: Any) -> str:
     """The autocast precision of training: ``float32``, ``bf16`` or ``fp16`` (CUDA only: with a
-    gradient scaler) as asked; ``auto`` as :func:`resolve_precision` decides for inference (bf16
-    where the hardware computes it natively, for inputs large enough to gain from it), so that a
-    model is trained in the precision it will run in. The losses always run in float32."""
+    gradient scaler) as asked; ``auto``: bf16 wherever :func:`native_bf16` holds, whatever the
+    input size (a training batch has enough work per layer for bf16 to pay: a step of ``small`` at
+    batch 32, 96 x 160 measured 1.41x faster, of the flow CNN at 96 x 320 1.65x), float32
+    elsewhere. The losses always run in float32."""
     if setting not in TRAIN_PRECISIONS:
         raise InputError(f"precision must be one of {', '.join(TRAIN_PRECISIONS)}, got {setting!r}")
     if setting == "fp16" and torch.device(device).type != "cuda":
         raise InputError("precision fp16 needs a CUDA device (its gradient scaler); on the CPU use bf16 or float32")
     if setting == "auto":
-        return resolve_precision("auto", device, input_size)
+        return "bf16" if native_bf16(device) else "float32"
     return setting
 
 
-def train_channels_last(setting: str, device: Any) -> bool:
+def has_dilated_convolution(model: nn.Module) -> bool:
+    """Whether ``model`` holds a convolution with a dilation above 1 (XVO's context network)."""
+    return any(isinstance(m, nn.Conv2d) and max(m.dilation) > 1 for m in model.modules())
+
+
+def train_channels_last(setting: str, device: Any, precision: str = "float32", model: nn.Module | None = None) -> bool:
     """Whether training runs channels-last: ``on`` / ``off`` as asked; ``auto`` on the CPU, where
-    oneDNN's training steps are faster in it; GPUs keep the default layout."""
+    oneDNN's training steps are faster in it; GPUs keep the default layout.
+
+    Except: on the CPU in bf16, a model with dilated convolutions trains in the default layout
+    (``auto``) or is refused (``on``): oneDNN's bf16 channels-last weight gradient of a dilated
+    convolution is NaN or crashes the process (seen with torch 2.13 and 2.14.1 on an AVX512-BF16
+    CPU), while its forward is right."""
     if setting not in ("auto", "on", "off"):
         raise InputError(f"channels_last must be auto, on or off, got {setting!r}")
+    broken = (precision == "bf16" and torch.device(device).type == "cpu" and model is not None
+              and has_dilated_convolution(model))
+    if setting == "on" and broken:
+        raise InputError("channels_last: on with precision bf16 on the CPU breaks the dilated convolutions' "
+                         "gradient (oneDNN); use channels_last: auto or off, or precision: float32")
     if setting != "auto":
         return setting == "on"
-    return torch.device(device).type == "cpu"
+    return torch.device(device).type == "cpu" and not broken
 
 
 def to_channels_last(x: torch.Tensor) -> torch.Tensor:
@@ -185,5 +201,6 @@ def channels_last_weights(model: nn.Module, enabled: bool = True) -> Iterator[No
 
 
 __all__ = ["BF16_CPU_FLAGS", "BF16_MIN_PIXELS", "CHANNELS_LAST_MIN_PIXELS", "PRECISIONS", "TRAIN_PRECISIONS", "channels_last_weights",
-           "cpu_description", "cpu_flags", "cpu_model", "float32_block", "inference_context", "native_bf16",
+           "cpu_description", "cpu_flags", "cpu_model", "float32_block", "has_dilated_convolution", "inference_context",
+           "native_bf16",
            "resolve_precision", "to_channels_last", "train_channels_last", "train_precision", "use_channels_last"]

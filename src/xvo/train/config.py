@@ -115,10 +115,9 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"
     precision: Literal["auto", "float32", "bf16", "fp16"] = "auto"
-    """Autocast precision of the network while training (the losses stay float32). ``auto``: bf16
-    where the hardware computes it natively (a CPU with AVX512-BF16 or AMX, a GPU of compute
-    capability >= 8) for inputs of at least 128 x 128, float32 elsewhere: the choice of inference
-    (:func:`xvo.model.runtime.train_precision`; measured in docs/benchmarks.md, "bf16").
+    """Autocast precision of the network while training (the losses and the head stay float32).
+    ``auto``: bf16 where the hardware computes it natively (a CPU with AVX512-BF16 or AMX, a GPU
+    of compute capability >= 8), float32 elsewhere (:func:`xvo.model.runtime.train_precision`).
     ``fp16``: CUDA only, with a gradient scaler."""
     channels_last: Literal["auto", "on", "off"] = "auto"
     """Memory layout of the convolutions' weights and inputs while training (the same values,

@@ -196,7 +196,8 @@ def _restore(cfg: TrainConfig, proc: _Process, run: Path, model: XVO, ds) -> tup
     if cfg.freeze:
         freeze(model, cfg.freeze)
     model.to(proc.device)
-    if train_channels_last(cfg.channels_last, proc.device):
+    precision = train_precision(cfg.precision, proc.device)
+    if train_channels_last(cfg.channels_last, proc.device, precision, model):
         model.to(memory_format=torch.channels_last)  # before the optimiser: its state follows the layout
     optim = _optimizer(cfg, model)
     if point is None:
@@ -252,8 +253,8 @@ class _Loop:
             total_steps = min(total_steps, cfg.max_steps)
         self.total_steps = total_steps
 
-        self.channels_last = train_channels_last(cfg.channels_last, proc.device)
-        self.precision = train_precision(cfg.precision, proc.device, model.config.input_size)
+        self.precision = train_precision(cfg.precision, proc.device)
+        self.channels_last = train_channels_last(cfg.channels_last, proc.device, self.precision, model)
         self.amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(self.precision)
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.precision == "fp16")
         self.logger = _Logger(run, proc.main)
