@@ -197,8 +197,9 @@ def test_channels_last_training_follows_the_default_layout(tiny_dataset, tmp_pat
     runs = {}
     for setting in ("on", "off"):
         out = tmp_path / setting
-        train(_cfg(tiny_dataset, out, max_steps=1, channels_last=setting, optim=OptimConfig(name="sgd", lr=1e-2)),
-              progress=False)
+        # float32: the layouts compared alone (bf16 keeps XVO's dilated convolutions in the default layout)
+        train(_cfg(tiny_dataset, out, max_steps=1, channels_last=setting, precision="float32",
+                   optim=OptimConfig(name="sgd", lr=1e-2)), progress=False)
         runs[setting] = ([r["loss/vo"] for r in _log(out) if "loss/vo" in r], load_file(str(out / "model.safetensors")))
         assert json.loads((out / "summary.json").read_text())["channels_last"] == (setting == "on")
     (loss_on, w_on), (loss_off, w_off) = runs["on"], runs["off"]
