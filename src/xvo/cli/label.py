@@ -120,15 +120,15 @@ def _pose(args: argparse.Namespace, device) -> None:
     import math
 
     from ..errors import InputError
+    from ..model import XVO
     from ..model.checkpoint import checkpoint_paths
     from ..train.label import pseudo_label, teacher_fingerprint
-    from ._model import load_model_checked
 
     if args.tau is not None and not math.isfinite(args.tau):
         raise InputError(f"--tau must be a finite number of nats, got {args.tau}")
     if args.keep is not None and not 0.0 < args.keep <= 1.0:
         raise InputError(f"--keep must lie in (0, 1], got {args.keep}")
-    model = load_model_checked(args.model, device)
+    model = XVO.from_pretrained(args.model, map_location=device)
     weights, _ = checkpoint_paths(args.model)
     rule = "fraction" if args.keep is not None else "entropy"
     s = pseudo_label(model, args.data, seqs=args.seqs, rule=rule, tau=args.tau,

@@ -12,10 +12,6 @@ def __getattr__(name: str):
         from . import losses
 
         return getattr(losses, name)
-    if name == "load_model":
-        from .xvo import load_model
-
-        return load_model
     if name in ("average_checkpoints", "save_model", "load_weights"):
         from . import checkpoint
 

@@ -244,8 +244,13 @@ class XVO(nn.Module):
     @classmethod
     def from_pretrained(cls, path: str | Path | None = None, config: ModelConfig | None = None,
                         map_location: str | torch.device = "cpu") -> XVO:
-        """Load a checkpoint written by :meth:`save` (``.safetensors`` + ``.json``, or their folder);
-        ``path=None``: the model the package ships (:mod:`xvo.model.default`).
+        """Load a checkpoint written by :meth:`save` (``.safetensors`` + ``.json``, or their folder)
+        onto ``map_location``, in eval mode; ``path=None``: the model the package ships
+        (:mod:`xvo.model.default`). The one loader of the package: every way a checkpoint can be
+        wrong is one :class:`~xvo.errors.InputError` naming the file (weights without their
+        sidecar, a sidecar that is binary or not a JSON object, NaN or infinite weights, missing
+        or extra tensors: :func:`~xvo.model.checkpoint.read_sidecar`,
+        :func:`~xvo.model.checkpoint.load_weights`).
 
         With ``config`` given, a checkpoint of another configuration is an error listing the
         differing keys.
@@ -367,10 +372,4 @@ def _resize(frames: np.ndarray, h: int, w: int, fit: str = "stretch") -> np.ndar
     return np.stack([cv2.resize(f, (w, h), interpolation=interp) for f in frames])
 
 
-def load_model(path: str | Path | None = None, config: ModelConfig | None = None,
-               map_location: str | torch.device = "cpu") -> XVO:
-    """:meth:`XVO.from_pretrained` as a function: the checkpoint's model, weights loaded, in eval mode."""
-    return XVO.from_pretrained(path, config=config, map_location=map_location)
-
-
-__all__ = ["PairPrediction", "XVO", "XVOOutput", "load_model", "pair_prediction"]
+__all__ = ["PairPrediction", "XVO", "XVOOutput", "pair_prediction"]
