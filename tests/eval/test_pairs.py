@@ -60,3 +60,57 @@ def test_speed_figures_find_a_jump_and_a_reversal():
 def test_speed_figures_need_one_increasing_time_per_frame(times):
     with pytest.raises(ValueError, match="times"):
         speed_figures(_drive(3), times)
+
+
+# ---------------------------------------------------------------- does the entropy rank the errors
+
+
+def _noisy_poses(rng, n: int, sigma_t: np.ndarray, sigma_r_deg: np.ndarray):
+    """Ground-truth driving steps and predictions off by translation / rotation noise of per-pair scales."""
+    from xvo.geometry import euler_to_rotation, make_pose
+
+    gt = make_pose(euler_to_rotation(np.stack([np.zeros(n), rng.normal(0, 1, n), np.zeros(n)], 1), degrees=True),
+                   np.stack([np.zeros(n), np.zeros(n), rng.uniform(0.3, 1.2, n)], 1))
+    noise = make_pose(euler_to_rotation(rng.normal(0, 1, (n, 3)) * sigma_r_deg[:, None] / np.sqrt(3), degrees=True),
+                      rng.normal(0, 1, (n, 3)) * sigma_t[:, None])
+    return gt @ noise, gt
+
+
+@pytest.mark.parametrize("n", [40, 400])
+def test_an_entropy_that_follows_the_noise_ranks_the_errors(n):
+    """A calibrated uncertainty (entropy rising with each pair's noise scale) gives a positive
+    Spearman's rho, a kept half better than the dropped one, and a rising reliability curve; an
+    entropy drawn apart from the errors gives none of that."""
+    from xvo.eval.pairs import entropy_ranking, per_pair_errors
+
+    rng = np.random.default_rng(0)
+    scale = rng.uniform(0.01, 0.3, n)
+    pred, gt = _noisy_poses(rng, n, scale, 10 * scale)
+    t, r = per_pair_errors(pred, gt)
+    good = entropy_ranking(np.log(scale), t, r, bins=4)
+    assert good["spearman_trans"] > 0.5 and good["spearman_rot"] > 0.5
+    assert good["trans_kept_over_dropped"] < 0.6 and good["rot_kept_over_dropped"] < 0.6
+    curve = good["trans_median_by_bin"]
+    assert curve[-1] > 2 * curve[0] and (n < 100 or np.all(np.diff(curve) > 0))  # 40 pairs: a noisy middle
+    blind = entropy_ranking(rng.normal(size=n), t, r, bins=4)
+    assert abs(blind["spearman_trans"]) < 0.35 and 0.6 < blind["trans_kept_over_dropped"] < 1.6
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_per_pair_errors_are_the_translation_distance_and_rotation_angle(dtype):
+    from xvo.eval.pairs import per_pair_errors
+    from xvo.geometry import euler_to_rotation, make_pose
+
+    gt = np.tile(np.eye(4), (3, 1, 1)).astype(dtype)
+    pred = make_pose(euler_to_rotation(np.array([[0, 2.0, 0], [0, 0, 0], [1.0, 0, 0]]), degrees=True),
+                     np.array([[0, 0, 0.1], [0.3, 0.4, 0], [0, 0, 0]])).astype(dtype)
+    t, r = per_pair_errors(pred, gt)
+    np.testing.assert_allclose(t, [0.1, 0.5, 0.0], atol=1e-6)
+    np.testing.assert_allclose(r, [2.0, 0.0, 1.0], atol=1e-3)
+
+
+def test_entropy_ranking_of_a_constant_entropy_is_undefined_not_a_number():
+    from xvo.eval.pairs import entropy_ranking
+
+    r = entropy_ranking(np.full(8, -5.0), np.linspace(0, 1, 8), np.linspace(0, 1, 8))
+    assert r["spearman_trans"] is None and r["spearman_rot"] is None and r["pairs"] == 8

@@ -12,6 +12,9 @@ Figures of predicted relative poses against the ground truth (both (N, 4, 4)):
 - ``yaw_err``: mean |yaw_pred - yaw_gt| in degrees, yaw = rotation about the camera's y axis;
 - ``scale`` (:func:`real_clip_figures`): sum ||t_pred|| / sum ||t_gt||, 1 when the distance is right.
 
+:func:`entropy_ranking` says whether a per-pair uncertainty means something: how well it ranks
+the errors.
+
 >>> import numpy as np
 >>> gt = np.tile(np.eye(4), (4, 1, 1)); gt[:, 2, 3] = [0.5, 1.0, 1.0, 1.5]
 >>> e = pair_errors(gt, gt)
@@ -131,3 +134,44 @@ def speeds(rel: np.ndarray, times: np.ndarray) -> np.ndarray:
 
 
 __all__ = ["constant_prediction", "mean_motion", "pair_errors", "real_clip_figures", "speed_figures", "speeds"]
+
+
+def per_pair_errors(pred_rel: np.ndarray, gt_rel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) translation errors ||t_pred - t_gt|| (m) and (N,) rotation errors (deg, the angle of
+    R_gt^T R_pred) of (N, 4, 4) relative poses."""
+    pred_rel, gt_rel = np.asarray(pred_rel, np.float64), np.asarray(gt_rel, np.float64)
+    trans = np.linalg.norm(pred_rel[:, :3, 3] - gt_rel[:, :3, 3], axis=1)
+    R = np.swapaxes(gt_rel[:, :3, :3], 1, 2) @ pred_rel[:, :3, :3]
+    cos = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    return trans, np.degrees(np.arccos(cos))
+
+
+def entropy_ranking(entropy: np.ndarray, trans_err: np.ndarray, rot_err: np.ndarray, bins: int = 10) -> dict:
+    """How well per-pair entropies (N,) rank per-pair errors (N,): Spearman's rho of the entropy
+    with each error (None when either is constant), the mean error of the lower-entropy half over
+    the higher half's (``kept_over_dropped``: what a filter at the median entropy achieves; < 1 when
+    it keeps the better pairs), and the median error per entropy bin of equal counts (the
+    reliability curve: it should rise).
+
+    >>> h = np.arange(10.0); e = np.arange(10.0) / 10
+    >>> r = entropy_ranking(h, e, e[::-1].copy(), bins=2)
+    >>> round(r["spearman_trans"], 6), round(r["spearman_rot"], 6), r["trans_kept_over_dropped"] < 1
+    (1.0, -1.0, True)
+    """
+    from scipy.stats import spearmanr
+
+    h = np.asarray(entropy, np.float64)
+    out: dict = {"pairs": int(len(h))}
+    order = np.argsort(h, kind="stable")
+    half = len(h) // 2
+    for name, err in (("trans", np.asarray(trans_err, np.float64)), ("rot", np.asarray(rot_err, np.float64))):
+        ok = len(h) > 2 and np.ptp(h) > 0 and np.ptp(err) > 0
+        rho = float(spearmanr(h, err).statistic) if ok else None
+        out[f"spearman_{name}"] = rho if rho is None or np.isfinite(rho) else None
+        low, high = err[order[:half]], err[order[half:]]
+        out[f"{name}_kept_over_dropped"] = float(low.mean() / high.mean()) if half and high.mean() > 0 else None
+        out[f"{name}_median_by_bin"] = [float(np.median(err[b])) for b in np.array_split(order, bins) if len(b)]
+    out["entropy_bin_edges"] = ([float(h[b[0]]) for b in np.array_split(order, bins) if len(b)] + [float(h.max())]
+                                 if len(h) else [])
+    return out
+

@@ -20,6 +20,7 @@ import math
 
 import numpy as np
 
+from ..eval.pairs import entropy_ranking
 from ..fileio import read_json, write_json_atomic, write_text_atomic
 from .recipe_config import model_tag, real_frames
 
@@ -157,10 +158,7 @@ def write_report(cfg, paths, rows: list[str] | None = None) -> dict:
             def err(mask, key, c=c):
                 return float(np.mean(c[key][mask])) if mask.any() else None
 
-            from scipy.stats import spearmanr
-
-            rho_t = spearmanr(h, c["trans_err"]).statistic if len(h) > 2 and np.ptp(h) > 0 else None
-            rho_r = spearmanr(h, c["rot_err"]).statistic if len(h) > 2 and np.ptp(h) > 0 else None
+            ranking = entropy_ranking(h, c["trans_err"], c["rot_err"])
             labels[name] = {
                 "round": rnd, "seed": k, "pairs": int(len(h)), "rule": s["rule"], "threshold": s["threshold"],
                 "kept_fraction": float(keep.mean()), "kept_fraction_tau_u": float(keep_tau.mean()),
@@ -169,8 +167,8 @@ def write_report(cfg, paths, rows: list[str] | None = None) -> dict:
                 "trans_err_dropped": err(~keep, "trans_err"),
                 "rot_err_all": err(np.ones_like(keep), "rot_err"), "rot_err_kept": err(keep, "rot_err"),
                 "rot_err_dropped": err(~keep, "rot_err"),
-                "spearman_entropy_trans_err": None if rho_t is None or not math.isfinite(rho_t) else float(rho_t),
-                "spearman_entropy_rot_err": None if rho_r is None or not math.isfinite(rho_r) else float(rho_r),
+                "spearman_entropy_trans_err": ranking["spearman_trans"],
+                "spearman_entropy_rot_err": ranking["spearman_rot"],
                 "entropy_histogram": {"counts": counts.tolist(), "edges": edges.tolist()},
                 "gt_step_mean": float(np.mean(c["gt_step"])),
             }

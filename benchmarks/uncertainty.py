@@ -1,0 +1,128 @@
+"""Does the entropy mean something? How well a model's per-pair rotation entropy ranks its errors.
+
+    .venv/bin/python benchmarks/uncertainty.py                     # the shipped model
+    .venv/bin/python benchmarks/uncertainty.py --model runs/a/model.safetensors --out out/bench-unc
+
+The XVO filter keeps pseudo-labels whose matrix-Fisher entropy is below tau_u; that is worth doing
+only where low entropy means low error. Per test set, from :func:`xvo.eval.pairs.entropy_ranking`:
+Spearman's rho of the entropy with the per-pair translation error and with the rotation error
+(the target is >= 0.3), the mean error of the lower-entropy half over the higher half's (what a
+filter at the median keeps: <= 0.8 is the target), and a reliability plot: the median error per
+entropy decile (it should rise). Test sets: the learning benchmark's held-out synthetic drives
+(``out/bench-learning/data/held-out``, where rendered) and real KITTI 07 frames 0-159 with its
+60 % crop (../shared/data). Writes results.json, results.md and reliability.png to --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO / "benchmarks") not in sys.path:
+    sys.path.insert(0, str(REPO / "benchmarks"))
+HELD_OUT = REPO / "out" / "bench-learning" / "data" / "held-out"
+
+
+def test_sets() -> tuple[dict[str, list[tuple[list[np.ndarray], np.ndarray]]], dict[str, str]]:
+    """name -> [(frames, ground-truth poses), ...] of every test set that is here; skipped -> why."""
+    import real
+
+    from xvo.infer import read_frames, sequence_frames
+    from xvo.layout import list_sequences, read_sequence
+
+    sets, skipped = {}, {}
+    if HELD_OUT.is_dir():
+        sets["held-out synthetic"] = [(list(read_frames(sequence_frames(HELD_OUT, s)[0])), read_sequence(HELD_OUT, s).poses)
+                                      for s in list_sequences(HELD_OUT)]
+    else:
+        skipped["held-out synthetic"] = f"{HELD_OUT} is missing (benchmarks/learning.py renders it)"
+    if real.KITTI07.is_dir():
+        frames, gt, K = real.kitti07()
+        sets["real KITTI 07"] = [(frames, gt)]
+        sets["real KITTI 07, 60 % crop"] = [(real.centre_crop(frames, K)[0], gt)]
+    else:
+        skipped["real KITTI 07"] = f"{real.KITTI07} is missing"
+    return sets, skipped
+
+
+def plot(results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for name, r in results["sets"].items():
+        for ax, key, unit in ((axes[0], "trans", "m"), (axes[1], "rot", "deg")):
+            v = r[f"{key}_median_by_bin"]
+            ax.plot(np.arange(1, len(v) + 1), v, marker="o", label=f"{name} (rho {r[f'spearman_{key}'] or 0:+.2f})")
+            ax.set_xlabel("entropy decile (1 = most confident)")
+            ax.set_ylabel(f"median {'translation' if key == 'trans' else 'rotation'} error ({unit})")
+    for ax in axes:
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"Reliability: {results['model']}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def markdown(results: dict) -> str:
+    lines = [f"Model: {results['model']}; {results['cpu']}; {results['date']}.", "",
+             "| test set | pairs | Spearman(H, trans err) | Spearman(H, rot err) | kept / dropped half, trans | "
+             "kept / dropped half, rot |", "|---|---|---|---|---|---|"]
+
+    def f(v):
+        return "-" if v is None else f"{v:.2f}"
+
+    for name, r in results["sets"].items():
+        lines.append(f"| {name} | {r['pairs']} | {f(r['spearman_trans'])} | {f(r['spearman_rot'])} | "
+                     f"{f(r['trans_kept_over_dropped'])} | {f(r['rot_kept_over_dropped'])} |")
+    lines += [f"- {k}: skipped, {v}" for k, v in results["skipped"].items()]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    from xvo.eval.pairs import entropy_ranking, per_pair_errors
+    from xvo.fileio import write_json_atomic
+    from xvo.geometry import relative_poses
+    from xvo.infer import predict_frames
+    from xvo.model import XVO
+    from xvo.model.runtime import cpu_description
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", help="a checkpoint (default: the shipped model)")
+    p.add_argument("--out", default="out/bench-uncertainty")
+    args = p.parse_args(argv)
+    model = XVO.from_pretrained(args.model).eval()
+    sets, skipped = test_sets()
+    results = {"model": args.model or "the shipped default model", "cpu": cpu_description(),
+               "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "sets": {}, "skipped": skipped}
+    for name, items in sets.items():
+        h, te, re_ = [], [], []
+        for frames, gt in items:
+            pred = predict_frames(model, frames, batch_size=16)
+            t, r = per_pair_errors(pred.relative, relative_poses(gt[: len(frames)]))
+            h.append(pred.entropy)
+            te.append(t)
+            re_.append(r)
+        results["sets"][name] = entropy_ranking(np.concatenate(h), np.concatenate(te), np.concatenate(re_))
+        print(json.dumps({"set": name, **{k: v for k, v in results["sets"][name].items() if not isinstance(v, list)}}),
+              flush=True)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "results.json", results)
+    (out / "results.md").write_text(markdown(results))
+    plot(results, out / "reliability.png")
+    print(markdown(results))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
