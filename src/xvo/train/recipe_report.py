@@ -104,14 +104,8 @@ def _cell(ms: dict, nd: int) -> str:
     return _fmt(ms["mean"], nd) + ("" if ms["std"] is None else f" ± {_fmt(ms['std'], nd)}")
 
 
-def write_report(cfg, paths, rows: list[str] | None = None) -> dict:
-    """Collect every eval and label check of ``paths.out``; write report.json, report.md, figures/."""
-    from ..config import to_dict
-    from ..fisher import TAU_U
-    from .plots import plot_pseudo_label_check, plot_recipe_rows
-
-    out = paths.out
-    rows = rows or list(cfg.rows)
+def _collect_evals(cfg, paths, rows: list[str]) -> dict[str, dict[int, dict]]:
+    """tag -> seed -> the evaluation record of every row (and round) that has one."""
     tags = [(model_tag(r, 1), r, 1) for r in rows]
     for rnd in range(2, cfg.rounds + 1):
         tags += [(model_tag(r, rnd), r, rnd) for r in rows if r != "teacher"]
@@ -121,23 +115,14 @@ def write_report(cfg, paths, rows: list[str] | None = None) -> dict:
             f = paths.eval(row, rnd, k)
             if f.is_file():
                 evals.setdefault(tag, {})[k] = read_json(f, "recipe evaluation", expect=dict)
-    domains = list(cfg.targets) + [n for n in cfg.real]
-    absent = {}
-    for per_seed in evals.values():
-        for e in per_seed.values():
-            absent.update(e.get("absent", {}))
-    domains = [d for d in domains if d not in absent]
-    baseline = constant_baseline(cfg, paths)
+    return evals
 
-    table: dict[str, dict[str, dict]] = {}
-    for tag, per_seed in evals.items():
-        table[tag] = {}
-        for d in domains:
-            table[tag][d] = {key: mean_std([per_seed[k]["targets"].get(d, {}).get(key) for k in sorted(per_seed)])
-                             for key, _, _ in METRICS}
-            table[tag][d]["seeds"] = sorted(per_seed)
 
-    # pseudo-labels against the hidden ground truth
+def _label_checks(cfg, paths) -> tuple[dict[str, dict], dict[str, dict], dict[str, float]]:
+    """Every pseudo-labelling round against the pool's hidden ground truth: (figures by name,
+    the check arrays by name, the filter threshold by name)."""
+    from ..fisher import TAU_U
+
     labels: dict[str, dict] = {}
     checks: dict[str, dict] = {}
     thresholds: dict[str, float] = {}
@@ -174,9 +159,12 @@ def write_report(cfg, paths, rows: list[str] | None = None) -> dict:
             }
             checks[name] = c
             thresholds[name] = float(s["threshold"])
+    return labels, checks, thresholds
 
+
+def _effects(evals: dict, domains: list[str], metric: str) -> list[dict]:
+    """Every comparison of :data:`COMPARISONS` whose two rows were evaluated, per domain, paired over seeds."""
     effects = []
-    metric = cfg.effect_metric
     for what, a, b in COMPARISONS:
         if a not in evals or b not in evals:
             continue
@@ -189,15 +177,22 @@ def write_report(cfg, paths, rows: list[str] | None = None) -> dict:
                 continue
             e = effect_verdict([p[0] for p in pairs], [p[1] for p in pairs])
             effects.append({"effect": what, "a": a, "b": b, "domain": d, "metric": metric, **e})
+    return effects
 
-    home = None
-    if cfg.home and "teacher" in evals and cfg.home in baseline:
-        tm = table["teacher"][cfg.home]
-        bm = baseline[cfg.home]
-        home = {"domain": cfg.home, "metric": metric, "teacher": tm[metric]["mean"], "constant": bm.get(metric),
-                "teacher_trans_err": tm["trans_err"]["mean"], "constant_trans_err": bm.get("trans_err"),
-                "beats_constant": (tm[metric]["mean"] is not None and bm.get(metric) is not None
-                                   and tm[metric]["mean"] < bm[metric])}
+
+def _home_verdict(cfg, table: dict, baseline: dict, metric: str) -> dict | None:
+    """The teacher against constant motion on its home domain (None without one)."""
+    if not (cfg.home and "teacher" in table and cfg.home in baseline):
+        return None
+    tm, bm = table["teacher"][cfg.home], baseline[cfg.home]
+    return {"domain": cfg.home, "metric": metric, "teacher": tm[metric]["mean"], "constant": bm.get(metric),
+            "teacher_trans_err": tm["trans_err"]["mean"], "constant_trans_err": bm.get("trans_err"),
+            "beats_constant": (tm[metric]["mean"] is not None and bm.get(metric) is not None
+                               and tm[metric]["mean"] < bm[metric])}
+
+
+def _figures(out, table: dict, baseline: dict, domains: list[str], checks: dict, thresholds: dict) -> dict[str, str]:
+    from .plots import plot_pseudo_label_check, plot_recipe_rows
 
     figs = {}
     fig_dir = out / "figures"
@@ -210,11 +205,34 @@ def write_report(cfg, paths, rows: list[str] | None = None) -> dict:
             if any(v["mean"] is not None for per in sub.values() for v in per.values()):
                 figs[key] = str(plot_recipe_rows(sub, key, label, {d: baseline.get(d, {}).get(key) for d in domains},
                                                  fig_dir / f"rows_{key}.png").relative_to(out))
+    return figs
 
+
+def write_report(cfg, paths, rows: list[str] | None = None) -> dict:
+    """Collect every eval and label check of ``paths.out``; write report.json, report.md, figures/."""
+    from ..config import to_dict
+
+    out = paths.out
+    evals = _collect_evals(cfg, paths, rows or list(cfg.rows))
+    absent = {}
+    for per_seed in evals.values():
+        for e in per_seed.values():
+            absent.update(e.get("absent", {}))
+    domains = [d for d in list(cfg.targets) + list(cfg.real) if d not in absent]
+    baseline = constant_baseline(cfg, paths)
+    table: dict[str, dict[str, dict]] = {}
+    for tag, per_seed in evals.items():
+        table[tag] = {}
+        for d in domains:
+            table[tag][d] = {key: mean_std([per_seed[k]["targets"].get(d, {}).get(key) for k in sorted(per_seed)])
+                             for key, _, _ in METRICS}
+            table[tag][d]["seeds"] = sorted(per_seed)
+    labels, checks, thresholds = _label_checks(cfg, paths)
+    effects = _effects(evals, domains, cfg.effect_metric)
     report = {"name": cfg.name, "seeds": cfg.seeds, "rows": list(table), "domains": domains, "absent": absent,
               "table": table, "constant": {d: baseline[d] for d in domains if d in baseline},
-              "pseudo_labels": labels, "effects": effects, "home": home, "figures": figs,
-              "config": to_dict(cfg)}
+              "pseudo_labels": labels, "effects": effects, "home": _home_verdict(cfg, table, baseline, cfg.effect_metric),
+              "figures": _figures(out, table, baseline, domains, checks, thresholds), "config": to_dict(cfg)}
     write_json_atomic(out / "report.json", report)
     write_text_atomic(out / "report.md", markdown(report))
     return {"report": str(out / "report.md"), "rows": len(table), "effects": len(effects)}
