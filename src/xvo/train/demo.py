@@ -140,6 +140,84 @@ def _real_line(name: str, f: dict) -> str:
             f"a pair ({f['yaw_ratio']:.2f}x predicting no rotation)")
 
 
+def _render(cfg: DemoConfig, data: Path, say, progress: bool) -> tuple[list[str], str]:
+    """Stage 1: the training drives and the held-out drive; returns their sequence names."""
+    train_jobs = procedural_jobs("train", cfg.train_sequences, cfg.frames, cfg.seed)
+    test_jobs = procedural_jobs("test", 1, cfg.test_frames, cfg.seed + 1)
+    say(f"[1/4] rendering {len(train_jobs)} training drives of {cfg.frames} frames and one held-out drive "
+        f"of {cfg.test_frames} frames into {data}")
+    train_seqs = render_jobs(train_jobs, data, cfg.scale, workers=cfg.workers, progress=progress)
+    (test_seq,) = render_jobs(test_jobs, data, cfg.scale, workers=1, progress=progress)
+    return train_seqs, test_seq
+
+
+def _train(cfg: DemoConfig, data: Path, train_seqs: list[str], out: Path, say, progress: bool):
+    """Stage 2: the model trained on the training drives (resumable); returns the TrainResult."""
+    from .trainer import train
+
+    tcfg = train_config_for(cfg, data, train_seqs, out / "teacher")
+    length = f"{cfg.budget_s:.0f} s" if cfg.budget_s else f"{cfg.steps} steps"
+    say(f"[2/4] training the {cfg.model} model for {length} on {len(train_seqs)} drives "
+        f"({'flow-pretrained encoder, ' if cfg.model != 'plain-cnn' else ''}resumable: rerun to continue)")
+    trained = train(tcfg, progress=progress)
+    if trained.health and trained.health.get("collapse"):
+        say("      the health monitor flagged a collapse (see the warning above)")
+    return trained
+
+
+def _evaluate_held_out(out: Path, gt: np.ndarray, pred, test_seq: str, train_rel: np.ndarray) -> tuple:
+    """Stage 4: metrics and plots of the held-out drive, and the per-pair errors of the model and of
+    the constant baseline: (result, model errors, constant errors, constant trajectory metrics)."""
+    from ..eval import evaluate_detailed
+    from ..eval.plots import plot_evaluation
+    from ..eval.report import write_metrics
+
+    result = evaluate_detailed({test_seq: gt}, {test_seq: pred.poses}, align="none", protocol="xvo")
+    write_metrics(out / "eval", result.metrics)
+    plot_evaluation(out / "eval", result)
+    gt_rel = relative_poses(gt)
+    const = constant_prediction(train_rel, len(gt_rel))
+    model_err, const_err = pair_errors(pred.relative, gt_rel), pair_errors(const, gt_rel)
+    const_metrics = evaluate_detailed({test_seq: gt}, {test_seq: integrate_relative(const)}, align="none",
+                                      protocol="xvo").metrics["mean"]
+    return result, model_err, const_err, const_metrics
+
+
+def _say_results(say, summary: dict, clip, test_seq: str, paths: dict, out: Path) -> None:
+    say(f"held-out drive {test_seq}, {summary['test_pairs']} pairs: "
+        f"{ratio_verdict(summary['model_pair_errors'], summary['constant_pair_errors'])}")
+    if clip is not None:
+        say(f"real frames {clip[0]} (metric, no alignment):")
+        for name, f in summary["real"]["models"].items():
+            say(_real_line(name, f))
+    else:
+        say("real frames: none found (../shared/data/real/kitti07 is absent; name a clip with --real-clip and --real-gt)")
+    say(f"VERDICT: {summary['verdict']}")
+    say("times: " + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in summary["times"].items()))
+    say(f"trajectory {paths['kitti']}, uncertainty {paths['uncertainty']}, plots {paths['plot']} and {out / 'eval'}")
+
+
+def _verdict(model_err: dict, const_err: dict) -> tuple[bool, str]:
+    """Whether the model reads motion (per-pair translation error under half the constant
+    baseline's, yaw error under 0.4 of it), and the sentence that says so."""
+    reads = model_err["trans_err"] < 0.5 * const_err["trans_err"] and model_err["yaw_err"] < 0.4 * const_err["yaw_err"]
+    return bool(reads), ("the model reads motion from the pixels: per-pair error below half of the constant-motion "
+                         "baseline's" if reads else
+                         "the model is NOT clearly better than predicting the mean step for every pair")
+
+
+def _real_clip_summary(cfg: DemoConfig, clip: tuple[Path, Path], model, train_rel: np.ndarray) -> dict:
+    """The real clip's figures with the demo's model and, where it is installed, the shipped one."""
+    from ..device import resolve_device
+    from ..model import XVO
+    from ..model.default import default_model_path
+
+    models = {f"demo {cfg.model}": model}
+    if default_model_path().is_file():
+        models["shipped default model"] = XVO.from_pretrained().to(resolve_device(cfg.device)).eval()
+    return {"frames": str(clip[0]), "gt": str(clip[1]), "models": real_clip_report(models, clip[0], clip[1], train_rel)}
+
+
 def run_demo(cfg: DemoConfig, say=print, progress: bool = True) -> dict:
     """Render, train, predict the held-out drive, evaluate, compare with the constant baseline.
 
@@ -148,37 +226,22 @@ def run_demo(cfg: DemoConfig, say=print, progress: bool = True) -> dict:
     import time
 
     from ..device import resolve_device
-    from ..eval import evaluate_detailed
-    from ..eval.plots import plot_evaluation
-    from ..eval.report import format_table, write_metrics
+    from ..eval.report import format_table
     from ..infer import predict_sequence, write_prediction
     from ..layout import read_sequence
     from ..model import XVO
-    from .trainer import train
 
     out = Path(cfg.out)
     data = out / "data"
     clip = find_real_clip(cfg)  # a half-named clip fails here, before the long work
     times: dict[str, float] = {}
     t = time.perf_counter()
-    train_jobs = procedural_jobs("train", cfg.train_sequences, cfg.frames, cfg.seed)
-    test_jobs = procedural_jobs("test", 1, cfg.test_frames, cfg.seed + 1)
-    say(f"[1/4] rendering {len(train_jobs)} training drives of {cfg.frames} frames and one held-out drive "
-        f"of {cfg.test_frames} frames into {data}")
-    train_seqs = render_jobs(train_jobs, data, cfg.scale, workers=cfg.workers, progress=progress)
-    (test_seq,) = render_jobs(test_jobs, data, cfg.scale, workers=1, progress=progress)
+    train_seqs, test_seq = _render(cfg, data, say, progress)
     times["render_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    run = out / "teacher"
-    tcfg = train_config_for(cfg, data, train_seqs, run)
-    length = f"{cfg.budget_s:.0f} s" if cfg.budget_s else f"{cfg.steps} steps"
-    say(f"[2/4] training the {cfg.model} model for {length} on {len(train_seqs)} drives "
-        f"({'flow-pretrained encoder, ' if cfg.model != 'plain-cnn' else ''}resumable: rerun to continue)")
-    trained = train(tcfg, progress=progress)
+    trained = _train(cfg, data, train_seqs, out, say, progress)
     times["train_s"] = time.perf_counter() - t
-    if trained.health and trained.health.get("collapse"):
-        say("      the health monitor flagged a collapse (see the warning above)")
 
     t = time.perf_counter()
     say(f"[3/4] predicting held-out drive {test_seq}")
@@ -190,52 +253,28 @@ def run_demo(cfg: DemoConfig, say=print, progress: bool = True) -> dict:
 
     t = time.perf_counter()
     say("[4/4] evaluating against the ground truth (no alignment: metric scale)")
-    result = evaluate_detailed({test_seq: gt}, {test_seq: pred.poses}, align="none", protocol="xvo")
-    write_metrics(out / "eval", result.metrics)
-    plot_evaluation(out / "eval", result)
     train_rel = np.concatenate([relative_poses(read_sequence(data, s).poses) for s in train_seqs])
-    gt_rel = relative_poses(gt)
-    const = constant_prediction(train_rel, len(gt_rel))
-    model_err, const_err = pair_errors(pred.relative, gt_rel), pair_errors(const, gt_rel)
-    const_metrics = evaluate_detailed({test_seq: gt}, {test_seq: integrate_relative(const)}, align="none",
-                                      protocol="xvo").metrics["mean"]
+    result, model_err, const_err, const_metrics = _evaluate_held_out(out, gt, pred, test_seq, train_rel)
     times["evaluate_s"] = time.perf_counter() - t
     say(format_table(result.metrics))
-    reads = model_err["trans_err"] < 0.5 * const_err["trans_err"] and model_err["yaw_err"] < 0.4 * const_err["yaw_err"]
-    verdict = ("the model reads motion from the pixels: per-pair error below half of the constant-motion "
-               "baseline's" if reads else
-               "the model is NOT clearly better than predicting the mean step for every pair")
+    reads, verdict = _verdict(model_err, const_err)
     mean = result.metrics["mean"]
     summary = {
-        "verdict": verdict, "reads_motion": bool(reads),
+        "verdict": verdict, "reads_motion": reads,
         "model": {**model_err, "t_rel": mean.get("t_rel"), "r_rel": mean.get("r_rel"), "ate": mean.get("ate")},
         "constant": {**const_err, "t_rel": const_metrics.get("t_rel"), "r_rel": const_metrics.get("r_rel"),
                      "ate": const_metrics.get("ate")},
-        "train_pairs": int(len(train_rel)), "test_pairs": int(len(gt_rel)), "steps": trained.steps,
+        "train_pairs": int(len(train_rel)), "test_pairs": int(len(gt) - 1), "steps": trained.steps,
         "collapsed": bool(trained.health and trained.health.get("collapse")), "times": times,
         "config": {k: v for k, v in vars(cfg).items()},
     }
     if clip is not None:
         t = time.perf_counter()
-        from ..model.default import default_model_path
-
-        models = {f"demo {cfg.model}": model}
-        if default_model_path().is_file():
-            models["shipped default model"] = XVO.from_pretrained().to(resolve_device(cfg.device)).eval()
-        summary["real"] = {"frames": str(clip[0]), "gt": str(clip[1]),
-                           "models": real_clip_report(models, clip[0], clip[1], train_rel)}
+        summary["real"] = _real_clip_summary(cfg, clip, model, train_rel)
         times["real_s"] = time.perf_counter() - t
     write_json_atomic(out / "verdict.json", summary, allow_nan=False)
-    say(f"held-out drive {test_seq}, {len(gt_rel)} pairs: {ratio_verdict(model_err, const_err)}")
-    if clip is not None:
-        say(f"real frames {clip[0]} (metric, no alignment):")
-        for name, f in summary["real"]["models"].items():
-            say(_real_line(name, f))
-    else:
-        say("real frames: none found (../shared/data/real/kitti07 is absent; name a clip with --real-clip and --real-gt)")
-    say(f"VERDICT: {verdict}")
-    say("times: " + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in times.items()))
-    say(f"trajectory {paths['kitti']}, uncertainty {paths['uncertainty']}, plots {paths['plot']} and {out / 'eval'}")
+    _say_results(say, {**summary, "model_pair_errors": model_err, "constant_pair_errors": const_err}, clip,
+                 test_seq, paths, out)
     return summary
 
 
