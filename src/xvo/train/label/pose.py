@@ -83,16 +83,7 @@ def pseudo_label(model: XVO, root: str | Path, seqs: list[str] | None = None, ru
     names = seqs or list_sequences(root)
     for seq in names:
         read_sequence(root, seq)  # names and sequences checked before anything is written
-    marker = root / "pseudo" / "teacher.json"
-    done_by = None
-    if marker.is_file():
-        done_by = read_json(marker, "pseudo-label teacher record", expect=dict).get("teacher")
-        if not isinstance(done_by, str):
-            raise InputError("field 'teacher' must be a string (remove the pseudo/ folder to start over)", marker)
-    if done_by is not None and done_by != teacher_id:
-        raise InputError(f"pseudo-labels of another teacher ({done_by}) are there; remove {root / 'pseudo'} first", marker)
-    if done_by is None:
-        write_json_atomic(marker, {"teacher": teacher_id, "source": teacher_source})
+    _claim_for_teacher(root, teacher_id, teacher_source)
     source = teacher_source or "the teacher"
 
     entropies: dict[str, np.ndarray] = {}
@@ -113,6 +104,29 @@ def pseudo_label(model: XVO, root: str | Path, seqs: list[str] | None = None, ru
         write_pseudo_labels(root, seq, pairs, pose, pred.fisher.reshape(n, 9), pred.entropy,
                             keep=pred.entropy < tau, teacher=teacher_id)
         entropies[seq] = pred.entropy
+
+    return _apply_filter(root, entropies, rule, tau, fraction, teacher_id)
+
+
+def _claim_for_teacher(root: Path, teacher_id: str, teacher_source: str) -> None:
+    """Record the teacher in ``pseudo/teacher.json``, or refuse when another one labelled here."""
+    marker = root / "pseudo" / "teacher.json"
+    done_by = None
+    if marker.is_file():
+        done_by = read_json(marker, "pseudo-label teacher record", expect=dict).get("teacher")
+        if not isinstance(done_by, str):
+            raise InputError("field 'teacher' must be a string (remove the pseudo/ folder to start over)", marker)
+    if done_by is not None and done_by != teacher_id:
+        raise InputError(f"pseudo-labels of another teacher ({done_by}) are there; remove {root / 'pseudo'} first", marker)
+    if done_by is None:
+        write_json_atomic(marker, {"teacher": teacher_id, "source": teacher_source})
+
+
+def _apply_filter(root: Path, entropies: dict[str, np.ndarray], rule: str, tau: float, fraction: float,
+                  teacher_id: str) -> LabelSummary:
+    """Set every sequence's ``keep`` flags by the rule (entropy below ``tau``, or the most confident
+    ``fraction`` of all pairs) and write ``pseudo/summary.json``."""
+    from ...data.pseudo import pseudo_path, read_pseudo_labels, write_pseudo_labels
 
     every = np.concatenate(list(entropies.values())) if entropies else np.zeros(0)
     if every.size == 0:
