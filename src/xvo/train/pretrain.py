@@ -134,35 +134,13 @@ def render_pretrain_data(cfg: PretrainConfig, progress: bool = True) -> list[str
     return names
 
 
-def pretrain_encoder(cfg: PretrainConfig, progress: bool = True) -> dict[str, Any]:
-    """Render (or reuse) the flow data, train the encoder on flow, write ``cfg.out``; returns the summary."""
-    from safetensors.torch import save_file
+def _fit_flow(cfg: PretrainConfig, encoder: torch.nn.Module, loader, progress: bool) -> tuple[int, list[tuple]]:
+    """The pre-training loop (AdamW, one-cycle schedule) for ``cfg.steps`` or ``cfg.time_budget_s``;
+    returns the steps taken and each step's (stage-1 EPE, EPE, zero-flow EPE)."""
     from tqdm import tqdm
 
-    from ..data.augment import AugmentConfig
-    from ..data.dataset import ConcatPairs, SequenceDataset, make_loader
-    from ..fileio import atomic_path, write_text_atomic
-    from ..model import model_config
     from .targets import model_input
 
-    mcfg = model_config(cfg.preset)
-    if mcfg.encoder.variant == "maskflownet":  # its map holds MaskFlownet-unit (dy, dx) flows
-        raise InputError(f"preset {cfg.preset!r} uses the released MaskFlownet encoder: start it from MaskFlownet's "
-                         "own weights (`xvo import maskflownet`), not from flow pre-training")
-    t0 = time.perf_counter()
-    render_pretrain_data(cfg, progress)
-    t_data = time.perf_counter() - t0
-    torch.manual_seed(cfg.seed)
-    # The stages the preset uses (the paper's MaskFlownet: two; ``small``: one, 30 % cheaper).
-    from ..model.encoder import FlowEncoder
-
-    encoder = FlowEncoder(mcfg.encoder)
-    aug = AugmentConfig(crop_prob=0.7, crop_min=0.7, crop_max=1.0, flip_prob=0.5)
-    parts = [SequenceDataset(Path(cfg.data) / p, size=tuple(mcfg.input_size), augment=aug, audio_len=0,
-                             labels=["flow"], label_size=mcfg.encoder_size, seed=cfg.seed, uint8_images=True)
-             for p, _ in PRETRAIN_PRESETS]
-    ds = ConcatPairs(parts)
-    loader = make_loader(ds, cfg.batch_size, workers=cfg.workers, shuffle=True, seed=cfg.seed)
     opt = torch.optim.AdamW(encoder.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.steps, pct_start=0.15)
     bar = tqdm(total=cfg.steps, unit="step", desc="flow pre-training", disable=not progress)
@@ -196,6 +174,38 @@ def pretrain_encoder(cfg: PretrainConfig, progress: bool = True) -> dict[str, An
         if cfg.time_budget_s is not None and time.perf_counter() - t_train >= cfg.time_budget_s:
             break
     bar.close()
+    return step, hist
+
+
+def pretrain_encoder(cfg: PretrainConfig, progress: bool = True) -> dict[str, Any]:
+    """Render (or reuse) the flow data, train the encoder on flow, write ``cfg.out``; returns the summary."""
+    from safetensors.torch import save_file
+
+    from ..data.augment import AugmentConfig
+    from ..data.dataset import ConcatPairs, SequenceDataset, make_loader
+    from ..fileio import atomic_path, write_text_atomic
+    from ..model import model_config
+
+    mcfg = model_config(cfg.preset)
+    if mcfg.encoder.variant == "maskflownet":  # its map holds MaskFlownet-unit (dy, dx) flows
+        raise InputError(f"preset {cfg.preset!r} uses the released MaskFlownet encoder: start it from MaskFlownet's "
+                         "own weights (`xvo import maskflownet`), not from flow pre-training")
+    t0 = time.perf_counter()
+    render_pretrain_data(cfg, progress)
+    t_data = time.perf_counter() - t0
+    torch.manual_seed(cfg.seed)
+    # The stages the preset uses (the paper's MaskFlownet: two; ``small``: one, 30 % cheaper).
+    from ..model.encoder import FlowEncoder
+
+    encoder = FlowEncoder(mcfg.encoder)
+    aug = AugmentConfig(crop_prob=0.7, crop_min=0.7, crop_max=1.0, flip_prob=0.5)
+    parts = [SequenceDataset(Path(cfg.data) / p, size=tuple(mcfg.input_size), augment=aug, audio_len=0,
+                             labels=["flow"], label_size=mcfg.encoder_size, seed=cfg.seed, uint8_images=True)
+             for p, _ in PRETRAIN_PRESETS]
+    ds = ConcatPairs(parts)
+    loader = make_loader(ds, cfg.batch_size, workers=cfg.workers, shuffle=True, seed=cfg.seed)
+    t_train = time.perf_counter()
+    step, hist = _fit_flow(cfg, encoder, loader, progress)
     tail = hist[-max(1, len(hist) // 10):]
     mean = [sum(h[k] for h in tail) / len(tail) for k in range(3)]
     out = Path(cfg.out)
