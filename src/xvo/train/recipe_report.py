@@ -238,6 +238,26 @@ def write_report(cfg, paths, rows: list[str] | None = None) -> dict:
     return {"report": str(out / "report.md"), "rows": len(table), "effects": len(effects)}
 
 
+def _pseudo_label_lines(r: dict) -> list[str]:
+    """The report's section on the pseudo-labels against the pool's hidden ground truth."""
+    lines = ["## Pseudo-labels against the pool's hidden ground truth", "",
+             "| teacher | pairs | rule | threshold | kept | kept at tau_u | trans. err all / kept / dropped (m) | "
+             "rot. err all / kept / dropped (deg) | Spearman(H, trans. err) | Spearman(H, rot. err) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, p in r["pseudo_labels"].items():
+        lines.append(
+            f"| {name} | {p['pairs']} | {p['rule']} | {p['threshold']:.3f} | {100 * p['kept_fraction']:.1f} % | "
+            f"{100 * p['kept_fraction_tau_u']:.1f} % | {_fmt(p['trans_err_all'], 3)} / {_fmt(p['trans_err_kept'], 3)}"
+            f" / {_fmt(p['trans_err_dropped'], 3)} | {_fmt(p['rot_err_all'], 4)} / {_fmt(p['rot_err_kept'], 4)} / "
+            f"{_fmt(p['rot_err_dropped'], 4)} | {_fmt(p['spearman_entropy_trans_err'], 2)} | "
+            f"{_fmt(p['spearman_entropy_rot_err'], 2)} |")
+    lines += ["", "The filter is worth having only where low entropy means low error: a positive Spearman "
+              "correlation and a lower error of the kept pairs than of the dropped ones.", ""]
+    if "pseudo_labels" in r["figures"]:
+        lines += [f"![pseudo-labels]({r['figures']['pseudo_labels']})", ""]
+    return lines
+
+
 def markdown(r: dict) -> str:
     cfg = r["config"]
     lines = [f"# XVO recipe: {r['name']}", "",
@@ -259,21 +279,7 @@ def markdown(r: dict) -> str:
         lines.append("")
         if key in r["figures"]:
             lines += [f"![{label}]({r['figures'][key]})", ""]
-    lines += ["## Pseudo-labels against the pool's hidden ground truth", "",
-              "| teacher | pairs | rule | threshold | kept | kept at tau_u | trans. err all / kept / dropped (m) | "
-              "rot. err all / kept / dropped (deg) | Spearman(H, trans. err) | Spearman(H, rot. err) |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
-    for name, p in r["pseudo_labels"].items():
-        lines.append(
-            f"| {name} | {p['pairs']} | {p['rule']} | {p['threshold']:.3f} | {100 * p['kept_fraction']:.1f} % | "
-            f"{100 * p['kept_fraction_tau_u']:.1f} % | {_fmt(p['trans_err_all'], 3)} / {_fmt(p['trans_err_kept'], 3)}"
-            f" / {_fmt(p['trans_err_dropped'], 3)} | {_fmt(p['rot_err_all'], 4)} / {_fmt(p['rot_err_kept'], 4)} / "
-            f"{_fmt(p['rot_err_dropped'], 4)} | {_fmt(p['spearman_entropy_trans_err'], 2)} | "
-            f"{_fmt(p['spearman_entropy_rot_err'], 2)} |")
-    lines += ["", "The filter is worth having only where low entropy means low error: a positive Spearman "
-              "correlation and a lower error of the kept pairs than of the dropped ones.", ""]
-    if "pseudo_labels" in r["figures"]:
-        lines += [f"![pseudo-labels]({r['figures']['pseudo_labels']})", ""]
+    lines += _pseudo_label_lines(r)
     lines += ["## Effects", "",
               f"Paired over seeds, metric `{r['effects'][0]['metric'] if r['effects'] else cfg['effect_metric']}` "
               "(lower is better): diff = B - A, mean ± std over seeds; **there** when |mean| > 2 std / sqrt(n) "
