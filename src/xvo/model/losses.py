@@ -105,82 +105,88 @@ def stft_magnitude(x: torch.Tensor, n_fft: int, hop: int) -> torch.Tensor:
     return mag.view(b, c, *mag.shape[-2:])
 
 
-def xvo_loss(out: XVOOutput, batch: dict, cfg: LossConfig) -> dict[str, torch.Tensor]:
-    """Every loss term of the enabled tasks (``vo``, ``step``, ``unc``, ``audio``, ``audio_mse``,
-    ``audio_stft``, ``seg``, ``flow``, ``depth``) and their weighted sum ``total``; all scalars."""
+def _pose_terms(out: XVOOutput, batch: dict, cfg: LossConfig, zero: torch.Tensor) -> dict[str, torch.Tensor]:
+    """``vo``, ``step`` and ``unc`` (the matrix-Fisher NLL) over the pairs with a valid pose label."""
     from .. import fisher
     from ..geometry import euler_to_rotation
 
     pose, A = out.pose, out.fisher
-    zero = pose.sum() * 0.0
-    terms: dict[str, torch.Tensor] = {}
-    if "translation" in batch and "euler" in batch:
-        t = torch.as_tensor(batch["translation"], device=pose.device).to(pose.dtype)
-        e = torch.as_tensor(batch["euler"], device=pose.device).to(pose.dtype)
-        if t.shape != pose[:, :3].shape or e.shape != pose[:, 3:].shape:
-            raise ValueError(f"pose labels: expected translation and euler of shape {tuple(pose[:, :3].shape)}, "
-                             f"got {tuple(t.shape)} and {tuple(e.shape)}")
-        pv = _valid(batch, "pose_valid", pose[:, 0])
-        # Invalid rows may hold anything (NaN included): zero them so no NaN reaches the gradient.
-        t = torch.where(pv[:, None] > 0, t, torch.zeros_like(t))
-        e = torch.where(pv[:, None] > 0, e, torch.zeros_like(e))
-        terms["vo"] = _masked_mean(vo_loss(pose, t, e, cfg, out.euler_unit, out.pose_scale), pv)
-        terms["step"] = _masked_mean(log_step_loss(pose[:, :3], t, cfg.step_eps), pv)
-        R = euler_to_rotation(e.to(A.dtype), degrees=True)
-        terms["unc"] = _masked_mean(fisher.nll(A, R, rho=cfg.rho), pv.to(A.dtype)).to(pose.dtype)
-    else:
-        terms["vo"] = terms["unc"] = terms["step"] = zero
+    if "translation" not in batch or "euler" not in batch:
+        return {"vo": zero, "unc": zero, "step": zero}
+    t = torch.as_tensor(batch["translation"], device=pose.device).to(pose.dtype)
+    e = torch.as_tensor(batch["euler"], device=pose.device).to(pose.dtype)
+    if t.shape != pose[:, :3].shape or e.shape != pose[:, 3:].shape:
+        raise ValueError(f"pose labels: expected translation and euler of shape {tuple(pose[:, :3].shape)}, "
+                         f"got {tuple(t.shape)} and {tuple(e.shape)}")
+    pv = _valid(batch, "pose_valid", pose[:, 0])
+    # Invalid rows may hold anything (NaN included): zero them so no NaN reaches the gradient.
+    t = torch.where(pv[:, None] > 0, t, torch.zeros_like(t))
+    e = torch.where(pv[:, None] > 0, e, torch.zeros_like(e))
+    terms = {"vo": _masked_mean(vo_loss(pose, t, e, cfg, out.euler_unit, out.pose_scale), pv),
+             "step": _masked_mean(log_step_loss(pose[:, :3], t, cfg.step_eps), pv)}
+    R = euler_to_rotation(e.to(A.dtype), degrees=True)
+    terms["unc"] = _masked_mean(fisher.nll(A, R, rho=cfg.rho), pv.to(A.dtype)).to(pose.dtype)
+    return terms
+
+
+def _audio_terms(out: XVOOutput, batch: dict, cfg: LossConfig, zero: torch.Tensor) -> dict[str, torch.Tensor]:
+    """``audio`` = ``audio_mse`` + stft_weight ``audio_stft`` over the pairs with a valid window."""
+    if "audio" not in batch:
+        return {"audio": zero, "audio_mse": zero, "audio_stft": zero}
+    y = torch.as_tensor(batch["audio"], device=out.pose.device).to(out.audio.dtype)
+    if y.shape != out.audio.shape:
+        raise ValueError(f"audio label shape {tuple(y.shape)} != prediction {tuple(out.audio.shape)}")
+    av = _valid(batch, "audio_valid", out.audio[:, 0, 0])
+    y = torch.where(av[:, None, None] > 0, y, torch.zeros_like(y))
+    mse = ((out.audio - y) ** 2).mean((1, 2))
+    spec = ((stft_magnitude(out.audio, cfg.stft_n_fft, cfg.stft_hop)
+             - stft_magnitude(y, cfg.stft_n_fft, cfg.stft_hop)) ** 2).mean((1, 2, 3))
+    terms = {"audio_mse": _masked_mean(mse, av), "audio_stft": _masked_mean(spec, av)}
+    terms["audio"] = terms["audio_mse"] + cfg.stft_weight * terms["audio_stft"]
+    return terms
+
+
+def _seg_term(out: XVOOutput, batch: dict, cfg: LossConfig) -> torch.Tensor:
+    y = _label(batch, "seg", out.seg)
+    v = _valid(batch, "seg_valid", out.seg) * torch.isfinite(y).to(y.dtype)
+    per = dice_loss(out.seg, y, v, cfg.dice_smooth)
+    has = (v.flatten(1).sum(1) > 0).to(per.dtype)
+    return _masked_mean(per, has)
+
+
+def _flow_term(out: XVOOutput, batch: dict, cfg: LossConfig) -> torch.Tensor:
+    y = _label(batch, "flow", out.flow)
+    v = _valid(batch, "flow_valid", out.flow) * torch.isfinite(y).to(y.dtype)
+    y = torch.where(v > 0, y, torch.zeros_like(y))
+    return _masked_mean((out.flow - y) ** 2, v)
+
+
+def _depth_term(out: XVOOutput, batch: dict, cfg: LossConfig) -> torch.Tensor:
+    y = _label(batch, "depth", out.depth)
+    v = _valid(batch, "depth_valid", out.depth) * (torch.isfinite(y) & (y > 0)).to(y.dtype)
+    log_y = torch.log(torch.where(v > 0, y, torch.ones_like(y)))
+    return _masked_mean((out.depth - log_y) ** 2, v)
+
+
+_DENSE_TERMS = {"seg": _seg_term, "flow": _flow_term, "depth": _depth_term}
+
+
+def xvo_loss(out: XVOOutput, batch: dict, cfg: LossConfig) -> dict[str, torch.Tensor]:
+    """Every loss term of the enabled tasks (``vo``, ``step``, ``unc``, ``audio``, ``audio_mse``,
+    ``audio_stft``, ``seg``, ``flow``, ``depth``) and their weighted sum ``total``; all scalars. A
+    task the model predicts but the batch has no label for contributes a zero term."""
+    zero = out.pose.sum() * 0.0
+    terms = _pose_terms(out, batch, cfg, zero)
     total = terms["vo"] + cfg.lambda_u * terms["unc"]
     if cfg.lambda_step:
         total = total + cfg.lambda_step * terms["step"]
-
     if out.audio is not None:
-        if "audio" in batch:
-            y = torch.as_tensor(batch["audio"], device=pose.device).to(out.audio.dtype)
-            if y.shape != out.audio.shape:
-                raise ValueError(f"audio label shape {tuple(y.shape)} != prediction {tuple(out.audio.shape)}")
-            av = _valid(batch, "audio_valid", out.audio[:, 0, 0])
-            y = torch.where(av[:, None, None] > 0, y, torch.zeros_like(y))
-            mse = ((out.audio - y) ** 2).mean((1, 2))
-            spec = ((stft_magnitude(out.audio, cfg.stft_n_fft, cfg.stft_hop)
-                     - stft_magnitude(y, cfg.stft_n_fft, cfg.stft_hop)) ** 2).mean((1, 2, 3))
-            terms["audio_mse"], terms["audio_stft"] = _masked_mean(mse, av), _masked_mean(spec, av)
-            terms["audio"] = terms["audio_mse"] + cfg.stft_weight * terms["audio_stft"]
-        else:
-            terms["audio"] = terms["audio_mse"] = terms["audio_stft"] = zero
+        terms.update(_audio_terms(out, batch, cfg, zero))
         total = total + cfg.lambda_a * terms["audio"]
-
-    if out.seg is not None:
-        if "seg" in batch:
-            y = _label(batch, "seg", out.seg)
-            v = _valid(batch, "seg_valid", out.seg) * torch.isfinite(y).to(y.dtype)
-            per = dice_loss(out.seg, y, v, cfg.dice_smooth)
-            has = (v.flatten(1).sum(1) > 0).to(per.dtype)
-            terms["seg"] = _masked_mean(per, has)
-        else:
-            terms["seg"] = zero
-        total = total + cfg.lambda_s * terms["seg"]
-
-    if out.flow is not None:
-        if "flow" in batch:
-            y = _label(batch, "flow", out.flow)
-            v = _valid(batch, "flow_valid", out.flow) * torch.isfinite(y).to(y.dtype)
-            y = torch.where(v > 0, y, torch.zeros_like(y))
-            terms["flow"] = _masked_mean((out.flow - y) ** 2, v)
-        else:
-            terms["flow"] = zero
-        total = total + cfg.lambda_f * terms["flow"]
-
-    if out.depth is not None:
-        if "depth" in batch:
-            y = _label(batch, "depth", out.depth)
-            v = _valid(batch, "depth_valid", out.depth) * (torch.isfinite(y) & (y > 0)).to(y.dtype)
-            log_y = torch.log(torch.where(v > 0, y, torch.ones_like(y)))
-            terms["depth"] = _masked_mean((out.depth - log_y) ** 2, v)
-        else:
-            terms["depth"] = zero
-        total = total + cfg.lambda_d * terms["depth"]
-
+    for task, weight in (("seg", cfg.lambda_s), ("flow", cfg.lambda_f), ("depth", cfg.lambda_d)):
+        if getattr(out, task) is not None:
+            terms[task] = _DENSE_TERMS[task](out, batch, cfg) if task in batch else zero
+            total = total + weight * terms[task]
     terms["total"] = total
     return terms
 
