@@ -241,10 +241,24 @@ class SequenceDataset(Dataset):
             T = rot.pose(T)
         out.update(_pose_fields("", T, win.flip, info.poses is not None or win.still))
 
+        out.update(self._pseudo_fields(seq, i, j, win, rot))
+        if self.audio_len:
+            out.update(self._audio_fields(seq, i, j, win))
+        if "mask" in self.labels:
+            out.update(self._mask_fields(info, i, j, win, rot, lsize))
+        if "flow" in self.labels:
+            out.update(self._flow_fields(info, i, j, win, rot, lsize, im1.shape[:2]))
+        if "depth" in self.labels:
+            out.update(self._depth_fields(info, i, j, win, rot, lsize))
+        return out
+
+    def _pseudo_fields(self, seq: _Seq, i: int, j: int, win: Window, rot: CameraRotation | None) -> dict[str, Any]:
+        """The teacher's pseudo-label of the pair (a reversed pair: the label of (j, i), inverted)."""
         pl = seq.pseudo_labels
         row, backwards = seq.pseudo.get((i, j)), False
-        if row is None and j < i:  # a reversed pair: the label of (j, i), inverted
+        if row is None and j < i:
             row, backwards = seq.pseudo.get((j, i)), True
+        out: dict[str, Any] = {}
         if pl is not None and row is not None:
             from ..geometry import vector_to_pose
 
@@ -261,55 +275,60 @@ class SequenceDataset(Dataset):
             out.update(_pose_fields("pseudo_", np.eye(4), False, False))
             out["fisher"] = torch.zeros(3, 3)
             out["entropy"] = torch.tensor(0.0)
+        return out
 
-        if self.audio_len:
-            if seq.audio is not None and j > i:  # neither a still pair nor a reversed one
-                a, ok = seq.audio.window(float(info.times[i]), float(info.times[j]), self.audio_len)
-                if win.flip:
-                    a = a[::-1].copy()  # mirrored world: left and right swap
-            else:
-                a, ok = np.zeros((2, self.audio_len), np.float32), False
-            out["audio"] = torch.from_numpy(a)
-            out["audio_valid"] = torch.tensor(ok)
+    def _audio_fields(self, seq: _Seq, i: int, j: int, win: Window) -> dict[str, Any]:
+        info = seq.info
+        if seq.audio is not None and j > i:  # neither a still pair nor a reversed one
+            a, ok = seq.audio.window(float(info.times[i]), float(info.times[j]), self.audio_len)
+            if win.flip:
+                a = a[::-1].copy()  # mirrored world: left and right swap
+        else:
+            a, ok = np.zeros((2, self.audio_len), np.float32), False
+        return {"audio": torch.from_numpy(a), "audio_valid": torch.tensor(ok)}
 
-        h, w = lsize
-        if "mask" in self.labels:
-            if info.has_mask:
-                m1, m2 = (read_mask(info.paths.mask_dir / frame_name(k)) for k in (i, j))
-                if rot is not None:
-                    m2 = rot.mask(m2)
-                m = [warp_nearest(x, win, lsize) for x in (m1, m2)]
-                out["mask"] = torch.from_numpy(np.stack(m))
-            else:
-                out["mask"] = torch.zeros(2, h, w, dtype=torch.uint8)
-            out["mask_valid"] = torch.tensor(info.has_mask)
-        if "flow" in self.labels:
-            flow_file = info.paths.flow_dir / frame_name(i)
-            ok = win.still or (info.has_flow and j == i + 1 and flow_file.is_file())
-            if ok:
-                f, v = (np.zeros((*im1.shape[:2], 2), np.float32), np.ones(im1.shape[:2], bool)) if win.still \
-                    else read_flow(flow_file)
-                if rot is not None:
-                    f = rot.flow(f)
-                f, v = warp_flow(f, v, win, lsize)
-                out["flow"] = torch.from_numpy(np.ascontiguousarray(f.transpose(2, 0, 1)))
-                out["flow_mask"] = torch.from_numpy(v)
-            else:
-                out["flow"] = torch.zeros(2, h, w)
-                out["flow_mask"] = torch.zeros(h, w, dtype=torch.bool)
-            out["flow_valid"] = torch.tensor(bool(ok))
-        if "depth" in self.labels:
-            if info.has_depth:
-                ds, vs = zip(*(read_depth(info.paths.depth_dir / frame_name(k)) for k in (i, j)), strict=True)
-                if rot is not None:
-                    d2, v2 = rot.depth(ds[1], vs[1])
-                    ds, vs = (ds[0], d2), (vs[0], v2)
-                out["depth"] = torch.from_numpy(np.stack([warp_nearest(d, win, lsize) for d in ds]))
-                out["depth_mask"] = torch.from_numpy(np.stack([warp_nearest(v, win, lsize) for v in vs]))
-            else:
-                out["depth"] = torch.zeros(2, h, w)
-                out["depth_mask"] = torch.zeros(2, h, w, dtype=torch.bool)
-            out["depth_valid"] = torch.tensor(info.has_depth)
+    @staticmethod
+    def _mask_fields(info, i: int, j: int, win: Window, rot: CameraRotation | None,
+                     lsize: tuple[int, int]) -> dict[str, Any]:
+        if info.has_mask:
+            m1, m2 = (read_mask(info.paths.mask_dir / frame_name(k)) for k in (i, j))
+            if rot is not None:
+                m2 = rot.mask(m2)
+            mask = torch.from_numpy(np.stack([warp_nearest(x, win, lsize) for x in (m1, m2)]))
+        else:
+            mask = torch.zeros(2, *lsize, dtype=torch.uint8)
+        return {"mask": mask, "mask_valid": torch.tensor(info.has_mask)}
+
+    @staticmethod
+    def _flow_fields(info, i: int, j: int, win: Window, rot: CameraRotation | None, lsize: tuple[int, int],
+                     frame_size: tuple[int, int]) -> dict[str, Any]:
+        flow_file = info.paths.flow_dir / frame_name(i)
+        ok = win.still or (info.has_flow and j == i + 1 and flow_file.is_file())
+        if ok:
+            f, v = (np.zeros((*frame_size, 2), np.float32), np.ones(frame_size, bool)) if win.still \
+                else read_flow(flow_file)
+            if rot is not None:
+                f = rot.flow(f)
+            f, v = warp_flow(f, v, win, lsize)
+            out = {"flow": torch.from_numpy(np.ascontiguousarray(f.transpose(2, 0, 1))), "flow_mask": torch.from_numpy(v)}
+        else:
+            out = {"flow": torch.zeros(2, *lsize), "flow_mask": torch.zeros(*lsize, dtype=torch.bool)}
+        out["flow_valid"] = torch.tensor(bool(ok))
+        return out
+
+    @staticmethod
+    def _depth_fields(info, i: int, j: int, win: Window, rot: CameraRotation | None,
+                      lsize: tuple[int, int]) -> dict[str, Any]:
+        if info.has_depth:
+            ds, vs = zip(*(read_depth(info.paths.depth_dir / frame_name(k)) for k in (i, j)), strict=True)
+            if rot is not None:
+                d2, v2 = rot.depth(ds[1], vs[1])
+                ds, vs = (ds[0], d2), (vs[0], v2)
+            out = {"depth": torch.from_numpy(np.stack([warp_nearest(d, win, lsize) for d in ds])),
+                   "depth_mask": torch.from_numpy(np.stack([warp_nearest(v, win, lsize) for v in vs]))}
+        else:
+            out = {"depth": torch.zeros(2, *lsize), "depth_mask": torch.zeros(2, *lsize, dtype=torch.bool)}
+        out["depth_valid"] = torch.tensor(info.has_depth)
         return out
 
 
