@@ -252,8 +252,26 @@ def generate_sequence(preset: str, frames: int | None, scale: float = 0.25, seed
     sp = SequencePaths(out_root, seq_name)
     if is_complete(out_root, seq_name, params):
         return sp.dir
-    # An interrupted sequence (our meta.json, not complete) is redone from scratch; anything
-    # else already there is not ours to delete.
+    _start_sequence(sp, seq_name, params)
+    with _torch_threads(threads if device == "cpu" else None):
+        scene = build_scene(preset, frames, scale, seed, trajectory, device=device, sensor=sensor,
+                            time_of_day=time_of_day, weather=weather, focal_scale=focal_scale,
+                            traffic_scale=traffic_scale, crossings_per_km=crossings_per_km, texture=texture)
+        n = scene.frames
+        for d in (sp.image_dir, sp.depth_dir, sp.mask_dir, sp.flow_dir):
+            d.mkdir(parents=True, exist_ok=True)
+        _render_frames(scene, sp, exact, audio, progress)
+    st = scene.settings
+    write_times(sp.times, scene.path.times)
+    write_calib(sp.calib, st.K)
+    write_kitti(sp.poses, scene.path.poses)  # exact: a given trajectory comes back bit for bit
+    write_meta(sp.meta, _sequence_meta(scene, preset, seed, n, audio, exact, params))
+    return sp.dir
+
+
+def _start_sequence(sp: SequencePaths, seq_name: str, params: dict) -> None:
+    """Clear our own interrupted sequence (our meta.json, not complete) and start ``sp`` afresh;
+    anything else already there is not ours to delete: an error."""
     ours = False
     if sp.dir.exists():
         meta = read_meta(sp.meta) if sp.meta.is_file() else {}
@@ -272,43 +290,42 @@ def generate_sequence(preset: str, frames: int | None, scale: float = 0.25, seed
         shutil.rmtree(sp.dir)
     sp.dir.mkdir(parents=True)
     write_meta(sp.meta, {"producer": PRODUCER, "version": __version__, "generation": params, "complete": False})
-    with _torch_threads(threads if device == "cpu" else None):
-        scene = build_scene(preset, frames, scale, seed, trajectory, device=device, sensor=sensor,
-                            time_of_day=time_of_day, weather=weather, focal_scale=focal_scale,
-                            traffic_scale=traffic_scale, crossings_per_km=crossings_per_km, texture=texture)
-        n = scene.frames
-        for d in (sp.image_dir, sp.depth_dir, sp.mask_dir, sp.flow_dir):
-            d.mkdir(parents=True, exist_ok=True)
-        # A pipeline over threads (torch, NumPy and OpenCV release the GIL in their kernels, so
-        # the stages overlap on the cores): RENDER_THREADS render frames ahead, one worker
-        # applies the sensor and writes each frame, in order (auto-exposure is smoothed over
-        # frames), and audio, which depends only on the path and the world, runs beside them.
-        with ThreadPoolExecutor(max_workers=RENDER_THREADS) as render_pool, \
-                ThreadPoolExecutor(max_workers=1) as frames_pool, ThreadPoolExecutor(max_workers=1) as audio_pool:
-            audio_job = audio_pool.submit(scene_audio, scene) if audio else None
-            rendering = [render_pool.submit(scene.renderer.render, i) for i in range(min(n, RENDER_THREADS + 1))]
-            pending = []
-            for i in range(n):
-                fr = rendering[i].result()
-                rendering[i] = None  # free the frame once it is handed on
-                if i + RENDER_THREADS + 1 < n:
-                    rendering.append(render_pool.submit(scene.renderer.render, i + RENDER_THREADS + 1))
-                pending.append(frames_pool.submit(_finish_frame, scene, sp, i, fr, exact))
-                if len(pending) > 2:
-                    pending.pop(0).result()
-                    if progress is not None:
-                        progress(1)
-            for f in pending:
-                f.result()
+
+
+def _render_frames(scene, sp: SequencePaths, exact: bool, audio: bool, progress: Callable[[int], None] | None) -> None:
+    """Render, finish and write every frame of ``scene`` (and its audio) into ``sp``.
+
+    A pipeline over threads (torch, NumPy and OpenCV release the GIL in their kernels, so the
+    stages overlap on the cores): RENDER_THREADS render frames ahead, one worker applies the
+    sensor and writes each frame, in order (auto-exposure is smoothed over frames), and audio,
+    which depends only on the path and the world, runs beside them."""
+    n = scene.frames
+    with ThreadPoolExecutor(max_workers=RENDER_THREADS) as render_pool, \
+            ThreadPoolExecutor(max_workers=1) as frames_pool, ThreadPoolExecutor(max_workers=1) as audio_pool:
+        audio_job = audio_pool.submit(scene_audio, scene) if audio else None
+        rendering = [render_pool.submit(scene.renderer.render, i) for i in range(min(n, RENDER_THREADS + 1))]
+        pending = []
+        for i in range(n):
+            fr = rendering[i].result()
+            rendering[i] = None  # free the frame once it is handed on
+            if i + RENDER_THREADS + 1 < n:
+                rendering.append(render_pool.submit(scene.renderer.render, i + RENDER_THREADS + 1))
+            pending.append(frames_pool.submit(_finish_frame, scene, sp, i, fr, exact))
+            if len(pending) > 2:
+                pending.pop(0).result()
                 if progress is not None:
                     progress(1)
-            if audio_job is not None:
-                write_audio(sp.audio, audio_job.result())
+        for f in pending:
+            f.result()
+            if progress is not None:
+                progress(1)
+        if audio_job is not None:
+            write_audio(sp.audio, audio_job.result())
+
+
+def _sequence_meta(scene, preset: str, seed: int, n: int, audio: bool, exact: bool, params: dict) -> dict:
     st = scene.settings
-    write_times(sp.times, scene.path.times)
-    write_calib(sp.calib, st.K)
-    write_kitti(sp.poses, scene.path.poses)  # exact: a given trajectory comes back bit for bit
-    meta = {
+    return {
         "source": "synthetic", "producer": PRODUCER, "version": __version__, "preset": preset,
         "seed": int(seed), "frames": n, "fps": st.fps, "width": st.width, "height": st.height,
         "intrinsics": {"fx": st.K[0, 0], "fy": st.K[1, 1], "cx": st.K[0, 2], "cy": st.K[1, 2]},
@@ -321,8 +338,6 @@ def generate_sequence(preset: str, frames: int | None, scale: float = 0.25, seed
         "flow": "forward i -> i+1 (KITTI flow PNG)" + ("; float32 .npy beside, NaN invalid" if exact else ""),
         "generation": params, "complete": True,
     }
-    write_meta(sp.meta, meta)
-    return sp.dir
 
 
 def sequence_names(count: int) -> list[str]:
