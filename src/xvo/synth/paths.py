@@ -171,13 +171,9 @@ def _speed_targets(duration: float, v_cruise: float, speed_range: tuple[float, f
     return lambda time: values_a[np.searchsorted(edges_a, time, side="right") - 1]
 
 
-def procedural_path(frames: int, st: SceneSettings, rng: np.random.Generator) -> CameraPath:
-    """A drive of ``frames`` frames: cruise, curves, intersection turns and stops, lane changes."""
-    fps = st.fps
-    duration = frames / fps
-    v_cruise = rng.uniform(*st.speed_range)
-    need = v_cruise * 1.2 * duration + 2 * MARGIN + 50
-    # Road: alternate straights, gentle curves and intersections (90-degree turn or straight on).
+def _procedural_road(need: float, rng: np.random.Generator) -> tuple[Road, list, list]:
+    """A road at least ``need`` m long: alternate straights, gentle curves and intersections (a
+    90-degree turn or straight on). Returns it with its stop lines (s, wait) and turns (s0, s1, radius)."""
     curv, crossings, stops, turns = [], [], [], []
     s = 0.0
     curv.append(np.zeros(int(MARGIN / SAMPLE)))
@@ -212,9 +208,15 @@ def procedural_path(frames: int, st: SceneSettings, rng: np.random.Generator) ->
     pts = np.zeros((len(kappa), 3))
     pts[1:, 0] = np.cumsum(np.sin(heading[:-1]) * SAMPLE)
     pts[1:, 2] = np.cumsum(np.cos(heading[:-1]) * SAMPLE)
-    road = Road.from_points(pts, np.array(crossings))
+    return Road.from_points(pts, np.array(crossings)), stops, turns
 
-    # Speed profile: bounded acceleration, curve speed limits, stops; simulated finely.
+
+def _speed_track(frames: int, st: SceneSettings, v_cruise: float, turns: list, stops: list,
+                 rng: np.random.Generator) -> np.ndarray:
+    """(frames,) arc length of the camera at each frame: bounded acceleration, curve speed limits
+    and stops, simulated at ten steps a frame."""
+    fps = st.fps
+    duration = frames / fps
     sub = 10
     dt = 1.0 / (fps * sub)
     a_acc, a_dec, a_lat = rng.uniform(1.0, 2.0), 2.0, 2.5
@@ -251,9 +253,12 @@ def procedural_path(frames: int, st: SceneSettings, rng: np.random.Generator) ->
             v_allowed = min(v_allowed, math.sqrt(2 * a_dec * d))
         v = min(v, v_allowed)
         s_now += v * dt
-    s_frames = s_track[::sub][:frames]
+    return s_track[::sub][:frames]
 
-    # Lane: outer right lane, with lane changes to the inner lane on straight stretches.
+
+def _lane_offsets(frames: int, s_frames: np.ndarray, turns: list, rng: np.random.Generator) -> np.ndarray:
+    """(frames,) lateral offset: the outer right lane, with lane changes to the inner lane on
+    straight stretches."""
     lat = np.full(frames, LANES[1])
     if frames > 20 and rng.random() < 0.6:
         s0, s1 = s_frames[0], s_frames[-1]
@@ -269,8 +274,17 @@ def procedural_path(frames: int, st: SceneSettings, rng: np.random.Generator) ->
             x = np.clip((s_frames - lo) / length, 0, 1)
             lat = lat + (other - cur) * (0.5 - 0.5 * np.cos(np.pi * x))
             last_end = hi
-    lat = np.clip(lat, LANES[0], LANES[1])
+    return np.clip(lat, LANES[0], LANES[1])
 
+
+def procedural_path(frames: int, st: SceneSettings, rng: np.random.Generator) -> CameraPath:
+    """A drive of ``frames`` frames: cruise, curves, intersection turns and stops, lane changes."""
+    fps = st.fps
+    duration = frames / fps
+    v_cruise = rng.uniform(*st.speed_range)
+    road, stops, turns = _procedural_road(v_cruise * 1.2 * duration + 2 * MARGIN + 50, rng)
+    s_frames = _speed_track(frames, st, v_cruise, turns, stops, rng)
+    lat = _lane_offsets(frames, s_frames, turns, rng)
     T = _camera_poses(road, s_frames, lat, st)
     # Origin at the first camera position (rotation kept, so gravity stays +y).
     origin = T[0, :3, 3].copy()
