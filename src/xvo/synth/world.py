@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -217,6 +218,173 @@ def _crossing_count(s_lo: float, s_hi: float, st, rng: np.random.Generator) -> i
     return int(rng.poisson(rate * max(s_hi - s_lo - 40.0, 0.0) / 1000.0))
 
 
+@dataclass
+class _Layout:
+    """What the world's builders share: the path and road, the stretch of road to fill, the
+    intersections, the random stream and the primitives built so far."""
+
+    path: CameraPath
+    st: Any
+    rng: np.random.Generator
+    b: _Builder
+    tree: Any
+    s_lo: float
+    s_hi: float
+    crossings: np.ndarray
+
+    @property
+    def road(self):
+        return self.path.road
+
+    def near_crossing(self, s: float, clearance: float) -> bool:
+        return bool(len(self.crossings)) and bool((np.abs(self.crossings - s) < clearance).any())
+
+    def seed(self) -> int:
+        return int(self.rng.integers(1, 2**30))
+
+
+def _buildings(c: _Layout, side: int) -> None:
+    """Buildings on one side of the road."""
+    s = c.s_lo - c.rng.uniform(0, 10)
+    while s < c.s_hi:
+        front = c.rng.uniform(8, 30)
+        sc = s + front / 2
+        gap = c.rng.uniform(0.0, 8.0) if c.rng.random() < 0.6 else c.rng.uniform(8, 25)
+        if not c.near_crossing(sc, front / 2 + 12):
+            depth = c.rng.uniform(8, 20)
+            height = c.rng.uniform(*c.st.building_height)
+            setback = c.rng.uniform(0.0, 3.0) if c.rng.random() < 0.7 else c.rng.uniform(3, 10)
+            lat = side * (SIDEWALK + setback + depth / 2)
+            T = c.road.pose_at(np.array(sc), np.array(lat))
+            T[:3, 3] += -height / 2 * T[:3, 1]
+            # Keep the box vertical: rebuild the rotation from the horizontal forward.
+            f = T[:3, 2] * np.array([1.0, 0.0, 1.0])
+            f /= np.linalg.norm(f)
+            T[:3, :3] = np.stack([np.cross([0.0, 1.0, 0.0], f), [0.0, 1.0, 0.0], f], 1)
+            if _clear_of_road(c.tree, c.road, _footprint(T, depth / 2, front / 2), SIDEWALK + 0.2):
+                color = FACADES[c.rng.integers(len(FACADES))] * c.rng.uniform(0.8, 1.15)
+                c.b.add(0, BOX, T, (depth / 2, height / 2, front / 2), M_FACADE, color, c.seed())
+        s += front + gap
+
+
+def _kerb_objects(c: _Layout, side: int) -> None:
+    """Trees and street lamps at the kerb of one side, parked cars in its parking strip."""
+    s = c.s_lo + c.rng.uniform(0, 10)
+    while s < c.s_hi:
+        s += c.rng.uniform(7, 22)
+        if c.near_crossing(s, 12):
+            continue
+        lat = side * c.rng.uniform(9.6, 10.2)
+        T = c.road.pose_at(np.array(s), np.array(lat))
+        if not _clear_of_road(c.tree, c.road, T[None, :3, 3], PARKING + 0.3):
+            continue
+        hh = c.rng.uniform(1.2, 2.0)
+        r = c.rng.uniform(1.4, 2.6)
+        c.b.add(0, CYLINDER, T @ _T(t=(0, -hh, 0)), (c.rng.uniform(0.12, 0.22), hh, 0), M_TRUNK,
+              (0.16, 0.10, 0.06), c.seed())
+        green = np.array([0.06, 0.16, 0.04]) * c.rng.uniform(0.7, 1.4, 3)
+        c.b.add(0, SPHERE, T @ _T(t=(0, -2 * hh - 0.7 * r, 0)), (r, r, r), M_FOLIAGE, green, c.seed())
+    s = c.s_lo + c.rng.uniform(0, 30)
+    while s < c.s_hi:
+        s += c.rng.uniform(25, 40)
+        if c.near_crossing(s, 9):
+            continue
+        T = c.road.pose_at(np.array(s), np.array(side * 9.4))
+        if not _clear_of_road(c.tree, c.road, T[None, :3, 3], PARKING + 0.2):
+            continue
+        h = c.rng.uniform(6.0, 8.0)
+        c.b.add(0, CYLINDER, T @ _T(t=(0, -h / 2, 0)), (0.09, h / 2, 0), M_POLE, (0.3, 0.3, 0.3), c.seed())
+        arm = T @ _T(t=(-side * 0.9, -h + 0.05, 0))
+        c.b.add(0, BOX, arm, (0.9, 0.05, 0.05), M_POLE, (0.3, 0.3, 0.3), c.seed())
+        head = T @ _T(t=(-side * 1.6, -h + 0.12, 0))
+        c.b.add(0, BOX, head, (0.35, 0.07, 0.18), M_LAMP, (0.9, 0.9, 0.8), c.seed())
+        c.b.lamps.append(head[:3, 3] + [0.0, 0.2, 0.0])
+    s = c.s_lo
+    while s < c.s_hi:
+        s += c.rng.uniform(5.5, 9.0) if c.rng.random() < 0.7 else c.rng.uniform(10, 40)
+        if c.rng.random() * 5.0 > c.st.parked_per_100m / 1.5 or c.near_crossing(s, 14):
+            continue
+        parts = vehicle_parts(c.rng)
+        half_len = parts[0][2][2]
+        if half_len > 3.0:
+            continue
+        lat = side * (PARKING - 1.05)
+        T = c.road.pose_at(np.array(s), np.array(lat), heading=side, yaw=c.rng.normal(0, 0.02))
+        if not _clear_of_road(c.tree, c.road, _footprint(T, 0.95, half_len), CARRIAGEWAY - 0.2):
+            continue
+        for kind, Tl, half, mat, color in parts:
+            c.b.add(0, kind, T @ Tl, half, mat, color, c.seed())
+
+
+def _moving_traffic(c: _Layout) -> None:
+    """Moving traffic. Each lane has one speed, so vehicles of a lane never collide."""
+    n, t = len(c.path.times), c.path.times
+    v_mean = max(float(np.mean(c.path.speed)), 3.0)
+    span_lo, span_hi = c.s_lo - 100.0, c.s_hi + 200.0
+    for lane_lat, heading in ((LANES[0], 1), (LANES[1], 1), (-LANES[0], -1), (-LANES[1], -1)):
+        v_lane = v_mean * c.rng.uniform(0.7, 1.4) if heading > 0 else c.rng.uniform(6.0, 14.0)
+        count = c.rng.poisson(c.st.vehicles_per_100m / 4 * (span_hi - span_lo) / 100.0)
+        starts = np.sort(c.rng.uniform(span_lo, span_hi, count))
+        last = -1e9
+        for s0 in starts:
+            if s0 - last < 14.0:
+                continue
+            parts = vehicle_parts(c.rng)
+            half_len = parts[0][2][2]
+            s_obj = s0 + heading * v_lane * t
+            if _lane_collides(s_obj, np.full(n, lane_lat), c.path, half_len, 1.0):
+                continue
+            near = np.abs(s_obj - c.path.s_cam).min() < 150.0
+            if not near:
+                continue
+            last = s0
+            poses = c.road.pose_at(s_obj, np.full(n, lane_lat), heading)
+            g = c.b.group(CLASS_VEHICLE, poses, np.full(n, v_lane))
+            for kind, Tl, half, mat, color in parts:
+                c.b.add(g, kind, Tl, half, mat, color, c.seed())
+
+
+def _car_ahead(c: _Layout) -> None:
+    """A car ahead in the camera's lane, following its speed profile."""
+    n, t = len(c.path.times), c.path.times
+    if c.rng.random() < min(0.9, 0.3 + 0.15 * c.st.vehicles_per_100m) and n > 1:
+        gap = c.rng.uniform(12.0, 35.0) + 3.0 * np.sin(2 * np.pi * t / c.rng.uniform(15, 40) + c.rng.uniform(0, 6.3))
+        s_obj = c.path.s_cam + gap
+        lane = np.full(n, float(c.path.lat_cam[0]))
+        poses = c.road.pose_at(s_obj, lane, 1)
+        speed = np.abs(np.gradient(s_obj, t))
+        g = c.b.group(CLASS_VEHICLE, poses, speed)
+        for kind, Tl, half, mat, color in vehicle_parts(c.rng):
+            c.b.add(g, kind, Tl, half, mat, color, c.seed())
+
+
+def _pedestrians(c: _Layout) -> None:
+    """Pedestrians walking on the sidewalks and over zebra crossings."""
+    n, t = len(c.path.times), c.path.times
+    count = c.rng.poisson(c.st.pedestrians_per_100m * (c.s_hi - c.s_lo) / 100.0)
+    for _ in range(count):
+        side = c.rng.choice([-1, 1])
+        heading = c.rng.choice([-1, 1])
+        v = c.rng.uniform(0.9, 1.6)
+        s_obj = c.rng.uniform(c.s_lo, c.s_hi) + heading * v * t
+        lat = np.full(n, side * c.rng.uniform(10.3, 12.1))
+        poses = c.road.pose_at(s_obj, lat, heading)
+        if not _clear_of_road(c.tree, c.road, poses[:, :3, 3], PARKING + 0.4):
+            continue
+        _add_walker(c.b, c.rng, poses, t, v, c.seed)
+    for sc in c.crossings:
+        for _ in range(c.rng.poisson(1.0 + 0.3 * c.st.pedestrians_per_100m)):
+            sz = sc + c.rng.choice([-1, 1]) * (CARRIAGEWAY + 3.5) + c.rng.uniform(-1, 1)
+            direction = c.rng.choice([-1, 1])
+            v = c.rng.uniform(1.0, 1.5)
+            lat = -direction * 11.5 + direction * ((c.rng.uniform(0, 40) + v * t) % 23.0)
+            s_obj = np.full(n, sz)
+            if _lane_collides(s_obj, lat, c.path, 0.5, 0.5):
+                continue
+            poses = c.road.pose_at(s_obj, lat, 1, yaw=direction * math.pi / 2)
+            _add_walker(c.b, c.rng, poses, t, v, c.seed)
+
+
 def build_world(path: CameraPath, st, rng: np.random.Generator, crossings: np.ndarray | None = None
                 ) -> World:
     """Populate the world along ``path.road`` with densities from settings ``st``."""
@@ -224,7 +392,6 @@ def build_world(path: CameraPath, st, rng: np.random.Generator, crossings: np.nd
 
     road = path.road
     n = len(path.times)
-    t = path.times
     b = _Builder(n)
     tree = cKDTree(road.points[:, [0, 2]])
     s_lo = max(path.s_cam.min() - 60.0, 0.0)
@@ -234,141 +401,14 @@ def build_world(path: CameraPath, st, rng: np.random.Generator, crossings: np.nd
         if len(crossings) == 0 and path.source != "procedural":
             crossings = np.sort(rng.uniform(s_lo + 40, s_hi, size=_crossing_count(s_lo, s_hi, st, rng)))
     crossings = np.asarray(crossings, dtype=np.float64)
-
-    def near_crossing(s: float, clearance: float) -> bool:
-        return bool(len(crossings)) and bool((np.abs(crossings - s) < clearance).any())
-
-    seed = lambda: int(rng.integers(1, 2**30))  # noqa: E731
-
-    # Buildings on both sides.
+    c = _Layout(path, st, rng, b, tree, s_lo, s_hi, crossings)
     for side in (-1, 1):
-        s = s_lo - rng.uniform(0, 10)
-        while s < s_hi:
-            front = rng.uniform(8, 30)
-            sc = s + front / 2
-            gap = rng.uniform(0.0, 8.0) if rng.random() < 0.6 else rng.uniform(8, 25)
-            if not near_crossing(sc, front / 2 + 12):
-                depth = rng.uniform(8, 20)
-                height = rng.uniform(*st.building_height)
-                setback = rng.uniform(0.0, 3.0) if rng.random() < 0.7 else rng.uniform(3, 10)
-                lat = side * (SIDEWALK + setback + depth / 2)
-                T = road.pose_at(np.array(sc), np.array(lat))
-                T[:3, 3] += -height / 2 * T[:3, 1]
-                # Keep the box vertical: rebuild the rotation from the horizontal forward.
-                f = T[:3, 2] * np.array([1.0, 0.0, 1.0])
-                f /= np.linalg.norm(f)
-                T[:3, :3] = np.stack([np.cross([0.0, 1.0, 0.0], f), [0.0, 1.0, 0.0], f], 1)
-                if _clear_of_road(tree, road, _footprint(T, depth / 2, front / 2), SIDEWALK + 0.2):
-                    color = FACADES[rng.integers(len(FACADES))] * rng.uniform(0.8, 1.15)
-                    b.add(0, BOX, T, (depth / 2, height / 2, front / 2), M_FACADE, color, seed())
-            s += front + gap
-
-    # Trees and street lamps at the kerb, parked cars in the parking strip.
+        _buildings(c, side)
     for side in (-1, 1):
-        s = s_lo + rng.uniform(0, 10)
-        while s < s_hi:
-            s += rng.uniform(7, 22)
-            if near_crossing(s, 12):
-                continue
-            lat = side * rng.uniform(9.6, 10.2)
-            T = road.pose_at(np.array(s), np.array(lat))
-            if not _clear_of_road(tree, road, T[None, :3, 3], PARKING + 0.3):
-                continue
-            hh = rng.uniform(1.2, 2.0)
-            r = rng.uniform(1.4, 2.6)
-            b.add(0, CYLINDER, T @ _T(t=(0, -hh, 0)), (rng.uniform(0.12, 0.22), hh, 0), M_TRUNK,
-                  (0.16, 0.10, 0.06), seed())
-            green = np.array([0.06, 0.16, 0.04]) * rng.uniform(0.7, 1.4, 3)
-            b.add(0, SPHERE, T @ _T(t=(0, -2 * hh - 0.7 * r, 0)), (r, r, r), M_FOLIAGE, green, seed())
-        s = s_lo + rng.uniform(0, 30)
-        while s < s_hi:
-            s += rng.uniform(25, 40)
-            if near_crossing(s, 9):
-                continue
-            T = road.pose_at(np.array(s), np.array(side * 9.4))
-            if not _clear_of_road(tree, road, T[None, :3, 3], PARKING + 0.2):
-                continue
-            h = rng.uniform(6.0, 8.0)
-            b.add(0, CYLINDER, T @ _T(t=(0, -h / 2, 0)), (0.09, h / 2, 0), M_POLE, (0.3, 0.3, 0.3), seed())
-            arm = T @ _T(t=(-side * 0.9, -h + 0.05, 0))
-            b.add(0, BOX, arm, (0.9, 0.05, 0.05), M_POLE, (0.3, 0.3, 0.3), seed())
-            head = T @ _T(t=(-side * 1.6, -h + 0.12, 0))
-            b.add(0, BOX, head, (0.35, 0.07, 0.18), M_LAMP, (0.9, 0.9, 0.8), seed())
-            b.lamps.append(head[:3, 3] + [0.0, 0.2, 0.0])
-        s = s_lo
-        while s < s_hi:
-            s += rng.uniform(5.5, 9.0) if rng.random() < 0.7 else rng.uniform(10, 40)
-            if rng.random() * 5.0 > st.parked_per_100m / 1.5 or near_crossing(s, 14):
-                continue
-            parts = vehicle_parts(rng)
-            half_len = parts[0][2][2]
-            if half_len > 3.0:
-                continue
-            lat = side * (PARKING - 1.05)
-            T = road.pose_at(np.array(s), np.array(lat), heading=side, yaw=rng.normal(0, 0.02))
-            if not _clear_of_road(tree, road, _footprint(T, 0.95, half_len), CARRIAGEWAY - 0.2):
-                continue
-            for kind, Tl, half, mat, color in parts:
-                b.add(0, kind, T @ Tl, half, mat, color, seed())
-
-    # Moving traffic. Each lane has one speed, so vehicles of a lane never collide.
-    v_mean = max(float(np.mean(path.speed)), 3.0)
-    span_lo, span_hi = s_lo - 100.0, s_hi + 200.0
-    for lane_lat, heading in ((LANES[0], 1), (LANES[1], 1), (-LANES[0], -1), (-LANES[1], -1)):
-        v_lane = v_mean * rng.uniform(0.7, 1.4) if heading > 0 else rng.uniform(6.0, 14.0)
-        count = rng.poisson(st.vehicles_per_100m / 4 * (span_hi - span_lo) / 100.0)
-        starts = np.sort(rng.uniform(span_lo, span_hi, count))
-        last = -1e9
-        for s0 in starts:
-            if s0 - last < 14.0:
-                continue
-            parts = vehicle_parts(rng)
-            half_len = parts[0][2][2]
-            s_obj = s0 + heading * v_lane * t
-            if _lane_collides(s_obj, np.full(n, lane_lat), path, half_len, 1.0):
-                continue
-            near = np.abs(s_obj - path.s_cam).min() < 150.0
-            if not near:
-                continue
-            last = s0
-            poses = road.pose_at(s_obj, np.full(n, lane_lat), heading)
-            g = b.group(CLASS_VEHICLE, poses, np.full(n, v_lane))
-            for kind, Tl, half, mat, color in parts:
-                b.add(g, kind, Tl, half, mat, color, seed())
-    # A car ahead in the camera's lane, following its speed profile.
-    if rng.random() < min(0.9, 0.3 + 0.15 * st.vehicles_per_100m) and n > 1:
-        gap = rng.uniform(12.0, 35.0) + 3.0 * np.sin(2 * np.pi * t / rng.uniform(15, 40) + rng.uniform(0, 6.3))
-        s_obj = path.s_cam + gap
-        lane = np.full(n, float(path.lat_cam[0]))
-        poses = road.pose_at(s_obj, lane, 1)
-        speed = np.abs(np.gradient(s_obj, t))
-        g = b.group(CLASS_VEHICLE, poses, speed)
-        for kind, Tl, half, mat, color in vehicle_parts(rng):
-            b.add(g, kind, Tl, half, mat, color, seed())
-
-    # Pedestrians walking on the sidewalks and over zebra crossings.
-    count = rng.poisson(st.pedestrians_per_100m * (s_hi - s_lo) / 100.0)
-    for _ in range(count):
-        side = rng.choice([-1, 1])
-        heading = rng.choice([-1, 1])
-        v = rng.uniform(0.9, 1.6)
-        s_obj = rng.uniform(s_lo, s_hi) + heading * v * t
-        lat = np.full(n, side * rng.uniform(10.3, 12.1))
-        poses = road.pose_at(s_obj, lat, heading)
-        if not _clear_of_road(tree, road, poses[:, :3, 3], PARKING + 0.4):
-            continue
-        _add_walker(b, rng, poses, t, v, seed)
-    for sc in crossings:
-        for _ in range(rng.poisson(1.0 + 0.3 * st.pedestrians_per_100m)):
-            sz = sc + rng.choice([-1, 1]) * (CARRIAGEWAY + 3.5) + rng.uniform(-1, 1)
-            direction = rng.choice([-1, 1])
-            v = rng.uniform(1.0, 1.5)
-            lat = -direction * 11.5 + direction * ((rng.uniform(0, 40) + v * t) % 23.0)
-            s_obj = np.full(n, sz)
-            if _lane_collides(s_obj, lat, path, 0.5, 0.5):
-                continue
-            poses = road.pose_at(s_obj, lat, 1, yaw=direction * math.pi / 2)
-            _add_walker(b, rng, poses, t, v, seed)
+        _kerb_objects(c, side)
+    _moving_traffic(c)
+    _car_ahead(c)
+    _pedestrians(c)
 
     K = len(b.prims)
     G = len(b.groups_class)
