@@ -477,32 +477,9 @@ class Renderer(Caster):
         dl = torch.stack([torch.addcmul(torch.addcmul(fr[3 * j + 2], fr[3 * j], xn), fr[3 * j + 1], yn)
                           for j in range(3)])
         q = torch.addcmul(fr[9:12], t[None], dl).T  # local hit point (n, 3)
-        # The dominant axis of |q| / half, component-wise (argmax over the stride-n rows of
-        # q was several times slower); ties go to the lower axis, as with argmax.
-        hc = const[0:3].clamp(min=1e-6)
-        r0, r1, r2 = (q[:, k].abs() / hc[k] for k in range(3))
-        ax1 = r1 > r0
-        ax2 = r2 > torch.maximum(r0, r1)
-        axis = torch.where(ax2, 2, ax1.to(torch.int64))
+        axis, cap, nl = _local_normals(q, const[0:3], half, kind)
         box = kind == BOX
-        # Local normals, one vector per component: the box face (the sign of q on the dominant
-        # axis); cylinder side (radial) or cap; sphere radial.
         q0, q1, q2 = q.T
-        sq = q.T.sign()
-        z = torch.zeros_like(r0)
-        nl = [torch.where(~(ax1 | ax2), sq[0], z), torch.where(ax1 & ~ax2, sq[1], z), torch.where(ax2, sq[2], z)]
-        cap = (q1.abs() >= half[:, 1] - 1e-4)
-        cyl = kind == CYLINDER
-        if bool(cyl.any()):
-            rr = torch.sqrt(q0 * q0 + q2 * q2).clamp(min=1e-6)
-            side = cyl & ~cap
-            nl = [torch.where(side, q0 / rr, torch.where(cyl, z, nl[0])),
-                  torch.where(cyl & cap, sq[1], torch.where(cyl, z, nl[1])),
-                  torch.where(side, q2 / rr, torch.where(cyl, z, nl[2]))]
-        sph = kind == SPHERE
-        if bool(sph.any()):
-            rs = torch.sqrt(q0 * q0 + q1 * q1 + q2 * q2).clamp(min=1e-6)
-            nl = [torch.where(sph, qk / rs, nk) for qk, nk in zip((q0, q1, q2), nl, strict=True)]
         nx_, ny_, nz_ = nl
         nrm = [torch.addcmul(torch.addcmul(fr[12 + 3 * j] * nx_, fr[13 + 3 * j], ny_), fr[14 + 3 * j], nz_)
                for j in range(3)]  # R_p nl
@@ -533,6 +510,38 @@ class Renderer(Caster):
 def _gather_rows(rows: list, idx: torch.Tensor) -> torch.Tensor:
     """The entries ``idx`` (n,) of 3 vectors, as an (n, 3) view with contiguous columns."""
     return torch.stack([r.index_select(0, idx) for r in rows]).T
+
+
+def _local_normals(q: torch.Tensor, half_rows: torch.Tensor, half: torch.Tensor, kind: torch.Tensor
+                   ) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+    """The dominant axis of local hit points ``q`` (n, 3) scaled by the half sizes (``half_rows``
+    (3, n), ``half`` (n, 3)), whether a hit is on a cylinder's cap, and the local normals (three
+    (n,) vectors): the box face (the sign of q on the dominant axis), the cylinder side (radial) or
+    cap, the sphere radial."""
+    # The dominant axis of |q| / half, component-wise (argmax over the stride-n rows of
+    # q was several times slower); ties go to the lower axis, as with argmax.
+    hc = half_rows.clamp(min=1e-6)
+    r0, r1, r2 = (q[:, k].abs() / hc[k] for k in range(3))
+    ax1 = r1 > r0
+    ax2 = r2 > torch.maximum(r0, r1)
+    axis = torch.where(ax2, 2, ax1.to(torch.int64))
+    q0, q1, q2 = q.T
+    sq = q.T.sign()
+    z = torch.zeros_like(r0)
+    nl = [torch.where(~(ax1 | ax2), sq[0], z), torch.where(ax1 & ~ax2, sq[1], z), torch.where(ax2, sq[2], z)]
+    cap = (q1.abs() >= half[:, 1] - 1e-4)
+    cyl = kind == CYLINDER
+    if bool(cyl.any()):
+        rr = torch.sqrt(q0 * q0 + q2 * q2).clamp(min=1e-6)
+        side = cyl & ~cap
+        nl = [torch.where(side, q0 / rr, torch.where(cyl, z, nl[0])),
+              torch.where(cyl & cap, sq[1], torch.where(cyl, z, nl[1])),
+              torch.where(side, q2 / rr, torch.where(cyl, z, nl[2]))]
+    sph = kind == SPHERE
+    if bool(sph.any()):
+        rs = torch.sqrt(q0 * q0 + q1 * q1 + q2 * q2).clamp(min=1e-6)
+        nl = [torch.where(sph, qk / rs, nk) for qk, nk in zip((q0, q1, q2), nl, strict=True)]
+    return axis, cap, nl
 
 
 def _gather_cols(rows: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
