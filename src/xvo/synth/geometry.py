@@ -218,19 +218,7 @@ class Caster:
         ol = np.einsum("kji,kj->ki", Tp[idx, :3, :3], o[None] - Tp[idx, :3, 3])  # (k, 3)
         A_t, ol_t = torch.tensor(A, **f32), torch.tensor(ol, **f32)
         if len(idx):
-            # One (primitive, pixel) pair per pixel of every screen box, as flat arrays. The
-            # integer bookkeeping runs in NumPy on (primitive, row) segments: each is a run of
-            # consecutive pixel indices, so one repeat gives every pair's pixel.
-            widths = box[:, 1] - box[:, 0] + 1
-            heights = box[:, 3] - box[:, 2] + 1
-            areas = widths * heights
-            start = np.cumsum(areas) - areas
-            seg_k = np.repeat(np.arange(len(idx)), heights)
-            seg_row = np.arange(len(seg_k)) - np.repeat(np.cumsum(heights) - heights, heights)
-            seg_w = widths[seg_k]
-            seg_pix = (box[seg_k, 2] + seg_row) * self.W + box[seg_k, 0]  # first pixel of the run
-            seg_off = np.cumsum(seg_w) - seg_w  # first pair of the run
-            pix_np = np.repeat(seg_pix - seg_off, seg_w) + np.arange(int(areas.sum()))
+            pix_np, areas, start = _box_pairs(box, self.W)
             pix = torch.from_numpy(pix_np).to(self.dev)
             k_of = torch.from_numpy(np.repeat(np.arange(len(idx)), areas)).to(self.dev)
             idx_t = torch.from_numpy(idx).to(self.dev)
@@ -312,6 +300,23 @@ def _nonzero(mask: torch.Tensor) -> torch.Tensor:
     if mask.device.type == "cpu":
         return torch.from_numpy(np.flatnonzero(mask.numpy()))
     return torch.nonzero(mask).squeeze(1)
+
+
+def _box_pairs(box: np.ndarray, W: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One (primitive, pixel) pair per pixel of every screen box (k, 4) = (x0, x1, y0, y1) of an
+    image ``W`` wide: the pixels of all pairs (flat, primitive by primitive), each box's area and
+    its first pair. The integer bookkeeping runs on (primitive, row) segments: each is a run of
+    consecutive pixel indices, so one repeat gives every pair's pixel."""
+    widths = box[:, 1] - box[:, 0] + 1
+    heights = box[:, 3] - box[:, 2] + 1
+    areas = widths * heights
+    start = np.cumsum(areas) - areas
+    seg_k = np.repeat(np.arange(len(box)), heights)
+    seg_row = np.arange(len(seg_k)) - np.repeat(np.cumsum(heights) - heights, heights)
+    seg_w = widths[seg_k]
+    seg_pix = (box[seg_k, 2] + seg_row) * W + box[seg_k, 0]  # first pixel of the run
+    seg_off = np.cumsum(seg_w) - seg_w  # first pair of the run
+    return np.repeat(seg_pix - seg_off, seg_w) + np.arange(int(areas.sum())), areas, start
 
 
 def _hit_box(o: torch.Tensor, d: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
