@@ -100,6 +100,11 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
             raise InputError(f"{where}: expected a mapping, got {value!r}")
         kt, vt = args if args else (Any, Any)
         return {_coerce(k, kt, where): _coerce(v, vt, where) for k, v in value.items()}
+    return _coerce_scalar(value, tp, where)
+
+
+def _coerce_scalar(value: Any, tp: Any, where: str) -> Any:
+    """``value`` as a bool, float, int, str or Path (numbers may come as text: a CLI override)."""
     if tp is bool:
         if isinstance(value, bool):
             return value
