@@ -317,6 +317,27 @@ def remove_stale_scratch(tmp_parent: Path, seq: str) -> list[Path]:
     return removed
 
 
+def _checked_duration(source: Path, vstream, container, origin: Fraction, last_t: Fraction,
+                      frame_dt: Fraction | None) -> tuple[Fraction, float]:
+    """The decoded duration (last frame's time plus its duration) and how many seconds short of the
+    declared one it ends (0.0 when not noticeably); a video cut off by more than the tolerance is
+    an error."""
+    if frame_dt is None or frame_dt <= 0:
+        rate = vstream.average_rate or vstream.guessed_rate
+        frame_dt = 1 / Fraction(rate) if rate else Fraction(0)
+    duration = last_t - origin + frame_dt
+    declared = _stream_duration(vstream, container)
+    ended_early = 0.0
+    if declared is not None and declared > 0:
+        missing = declared - duration
+        if missing > max(TRUNCATION_TOLERANCE_S, TRUNCATION_TOLERANCE_FRAC * float(declared)):
+            raise InputError(f"truncated video: decoded {float(duration):.2f} s of the declared "
+                             f"{float(declared):.2f} s", source)
+        if missing > EARLY_END_FRAMES * frame_dt:  # usable, but the user should know
+            ended_early = round(float(missing), 3)
+    return duration, ended_early
+
+
 def _decode_into(source: Path, paths: SequencePaths, options: IngestOptions) -> dict[str, Any]:
     import av
 
@@ -384,19 +405,7 @@ def _decode_into(source: Path, paths: SequencePaths, options: IngestOptions) -> 
             raise InputError(f"corrupt video: decoding failed after {n_decoded} frames ({_reason(e)})", source) from None
         if origin is None or not times:
             raise InputError("corrupt or empty video: no decodable frame", source)
-        if frame_dt is None or frame_dt <= 0:
-            rate = vstream.average_rate or vstream.guessed_rate
-            frame_dt = 1 / Fraction(rate) if rate else Fraction(0)
-        duration = last_t - origin + frame_dt
-        declared = _stream_duration(vstream, container)
-        ended_early = 0.0
-        if declared is not None and declared > 0:
-            missing = declared - duration
-            if missing > max(TRUNCATION_TOLERANCE_S, TRUNCATION_TOLERANCE_FRAC * float(declared)):
-                raise InputError(f"truncated video: decoded {float(duration):.2f} s of the declared "
-                                 f"{float(declared):.2f} s", source)
-            if missing > EARLY_END_FRAMES * frame_dt:  # usable, but the user should know
-                ended_early = round(float(missing), 3)
+        duration, ended_early = _checked_duration(source, vstream, container, origin, last_t, frame_dt)
         write_times(paths.times, np.array([float(t) for t in times]))
         has_audio = audio is not None and audio.start is not None
         peak = None
@@ -404,35 +413,44 @@ def _decode_into(source: Path, paths: SequencePaths, options: IngestOptions) -> 
             samples = audio.finish(origin, duration)  # int16
             peak = float(np.abs(samples.astype(np.int32)).max()) / 32768.0 if samples.size else 0.0
             write_audio(paths.audio, samples)
-        rate = vstream.average_rate or vstream.guessed_rate
         ow, oh = out_size if rot in (0, 180) else out_size[::-1]
-        meta = {
-            "source": str(source.resolve()),
-            "producer": PRODUCER,
-            "version": __version__,
-            "duration": round(float(duration), 6),
-            "ended_early_s": ended_early,
-            "frames": len(times),
-            "fps": float(fps),
-            "frame_selection": "nearest frame to each tick k/fps; true timestamps kept",
-            "source_fps": float(rate) if rate else None,
-            "source_frames": n_decoded,
-            "source_resolution": list(src_size),
-            "resolution": [ow, oh],
-            "rotation": rot,
-            "video_codec": vstream.codec_context.name,
-            "audio": bool(has_audio),
-            "audio_rate": AUDIO_RATE if has_audio else None,
-            "audio_channels": 2 if has_audio else None,
-            "audio_duration": round(float(duration), 6) if has_audio else None,
-            "source_audio_rate": int(astream.rate) if has_audio and astream.rate else None,
-            "source_audio_channels": audio.source_channels if has_audio else None,
-            "audio_peak": round(peak, 6) if peak is not None else None,
-            "audio_silent": bool(peak is not None and peak < SILENT_PEAK),
-            "complete": True,
-        }
+        meta = _video_meta(source, vstream, astream, audio, fps, duration, ended_early, times, n_decoded, src_size,
+                           (ow, oh), rot, has_audio, peak)
         write_meta(paths.meta, meta)
         return meta
+
+
+def _video_meta(source: Path, vstream, astream, audio, fps: Fraction, duration: Fraction, ended_early: float,
+                times: list, n_decoded: int, src_size, out_wh: tuple[int, int], rot: int, has_audio: bool,
+                peak: float | None) -> dict[str, Any]:
+    """The sequence's meta.json record of an ingested video."""
+    rate = vstream.average_rate or vstream.guessed_rate
+    ow, oh = out_wh
+    return {
+        "source": str(source.resolve()),
+        "producer": PRODUCER,
+        "version": __version__,
+        "duration": round(float(duration), 6),
+        "ended_early_s": ended_early,
+        "frames": len(times),
+        "fps": float(fps),
+        "frame_selection": "nearest frame to each tick k/fps; true timestamps kept",
+        "source_fps": float(rate) if rate else None,
+        "source_frames": n_decoded,
+        "source_resolution": list(src_size),
+        "resolution": [ow, oh],
+        "rotation": rot,
+        "video_codec": vstream.codec_context.name,
+        "audio": bool(has_audio),
+        "audio_rate": AUDIO_RATE if has_audio else None,
+        "audio_channels": 2 if has_audio else None,
+        "audio_duration": round(float(duration), 6) if has_audio else None,
+        "source_audio_rate": int(astream.rate) if has_audio and astream.rate else None,
+        "source_audio_channels": audio.source_channels if has_audio else None,
+        "audio_peak": round(peak, 6) if peak is not None else None,
+        "audio_silent": bool(peak is not None and peak < SILENT_PEAK),
+        "complete": True,
+    }
 
 
 def _reason(e: BaseException) -> str:
