@@ -338,6 +338,55 @@ def _checked_duration(source: Path, vstream, container, origin: Fraction, last_t
     return duration, ended_early
 
 
+class _FrameSampler:
+    """Places decoded video frames on the clock and writes the one nearest each tick k / fps
+    (:class:`~xvo.data.sampling.TickSelector`) as a JPEG, upright and resized; it keeps what the
+    meta record needs (first time, sizes, rotation, frames decoded, the last frame's duration)."""
+
+    def __init__(self, vstream, paths: SequencePaths, options: IngestOptions, fps: Fraction):
+        self.vstream, self.paths, self.options = vstream, paths, options
+        self.selector = TickSelector(fps)
+        self.times: list[Fraction] = []
+        self.prev: tuple[Any, Fraction] | None = None
+        self.origin: Fraction | None = None
+        self.last_t: Fraction | None = None
+        self.frame_dt: Fraction | None = None
+        self.src_size = self.out_size = None
+        self.rot = 0
+        self.n_decoded = 0
+
+    def _write(self, frame: Any, t: Fraction) -> None:
+        write_image(self.paths.image_dir / frame_name(len(self.times), ".jpg"), _frame_rgb(frame, self.out_size, self.rot),
+                    jpeg_quality=self.options.jpeg_quality)
+        self.times.append(t)
+
+    def add(self, frame: Any) -> None:
+        pts = frame.pts if frame.pts is not None else getattr(frame, "best_effort_timestamp", None)
+        tb = frame.time_base or self.vstream.time_base
+        if pts is None or tb is None:
+            return  # no timestamp at all: cannot be placed on the clock
+        t = pts * tb
+        if self.origin is None:
+            self.origin = t
+            self.src_size = (frame.width, frame.height)
+            self.rot = _rotation_ccw(self.vstream, frame)
+            self.out_size = _output_size(frame.width, frame.height, self.options.max_side)
+        self.n_decoded += 1
+        if self.last_t is not None and t <= self.last_t:
+            return  # out-of-order or duplicate timestamp
+        if frame.duration:
+            self.frame_dt = frame.duration * tb
+        elif self.last_t is not None:
+            self.frame_dt = t - self.last_t
+        self.last_t = t
+        for key in self.selector.push(self.n_decoded, t):
+            if key == self.n_decoded:
+                self._write(frame, t - self.origin)
+            else:
+                self._write(self.prev[0], self.prev[1] - self.origin)
+        self.prev = (frame, t)
+
+
 def _decode_into(source: Path, paths: SequencePaths, options: IngestOptions) -> dict[str, Any]:
     import av
 
@@ -353,59 +402,23 @@ def _decode_into(source: Path, paths: SequencePaths, options: IngestOptions) -> 
         vstream.thread_type = "AUTO"
         astream = container.streams.audio[0] if (options.audio and container.streams.audio) else None
         audio = _AudioCollector(astream, None) if astream is not None else None
-        selector = TickSelector(fps)
         paths.image_dir.mkdir(parents=True, exist_ok=True)
-        times: list[Fraction] = []
-        prev: tuple[Any, Fraction] | None = None
-        origin: Fraction | None = None
-        last_t: Fraction | None = None
-        frame_dt: Fraction | None = None
-        src_size = out_size = None
-        rot = 0
-        n_decoded = 0
-
-        def write(frame: Any, t: Fraction) -> None:
-            write_image(paths.image_dir / frame_name(len(times), ".jpg"), _frame_rgb(frame, out_size, rot),
-                        jpeg_quality=options.jpeg_quality)
-            times.append(t)
-
+        frames = _FrameSampler(vstream, paths, options, fps)
         streams = [vstream] + ([astream] if astream is not None else [])
         try:
             for packet in container.demux(*streams):
                 for frame in packet.decode():
                     if packet.stream is astream:
                         audio.add(frame)
-                        continue
-                    pts = frame.pts if frame.pts is not None else getattr(frame, "best_effort_timestamp", None)
-                    tb = frame.time_base or vstream.time_base
-                    if pts is None or tb is None:
-                        continue  # no timestamp at all: cannot be placed on the clock
-                    t = pts * tb
-                    if origin is None:
-                        origin = t
-                        src_size = (frame.width, frame.height)
-                        rot = _rotation_ccw(vstream, frame)
-                        w, h = _output_size(frame.width, frame.height, options.max_side)
-                        out_size = (w, h)
-                    n_decoded += 1
-                    if last_t is not None and t <= last_t:
-                        continue  # out-of-order or duplicate timestamp
-                    if frame.duration:
-                        frame_dt = frame.duration * tb
-                    elif last_t is not None:
-                        frame_dt = t - last_t
-                    last_t = t
-                    for key in selector.push(n_decoded, t):
-                        if key == n_decoded:
-                            write(frame, t - origin)
-                        else:
-                            write(prev[0], prev[1] - origin)
-                    prev = (frame, t)
+                    else:
+                        frames.add(frame)
         except av.error.FFmpegError as e:
-            raise InputError(f"corrupt video: decoding failed after {n_decoded} frames ({_reason(e)})", source) from None
+            raise InputError(f"corrupt video: decoding failed after {frames.n_decoded} frames ({_reason(e)})",
+                             source) from None
+        origin, times, rot, out_size = frames.origin, frames.times, frames.rot, frames.out_size
         if origin is None or not times:
             raise InputError("corrupt or empty video: no decodable frame", source)
-        duration, ended_early = _checked_duration(source, vstream, container, origin, last_t, frame_dt)
+        duration, ended_early = _checked_duration(source, vstream, container, origin, frames.last_t, frames.frame_dt)
         write_times(paths.times, np.array([float(t) for t in times]))
         has_audio = audio is not None and audio.start is not None
         peak = None
@@ -414,8 +427,8 @@ def _decode_into(source: Path, paths: SequencePaths, options: IngestOptions) -> 
             peak = float(np.abs(samples.astype(np.int32)).max()) / 32768.0 if samples.size else 0.0
             write_audio(paths.audio, samples)
         ow, oh = out_size if rot in (0, 180) else out_size[::-1]
-        meta = _video_meta(source, vstream, astream, audio, fps, duration, ended_early, times, n_decoded, src_size,
-                           (ow, oh), rot, has_audio, peak)
+        meta = _video_meta(source, vstream, astream, audio, fps, duration, ended_early, times, frames.n_decoded,
+                           frames.src_size, (ow, oh), rot, has_audio, peak)
         write_meta(paths.meta, meta)
         return meta
 
