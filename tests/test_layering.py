@@ -166,3 +166,23 @@ def test_the_graph_sees_function_level_and_skips_type_only_imports(tmp_path, mon
     assert g["xvo.eval.plots"] == {"xvo.infer": 2, "xvo.geometry": 3}
     assert g["xvo.geometry"] == {}
     assert not allowed("xvo.eval.plots", "xvo.infer") and allowed("xvo.eval.plots", "xvo.geometry")
+
+
+MAX_FILE_LINES = 600
+MAX_FUNCTION_LINES = 60
+
+
+def test_no_source_file_or_function_outgrows_an_afternoons_reading():
+    """A newcomer reads the package in an afternoon: no module over 600 lines, no function (its
+    docstring included) over 60."""
+    files, functions = [], []
+    for path in SRC.rglob("*.py"):
+        text = path.read_text()
+        if text.count("\n") > MAX_FILE_LINES:
+            files.append(f"{path.relative_to(SRC)}: {text.count(chr(10))} lines")
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                length = node.end_lineno - node.lineno + 1
+                if length > MAX_FUNCTION_LINES:
+                    functions.append(f"{path.relative_to(SRC)}:{node.lineno} {node.name}: {length} lines")
+    assert not files and not functions, "\n".join(files + functions)
