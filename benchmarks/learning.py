@@ -274,6 +274,10 @@ ROWS = {
                                                "model_overrides": ["flow_texture=true"], "precision": "float32"}),
     "flow-cnn-tex-exact50-bf16": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
                                                "model_overrides": ["flow_texture=true"], "precision": "bf16"}),
+    # The shipped recipe with LayerNorm in the head: the matrix-Fisher concentration no longer grows with
+    # the features' scale (the entropy fell with the size of the turn: docs/benchmarks.md, "Uncertainty").
+    "flow-cnn-tex-exact50-hnorm": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
+                                                "model_overrides": ["flow_texture=true", "head.norm=layer"]}),
     "flow-cnn-fit-exact": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 1.0,
                                         "model_overrides": ["input_fit=crop"]}),
     "flow-cnn-fit-exact50": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
