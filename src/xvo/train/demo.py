@@ -185,7 +185,7 @@ def _evaluate_held_out(out: Path, gt: np.ndarray, pred, test_seq: str, train_rel
 
 def _say_results(say, summary: dict, clip, test_seq: str, paths: dict, out: Path) -> None:
     say(f"held-out drive {test_seq}, {summary['test_pairs']} pairs: "
-        f"{ratio_verdict(summary['model_pair_errors'], summary['constant_pair_errors'])}")
+        f"{ratio_verdict(summary['model'], summary['constant'])}")
     if clip is not None:
         say(f"real frames {clip[0]} (metric, no alignment):")
         for name, f in summary["real"]["models"].items():
@@ -273,8 +273,7 @@ def run_demo(cfg: DemoConfig, say=print, progress: bool = True) -> dict:
         summary["real"] = _real_clip_summary(cfg, clip, model, train_rel)
         times["real_s"] = time.perf_counter() - t
     write_json_atomic(out / "verdict.json", summary, allow_nan=False)
-    _say_results(say, {**summary, "model_pair_errors": model_err, "constant_pair_errors": const_err}, clip,
-                 test_seq, paths, out)
+    _say_results(say, summary, clip, test_seq, paths, out)
     return summary
 
 
