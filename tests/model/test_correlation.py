@@ -24,14 +24,45 @@ def naive_correlation(f1, f2, md):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("md", [0, 1, 2, 4])
 @pytest.mark.parametrize("batch", [1, 3])
-def test_matches_definition(dtype, md, batch):
+@pytest.mark.parametrize("width", [7, 16, 19])  # narrower than a tile, one tile, a tile and a part
+def test_matches_definition(dtype, md, batch, width):
     g = torch.Generator().manual_seed(md + batch)
-    f1 = torch.randn(batch, 5, 6, 7, generator=g, dtype=dtype)
-    f2 = torch.randn(batch, 5, 6, 7, generator=g, dtype=dtype)
+    f1 = torch.randn(batch, 5, 6, width, generator=g, dtype=dtype)
+    f2 = torch.randn(batch, 5, 6, width, generator=g, dtype=dtype)
     got = correlation(f1, f2, md)
-    assert got.shape == (batch, (2 * md + 1) ** 2, 6, 7) and got.dtype == dtype
+    assert got.shape == (batch, (2 * md + 1) ** 2, 6, width) and got.dtype == dtype
+    assert got.is_contiguous()
     tol = 1e-6 if dtype == torch.float32 else 1e-12
     torch.testing.assert_close(got, naive_correlation(f1, f2, md), atol=tol, rtol=tol)
+
+
+@pytest.mark.parametrize("shape", [(1, 32, 24, 40), (2, 64, 12, 20), (1, 8, 3, 5)])
+def test_tiled_products_equal_the_shift_loop_and_keep_channels_last(shape):
+    from xvo.model.correlation import _correlation_loop
+
+    g = torch.Generator().manual_seed(3)
+    f1, f2 = (torch.randn(shape, generator=g).contiguous(memory_format=torch.channels_last) for _ in range(2))
+    got = correlation(f1, f2, 4)
+    torch.testing.assert_close(got, _correlation_loop(f1, f2, 4), atol=1e-6, rtol=1e-5)
+    assert got.is_contiguous(memory_format=torch.channels_last)  # the next concat and conv need no conversion
+
+
+def test_bf16_correlation_stays_within_bf16_rounding_of_float32():
+    g = torch.Generator().manual_seed(4)
+    f1, f2 = (torch.randn(1, 32, 24, 40, generator=g) for _ in range(2))
+    ref = correlation(f1, f2, 4)
+    got = correlation(f1.bfloat16(), f2.bfloat16(), 4)
+    assert got.dtype == torch.bfloat16
+    # inputs rounded to bf16 (8 bits of mantissa), products accumulated in float32
+    assert float((got.float() - ref).abs().max()) < 0.02 * float(ref.abs().max())
+
+
+def test_onnx_tracing_takes_the_shift_loop():
+    f1, f2 = torch.randn(1, 4, 5, 6), torch.randn(1, 4, 5, 6)
+    traced = torch.jit.trace(lambda a, b: correlation(a, b, 1), (f1, f2))
+    graph = str(traced.graph)
+    assert "as_strided" not in graph and "matmul" not in graph
+    torch.testing.assert_close(traced(f1, f2), correlation(f1, f2, 1), atol=1e-6, rtol=1e-5)
 
 
 def test_custom_backward_gradcheck():
@@ -83,6 +114,14 @@ def test_warp_zero_flow_is_identity_and_integer_flow_shifts(dtype):
     out = warp(x, flow)
     torch.testing.assert_close(out[..., :-1], x[..., 1:])
     assert torch.all(out[..., -1] == 0)  # sampled one pixel past the border: zeros
+
+
+def test_warp_under_autocast_keeps_the_features_precision():
+    x = torch.randn(1, 3, 6, 8).bfloat16()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = warp(x, torch.zeros(1, 2, 6, 8))  # autocast samples in float32
+    assert out.dtype == torch.bfloat16
+    torch.testing.assert_close(out, x)
 
 
 def test_resize_flow_scales_values():

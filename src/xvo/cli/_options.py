@@ -14,4 +14,20 @@ def add_precision_argument(parser: argparse.ArgumentParser) -> None:
                         "(docs/inference.md). float32 or bf16 force one")
 
 
-__all__ = ["add_precision_argument"]
+def config_from_flags(build, flags: dict[str, str], **fields):
+    """``build(**fields)`` (a typed config, which checks its own ranges); an error about one of
+    ``fields`` names the flag the user typed, ``flags[field]``, beside the field:
+    ``--batch (batch_size) must be ...``."""
+    from ..errors import InputError
+
+    try:
+        return build(**fields)
+    except InputError as e:
+        message = str(e)
+        for field, flag in flags.items():
+            if message.startswith(field + " ") or message.startswith(field + ":"):
+                raise InputError(f"{flag} ({field}){message[len(field):]}") from None
+        raise
+
+
+__all__ = ["add_precision_argument", "config_from_flags"]

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from ._options import config_from_flags
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     from ..train.config import PretrainConfig  # not train.pretrain: that imports torch
@@ -33,12 +35,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+FLAGS = {"sequences_per_preset": "--sequences", "frames": "--frames", "steps": "--steps", "batch_size": "--batch",
+         "lr": "--lr", "seed": "--seed", "workers": "--workers", "time_budget_s": "--budget"}
+"""The flag of each PretrainConfig field set from the command line (errors name the flag)."""
+
+
 def run(args: argparse.Namespace) -> int:
     from ..train.pretrain import PretrainConfig, pretrain_encoder
 
-    cfg = PretrainConfig(preset=args.preset, out=args.out, data=args.data, sequences_per_preset=args.sequences,
-                         frames=args.frames, steps=args.steps, batch_size=args.batch, lr=args.lr, seed=args.seed,
-                         workers=args.workers, time_budget_s=args.budget)
+    cfg = config_from_flags(PretrainConfig, FLAGS, preset=args.preset, out=args.out, data=args.data,
+                            sequences_per_preset=args.sequences, frames=args.frames, steps=args.steps,
+                            batch_size=args.batch, lr=args.lr, seed=args.seed, workers=args.workers,
+                            time_budget_s=args.budget)
     s = pretrain_encoder(cfg, progress=not args.quiet)
     print(f"encoder {args.out}: {s['steps']} steps on {s['pairs']} pairs in {s['train_s']:.0f} s "
           f"(+ {s['render_s']:.0f} s rendering); flow EPE {s['epe']:.3f} px at 1/4 "

@@ -1,8 +1,13 @@
 """Local correlation (cost volume) and bilinear warping, pure PyTorch (CPU, GPU, ONNX).
 
-The correlation is a loop over the (2 md + 1)^2 shifts with slicing of a zero-padded copy:
-measured 2-3x faster than an ``unfold`` formulation and it never materialises the
-(B, C, D, H, W) patch tensor.
+The correlation runs as small matrix products: each row of ``f1`` is cut into tiles of
+:data:`TILE` pixels, and a tile's products with the ``TILE + 2 md`` pixels of a row of ``f2``
+around it hold every horizontal shift of that tile on one band of the product. The products go
+to the BLAS / oneDNN kernels, which accumulate in float32 under bf16 autocast too; measured
+2-4x faster than a multiply-and-sum per shift on the CPU (docs/benchmarks.md, "Model
+inference"), for ``(2 md + TILE) / (2 md + 1)`` times the multiplications. ONNX tracing
+takes the multiply-and-sum loop (``as_strided`` views do not export); the two agree to float
+rounding (tested).
 """
 
 from __future__ import annotations
@@ -34,9 +39,11 @@ def correlation(f1: torch.Tensor, f2: torch.Tensor, max_disp: int) -> torch.Tens
     if f1.shape != f2.shape or f1.dim() != 4:
         raise ValueError(f"correlation: expected two equal (B, C, H, W) tensors, got {tuple(f1.shape)} and {tuple(f2.shape)}")
     md = int(max_disp)
-    if torch.is_grad_enabled() and (f1.requires_grad or f2.requires_grad) and not _tracing():
+    if _tracing():
+        return _correlation_loop(f1, f2, md)
+    if torch.is_grad_enabled() and (f1.requires_grad or f2.requires_grad):
         return _Correlation.apply(f1, f2, md)
-    return _correlation_loop(f1, f2, md)
+    return _correlation_tiles(f1, f2, md)
 
 
 def _tracing() -> bool:
@@ -44,6 +51,35 @@ def _tracing() -> bool:
         return True
     compiler = getattr(torch, "compiler", None)
     return bool(compiler is not None and hasattr(compiler, "is_compiling") and compiler.is_compiling())
+
+
+TILE = 16
+"""Pixels of a row of ``f1`` per matrix product (16 measured best from 10 x 6 to 160 x 96 maps)."""
+
+
+def _correlation_tiles(f1: torch.Tensor, f2: torch.Tensor, md: int) -> torch.Tensor:
+    b, c, h, w = f1.shape
+    d, span = 2 * md + 1, TILE + 2 * md
+    pad = (-w) % TILE
+    tiles = (w + pad) // TILE
+    # (B, H, tiles, TILE, C): channels last, so each pixel's features are one row of a product
+    a = F.pad(f1 * (1.0 / c), (0, pad)).permute(0, 2, 3, 1).reshape(b, h, tiles, TILE, c)
+    f2p = F.pad(f2, (md, md + pad, md, md)).permute(0, 2, 3, 1)  # (B, H + 2md, W + pad + 2md, C)
+    rows = []
+    for dy in range(d):
+        windows = f2p[:, dy : dy + h].unfold(2, span, TILE)  # (B, H, tiles, C, span), a view
+        g = torch.matmul(a, windows).contiguous()  # (B, H, tiles, TILE, span)
+        st = g.stride()
+        # the band g[..., t, t + dx], dx in [0, 2md]: a strided view, no gather
+        rows.append(g.as_strided((b, h, tiles, TILE, d), (st[0], st[1], st[2], st[3] + 1, 1)))
+    out = torch.stack(rows, 4).reshape(b, h, tiles * TILE, d * d)[:, :, :w]
+    out = out.permute(0, 3, 1, 2)  # (B, D, H, W)
+    # in the features' layout, so that the concatenation and the next convolution convert nothing
+    return out.contiguous(memory_format=torch.channels_last if _channels_last(f1) else torch.contiguous_format)
+
+
+def _channels_last(x: torch.Tensor) -> bool:
+    return x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous()
 
 
 def _correlation_loop(f1: torch.Tensor, f2: torch.Tensor, md: int) -> torch.Tensor:
@@ -55,7 +91,7 @@ def _correlation_loop(f1: torch.Tensor, f2: torch.Tensor, md: int) -> torch.Tens
         for dy in range(2 * md + 1)
         for dx in range(2 * md + 1)
     ]
-    if f1.dim() == 4 and f1.is_contiguous(memory_format=torch.channels_last) and not f1.is_contiguous():
+    if _channels_last(f1):
         # channels-last features (the CPU inference path): the cost volume in the same layout, so
         # that the concatenation and the next convolution need no layout conversion
         return torch.stack(out, -1).permute(0, 3, 1, 2)
@@ -67,7 +103,7 @@ class _Correlation(torch.autograd.Function):
     def forward(ctx, f1: torch.Tensor, f2: torch.Tensor, md: int) -> torch.Tensor:
         ctx.md = md
         ctx.save_for_backward(f1, f2)
-        return _correlation_loop(f1, f2, md)
+        return _correlation_tiles(f1, f2, md)
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
@@ -105,7 +141,7 @@ def warp(x: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
         x: (B, C, H, W).
         flow: (B, 2, H, W), (u, v) in pixels of this resolution.
     Returns:
-        (B, C, H, W).
+        (B, C, H, W), in the dtype of ``x`` (under autocast too).
     """
     _, _, h, w = x.shape
     coords = base_grid(h, w, flow) + flow
@@ -113,7 +149,10 @@ def warp(x: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
     gx = coords[:, 0] * (2.0 / max(w - 1, 1)) - 1.0
     gy = coords[:, 1] * (2.0 / max(h - 1, 1)) - 1.0
     grid = torch.stack((gx, gy), -1)
-    return F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    out = F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    # autocast samples in float32; the warped features keep the features' precision, so the
+    # correlation that follows runs in it too (bf16 on the CPU: half the memory traffic, no casts)
+    return out if out.dtype == x.dtype else out.to(x.dtype)
 
 
 def resize_flow(flow: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:

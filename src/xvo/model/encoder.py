@@ -100,7 +100,13 @@ class DenseEstimator(nn.Module):
         (B, 1, h, w) (``None`` for an estimator built with ``mask=False``)."""
         for c in self.convs:
             x = torch.cat((c(x), x), 1)
-        return x, self.flow(x), None if self.mask is None else self.mask(x)
+        if self.mask is None:
+            return x, self.flow(x), None
+        # one convolution for both heads: oneDNN runs a 1- or 2-channel output about as slowly as
+        # a 3-channel one (8.5 ms each at 579 x 96 x 160 in bf16), so the pair costs half
+        weight = torch.cat((self.flow.weight, self.mask.weight))
+        out = F.conv2d(x, weight, torch.cat((self.flow.bias, self.mask.bias)), padding=1)
+        return x, out[:, :2], out[:, 2:]
 
 
 class OcclusionWarp(nn.Module):
