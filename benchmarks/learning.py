@@ -65,6 +65,12 @@ TEXTURE = (0.0, 3.0)
 # world that short, so no slow training slice ever sees an intersection (the test drives, 200
 # frames long, do).
 EVEN_CROSSINGS_PER_KM = 4.0
+# Share of the --streets training worlds built as a residential street (one lane each way, parked
+# cars on both sides: xvo.synth.presets.STREET) instead of the two-lane-each-way avenue. On real
+# KITTI the flow beside the road on the left is as large as on the right (parked cars and houses
+# 4-10 m away on both sides); on an avenue it is half, so a model that reads speed from the
+# roadside flow reads real streets too fast.
+STREET_SHARE = 0.5
 
 
 def _traj(path: Path) -> np.ndarray:
@@ -73,8 +79,8 @@ def _traj(path: Path) -> np.ndarray:
     return read_trajectory(path).poses
 
 
-def recipe(drives: int = 1, busy_traffic: bool = False, even_crossings: bool = False, texture: bool = False
-           ) -> tuple[list, list, dict[str, list]]:
+def recipe(drives: int = 1, busy_traffic: bool = False, even_crossings: bool = False, texture: bool = False,
+           streets: bool = False) -> tuple[list, list, dict[str, list]]:
     """(training jobs, held-out jobs, {test set: jobs}) of the fixed data recipe.
 
     ``drives=2`` adds as many training slices again from the same training trajectories (KITTI
@@ -87,7 +93,8 @@ def recipe(drives: int = 1, busy_traffic: bool = False, even_crossings: bool = F
     same slices, worlds and test drives otherwise). ``even_crossings``: every training world with
     EVEN_CROSSINGS_PER_KM intersections per km whatever its length (the same slices and test
     drives; new training worlds). ``texture``: every training world with fine surface detail of
-    its own contrast, uniform in TEXTURE (the test drives keep the plain world)."""
+    its own contrast, uniform in TEXTURE (the test drives keep the plain world). ``streets``: a
+    STREET_SHARE of the training worlds are residential streets (the test drives keep the avenue)."""
     from xvo.synth.generate import sequence_seed
     from xvo.synth.jobs import SequenceJob
 
@@ -140,6 +147,9 @@ def recipe(drives: int = 1, busy_traffic: bool = False, even_crossings: bool = F
     if texture:
         for j, c in zip(train, np.random.default_rng(2028).uniform(*TEXTURE, len(train)), strict=True):
             j.texture = float(c)
+    if streets:
+        for j, u in zip(train, np.random.default_rng(2029).random(len(train)), strict=True):
+            j.street = "street" if u < STREET_SHARE else "avenue"
 
     held: list[SequenceJob] = []
     k09, k10 = _traj(tr / "kitti" / "09.txt"), _traj(tr / "kitti" / "10.txt")
@@ -187,13 +197,14 @@ def render_youtube(out: Path, workers: int) -> tuple[Path, list[str]]:
 
 
 def render(out: Path, workers: int, drives: int = 1, busy_traffic: bool = False, even_crossings: bool = False,
-           texture: bool = False) -> tuple[Path, list[str], dict[str, tuple[Path, list[str]]]]:
+           texture: bool = False, streets: bool = False) -> tuple[Path, list[str], dict[str, tuple[Path, list[str]]]]:
     from xvo.synth.jobs import render_jobs
 
-    train, _, sets = recipe(drives, busy_traffic, even_crossings, texture)
+    train, _, sets = recipe(drives, busy_traffic, even_crossings, texture, streets)
     t = time.perf_counter()
     train_root = out / (("train" if drives == 1 else f"train-x{drives}") + ("-busy" if busy_traffic else "")
-                        + ("-crossings" if even_crossings else "") + ("-texture" if texture else ""))
+                        + ("-crossings" if even_crossings else "") + ("-texture" if texture else "")
+                        + ("-streets" if streets else ""))
     names = render_jobs(train, train_root, SCALE, workers=workers)
     roots = {}
     for tag, jobs in sets.items():
@@ -534,7 +545,8 @@ def run_row(row: str, seed: int, args, root: Path, names: list[str], sets: dict,
     ev_mirror = evaluate_model(model, sets, train_rel, mirror=True)
     rec = {"preset": ROWS[row][0], "settings": ROWS[row][1], "seed": seed, "steps": summary["steps"],
            "recipe": {"drives": args.drives, "busy_traffic": args.busy_traffic, "cameras": args.cameras,
-                      "even_crossings": args.even_crossings, "texture": args.texture, "train_root": str(root)},
+                      "even_crossings": args.even_crossings, "texture": args.texture, "streets": args.streets,
+                      "train_root": str(root)},
            "trained_s": summary["trained_s"], "threads": torch.get_num_threads(),
            "pairs_seen": summary["steps"] * ROWS[row][1].get("batch_size", 6),
            "collapsed": summary["collapsed"], "health": summary["health"]["last"],
@@ -640,6 +652,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--texture", action="store_true",
                     help=f"training worlds with fine surface detail of contrast {TEXTURE[0]:g}-{TEXTURE[1]:g} "
                          "(SceneSettings.texture), so that DIS reads their motion as it reads real frames (its own --tag)")
+    ap.add_argument("--streets", action="store_true",
+                    help=f"{STREET_SHARE:.0%} of the training worlds residential streets (one lane each way, parking on "
+                         "both sides) instead of avenues (its own data folder; give it its own --tag)")
     ap.add_argument("--cameras", choices=("kitti", "mixed"), default="kitti",
                     help="mixed: train on the kitti-camera slices and the same slices through the youtube preset's "
                          "random dashcam cameras (train-youtube; give it its own --tag)")
@@ -667,7 +682,7 @@ def main(argv: list[str] | None = None) -> int:
     if not (args.report_only or args.add_missing):
         init_weights(out, args.init_run)  # a missing run fails here, before rendering or any row
     root, names, sets = render(out / "data", max(args.workers, 2), args.drives, args.busy_traffic,
-                               args.even_crossings, args.texture)
+                               args.even_crossings, args.texture, args.streets)
     if args.cameras == "mixed":
         render_youtube(out / "data", max(args.workers, 2))
     if args.render_only:
@@ -710,7 +725,7 @@ def main(argv: list[str] | None = None) -> int:
                     "--workers", str(args.workers), "--jobs", "1", "--drives", str(args.drives),
                     *(["--busy-traffic"] if args.busy_traffic else []),
                     *(["--even-crossings"] if args.even_crossings else []), "--cameras", args.cameras,
-                    *(["--texture"] if args.texture else []),
+                    *(["--texture"] if args.texture else []), *(["--streets"] if args.streets else []),
                     *(["--init-run", args.init_run] if args.init_run else [])]
             pending = list(runs)
             running: list[subprocess.Popen] = []

@@ -8,7 +8,8 @@ import pytest
 from realdata import shared_file
 from xvo.errors import InputError
 from xvo.geometry import orthonormality_error
-from xvo.synth.paths import LANES, path_from_poses, procedural_path
+from xvo.synth.paths import path_from_poses, procedural_path
+from xvo.synth.presets import AVENUE
 from xvo.synth.presets import PRESETS, draw_settings, get_preset
 
 
@@ -30,7 +31,7 @@ def test_procedural_path_is_a_plausible_drive(seed):
     assert p.speed.max() <= st.speed_range[1] * 1.05
     acc = np.diff(p.speed) * st.fps
     assert np.abs(acc).max() < 6.0  # no jumps in speed
-    assert np.all((p.lat_cam > LANES[0] - 0.3) & (p.lat_cam < LANES[1] + 0.3))  # in its lanes
+    assert np.all((p.lat_cam > AVENUE.lanes[0] - 0.3) & (p.lat_cam < AVENUE.lanes[1] + 0.3))  # in its lanes
     np.testing.assert_allclose(p.times, np.arange(300) / st.fps)
 
 
@@ -80,7 +81,7 @@ def test_road_follows_a_real_trajectory(rel):
     np.testing.assert_array_equal(p.poses, poses)
     moving = p.speed > 0.5
     if moving.any():
-        assert np.median(np.abs(p.lat_cam[moving] - LANES[1])) < 0.5  # driving in the right lane
+        assert np.median(np.abs(p.lat_cam[moving] - AVENUE.lanes[1])) < 0.5  # driving in the right lane
     # No building stands where the camera drives.
     w = build_world(p, st, np.random.default_rng(0))
     from xvo.synth.world import BOX, M_FACADE
@@ -131,9 +132,9 @@ def test_lane_changes_go_both_ways_and_stay_in_lanes():
     for seed in range(30):
         st = _settings("kitti", seed)
         p = procedural_path(400, st, np.random.default_rng(seed))
-        inner = p.lat_cam < LANES[0] + 0.05
+        inner = p.lat_cam < AVENUE.lanes[0] + 0.05
         if inner.any():
             seen_inner += 1
-            seen_back += int((p.lat_cam[np.argmax(inner):] > LANES[1] - 0.05).any())
+            seen_back += int((p.lat_cam[np.argmax(inner):] > AVENUE.lanes[1] - 0.05).any())
         assert np.all(np.abs(np.diff(p.lat_cam)) < 0.6)  # smooth
     assert seen_inner >= 3 and seen_back >= 1

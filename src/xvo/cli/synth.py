@@ -42,6 +42,9 @@ def register(subparsers) -> None:
     p.add_argument("--texture", type=float, default=0.0, metavar="CONTRAST",
                    help="fine surface detail (asphalt grain, stains, wall detail) over every material: 0 the "
                         "flat-coloured world (default), 1 about as contrasted as real frames")
+    p.add_argument("--street", choices=("avenue", "street"), default="avenue",
+                   help="the road: avenue (default), two lanes each way, the far side 12-18 m away; street, one "
+                        "lane each way with parking on both sides, as in residential streets")
     p.add_argument("--workers", type=int, default=1,
                    help="sequences rendered in parallel processes (default 1; up to the CPU cores)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -132,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
         show_progress=not args.quiet, workers=args.workers, device=device, sensor=not args.no_sensor,
         exact=args.exact, audio=not args.no_audio, time_of_day=args.time_of_day, weather=args.weather,
         traffic_scale=args.traffic_scale, crossings_per_km=args.crossings_per_km, texture=args.texture,
+        street=args.street,
     )
     print(f"{len(names)} sequence(s) in {args.out}: {', '.join(names)}")
     return 0

@@ -97,7 +97,7 @@ def build_scene(preset: str, frames: int | None, scale: float = 0.25, seed: int 
                 trajectory: str | Path | np.ndarray | None = None, *, device: str = "cpu",
                 sensor: bool = True, time_of_day: str | None = None, weather: str | None = None,
                 focal_scale: float = 1.0, traffic_scale: float = 1.0,
-                crossings_per_km: float | None = None, texture: float = 0.0) -> Scene:
+                crossings_per_km: float | None = None, texture: float = 0.0, street: str = "avenue") -> Scene:
     """Draw settings, camera path, world and look of one sequence from ``seed``."""
     from .render import Look, Renderer
     from .sensor import Sensor
@@ -108,7 +108,8 @@ def build_scene(preset: str, frames: int | None, scale: float = 0.25, seed: int 
     streams = np.random.SeedSequence(int(seed)).spawn(6)
     rng = [np.random.default_rng(s) for s in streams]
     st = draw_settings(p, scale, rng[0], time_of_day=time_of_day, weather=weather, focal_scale=focal_scale,
-                       traffic_scale=traffic_scale, crossings_per_km=crossings_per_km, texture=texture)
+                       traffic_scale=traffic_scale, crossings_per_km=crossings_per_km, texture=texture,
+                       street=street)
     if trajectory is None:
         path = procedural_path(int(frames), st, rng[1])
     else:
@@ -195,19 +196,19 @@ def _finish_frame(scene: Scene, sp: SequencePaths, i: int, fr, exact: bool) -> N
 
 def _params(preset, frames, scale, seed, trajectory, sensor, exact, audio, time_of_day, weather,
             focal_scale: float = 1.0, traffic_scale: float = 1.0, crossings_per_km: float | None = None,
-            texture: float = 0.0) -> dict:
+            texture: float = 0.0, street: str = "avenue") -> dict:
     return {"preset": preset, "frames": frames, "scale": float(scale), "seed": int(seed),
             "trajectory": None if trajectory is None else str(trajectory), "sensor_effects": bool(sensor),
             "exact": bool(exact), "audio": bool(audio), "time_of_day_override": time_of_day,
             "weather_override": weather, "focal_scale": float(focal_scale),
             "traffic_scale": float(traffic_scale),
             "crossings_per_km": None if crossings_per_km is None else float(crossings_per_km),
-            "texture": float(texture)}
+            "texture": float(texture), "street": street}
 
 
 # Generation settings added after the first release, with the value that sequences written
 # before them were made with: such a sequence is complete for that value only.
-_LATER_PARAMS = {"traffic_scale": 1.0, "crossings_per_km": None, "texture": 0.0}
+_LATER_PARAMS = {"traffic_scale": 1.0, "crossings_per_km": None, "texture": 0.0, "street": "avenue"}
 
 
 def is_complete(out_root: str | Path, seq_name: str, params: dict | None = None) -> bool:
@@ -236,7 +237,7 @@ def generate_sequence(preset: str, frames: int | None, scale: float = 0.25, seed
                       sensor: bool = True, exact: bool = False, audio: bool = True,
                       time_of_day: str | None = None, weather: str | None = None, focal_scale: float = 1.0,
                       traffic_scale: float = 1.0, crossings_per_km: float | None = None, texture: float = 0.0,
-                      threads: int | None = 1, progress: Callable[[int], None] | None = None) -> Path:
+                      street: str = "avenue", threads: int | None = 1, progress: Callable[[int], None] | None = None) -> Path:
     """Render and write one sequence; returns its folder. Skips a complete one (same settings).
 
     ``frames=None`` with a trajectory takes all its poses. ``progress(n)`` is called with the
@@ -248,7 +249,7 @@ def generate_sequence(preset: str, frames: int | None, scale: float = 0.25, seed
     else:
         tr_key = trajectory
     params = _params(preset, frames, scale, seed, tr_key, sensor, exact, audio, time_of_day, weather, focal_scale,
-                     traffic_scale, crossings_per_km, texture)
+                     traffic_scale, crossings_per_km, texture, street)
     sp = SequencePaths(out_root, seq_name)
     if is_complete(out_root, seq_name, params):
         return sp.dir
@@ -256,7 +257,8 @@ def generate_sequence(preset: str, frames: int | None, scale: float = 0.25, seed
     with _torch_threads(threads if device == "cpu" else None):
         scene = build_scene(preset, frames, scale, seed, trajectory, device=device, sensor=sensor,
                             time_of_day=time_of_day, weather=weather, focal_scale=focal_scale,
-                            traffic_scale=traffic_scale, crossings_per_km=crossings_per_km, texture=texture)
+                            traffic_scale=traffic_scale, crossings_per_km=crossings_per_km, texture=texture,
+                            street=street)
         n = scene.frames
         for d in (sp.image_dir, sp.depth_dir, sp.mask_dir, sp.flow_dir):
             d.mkdir(parents=True, exist_ok=True)
@@ -379,7 +381,7 @@ def generate(preset: str, sequences: int | None, frames: int | None, scale: floa
 
     ``workers > 1`` renders that many sequences at once in separate processes; ``kwargs`` go
     to :func:`generate_sequence` (device, sensor, exact, audio, time_of_day, weather,
-    focal_scale, traffic_scale, crossings_per_km, texture)."""
+    focal_scale, traffic_scale, crossings_per_km, texture, street)."""
     get_preset(preset)  # fail early on a bad name
     if not (isinstance(seed, int) and 0 <= seed < 2**63):
         raise InputError(f"seed must be an integer in [0, 2**63), got {seed}")
@@ -400,7 +402,8 @@ def generate(preset: str, sequences: int | None, frames: int | None, scale: floa
             p = _params(preset, frames, scale, s, traj, kwargs.get("sensor", True), kwargs.get("exact", False),
                         kwargs.get("audio", True), kwargs.get("time_of_day"), kwargs.get("weather"),
                         kwargs.get("focal_scale", 1.0), kwargs.get("traffic_scale", 1.0),
-                        kwargs.get("crossings_per_km"), kwargs.get("texture", 0.0))
+                        kwargs.get("crossings_per_km"), kwargs.get("texture", 0.0),
+                        kwargs.get("street", "avenue"))
             if is_complete(out, name, p):
                 bar.update(n)
             else:

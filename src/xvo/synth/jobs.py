@@ -28,6 +28,8 @@ class SequenceJob:
     """Intersections along the trajectory per km (None: the generator's original rule)."""
     texture: float = 0.0
     """Contrast of the fine surface detail (``xvo.synth.presets.SceneSettings.texture``)."""
+    street: str = "avenue"
+    """The road's cross-section (``xvo.synth.presets.CROSS_SECTIONS``)."""
 
 
 def procedural_jobs(prefix: str, count: int, frames: int, seed: int, preset: str = "kitti",
@@ -55,7 +57,7 @@ def render_jobs(jobs: Sequence[SequenceJob], root: str | Path, scale: float, wor
         for j in jobs:
             generate_sequence(j.preset, j.frames, scale, j.seed, root, j.name, j.trajectory,
                               focal_scale=j.focal_scale, traffic_scale=j.traffic_scale,
-                              crossings_per_km=j.crossings_per_km, texture=j.texture, **kwargs)
+                              crossings_per_km=j.crossings_per_km, texture=j.texture, street=j.street, **kwargs)
             bar.update(1)
     else:
         import multiprocessing as mp
@@ -64,7 +66,7 @@ def render_jobs(jobs: Sequence[SequenceJob], root: str | Path, scale: float, wor
             futures = [ex.submit(generate_sequence, j.preset, j.frames, scale, j.seed, root, j.name,
                                  j.trajectory, focal_scale=j.focal_scale, traffic_scale=j.traffic_scale,
                                  crossings_per_km=j.crossings_per_km, texture=j.texture,
-                                 **kwargs) for j in jobs]
+                                 street=j.street, **kwargs) for j in jobs]
             for f in futures:
                 f.result()
                 bar.update(1)

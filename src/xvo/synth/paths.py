@@ -25,12 +25,8 @@ from ..errors import InputError
 from ..geometry import euler_to_rotation
 from .presets import SceneSettings
 
-# Cross-section of the road (metres from the centreline, positive to the right).
-LANE_WIDTH = 3.5
-LANES = (1.75, 5.25)  # lane centres of one direction (inner, outer)
-CARRIAGEWAY = 7.0  # half width of the driving lanes
-PARKING = 9.0  # parking strip from CARRIAGEWAY to PARKING (kerb line)
-SIDEWALK = 12.5  # sidewalk from PARKING to SIDEWALK, then buildings
+# Cross-sections of the road: xvo.synth.presets.CrossSection (AVENUE, STREET).
+
 SAMPLE = 0.5  # centreline sampling step (m)
 MARGIN = 160.0  # road built beyond the first and last camera positions (m)
 
@@ -256,11 +252,12 @@ def _speed_track(frames: int, st: SceneSettings, v_cruise: float, turns: list, s
     return s_track[::sub][:frames]
 
 
-def _lane_offsets(frames: int, s_frames: np.ndarray, turns: list, rng: np.random.Generator) -> np.ndarray:
+def _lane_offsets(frames: int, s_frames: np.ndarray, turns: list, rng: np.random.Generator,
+                  lanes: tuple[float, ...]) -> np.ndarray:
     """(frames,) lateral offset: the outer right lane, with lane changes to the inner lane on
-    straight stretches."""
-    lat = np.full(frames, LANES[1])
-    if frames > 20 and rng.random() < 0.6:
+    straight stretches where there are two."""
+    lat = np.full(frames, lanes[-1])
+    if len(lanes) == 2 and frames > 20 and rng.random() < 0.6:
         s0, s1 = s_frames[0], s_frames[-1]
         starts = np.sort(rng.uniform(s0, s1, int(rng.integers(1, 4))))
         last_end = -np.inf
@@ -270,11 +267,11 @@ def _lane_offsets(frames: int, s_frames: np.ndarray, turns: list, rng: np.random
             if lo < last_end + 20 or any(t0 - 10 < hi and lo < t1 + 10 for t0, t1, _ in turns):
                 continue
             cur = float(np.interp(lo, s_frames, lat))
-            other = LANES[0] if cur > sum(LANES) / 2 else LANES[1]  # to the other lane and stay
+            other = lanes[0] if cur > sum(lanes) / 2 else lanes[1]  # to the other lane and stay
             x = np.clip((s_frames - lo) / length, 0, 1)
             lat = lat + (other - cur) * (0.5 - 0.5 * np.cos(np.pi * x))
             last_end = hi
-    return np.clip(lat, LANES[0], LANES[1])
+    return np.clip(lat, lanes[0], lanes[-1])
 
 
 def procedural_path(frames: int, st: SceneSettings, rng: np.random.Generator) -> CameraPath:
@@ -284,7 +281,7 @@ def procedural_path(frames: int, st: SceneSettings, rng: np.random.Generator) ->
     v_cruise = rng.uniform(*st.speed_range)
     road, stops, turns = _procedural_road(v_cruise * 1.2 * duration + 2 * MARGIN + 50, rng)
     s_frames = _speed_track(frames, st, v_cruise, turns, stops, rng)
-    lat = _lane_offsets(frames, s_frames, turns, rng)
+    lat = _lane_offsets(frames, s_frames, turns, rng, st.cross_section.lanes)
     T = _camera_poses(road, s_frames, lat, st)
     # Origin at the first camera position (rotation kept, so gravity stays +y).
     origin = T[0, :3, 3].copy()
@@ -341,7 +338,7 @@ def path_from_poses(poses: np.ndarray, st: SceneSettings, source: str = "traject
         ext = track[k] + np.arange(1, int(MARGIN / SAMPLE) + 1)[:, None] * SAMPLE * d
         ends.append(ext[::-1] if k == 0 else ext)
     track = np.concatenate([ends[0], track, ends[1]])
-    lane = LANES[1]
+    lane = st.cross_section.lanes[-1]
     tmp = Road.from_points(track)
     centre = track - lane * tmp.right
     road = Road.from_points(centre)

@@ -84,6 +84,30 @@ def get_preset(name: str) -> Preset:
         raise InputError(f"unknown preset {name!r} (choose from {', '.join(PRESETS)})") from None
 
 
+@dataclass(frozen=True)
+class CrossSection:
+    """Cross-section of a road, in metres from the centreline (the same on both sides)."""
+
+    lane_width: float
+    lanes: tuple[float, ...]
+    """Lane centres of one direction, inner to outer; the camera drives in the outer one."""
+    carriageway: float
+    """Half width of the driving lanes."""
+    parking: float
+    """Parking strip from ``carriageway`` to ``parking`` (the kerb line)."""
+    sidewalk: float
+    """Sidewalk from ``parking`` to ``sidewalk``; buildings beyond it."""
+
+
+AVENUE = CrossSection(3.5, (1.75, 5.25), 7.0, 9.0, 12.5)
+"""Two lanes each way: the structures on the far side are 12-18 m from the camera."""
+STREET = CrossSection(3.25, (1.625,), 3.25, 5.25, 8.0)
+"""One lane each way with parking on both sides, as in residential streets: parked cars 4-7 m
+and buildings from about 10 m on the far side, so that the flow beside the road is as large
+on the left as on the right (real residential video; on an avenue it is half)."""
+CROSS_SECTIONS = {"avenue": AVENUE, "street": STREET}
+
+
 @dataclass
 class SceneSettings:
     """Concrete settings of one sequence (everything random already drawn)."""
@@ -111,6 +135,12 @@ class SceneSettings:
     """Contrast of the fine surface detail laid over every material (0: the original flat-coloured
     world; 1: asphalt grain, stains and wall detail about as contrasted as on real frames, where a
     patch-matching flow such as DIS reads nearly all of the motion)."""
+    street: str = "avenue"
+    """The road's cross-section, a key of :data:`CROSS_SECTIONS`."""
+
+    @property
+    def cross_section(self) -> CrossSection:
+        return CROSS_SECTIONS[self.street]
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -127,7 +157,7 @@ def _choice(rng: np.random.Generator, table: dict[str, float]) -> str:
 def draw_settings(
     preset: Preset, scale: float, rng: np.random.Generator, *, time_of_day: str | None = None,
     weather: str | None = None, focal_scale: float = 1.0, traffic_scale: float = 1.0,
-    crossings_per_km: float | None = None, texture: float = 0.0,
+    crossings_per_km: float | None = None, texture: float = 0.0, street: str = "avenue",
 ) -> SceneSettings:
     """Draw one sequence's settings; ``scale`` resizes the image and the intrinsics.
 
@@ -137,7 +167,8 @@ def draw_settings(
     (vehicles and pedestrians per 100 m): busier streets, whose moving objects a model must learn
     to tell apart from its own motion. ``crossings_per_km``: see
     :attr:`SceneSettings.crossings_per_km` (only with a rate do slow drives see intersections
-    as often per metre as fast ones). ``texture``: see :attr:`SceneSettings.texture`."""
+    as often per metre as fast ones). ``texture``: see :attr:`SceneSettings.texture`;
+    ``street``: :attr:`SceneSettings.street`."""
     if not (0.01 <= scale <= 4.0):
         raise InputError(f"scale must be in [0.01, 4], got {scale}")
     if not (0.2 <= focal_scale <= 5.0):
@@ -146,6 +177,7 @@ def draw_settings(
         raise InputError(f"traffic_scale must be in [0, 10], got {traffic_scale}")
     check_crossings_per_km(crossings_per_km)
     check_texture(texture)
+    check_street(street)
     w = max(8, int(round(preset.width * scale)))
     h = max(8, int(round(preset.height * scale)))
     sx, sy = w / preset.width, h / preset.height
@@ -174,7 +206,7 @@ def draw_settings(
         roll_deg=u(preset.roll_deg), yaw_deg=u(preset.yaw_deg), speed_range=preset.speed_range,
         vehicles_per_100m=preset.vehicles_per_100m * traffic_scale, parked_per_100m=preset.parked_per_100m,
         pedestrians_per_100m=preset.pedestrians_per_100m * traffic_scale, building_height=preset.building_height,
-        time_of_day=tod, weather=wea, crossings_per_km=crossings_per_km, texture=float(texture),
+        time_of_day=tod, weather=wea, crossings_per_km=crossings_per_km, texture=float(texture), street=street,
     )
 
 
@@ -186,6 +218,12 @@ def check_crossings_per_km(rate: float | None, name: str = "crossings_per_km") -
     """Refuse a rate outside [0, MAX_CROSSINGS_PER_KM]; ``name`` is what the message calls it."""
     if rate is not None and not (0.0 <= rate <= MAX_CROSSINGS_PER_KM):
         raise InputError(f"{name} must be in [0, {MAX_CROSSINGS_PER_KM:g}], got {rate}")
+
+
+def check_street(street: str, name: str = "street") -> None:
+    """Refuse a cross-section name that is not a key of :data:`CROSS_SECTIONS`."""
+    if street not in CROSS_SECTIONS:
+        raise InputError(f"{name} must be one of {', '.join(CROSS_SECTIONS)}, got {street!r}")
 
 
 def check_texture(texture: float, name: str = "texture") -> None:

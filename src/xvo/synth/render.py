@@ -44,7 +44,7 @@ from .materials import (  # noqa: F401  (re-exported)
     _mod_exact,
     shade_materials,
 )
-from .paths import CARRIAGEWAY, PARKING, SIDEWALK, CameraPath
+from .paths import CameraPath
 from .presets import SceneSettings
 from .world import BOX, CYLINDER, SPHERE, World
 
@@ -404,25 +404,29 @@ class Renderer(Caster):
         fp = ((t / fx) / dn[:, 1].abs().clamp(min=0.05)).clamp(min=1e-3)
         n1 = self._fbm(x, z, fp, (3.0, 0.7, 0.15))
         asphalt = (0.085 + 0.035 * n1)[:, None] * torch.tensor([1.0, 1.0, 1.04], **f32)
+        cs = self.st.cross_section
+        carriageway, parking, sidewalk = cs.carriageway, cs.parking, cs.sidewalk
         # Tyre tracks (slightly darker and smoother) in every lane.
-        lane_pos = (lat.abs() - 1.75) % 3.5
-        track = _band(lane_pos, 0.85, 0.35, fp) + _band(lane_pos, 2.65, 0.35, fp)
+        lane_pos = (lat.abs() - cs.lanes[0]) % cs.lane_width
+        track = _band(lane_pos, 0.85, 0.35, fp) + _band(lane_pos, cs.lane_width - 0.85, 0.35, fp)
         asphalt = asphalt * (1 - 0.12 * track)[:, None]
         if self.look.wet:
             asphalt = asphalt * 0.6
         # Markings.
         dash = _band((s % 9.0), 1.5, 1.5, fp)  # 3 m dashes every 9 m
-        white = (_band(al, 0.15, 0.06, fp)  # double centre line
-                 + _band(al, 3.5, 0.065, fp) * dash
-                 + _band(al, CARRIAGEWAY - 0.1, 0.08, fp)).clamp(0, 1)
+        if len(cs.lanes) > 1:  # a double centre line, dashes between the lanes of a direction
+            white = _band(al, 0.15, 0.06, fp) + _band(al, cs.lane_width, 0.065, fp) * dash
+        else:  # a dashed centre line
+            white = _band(al, 0.0, 0.06, fp) * dash
+        white = (white + _band(al, carriageway - 0.1, 0.08, fp)).clamp(0, 1)
         # Intersections: the cross street, zebra crossings and stop lines.
         if len(self.crossings):
             dsc = s[:, None] - self.crossings[None, :]
             ds = dsc.gather(1, dsc.abs().argmin(1, keepdim=True)).squeeze(1)
-            box = (ds.abs() < CARRIAGEWAY).float()
-            zebra_zone = _band(ds.abs(), CARRIAGEWAY + 3.5, 1.5, fp) * (al < CARRIAGEWAY).float()
+            box = (ds.abs() < carriageway).float()
+            zebra_zone = _band(ds.abs(), carriageway + 3.5, 1.5, fp) * (al < carriageway).float()
             stripes = _band(_mod_exact(lat, 1.0), 0.5, 0.25, fp)
-            stop = _band(ds, -(CARRIAGEWAY + 6.0), 0.2, fp) * ((lat > 0.2) & (lat < CARRIAGEWAY)).float()
+            stop = _band(ds, -(carriageway + 6.0), 0.2, fp) * ((lat > 0.2) & (lat < carriageway)).float()
             white = (white * (1 - box) + zebra_zone * stripes + stop).clamp(0, 1)
             cross_street = box > 0
         else:
@@ -430,7 +434,7 @@ class Renderer(Caster):
         marking = torch.tensor([0.62, 0.62, 0.60], **f32) * (0.85 + 0.15 * n1[:, None])
         col = asphalt * (1 - white[:, None]) + marking * white[:, None]
         # Kerb, sidewalk paving and verge: only where the ground is off the carriageway.
-        off = _nonzero((al > PARKING - 0.3) & ~cross_street)
+        off = _nonzero((al > parking - 0.3) & ~cross_street)
         if len(off):
             alo, fpo, n1o = al.index_select(0, off), fp.index_select(0, off), n1.index_select(0, off)
             kerb = torch.tensor([0.30, 0.29, 0.27], **f32) * (0.9 + 0.1 * n1o[:, None])
@@ -441,10 +445,10 @@ class Renderer(Caster):
             verge = torch.stack([0.07 + 0.03 * n2, 0.10 + 0.04 * n2, 0.04 + 0.015 * n2], 1)
             if self.look.wet:
                 paving, kerb = paving * 0.7, kerb * 0.7
-            w_kerb = _band(alo, PARKING + 0.15, 0.15, fpo)[:, None]
-            w_side = ((alo > PARKING) & (alo <= SIDEWALK)).float()[:, None] * (1 - w_kerb)
-            w_road = (alo <= PARKING).float()[:, None] * (1 - w_kerb)
-            w_verge = (alo > SIDEWALK).float()[:, None] * (1 - w_kerb)
+            w_kerb = _band(alo, parking + 0.15, 0.15, fpo)[:, None]
+            w_side = ((alo > parking) & (alo <= sidewalk)).float()[:, None] * (1 - w_kerb)
+            w_road = (alo <= parking).float()[:, None] * (1 - w_kerb)
+            w_verge = (alo > sidewalk).float()[:, None] * (1 - w_kerb)
             mixed = col.index_select(0, off) * w_road + kerb * w_kerb + paving * w_side + verge * w_verge
             col.index_copy_(0, off, mixed)
         detail = self._detail(x, z, fp)

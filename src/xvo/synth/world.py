@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from .paths import CARRIAGEWAY, LANES, PARKING, SIDEWALK, CameraPath, Road
+from .paths import CameraPath, Road
 
 BOX, CYLINDER, SPHERE = 0, 1, 2
 # Materials (see materials.MATERIALS).
@@ -236,6 +236,11 @@ class _Layout:
     def road(self):
         return self.path.road
 
+    @property
+    def cs(self):
+        """The road's cross-section (``xvo.synth.presets.CrossSection``)."""
+        return self.st.cross_section
+
     def near_crossing(self, s: float, clearance: float) -> bool:
         return bool(len(self.crossings)) and bool((np.abs(self.crossings - s) < clearance).any())
 
@@ -254,14 +259,14 @@ def _buildings(c: _Layout, side: int) -> None:
             depth = c.rng.uniform(8, 20)
             height = c.rng.uniform(*c.st.building_height)
             setback = c.rng.uniform(0.0, 3.0) if c.rng.random() < 0.7 else c.rng.uniform(3, 10)
-            lat = side * (SIDEWALK + setback + depth / 2)
+            lat = side * (c.cs.sidewalk + setback + depth / 2)
             T = c.road.pose_at(np.array(sc), np.array(lat))
             T[:3, 3] += -height / 2 * T[:3, 1]
             # Keep the box vertical: rebuild the rotation from the horizontal forward.
             f = T[:3, 2] * np.array([1.0, 0.0, 1.0])
             f /= np.linalg.norm(f)
             T[:3, :3] = np.stack([np.cross([0.0, 1.0, 0.0], f), [0.0, 1.0, 0.0], f], 1)
-            if _clear_of_road(c.tree, c.road, _footprint(T, depth / 2, front / 2), SIDEWALK + 0.2):
+            if _clear_of_road(c.tree, c.road, _footprint(T, depth / 2, front / 2), c.cs.sidewalk + 0.2):
                 color = FACADES[c.rng.integers(len(FACADES))] * c.rng.uniform(0.8, 1.15)
                 c.b.add(0, BOX, T, (depth / 2, height / 2, front / 2), M_FACADE, color, c.seed())
         s += front + gap
@@ -276,7 +281,7 @@ def _kerb_objects(c: _Layout, side: int) -> None:
             continue
         lat = side * c.rng.uniform(9.6, 10.2)
         T = c.road.pose_at(np.array(s), np.array(lat))
-        if not _clear_of_road(c.tree, c.road, T[None, :3, 3], PARKING + 0.3):
+        if not _clear_of_road(c.tree, c.road, T[None, :3, 3], c.cs.parking + 0.3):
             continue
         hh = c.rng.uniform(1.2, 2.0)
         r = c.rng.uniform(1.4, 2.6)
@@ -290,7 +295,7 @@ def _kerb_objects(c: _Layout, side: int) -> None:
         if c.near_crossing(s, 9):
             continue
         T = c.road.pose_at(np.array(s), np.array(side * 9.4))
-        if not _clear_of_road(c.tree, c.road, T[None, :3, 3], PARKING + 0.2):
+        if not _clear_of_road(c.tree, c.road, T[None, :3, 3], c.cs.parking + 0.2):
             continue
         h = c.rng.uniform(6.0, 8.0)
         c.b.add(0, CYLINDER, T @ _T(t=(0, -h / 2, 0)), (0.09, h / 2, 0), M_POLE, (0.3, 0.3, 0.3), c.seed())
@@ -308,9 +313,9 @@ def _kerb_objects(c: _Layout, side: int) -> None:
         half_len = parts[0][2][2]
         if half_len > 3.0:
             continue
-        lat = side * (PARKING - 1.05)
+        lat = side * (c.cs.parking - 1.05)
         T = c.road.pose_at(np.array(s), np.array(lat), heading=side, yaw=c.rng.normal(0, 0.02))
-        if not _clear_of_road(c.tree, c.road, _footprint(T, 0.95, half_len), CARRIAGEWAY - 0.2):
+        if not _clear_of_road(c.tree, c.road, _footprint(T, 0.95, half_len), c.cs.carriageway - 0.2):
             continue
         for kind, Tl, half, mat, color in parts:
             c.b.add(0, kind, T @ Tl, half, mat, color, c.seed())
@@ -321,7 +326,7 @@ def _moving_traffic(c: _Layout) -> None:
     n, t = len(c.path.times), c.path.times
     v_mean = max(float(np.mean(c.path.speed)), 3.0)
     span_lo, span_hi = c.s_lo - 100.0, c.s_hi + 200.0
-    for lane_lat, heading in ((LANES[0], 1), (LANES[1], 1), (-LANES[0], -1), (-LANES[1], -1)):
+    for lane_lat, heading in [(lat, 1) for lat in c.cs.lanes] + [(-lat, -1) for lat in c.cs.lanes]:
         v_lane = v_mean * c.rng.uniform(0.7, 1.4) if heading > 0 else c.rng.uniform(6.0, 14.0)
         count = c.rng.poisson(c.st.vehicles_per_100m / 4 * (span_hi - span_lo) / 100.0)
         starts = np.sort(c.rng.uniform(span_lo, span_hi, count))
@@ -369,12 +374,12 @@ def _pedestrians(c: _Layout) -> None:
         s_obj = c.rng.uniform(c.s_lo, c.s_hi) + heading * v * t
         lat = np.full(n, side * c.rng.uniform(10.3, 12.1))
         poses = c.road.pose_at(s_obj, lat, heading)
-        if not _clear_of_road(c.tree, c.road, poses[:, :3, 3], PARKING + 0.4):
+        if not _clear_of_road(c.tree, c.road, poses[:, :3, 3], c.cs.parking + 0.4):
             continue
         _add_walker(c.b, c.rng, poses, t, v, c.seed)
     for sc in c.crossings:
         for _ in range(c.rng.poisson(1.0 + 0.3 * c.st.pedestrians_per_100m)):
-            sz = sc + c.rng.choice([-1, 1]) * (CARRIAGEWAY + 3.5) + c.rng.uniform(-1, 1)
+            sz = sc + c.rng.choice([-1, 1]) * (c.cs.carriageway + 3.5) + c.rng.uniform(-1, 1)
             direction = c.rng.choice([-1, 1])
             v = c.rng.uniform(1.0, 1.5)
             lat = -direction * 11.5 + direction * ((c.rng.uniform(0, 40) + v * t) % 23.0)
