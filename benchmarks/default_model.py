@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     from xvo.config import from_dict
     from xvo.geometry import relative_poses
     from xvo.layout import read_sequence
-    from xvo.model import XVO
+    from xvo.model import load_model
     from xvo.model.default import DEFAULT_NAME, WEIGHTS_DIR
     from xvo.train.config import TrainConfig
     from xvo.train.trainer import train
@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     t = time.perf_counter()
     res = train(cfg)
     print(f"trained {res.steps} steps in {time.perf_counter() - t:.0f} s", flush=True)
-    model = XVO.from_pretrained(res.model_path).eval()
+    model = load_model(res.model_path).eval()
     train_rel = np.concatenate([relative_poses(read_sequence(root, n).poses) for n in names])
     figures = {"row": args.row, "preset": preset, "settings": settings, "texture": args.texture, "steps": res.steps,
                "seed": args.seed,

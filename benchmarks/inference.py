@@ -47,7 +47,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from xvo.model import XVO, model_config
+from xvo.model import XVO, build_model, model_config
 from xvo.model.runtime import (
     channels_last_weights,
     cpu_description,
@@ -107,7 +107,7 @@ def run_released(net, frames, batch, device, precision="float32"):
     if "net" not in _RELEASED:
         torch.manual_seed(0)
         size = list(net.config.input_size)
-        _RELEASED["net"] = XVO(model_config("released", overrides=[f"input_size=[{size[0]},{size[1]}]"])).to(device).eval()
+        _RELEASED["net"] = build_model(model_config("released", overrides=[f"input_size=[{size[0]},{size[1]}]"])).to(device).eval()
     return run_eager(_RELEASED["net"], frames, batch, device, "float32")
 
 
@@ -274,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
     overrides = [f"input_size=[{args.input_size[0]},{args.input_size[1]}]"] if args.input_size else None
     cfg = model_config(args.config, overrides=overrides)
     torch.manual_seed(0)
-    net = XVO(cfg).to(device).eval()
+    net = build_model(cfg).to(device).eval()
     h, w = cfg.input_size
     n_frames = args.frames or max(4, max(args.batches) + 2)
     frames = _frames(n_frames, h, w)

@@ -437,7 +437,7 @@ def curve(run: Path, sets: dict, train_rel: np.ndarray, pairs_per_seq: int = 100
     from xvo.geometry import relative_poses
     from xvo.infer import predict_frames, read_frames, sequence_frames
     from xvo.layout import read_sequence
-    from xvo.model import XVO
+    from xvo.model import load_model
     from xvo.model.checkpoint import read_sidecar
 
     root, names = sets["held-out"]
@@ -448,7 +448,7 @@ def curve(run: Path, sets: dict, train_rel: np.ndarray, pairs_per_seq: int = 100
         gts.append(relative_poses(read_sequence(root, n).poses[: pairs_per_seq + 1]))
     points = []
     for snap in sorted(run.glob("step_*.safetensors")) + [run / "model.safetensors"]:
-        model = XVO.from_pretrained(snap).eval()
+        model = load_model(snap).eval()
         pred = np.concatenate([predict_frames(model, f, batch_size=32).relative for f in frames])
         info = read_sidecar(snap).get("training", {})
         points.append({"trained_s": info.get("trained_s"), "step": info.get("global_step"),
@@ -530,7 +530,7 @@ def run_row(row: str, seed: int, args, root: Path, names: list[str], sets: dict,
     import torch
 
     from xvo.fileio import write_json_atomic
-    from xvo.model import XVO
+    from xvo.model import load_model
 
     out = Path(args.out)
     run = out / "runs" / run_name(row, args.tag, seed)
@@ -540,7 +540,7 @@ def run_row(row: str, seed: int, args, root: Path, names: list[str], sets: dict,
     model_path = train_row(row, root, names, args.budget, run, args.workers, seed, init=init, extra=extra,
                            steps=args.steps)
     summary = json.loads((run / "summary.json").read_text())
-    model = XVO.from_pretrained(model_path).eval()
+    model = load_model(model_path).eval()
     ev = evaluate_model(model, sets, train_rel)
     ev_mirror = evaluate_model(model, sets, train_rel, mirror=True)
     rec = {"preset": ROWS[row][0], "settings": ROWS[row][1], "seed": seed, "steps": summary["steps"],
@@ -592,7 +592,7 @@ def average_row(name: str, members: list[str], out: Path, sets: dict, train_rel:
     trained row, write ``rows/<name>.json``. The soup's summary counts every member's steps and
     seconds, so ``--init-run <name>`` starts a fine-tune from it with the full cost on record."""
     from xvo.fileio import write_json_atomic
-    from xvo.model import XVO
+    from xvo.model import load_model
     from xvo.model.checkpoint import average_checkpoints
 
     recs, sums = [], []
@@ -611,7 +611,7 @@ def average_row(name: str, members: list[str], out: Path, sets: dict, train_rel:
     seconds = sum(s["trained_s"] for s in sums) + sum(i["trained_s"] for i in starts.values())
     write_json_atomic(run / "summary.json", {"name": name, "steps": steps, "trained_s": seconds, "averaged_from": members,
                                       "starts": sorted(starts), "collapsed": False}, allow_nan=False)
-    model = XVO.from_pretrained(weights).eval()
+    model = load_model(weights).eval()
     rec = {"preset": recs[0]["preset"], "settings": recs[0]["settings"], "seed": None, "steps": steps,
            "recipe": recs[0]["recipe"], "trained_s": seconds, "averaged_from": members, "starts": sorted(starts),
            "parameters": sum(p.numel() for p in model.parameters()),
@@ -692,7 +692,7 @@ def main(argv: list[str] | None = None) -> int:
         average_row(args.average[0], args.average[1:], out, sets, train_rel)
         return 0
     if args.add_missing:
-        from xvo.model import XVO
+        from xvo.model import load_model
 
         every = {*sets, "real-kitti07"}
         for row in args.models:
@@ -706,7 +706,7 @@ def main(argv: list[str] | None = None) -> int:
                     missing = every - set(rec.get(key, {}))
                     if missing:
                         if model is None:
-                            model = XVO.from_pretrained(
+                            model = load_model(
                                 out / "runs" / run_name(row, args.tag, seed) / "model.safetensors").eval()
                         rec[key] = {**rec.get(key, {}), **evaluate_model(model, sets, train_rel, mirror, missing)}
                         write_json_atomic(f, rec, allow_nan=False)

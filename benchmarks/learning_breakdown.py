@@ -209,9 +209,9 @@ def held_out_probe(model, data: Path, held: dict[str, dict], traffic: list[float
 def breakdown(run: Path, data: Path, train_sample: int, probes: tuple[str, ...] = PROBES, worlds: int = 0,
               traffic: list[float] | None = None, held_worlds: int = 0) -> dict:
     from xvo.layout import list_sequences
-    from xvo.model import XVO
+    from xvo.model import load_model
 
-    model = XVO.from_pretrained(run / "model.safetensors").eval()
+    model = load_model(run / "model.safetensors").eval()
 
     def predict(root: Path, names: list[str]) -> tuple[dict, np.ndarray, np.ndarray]:
         per, P, G = {}, [], []

@@ -17,10 +17,10 @@ import time
 
 CHILD = r"""
 import time, numpy as np, torch
-from xvo.model import XVO, model_config
+from xvo.model import XVO, build_model, model_config
 from xvo.infer import predict_frames
 torch.manual_seed(0)
-m = XVO(model_config("small")).eval()
+m = build_model(model_config("small")).eval()
 rng = np.random.default_rng(0)
 base = rng.integers(0, 255, (188, 620 + 160, 3), dtype=np.uint8)
 frames = [np.ascontiguousarray(base[:, 2 * k : 2 * k + 620]) for k in range(80)]

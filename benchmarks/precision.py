@@ -101,7 +101,7 @@ def markdown(results: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     from xvo.fileio import write_json_atomic
     from xvo.infer import predict_frames
-    from xvo.model import XVO, model_config
+    from xvo.model import build_model, load_model, model_config
     from xvo.model.runtime import cpu_description
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -114,9 +114,9 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     if args.config:
         torch.manual_seed(0)
-        model, name = XVO(model_config(args.config)).eval(), f"{args.config} (random init, seed 0)"
+        model, name = build_model(model_config(args.config)).eval(), f"{args.config} (random init, seed 0)"
     else:
-        model, name = XVO.from_pretrained(args.model).eval(), args.model or "the shipped default model"
+        model, name = load_model(args.model).eval(), args.model or "the shipped default model"
     out = Path(args.out)
     sets, skipped = test_sets(args.frames, out / "decoded")
     results = {"model": name, "cpu": cpu_description(), "torch": torch.__version__, "threads": args.threads,

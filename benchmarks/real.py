@@ -263,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     import torch
 
-    from xvo.model import XVO
+    from xvo.model import load_model
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -284,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
         results["classical"] = {"kitti07": classical(frames, K, gt), "kitti07-crop": classical(crop, Kc, gt)}
     for name, path in models:
         t = time.perf_counter()
-        model = XVO.from_pretrained(path).eval()
+        model = load_model(path).eval()
         results["models"][name] = {"checkpoint": str(path), **evaluate(model, args.mirror, dashcam)}
         print(f"[{name}] evaluated in {time.perf_counter() - t:.0f} s", flush=True)
     (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")

@@ -31,7 +31,7 @@ import time
 
 import torch
 
-from xvo.model import XVO, model_config
+from xvo.model import build_model, model_config
 from xvo.model.runtime import (
     channels_last_weights,
     cpu_description,
@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
         return train_ab(args)
     overrides = [f"input_size=[{args.size.replace('x', ',')}]"] if args.size else []
     torch.manual_seed(0)
-    net = XVO(model_config(args.config, overrides=overrides)).eval()
+    net = build_model(model_config(args.config, overrides=overrides)).eval()
     h, w = net.config.input_size
     x = torch.rand(1, 6, h, w, generator=torch.Generator().manual_seed(0))
     variants = _variants(args, (h, w))
@@ -117,13 +117,13 @@ def train_ab(args) -> int:
 
     overrides = [f"input_size=[{args.size.replace('x', ',')}]"] if args.size else []
     torch.manual_seed(0)
-    probe = XVO(model_config(args.config, overrides=overrides))
+    probe = build_model(model_config(args.config, overrides=overrides))
     h, w = probe.config.input_size
     variants = _variants(args, (h, w), probe)
     nets, opts = {}, {}
     for name, (layout, _) in variants.items():
         torch.manual_seed(0)
-        net = XVO(model_config(args.config, overrides=overrides)).train()
+        net = build_model(model_config(args.config, overrides=overrides)).train()
         if hasattr(net, "encoder"):
             freeze(net, ["encoder.stage1"])
         if layout:

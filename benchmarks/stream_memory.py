@@ -22,7 +22,7 @@ import warnings
 import numpy as np
 import torch
 
-from xvo.model import XVO, model_config
+from xvo.model import build_model, model_config
 from xvo.stream import Odometry
 
 TINY = ["input_size=[48,80]", "encoder.md1=1", "encoder.dense=[8,8]", "encoder.context=[8]", "transformer.depth=1",
@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    net = XVO(model_config("small", overrides=TINY)).eval()
+    net = build_model(model_config("small", overrides=TINY)).eval()
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (32, 36, 60, 3), dtype=np.uint8)
     print(json.dumps({"info": True, "config": "small + " + " ".join(TINY), "frames": args.frames,

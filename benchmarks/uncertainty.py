@@ -93,14 +93,14 @@ def main(argv: list[str] | None = None) -> int:
     from xvo.fileio import write_json_atomic
     from xvo.geometry import relative_poses
     from xvo.infer import predict_frames
-    from xvo.model import XVO
+    from xvo.model import load_model
     from xvo.model.runtime import cpu_description
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", help="a checkpoint (default: the shipped model)")
     p.add_argument("--out", default="out/bench-uncertainty")
     args = p.parse_args(argv)
-    model = XVO.from_pretrained(args.model).eval()
+    model = load_model(args.model).eval()
     sets, skipped = test_sets()
     results = {"model": args.model or "the shipped default model", "cpu": cpu_description(),
                "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "sets": {}, "skipped": skipped}

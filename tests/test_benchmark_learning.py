@@ -193,7 +193,7 @@ def test_soup_row_counts_every_member_and_their_shared_start_once(tmp_path, monk
 
     import torch
 
-    from xvo.model import XVO, model_config
+    from xvo.model import build_model, model_config
 
     learning = _learning()
     monkeypatch.setattr(learning, "evaluate_model", lambda model, sets, train_rel, mirror=False: _row(
@@ -207,7 +207,7 @@ def test_soup_row_counts_every_member_and_their_shared_start_once(tmp_path, monk
     start = {"run": "lead-7200", "steps": 4720, "trained_s": 7200.0}
     for name, steps, seconds in (("ft-a", 2225, 3600.0), ("ft-b", 1072, 1800.0)):
         torch.manual_seed(steps)
-        XVO(model_config("small")).save(tmp_path / "runs" / name / "model.safetensors")
+        build_model(model_config("small")).save(tmp_path / "runs" / name / "model.safetensors")
         (tmp_path / "runs" / name / "summary.json").write_text(json.dumps({"steps": steps, "trained_s": seconds}))
         (tmp_path / "rows").mkdir(exist_ok=True)
         (tmp_path / "rows" / f"{name}.json").write_text(json.dumps(

@@ -180,10 +180,10 @@ def test_ingest_overwrite_of_a_foreign_sequence_is_refused(tmp_path):
 def teacher_files(tmp_path):
     import torch
 
-    from xvo.model import XVO, model_config
+    from xvo.model import build_model, model_config
 
     torch.manual_seed(0)
-    net = XVO(model_config("small", overrides=TINY_MODEL)).eval()
+    net = build_model(model_config("small", overrides=TINY_MODEL)).eval()
     a = net.save(tmp_path / "a" / "teacher.safetensors")
     with torch.no_grad():
         next(net.parameters()).add_(0.5)
@@ -242,11 +242,11 @@ def test_label_checkpoint_without_sidecar_is_not_reported_as_not_found(teacher_f
 
 def test_label_nan_teacher_outputs_name_the_checkpoint(teacher_files, monkeypatch):
     """Finite weights whose outputs are not finite (an overflow): caught, with the file named."""
-    from xvo.model import XVO
+    from xvo.model import load_model
     from xvo.train import label as label_mod
 
     a, _, pool = teacher_files
-    model = XVO.from_pretrained(a)
+    model = load_model(a)
     real = label_mod.pseudo_label
 
     import xvo.infer as infer

@@ -22,7 +22,7 @@ from xvo.infer import (
     write_prediction,
 )
 from xvo.layout import write_image, write_poses, write_times
-from xvo.model import XVO, model_config
+from xvo.model import build_model, load_model, model_config
 from xvo.trajectory import read_kitti, read_tum
 
 TINY = ["input_size=[48,80]"]
@@ -32,7 +32,7 @@ TINY = ["input_size=[48,80]"]
 def checkpoint(tmp_path_factory):
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("ckpt") / "tiny.safetensors"
-    XVO(model_config("small", overrides=TINY)).save(path)
+    build_model(model_config("small", overrides=TINY)).save(path)
     return path
 
 
@@ -43,7 +43,7 @@ def _frames(n=6, h=30, w=50, seed=0):
 
 
 def test_predict_frames_integrates_the_pair_predictions(checkpoint):
-    model = XVO.from_pretrained(checkpoint)
+    model = load_model(checkpoint)
     frames = _frames()
     pred = predict_frames(model, iter(frames), batch_size=4)
     assert pred.poses.shape == (6, 4, 4) and pred.relative.shape == (5, 4, 4)
@@ -56,7 +56,7 @@ def test_predict_frames_integrates_the_pair_predictions(checkpoint):
 
 
 def test_write_prediction_files_read_back(checkpoint, tmp_path):
-    pred = predict_frames(XVO.from_pretrained(checkpoint), _frames())
+    pred = predict_frames(load_model(checkpoint), _frames())
     paths = write_prediction(pred, tmp_path, name="seq")
     np.testing.assert_allclose(read_kitti(paths["kitti"]), pred.poses, atol=1e-8)
     t, T = read_tum(paths["tum"])
@@ -68,7 +68,7 @@ def test_write_prediction_files_read_back(checkpoint, tmp_path):
 
 def test_predict_needs_two_frames(checkpoint):
     with pytest.raises(InputError, match="at least two frames"):
-        predict_frames(XVO.from_pretrained(checkpoint), _frames(1))
+        predict_frames(load_model(checkpoint), _frames(1))
 
 
 def test_image_folder_checks(tmp_path):
@@ -235,7 +235,7 @@ def test_colour_bars_have_no_offset_notation(checkpoint, tmp_path, monkeypatch):
     """Defect 7: the entropy colour bar read like '1e-6-2.228e-2' (offset notation)."""
     import matplotlib.figure
 
-    pred = predict_frames(XVO.from_pretrained(checkpoint), _frames())
+    pred = predict_frames(load_model(checkpoint), _frames())
     pred.entropy = -2.228e-2 + np.linspace(0, 3e-6, len(pred.entropy))  # a tiny spread around a large value
     seen = {}
     real_savefig = matplotlib.figure.Figure.savefig

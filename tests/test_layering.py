@@ -24,7 +24,6 @@ SIDEWAYS = {("infer", "stream"), ("train", "infer"), ("train", "stream"), ("__ma
 """Imports between two units of one layer above the foundations that the layering allows."""
 CIRCLES = {
     frozenset({"xvo.model.encoder", "xvo.model.maskflownet"}),
-    frozenset({"xvo.model.peer", "xvo.model.xvo"}),
 }
 """The import circles docs/architecture.md explains ("Import circles that stay")."""
 

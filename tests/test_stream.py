@@ -16,7 +16,7 @@ import torch
 from xvo.cli import main
 from xvo.errors import InputError
 from xvo.layout import read_image, write_image
-from xvo.model import XVO, model_config
+from xvo.model import build_model, load_model, model_config
 from xvo.stream import Odometry, PairStream, prefetch
 from xvo.trajectory import read_kitti
 
@@ -32,7 +32,7 @@ def _frames(n, h=48, w=64, seed=0):
 def checkpoint(tmp_path_factory):
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("ckpt") / "tiny.safetensors"
-    XVO(model_config("small", overrides=["input_size=[48,80]"])).save(path)
+    build_model(model_config("small", overrides=["input_size=[48,80]"])).save(path)
     return path
 
 
@@ -47,7 +47,7 @@ def test_odometry_equals_xvo_run(checkpoint, tmp_path):
     rows = (tmp_path / "o" / "frames_uncertainty.csv").read_text().splitlines()[1:]
     run_entropy = np.array([float(r.split(",")[5]) for r in rows])
 
-    odo = Odometry(XVO.from_pretrained(checkpoint))
+    odo = Odometry(load_model(checkpoint))
     steps = [odo.push(read_image(folder / f"{k:04d}.png"), t=0.1 * k) for k in range(9)]
     assert steps[0].relative is None and steps[0].entropy is None
     np.testing.assert_allclose(steps[0].pose, np.eye(4))
@@ -77,7 +77,7 @@ def test_odometry_memory_is_constant():
     tensor, no resident memory and (over a window, tracemalloc) no Python or NumPy memory is
     added per frame."""
     torch.manual_seed(0)
-    net = XVO(model_config("small", overrides=["input_size=[48,80]", "encoder.md1=1", "encoder.dense=[8,8]",
+    net = build_model(model_config("small", overrides=["input_size=[48,80]", "encoder.md1=1", "encoder.dense=[8,8]",
                                                 "encoder.context=[8]", "transformer.depth=1",
                                                 "encoder.pyramid=[4,4,4,4,4,4]"])).eval()
     odo = Odometry(net)
@@ -108,7 +108,7 @@ def test_odometry_memory_is_constant():
 
 
 def test_odometry_errors(checkpoint):
-    odo = Odometry(XVO.from_pretrained(checkpoint))
+    odo = Odometry(load_model(checkpoint))
     odo.push(_frames(1)[0], t=1.0)
     with pytest.raises(InputError, match="times must increase"):
         odo.push(_frames(1)[0], t=1.0)
@@ -119,13 +119,13 @@ def test_odometry_errors(checkpoint):
     with pytest.raises(InputError, match="uint8"):
         odo.push(np.zeros((48, 64, 3), np.float32))
     with pytest.raises(InputError, match="precision must be one of"):
-        Odometry(XVO.from_pretrained(checkpoint), precision="fp8")
+        Odometry(load_model(checkpoint), precision="fp8")
     odo.reset()
     assert odo.push(np.zeros((30, 40, 3), np.uint8)).relative is None  # a new stream, a new size
 
 
 def test_pair_stream_carries_the_previous_frame(checkpoint):
-    net = XVO.from_pretrained(checkpoint)
+    net = load_model(checkpoint)
     frames = np.stack(_frames(6, seed=2))
     stream = PairStream(net)
     first, rest = stream.push(frames[:2]), stream.push(frames[2:])
@@ -143,7 +143,7 @@ def _pose6(pred) -> np.ndarray:
 @pytest.mark.parametrize("name", ["small", "plain-cnn"])  # frame-feature reuse, and whole pairs
 def test_mirror_stream_averages_the_pair_and_its_mirror(name):
     torch.manual_seed(1)
-    net = XVO(model_config(name, overrides=["input_size=[48,80]"])).eval()
+    net = build_model(model_config(name, overrides=["input_size=[48,80]"])).eval()
     frames = np.stack(_frames(7, seed=3))
     mirrored = np.ascontiguousarray(frames[:, :, ::-1])
     stream = PairStream(net, mirror=True)
@@ -171,7 +171,7 @@ def test_mirror_stream_averages_the_pair_and_its_mirror(name):
 @pytest.mark.parametrize("n", [1, 5])
 def test_mirror_average_of_a_mirror_symmetric_prediction_is_itself(dtype, n):
     from xvo.model import mirror_average
-    from xvo.model.xvo import MIRROR_SIGNS
+    from xvo.model.network import MIRROR_SIGNS
 
     rng = np.random.default_rng(n)
     pose6 = rng.normal(size=(n, 6)).astype(dtype)
@@ -195,7 +195,7 @@ def test_run_mirror_equals_live_odometry_mirror(checkpoint, tmp_path):
                      "--batch", "2", "--quiet", *flag]) == 0
     plain, mirror = read_kitti(tmp_path / "plain" / "frames.txt"), read_kitti(tmp_path / "mirror" / "frames.txt")
     assert np.abs(plain[:, :3, 3] - mirror[:, :3, 3]).max() > 1e-4  # --mirror changes the prediction
-    odo = Odometry(XVO.from_pretrained(checkpoint), mirror=True)
+    odo = Odometry(load_model(checkpoint), mirror=True)
     live = np.stack([odo.push(read_image(folder / f"{k:04d}.png")).pose for k in range(6)])
     np.testing.assert_allclose(live, mirror, atol=1e-5)
 

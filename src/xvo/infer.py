@@ -4,9 +4,9 @@ The network sees pairs (frame i, frame i+1) and predicts T_rel with a matrix-Fis
 distribution over its rotation; the trajectory is T_i = T_{i-1} @ T_rel, starting at the
 identity. Frames stream through in batches, so a long video needs little memory.
 
->>> from xvo.model import XVO, model_config
+>>> from xvo.model import build_model, model_config
 >>> import numpy as np
->>> net = XVO(model_config("small")).eval()
+>>> net = build_model(model_config("small")).eval()
 >>> frames = [np.full((40, 60, 3), v, np.uint8) for v in (10, 20, 30)]
 >>> pred = predict_frames(net, frames)
 >>> pred.poses.shape, pred.entropy.shape
@@ -31,7 +31,7 @@ from .layout import IMAGE_EXTS, read_image, read_sequence, read_times
 from .trajectory import write_kitti, write_tum
 
 if TYPE_CHECKING:
-    from .model import XVO
+    from .model import PoseNetwork
 
 DEFAULT_FPS = 10.0
 """Frame rate assumed for an image folder without times.txt and without --fps."""
@@ -85,7 +85,7 @@ class TrajectoryPrediction:
         return len(self.poses)
 
 
-def predict_frames(model: XVO, frames: Iterable[np.ndarray], batch_size: int = 8, progress: bool = False,
+def predict_frames(model: PoseNetwork, frames: Iterable[np.ndarray], batch_size: int = 8, progress: bool = False,
                    total: int | None = None, times: np.ndarray | None = None,
                    precision: str = "auto", mirror: bool = False) -> TrajectoryPrediction:
     """Predict the trajectory of a stream of uint8 (H, W, 3) RGB frames of one size.
@@ -138,7 +138,7 @@ def predict_frames(model: XVO, frames: Iterable[np.ndarray], batch_size: int = 8
                                 np.concatenate(spread), times)
 
 
-def predict_live(model: XVO, frames: Iterable[np.ndarray], times: np.ndarray | None = None, progress: bool = False,
+def predict_live(model: PoseNetwork, frames: Iterable[np.ndarray], times: np.ndarray | None = None, progress: bool = False,
                  total: int | None = None, precision: str = "auto",
                  mirror: bool = False) -> tuple[TrajectoryPrediction, dict[str, float]]:
     """:func:`predict_frames` through :class:`xvo.stream.Odometry`, one frame at a time as a live
@@ -350,7 +350,7 @@ def sequence_frames(root: str | Path, seq: str) -> tuple[list[Path], np.ndarray]
     return [info.frame_path(i) for i in range(info.num_frames)], info.times
 
 
-def predict_sequence(model: XVO, root: str | Path, seq: str, batch_size: int = 8, progress: bool = False,
+def predict_sequence(model: PoseNetwork, root: str | Path, seq: str, batch_size: int = 8, progress: bool = False,
                      mirror: bool = False, precision: str = "auto") -> TrajectoryPrediction:
     """Predict sequence ``seq`` of a dataset in the common layout (``mirror`` and ``precision`` as
     :func:`predict_frames`)."""

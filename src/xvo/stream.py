@@ -9,8 +9,8 @@ for batches of frames (``xvo.infer.predict_frames``, ``xvo run``, ``xvo label``)
 previous frame's tensors and the current pose, nothing per frame).
 
 >>> import numpy as np
->>> from xvo.model import XVO, model_config
->>> net = XVO(model_config("small", overrides=["input_size=[48,80]"])).eval()
+>>> from xvo.model import build_model, model_config
+>>> net = build_model(model_config("small", overrides=["input_size=[48,80]"])).eval()
 >>> odo = Odometry(net)
 >>> rng = np.random.default_rng(0)
 >>> first = odo.push(rng.integers(0, 256, (60, 100, 3), dtype=np.uint8), t=0.0)
@@ -38,7 +38,7 @@ from .errors import InputError
 if TYPE_CHECKING:
     import torch
 
-    from .model import XVO, PairPrediction
+    from .model import PairPrediction, PoseNetwork
 
 T = TypeVar("T")
 
@@ -62,7 +62,7 @@ class PairStream:
     (:mod:`xvo.model.runtime`: the same outputs, faster); the weights stay so from the first push
     until :meth:`close` (or the end of a ``with`` block)."""
 
-    def __init__(self, model: XVO, precision: str = "auto", mirror: bool = False):
+    def __init__(self, model: PoseNetwork, precision: str = "auto", mirror: bool = False):
         from .model.runtime import resolve_precision, use_channels_last
 
         p = next(model.parameters())
@@ -101,11 +101,12 @@ class PairStream:
     def push(self, frames: Any) -> PairPrediction | None:
         """uint8 frames (K, H, W, 3) or one (H, W, 3) -> a :class:`~xvo.model.PairPrediction` of the
         pairs they end, or ``None`` when there is none yet (the first frame of a sequence)."""
+        from .model.frames import as_frames
+        from .model.network import mirror_average, pair_prediction
         from .model.runtime import channels_last_weights, inference_context, to_channels_last
-        from .model.xvo import _as_frames, mirror_average, pair_prediction
 
         try:
-            a = _as_frames(frames)
+            a = as_frames(frames)
         except ValueError as e:
             raise InputError(str(e)) from None
         if self._shape is None:
@@ -135,7 +136,7 @@ class PairStream:
 
     def _pairs(self, x: torch.Tensor, key: str) -> dict[str, np.ndarray] | None:
         """The pairs that the (K, 3, h, w) frames ``x`` end, after the carried last frame of stream
-        ``key``, as :meth:`XVO.pair_arrays`; None when there is no pair yet."""
+        ``key``, as :meth:`PoseNetwork.pair_arrays`; None when there is no pair yet."""
         import torch
 
         model = self.model
@@ -196,11 +197,11 @@ class Odometry:
     max, last) over the pairs, for reporting. ``model=None``: the model the package ships
     (:mod:`xvo.model.default`)."""
 
-    def __init__(self, model: XVO | None = None, precision: str = "auto", mirror: bool = False):
+    def __init__(self, model: PoseNetwork | None = None, precision: str = "auto", mirror: bool = False):
         if model is None:
-            from .model import XVO
+            from .model import load_model
 
-            model = XVO.from_pretrained()
+            model = load_model()
         self._stream = PairStream(model, precision, mirror=mirror)
         self.reset()
 

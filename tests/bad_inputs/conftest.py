@@ -13,10 +13,10 @@ from .corpus import TINY_MODEL
 def checkpoint(tmp_path_factory) -> Path:
     import torch
 
-    from xvo.model import XVO, model_config
+    from xvo.model import build_model, model_config
 
     torch.manual_seed(0)
-    net = XVO(model_config("small", overrides=TINY_MODEL)).eval()
+    net = build_model(model_config("small", overrides=TINY_MODEL)).eval()
     return net.save(tmp_path_factory.mktemp("ckpt") / "teacher.safetensors")
 
 

@@ -31,7 +31,7 @@ from data.test_convert import write_kitti
 from xvo import layout
 from xvo.cli import main
 from xvo.geometry import make_pose
-from xvo.model import XVO
+from xvo.model import load_model
 
 TINY_MODEL = ["input_size=[48,80]"]
 ROOT = os.geteuid() == 0 if hasattr(os, "geteuid") else False
@@ -120,7 +120,7 @@ def build_seq(root: Path, seq: str = "00", n: int = 4, poses: bool = True) -> la
 def nan_checkpoint(ws: Workspace, good: Path) -> Path:
 
 
-    net = XVO.from_pretrained(good)
+    net = load_model(good)
     with torch.no_grad():
         next(net.parameters()).fill_(float("nan"))
     return net.save(ws.p("nan.safetensors"))

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from xvo.errors import InputError, MissingFileError
-from xvo.model import XVO, model_config
+from xvo.model import build_model, load_model, model_config
 
 from .corpus import (
     TINY_MODEL,
@@ -18,7 +18,7 @@ from .corpus import (
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory) -> Path:
     torch.manual_seed(0)
-    return XVO(model_config("small", overrides=TINY_MODEL)).eval().save(tmp_path_factory.mktemp("c") / "m.safetensors")
+    return build_model(model_config("small", overrides=TINY_MODEL)).eval().save(tmp_path_factory.mktemp("c") / "m.safetensors")
 
 
 
@@ -45,15 +45,15 @@ def test_binary_sidecar_is_named(tiny_checkpoint, tmp_path):
 
 
 def test_nan_weights_are_refused_by_every_load(tiny_checkpoint, tmp_path):
-    """load_weights itself checks: from_pretrained, resume and init all go through it."""
+    """load_weights itself checks: load_model, resume and init all go through it."""
     from xvo.model.checkpoint import load_weights
 
-    net = XVO.from_pretrained(tiny_checkpoint)
+    net = load_model(tiny_checkpoint)
     with torch.no_grad():
         net.head.pose_std.fill_(float("inf"))
     bad = net.save(tmp_path / "bad.safetensors")
     with pytest.raises(InputError, match=r"bad\.safetensors: the weights hold NaN or infinite values in head\.pose_std"):
-        XVO.from_pretrained(bad)
+        load_model(bad)
     with pytest.raises(InputError, match="NaN or infinite"):
-        load_weights(XVO(model_config("small", overrides=TINY_MODEL)), bad)
+        load_weights(build_model(model_config("small", overrides=TINY_MODEL)), bad)
 

@@ -12,7 +12,7 @@ import torch
 from xvo import layout
 from xvo.cli import main
 from xvo.errors import InputError
-from xvo.model import XVO, model_config
+from xvo.model import build_model, load_model, model_config
 
 from .corpus import (
     TINY_MODEL,
@@ -82,13 +82,13 @@ def test_run_bad_input(case, tmp_path, capsys, checkpoint):
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory) -> Path:
     torch.manual_seed(0)
-    return XVO(model_config("small", overrides=TINY_MODEL)).eval().save(tmp_path_factory.mktemp("c") / "m.safetensors")
+    return build_model(model_config("small", overrides=TINY_MODEL)).eval().save(tmp_path_factory.mktemp("c") / "m.safetensors")
 
 
 def test_predict_frames_batch_zero_is_refused_not_one_huge_batch(tiny_checkpoint):
     from xvo.infer import predict_frames
 
-    net = XVO.from_pretrained(tiny_checkpoint)
+    net = load_model(tiny_checkpoint)
     frames = [np.zeros((40, 64, 3), np.uint8)] * 3
     with pytest.raises(InputError, match="batch size must be at least 1, got 0"):
         predict_frames(net, frames, batch_size=0)

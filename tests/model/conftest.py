@@ -7,16 +7,16 @@ from __future__ import annotations
 import pytest
 import torch
 
-from xvo.model import XVO, model_config
+from xvo.model import XVO, build_model, model_config
 
 
 @pytest.fixture(scope="module")
 def small_teacher() -> XVO:
     torch.manual_seed(0)
-    return XVO(model_config("small")).eval()
+    return build_model(model_config("small")).eval()
 
 
 @pytest.fixture(scope="module")
 def small_student() -> XVO:
     torch.manual_seed(0)
-    return XVO(model_config("small", aux=["audio", "seg", "flow", "depth"])).eval()
+    return build_model(model_config("small", aux=["audio", "seg", "flow", "depth"])).eval()

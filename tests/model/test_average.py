@@ -8,7 +8,7 @@ from safetensors.torch import load_file
 
 from xvo.cli import main
 from xvo.errors import InputError
-from xvo.model import XVO, model_config
+from xvo.model import XVO, build_model, load_model, model_config
 from xvo.model.checkpoint import average_checkpoints, read_sidecar
 
 
@@ -16,7 +16,7 @@ def _perturbed(seed: int, scale: float = 0.05) -> XVO:
     """The seed-0 small teacher with every floating tensor moved by seeded noise: a stand-in for
     a fine-tune of one start (same configuration, nearby weights, BatchNorm statistics included)."""
     torch.manual_seed(0)
-    model = XVO(model_config("small")).eval()
+    model = build_model(model_config("small")).eval()
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for name, t in model.state_dict().items():
@@ -53,9 +53,9 @@ def test_soup_holds_the_mean_of_every_weight_and_the_members_training_records(tm
 
 def test_soup_of_a_checkpoint_with_itself_predicts_like_it_and_a_real_soup_does_not(tmp_path, members):
     pa, pb = members[1], members[2]
-    a, b = XVO.from_pretrained(pa).eval(), XVO.from_pretrained(pb).eval()
-    same = XVO.from_pretrained(average_checkpoints([pa, pa], tmp_path / "aa.safetensors")).eval()
-    soup = XVO.from_pretrained(average_checkpoints([pa, pb], tmp_path / "ab.safetensors")).eval()
+    a, b = load_model(pa).eval(), load_model(pb).eval()
+    same = load_model(average_checkpoints([pa, pa], tmp_path / "aa.safetensors")).eval()
+    soup = load_model(average_checkpoints([pa, pb], tmp_path / "ab.safetensors")).eval()
     x = torch.rand(2, 6, *a.config.input_size, generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
         ya, yb, ys = a(x).pose, b(x).pose, soup(x).pose
@@ -66,7 +66,7 @@ def test_soup_of_a_checkpoint_with_itself_predicts_like_it_and_a_real_soup_does_
 
 def test_other_configuration_or_tensors_is_a_clear_error(tmp_path, members):
     a = members[1]
-    other = XVO(model_config("small", overrides=["head.hidden=32"])).save(tmp_path / "other.safetensors")
+    other = build_model(model_config("small", overrides=["head.hidden=32"])).save(tmp_path / "other.safetensors")
     with pytest.raises(InputError, match=r"other model configuration .*head\.hidden"):
         average_checkpoints([a, other], tmp_path / "soup.safetensors")
     with pytest.raises(InputError, match="at least two"):

@@ -1,4 +1,4 @@
-"""The model the package ships: what `xvo run`, `xvo label`, `Odometry` and `XVO.from_pretrained()`
+"""The model the package ships: what `xvo run`, `xvo label`, `Odometry` and `load_model()`
 use when no model is named, and the one clear error when its file is missing."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import pytest
 
 from xvo.cli import main
 from xvo.errors import MissingFileError
-from xvo.model import XVO
+from xvo.model import load_model
 from xvo.model.default import default_model_path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -21,7 +21,7 @@ from realdata import shared_file  # noqa: E402
 
 @pytest.fixture(scope="module")
 def default_model():
-    return XVO.from_pretrained()
+    return load_model()
 
 
 def _video(path: Path, frames: int = 24, size=(96, 160)) -> Path:
@@ -56,7 +56,7 @@ def test_a_missing_default_model_names_the_file_and_how_to_rebuild_it(monkeypatc
 
     monkeypatch.setattr(default, "WEIGHTS_DIR", tmp_path / "weights")
     with pytest.raises(MissingFileError, match=r"default-vo\.safetensors: .*benchmarks/default_model\.py --install"):
-        XVO.from_pretrained()
+        load_model()
     video = _video(tmp_path / "clip.mp4", frames=4)
     assert main(["run", str(video), "--out", str(tmp_path / "o"), "--no-plot"]) == 2
     err = capsys.readouterr().err

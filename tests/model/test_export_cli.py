@@ -45,10 +45,10 @@ def test_export_cli_and_onnx_parity(tmp_path, small_teacher, capsys):
 def test_the_demo_plain_cnn_exports_and_matches_pytorch(tmp_path, capsys):
     """The model `xvo demo` trains by default: its pooling once failed inside the ONNX exporter."""
     ort = pytest.importorskip("onnxruntime")
-    from xvo.model import XVO, model_config
+    from xvo.model import build_model, model_config
 
     torch.manual_seed(0)
-    net = XVO(model_config("plain-cnn", overrides=["cnn_channels=[8,8,8,8]"])).eval()
+    net = build_model(model_config("plain-cnn", overrides=["cnn_channels=[8,8,8,8]"])).eval()
     ck = net.save(tmp_path / "cnn.safetensors")
     out = tmp_path / "cnn.onnx"
     assert main(["export", "--model", str(ck), "--out", str(out)]) == 0

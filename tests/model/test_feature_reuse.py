@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from xvo.infer import predict_frames
-from xvo.model import XVO, model_config
+from xvo.model import XVO, build_model, model_config
 
 from .released_fixture import NARROW
 
@@ -45,7 +45,7 @@ CONFIGS = {
 def net(request) -> XVO:
     torch.manual_seed(0)
     preset, overrides = CONFIGS[request.param]
-    return XVO(model_config(preset, overrides=["input_size=[48,80]", *overrides])).eval()
+    return build_model(model_config(preset, overrides=["input_size=[48,80]", *overrides])).eval()
 
 
 @pytest.mark.parametrize("batch", [1, 3])
@@ -81,7 +81,7 @@ def test_forward_pyramids_equals_forward(net):
 
 def test_a_model_without_the_flow_encoder_runs_on_whole_pairs():
     torch.manual_seed(0)
-    peer = XVO(model_config("plain-cnn")).eval()
+    peer = build_model(model_config("plain-cnn")).eval()
     assert not peer.reuses_frame_features
     frames = _frames(5, 50, 70, seed=3)
     pred = predict_frames(peer, frames, batch_size=2)

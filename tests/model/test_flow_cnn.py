@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from xvo.errors import InputError
-from xvo.model import XVO, model_config
+from xvo.model import build_model, load_model, model_config
 from xvo.model.dis import dis_flow, rgb_to_grey
 from xvo.model.peer import FLOW_UNIT, flow_input
 
@@ -41,7 +41,7 @@ def test_flow_input_reads_the_motion_of_the_picture(shift):
 @pytest.mark.parametrize("batch", [1, 3])
 def test_flow_cnn_predicts_a_pose_per_pair_and_trains_its_body(dtype, batch):
     torch.manual_seed(0)
-    net = XVO(model_config("flow-cnn", overrides=SMALL)).to(dtype)
+    net = build_model(model_config("flow-cnn", overrides=SMALL)).to(dtype)
     assert type(net).__name__ == "PlainCNN" and net.config.cnn_input == "flow"
     pair = torch.cat([_textured_pair(k, seed=k) for k in range(batch)]).to(dtype)
     out = net(pair)
@@ -84,7 +84,7 @@ def test_export_of_a_flow_model_is_one_clear_error(tmp_path):
     from xvo.model.export import export_onnx
 
     with pytest.raises(InputError, match="DIS optical flow, which ONNX cannot express"):
-        export_onnx(XVO(model_config("flow-cnn", overrides=SMALL)), tmp_path / "m.onnx")
+        export_onnx(build_model(model_config("flow-cnn", overrides=SMALL)), tmp_path / "m.onnx")
     assert not (tmp_path / "m.onnx").exists()
 
 
@@ -103,7 +103,7 @@ def test_input_fit_crop_keeps_pixels_square_in_training_and_inference_alike(tmp_
 
     root = tmp_path / "data"
     generate_sequence("youtube", 3, scale=0.1, seed=0, out_root=root, seq_name="00")  # 128 x 72: 16:9
-    net = XVO(model_config("flow-cnn", overrides=[*SMALL, "input_fit=crop"])).eval()
+    net = build_model(model_config("flow-cnn", overrides=[*SMALL, "input_fit=crop"])).eval()
     ds = SequenceDataset(root, size=net.config.input_size, audio_len=0, labels=(), fit="crop")
     item = ds[0]
     from xvo.layout import read_image, read_sequence
@@ -112,7 +112,7 @@ def test_input_fit_crop_keeps_pixels_square_in_training_and_inference_alike(tmp_
     ours = net.prepare(frame, frame)[0, :3]
     assert item["img1"].shape == ours.shape
     assert float((item["img1"] - ours).abs().mean()) < 0.02  # the same band (interpolation aside)
-    stretched = XVO(model_config("flow-cnn", overrides=SMALL)).eval().prepare(frame, frame)[0, :3]
+    stretched = build_model(model_config("flow-cnn", overrides=SMALL)).eval().prepare(frame, frame)[0, :3]
     assert float((stretched - ours).abs().mean()) > 0.02  # a squashed frame is another input
 
 
@@ -123,7 +123,7 @@ def test_exact_flow_replaces_dis_where_given_and_only_there():
     x, dis = flow_input(pair, exact), flow_input(pair)
     assert torch.all(x[:, :2, :24] == 5.0 / FLOW_UNIT)
     torch.testing.assert_close(x[:, :, 24:], dis[:, :, 24:])
-    net = XVO(model_config("flow-cnn", overrides=SMALL)).eval()
+    net = build_model(model_config("flow-cnn", overrides=SMALL)).eval()
     assert not torch.allclose(net(pair, flow=exact).pose, net(pair).pose)
 
 
@@ -152,7 +152,7 @@ def test_texture_channel_marks_where_flow_can_be_read():
     edge[:, :, :, 80:] = 1.0  # one vertical edge: texture in one direction only
     assert float(flow_input(edge, texture=True)[0, 2].max()) < 0.05
     assert torch.equal(x[:, :2], flow_input(flat)[:, :2]) and torch.equal(x[:, 3:], flow_input(flat)[:, 2:])
-    net = XVO(model_config("flow-cnn", overrides=[*SMALL, "flow_texture=true"])).eval()
+    net = build_model(model_config("flow-cnn", overrides=[*SMALL, "flow_texture=true"])).eval()
     assert net.body[0].weight.shape[1] == 5 and net(pair).pose.shape == (1, 6)
     with pytest.raises(InputError, match="flow_texture"):
         model_config("plain-cnn", overrides=["flow_texture=true"])
@@ -160,8 +160,8 @@ def test_texture_channel_marks_where_flow_can_be_read():
 
 def test_texture_channel_model_saves_and_loads(tmp_path):
     torch.manual_seed(0)
-    net = XVO(model_config("flow-cnn", overrides=[*SMALL, "flow_texture=true"])).eval()
+    net = build_model(model_config("flow-cnn", overrides=[*SMALL, "flow_texture=true"])).eval()
     net.save(tmp_path / "m.safetensors")
-    back = XVO.from_pretrained(tmp_path / "m.safetensors").eval()
+    back = load_model(tmp_path / "m.safetensors").eval()
     pair = _textured_pair(1)
     assert back.config.flow_texture and torch.equal(back(pair).pose, net(pair).pose)

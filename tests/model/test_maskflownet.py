@@ -11,7 +11,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from xvo.model import XVO, model_config
+from xvo.model import build_model, model_config
 from xvo.model.maskflownet import deform_conv_shared_offset, upsample_linear, warp_valid
 
 DTYPES = [torch.float32, torch.float64]
@@ -117,7 +117,7 @@ def test_warp_valid_moves_pixels_and_zeroes_what_leaves_the_image():
 
 def test_released_preset_builds_the_released_sizes_and_depends_on_its_input():
     cfg = model_config("released", overrides=["input_size=[192,256]"])
-    net = XVO(cfg).eval()
+    net = build_model(cfg).eval()
     enc = net.encoder
     assert enc.out_channels == 102 and enc.stage1.estimators[-1].mask is None
     assert all(e.mask is None for e in enc.stage2.estimators) and len(enc.stage2.deforms) == 5

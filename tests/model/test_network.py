@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from xvo.errors import InputError
-from xvo.model import AUX_TASKS, XVO, model_config
+from xvo.model import AUX_TASKS, build_model, load_model, model_config
 from xvo.model.decoders import upsampling_schedule
 
 SUBSETS = [list(c) for r in range(len(AUX_TASKS) + 1) for c in itertools.combinations(AUX_TASKS, r)]
@@ -14,7 +14,7 @@ SUBSETS = [list(c) for r in range(len(AUX_TASKS) + 1) for c in itertools.combina
 @pytest.mark.parametrize("aux", SUBSETS, ids=lambda a: "+".join(a) or "teacher")
 def test_small_forward_backward_every_task_subset(aux):
     torch.manual_seed(0)
-    net = XVO(model_config("small", aux=aux))
+    net = build_model(model_config("small", aux=aux))
     x = torch.rand(2, 6, 96, 160)
     out = net(x)
     assert out.translation.shape == (2, 3) and out.euler.shape == (2, 3) and out.fisher.shape == (2, 3, 3)
@@ -65,14 +65,14 @@ def test_input_shape_error_names_expected(small_teacher):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_dtype_follows_model(dtype):
-    net = XVO(model_config("small")).to(dtype).eval()
+    net = build_model(model_config("small")).to(dtype).eval()
     with torch.no_grad():
         out = net(torch.rand(1, 6, 96, 160, dtype=dtype))
     assert out.pose.dtype == dtype and out.fisher.dtype == dtype
 
 
 def test_euler_unit_rad_reports_degrees():
-    net = XVO(model_config("small", overrides=["euler_unit=rad"])).eval()
+    net = build_model(model_config("small", overrides=["euler_unit=rad"])).eval()
     with torch.no_grad():
         out = net(torch.rand(1, 6, 96, 160))
     torch.testing.assert_close(out.euler, out.pose[:, 3:] * 180 / math.pi)
@@ -127,22 +127,22 @@ def test_checkpoint_sidecar_with_an_impossible_width_is_one_error_naming_the_fie
     asked for terabytes)."""
     import json
 
-    from xvo.model import XVO
+    from xvo.model import build_model
 
-    net = XVO(model_config("plain-cnn", overrides=["cnn_channels=[4,4,4,4]"]))
+    net = build_model(model_config("plain-cnn", overrides=["cnn_channels=[4,4,4,4]"]))
     path = net.save(tmp_path / "m.safetensors")
     side = path.with_suffix(".json")
     meta = json.loads(side.read_text())
     meta["config"]["cnn_channels"] = [4, 1_000_000_000, 4, 4]
     side.write_text(json.dumps(meta))
     with pytest.raises(InputError, match=r"model.cnn_channels\[1\]"):
-        XVO.from_pretrained(path)
+        load_model(path)
 
 
 @pytest.mark.parametrize("widths", [[16, 32, 64, 128], [8, 16]])
 def test_plain_cnn_stage_widths_come_from_the_config(widths):
     torch.manual_seed(0)
-    net = XVO(model_config("plain-cnn", overrides=[f"cnn_channels={widths}", "input_size=[48,80]"])).eval()
+    net = build_model(model_config("plain-cnn", overrides=[f"cnn_channels={widths}", "input_size=[48,80]"])).eval()
     convs = [m for m in net.body.modules() if isinstance(m, torch.nn.Conv2d)]
     assert [c.out_channels for c in convs] == [w for w in widths for _ in range(2)]
     x = torch.rand(3, 6, 48, 80)
@@ -194,7 +194,7 @@ def test_model_yaml_numbers_in_every_form(tmp_path):
 
 
 def test_dense_decoder_custom_out_size():
-    net = XVO(model_config("small", aux=["flow"], overrides=["dense.out_size=[48,80]"])).eval()
+    net = build_model(model_config("small", aux=["flow"], overrides=["dense.out_size=[48,80]"])).eval()
     with torch.no_grad():
         assert net(torch.rand(1, 6, 96, 160)).flow.shape == (1, 2, 48, 80)
 
@@ -227,7 +227,7 @@ def test_pair_stem_joins_the_encoder_map_and_the_output_reads_it():
     """The early-fusion branch's map is concatenated to the flow encoder's: changing only what the
     branch sees (its weights) changes the pose, so the head reads it."""
     torch.manual_seed(0)
-    net = XVO(model_config("small", overrides=["input_size=[48,80]", "pair_stem=[8,16]"])).eval()
+    net = build_model(model_config("small", overrides=["input_size=[48,80]", "pair_stem=[8,16]"])).eval()
     assert net.pair_stem.out_channels == 16 and net.parameter_counts()["pair_stem"] > 0
     x = torch.rand(2, 6, 48, 80)
     with torch.no_grad():
@@ -266,7 +266,7 @@ def test_frozen_encoder_map_gets_no_input_gradient_and_the_stem_trains():
     """The token encoder reads the frozen encoder's map and the branch's map as parts: the same
     pose as reading their concatenation, and the branch and the token encoder still get gradients."""
     torch.manual_seed(0)
-    net = XVO(model_config("small", overrides=["input_size=[48,80]", "pair_stem=[8,16]"])).train()
+    net = build_model(model_config("small", overrides=["input_size=[48,80]", "pair_stem=[8,16]"])).train()
     for p in net.encoder.parameters():
         p.requires_grad_(False)
     x = torch.rand(4, 6, 48, 80)

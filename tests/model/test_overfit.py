@@ -12,14 +12,14 @@ gives ~10 %, so passing needs the network to tell the 8 inputs apart. To keep th
 import pytest
 import torch
 
-from xvo.model import XVO, model_config, xvo_loss
+from xvo.model import build_model, model_config, xvo_loss
 
 
 @pytest.mark.slow
 def test_small_teacher_overfits_eight_pairs():
     torch.manual_seed(0)
     cfg = model_config("small", overrides=["input_size=[48,80]"])
-    net = XVO(cfg)
+    net = build_model(cfg)
     g = torch.Generator().manual_seed(1)
     x = torch.rand(8, 6, *cfg.input_size, generator=g)
     batch = {

@@ -13,7 +13,7 @@ import torch
 
 from xvo.cli import main
 from xvo.errors import InputError
-from xvo.model import XVO
+from xvo.model import build_model, load_model
 from xvo.model.released import (
     import_maskflownet,
     import_xvo_checkpoint,
@@ -51,7 +51,7 @@ def test_every_released_tensor_has_a_name_or_a_reason():
     unaccounted = [k for k in shapes if k not in names and left_out_reason(k) is None]
     assert not unaccounted
     assert set(names) <= set(shapes)  # the map names nothing the released files lack
-    own = XVO(released_config()).state_dict()
+    own = build_model(released_config()).state_dict()
     assert set(names.values()) == set(own) - {"head.pose_mean", "head.pose_std"}
     bad = [k for k, v in names.items() if tuple(own[v].shape) != shapes[k]]
     assert not bad
@@ -63,7 +63,7 @@ def test_import_keeps_every_tensor_and_the_training_state_stays_inert(imported, 
     weights, report = imported
     assert report.tensors == 305 and report.epoch == 14
     assert len(report.left_out) == 1 and sum(len(v) for v in report.left_out.values()) == 26
-    model = XVO.from_pretrained(weights)
+    model = load_model(weights)
     assert model.config.name == "released" and model.config.encoder.variant == "maskflownet"
     ours = model.state_dict()
     for src, dst in released_name_map().items():
@@ -82,7 +82,7 @@ def test_student_checkpoint_imports_without_its_training_decoders(tmp_path, teac
     text = report.summary()
     assert "left out 1 tensors" not in text and "audio decoder" in text and "auxiliary decoder" in text
     assert report.left_out_parameters > 180e6
-    assert XVO.from_pretrained(weights).config.aux == []
+    assert load_model(weights).config.aux == []
 
 
 def test_a_misshaped_or_missing_tensor_is_an_error_naming_it(tmp_path, teacher_state):
@@ -204,7 +204,7 @@ def test_maskflownet_weights_start_a_released_teacher(tmp_path, teacher_state):
     torch.save(mfn, tmp_path / "8caNov12-1532_300000.pth")
     out, report = import_maskflownet(tmp_path / "8caNov12-1532_300000.pth", tmp_path / "mfn.safetensors")
     assert report.skipped_unknown == ["encoder.maskflownet.num_updates"]
-    model = XVO(released_config())
+    model = build_model(released_config())
     load_encoder(model, out)
     for src, dst in released_name_map().items():
         if src.startswith(prefix):
@@ -212,7 +212,7 @@ def test_maskflownet_weights_start_a_released_teacher(tmp_path, teacher_state):
     with pytest.raises(InputError, match="do not fit"):  # not for this project's own encoder
         from xvo.model import model_config
 
-        load_encoder(XVO(model_config("paper")), out)
+        load_encoder(build_model(model_config("paper")), out)
 
 
 def test_import_cli_then_run_and_label_use_the_imported_model(imported, released_file, tmp_path, capsys):
@@ -243,11 +243,11 @@ def test_the_released_network_exports_to_onnx(tmp_path):
     # The imported checkpoints are this preset. Narrow channels and a 3x3 correlation window keep
     # the same graph (tracing the full one takes ~30 s: the correlation's 81 shifts per level).
     pytest.importorskip("onnxruntime")
-    from xvo.model import model_config
+    from xvo.model import build_model, model_config
     from xvo.model.export import check_onnx, export_onnx
 
     torch.manual_seed(0)
-    model = XVO(model_config("released", overrides=NARROW)).eval()
+    model = build_model(model_config("released", overrides=NARROW)).eval()
     # the bare network: the graph's resize (tested in test_export_cli) would blur the comparison
     path = export_onnx(model, tmp_path / "released.onnx", preprocess=False)
     assert check_onnx(model, path, batch=1) < 1e-5
@@ -267,10 +267,10 @@ def test_released_trajectories_take_the_rotation_from_the_fisher_mode():
     # the released test code integrates U V^T of A, not the regressed Euler angles
     from xvo import fisher as mf
     from xvo.geometry import euler_to_rotation
-    from xvo.model import model_config
+    from xvo.model import build_model, model_config
 
     torch.manual_seed(0)
-    model = XVO(model_config("released", overrides=NARROW)).eval()
+    model = build_model(model_config("released", overrides=NARROW)).eval()
     with torch.no_grad():
         model.head.fisher.weight.mul_(300.0)  # a concentrated A, so its mode is well defined
     rng = np.random.default_rng(0)

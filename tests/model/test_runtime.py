@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from xvo.errors import InputError
-from xvo.model import XVO, model_config, runtime
+from xvo.model import build_model, model_config, runtime
 
 EPYC_FLAGS = frozenset("fpu sse avx2 avx512f avx512bw avx512_vnni avx512_bf16".split())
 XEON_AVX512_FLAGS = frozenset("fpu sse avx2 avx512f avx512bw avx512_vnni".split())
@@ -74,7 +74,7 @@ def test_cpu_description_names_the_bf16_and_amx_flags(flags, monkeypatch):
 @pytest.mark.parametrize("batch", [1, 3])
 def test_head_runs_in_float32_under_bf16_autocast(batch):
     torch.manual_seed(0)
-    net = XVO(model_config("small", overrides=["input_size=[48,80]"])).eval()
+    net = build_model(model_config("small", overrides=["input_size=[48,80]"])).eval()
     x = torch.rand(batch, 6, 48, 80)
     with torch.inference_mode():
         ref = net(x, aux=False)
@@ -94,7 +94,7 @@ def test_head_runs_in_float32_under_bf16_autocast(batch):
 
 def test_head_outside_autocast_is_unchanged():
     torch.manual_seed(0)
-    net = XVO(model_config("small", overrides=["input_size=[48,80]"])).eval()
+    net = build_model(model_config("small", overrides=["input_size=[48,80]"])).eval()
     tokens = torch.randn(2, *net.features(torch.rand(1, 6, 48, 80)).shape[1:], dtype=torch.float64)
     pose, _ = net.head.double()(tokens)
     assert pose.dtype == torch.float64  # no cast to float32 outside autocast
@@ -104,8 +104,8 @@ def test_pair_stream_takes_bf16_on_a_bf16_cpu_for_large_inputs(flags):
     from xvo.stream import PairStream
 
     flags(EPYC_FLAGS)
-    big = XVO(model_config("flow-cnn")).eval()
-    small = XVO(model_config("small", overrides=["input_size=[48,80]"])).eval()
+    big = build_model(model_config("flow-cnn")).eval()
+    small = build_model(model_config("small", overrides=["input_size=[48,80]"])).eval()
     assert PairStream(big).precision == "bf16"
     assert PairStream(small).precision == "float32"
     assert PairStream(big, "float32").precision == "float32"
@@ -157,8 +157,8 @@ def test_a_bf16_run_of_xvo_records_its_precision_and_trains_finite_steps(flags, 
 def test_bf16_training_keeps_dilated_convolutions_out_of_channels_last():
     """oneDNN's bf16 channels-last weight gradient of a dilated convolution is NaN (or a crash), so
     a model with one (XVO's context network) trains in the default layout in bf16 on the CPU."""
-    xvo_net = XVO(model_config("small", overrides=["input_size=[48,80]"]))
-    cnn = XVO(model_config("flow-cnn"))
+    xvo_net = build_model(model_config("small", overrides=["input_size=[48,80]"]))
+    cnn = build_model(model_config("flow-cnn"))
     assert runtime.has_dilated_convolution(xvo_net) and not runtime.has_dilated_convolution(cnn)
     assert not runtime.train_channels_last("auto", "cpu", "bf16", xvo_net)
     assert runtime.train_channels_last("auto", "cpu", "bf16", cnn)  # no dilation: channels-last stays

@@ -9,8 +9,7 @@ from realdata import shared_file
 from xvo.errors import InputError
 from xvo.geometry import orthonormality_error
 from xvo.synth.paths import path_from_poses, procedural_path
-from xvo.synth.presets import AVENUE
-from xvo.synth.presets import PRESETS, draw_settings, get_preset
+from xvo.synth.presets import AVENUE, PRESETS, draw_settings, get_preset
 
 
 def _settings(name="kitti", seed=0, scale=0.1):

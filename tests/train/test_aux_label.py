@@ -132,7 +132,7 @@ def test_kill_9_then_rerun_redoes_nothing(pool, tmp_path):
 
 def test_the_student_trains_on_the_labels(pool):
     """Labels read back by the data loader at the decoder's size; one step moves the flow decoder."""
-    from xvo.model import XVO, model_config
+    from xvo.model import build_model, model_config
     from xvo.model.losses import xvo_loss
     from xvo.train.targets import loss_targets, model_input
 
@@ -144,7 +144,7 @@ def test_the_student_trains_on_the_labels(pool):
     assert batch["flow"].shape == (2, 2) + size and bool(batch["flow_valid"].all())
     assert batch["flow"].abs().sum() > 0 and batch["flow_mask"].float().mean() > 0.6
     torch.manual_seed(0)
-    net = XVO(cfg).train()
+    net = build_model(cfg).train()
     terms = xvo_loss(net(model_input(batch)), loss_targets(batch), cfg.loss)
     assert terms["flow"] > 0
     terms["total"].backward()
@@ -258,9 +258,9 @@ def test_missing_aux_weights_fail_before_the_pose_pass(pool, tmp_path, capsys):
     """`xvo label --model M --aux depth` without depth weights: the error comes first, and the
     teacher has not labelled anything (it used to run the whole pose pass, then fail)."""
     from xvo.data.pseudo import pseudo_path
-    from xvo.model import XVO, model_config
+    from xvo.model import build_model, model_config
 
-    model = XVO(model_config("small", overrides=TINY_MODEL)).save(tmp_path / "teacher.safetensors")
+    model = build_model(model_config("small", overrides=TINY_MODEL)).save(tmp_path / "teacher.safetensors")
     assert main(["label", "--data", str(pool), "--model", str(model), "--aux", "depth", "--quiet"]) == 2
     assert "--depth-weights FILE" in capsys.readouterr().err
     assert not any(pseudo_path(pool, s).exists() for s in ("00", "01"))

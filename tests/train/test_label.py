@@ -12,7 +12,7 @@ import torch
 from xvo.data.dataset import SequenceDataset
 from xvo.data.pseudo import pseudo_path, read_pseudo_labels
 from xvo.errors import InputError
-from xvo.model import XVO, model_config
+from xvo.model import build_model, model_config
 from xvo.train.label import pseudo_label
 
 from .conftest import TINY_MODEL
@@ -29,7 +29,7 @@ def unlabelled(tiny_dataset, tmp_path):
 @pytest.fixture(scope="module")
 def teacher():
     torch.manual_seed(0)
-    net = XVO(model_config("small", overrides=TINY_MODEL)).eval()
+    net = build_model(model_config("small", overrides=TINY_MODEL)).eval()
     with torch.no_grad():  # a concentrated Fisher head, so the entropies spread around a threshold
         net.head.fisher.bias.copy_(torch.tensor([8.0, 0, 0, 0, 8.0, 0, 0, 0, 8.0]))
     return net

@@ -119,11 +119,11 @@ def test_collapsed_run_is_flagged(tiny_dataset, tmp_path, monkeypatch, capsys):
 
 
 def test_standardised_head_starts_at_the_training_mean_step(tiny_dataset, tmp_path):
-    from xvo.model import XVO
+    from xvo.model import load_model
     from xvo.train.setup import build_dataset
 
     cfg = _cfg(tiny_dataset, tmp_path / "run", max_steps=1, optim=OptimConfig(name="adamw", lr=1e-9))
-    model = XVO.from_pretrained(train(cfg, progress=False).model_path)
+    model = load_model(train(cfg, progress=False).model_path)
     mean, std = pose_statistics(build_dataset(cfg.data, model.config, cfg, True))
     assert np.allclose(model.head.pose_std.numpy(), np.maximum(std, 0.01), rtol=1e-5)
     out = model.eval()(torch.rand(3, 6, 48, 80))
@@ -161,10 +161,10 @@ def test_demo_real_clip_needs_its_ground_truth_before_any_work(tmp_path):
 
 def test_freeze_fixes_the_named_parameters_and_rejects_unknown_prefixes():
     from xvo.errors import InputError
-    from xvo.model import XVO, model_config
+    from xvo.model import build_model, model_config
     from xvo.train.setup import freeze
 
-    net = XVO(model_config("small", overrides=TINY_MODEL))
+    net = build_model(model_config("small", overrides=TINY_MODEL))
     names = freeze(net, ["encoder.stage1"])
     assert names and all(n.startswith("encoder.stage1.") for n in names)
     assert all(p.requires_grad for n, p in net.named_parameters() if not n.startswith("encoder.stage1."))
@@ -176,18 +176,18 @@ def test_encoder_weights_load_strictly_with_clear_errors(tmp_path):
     from safetensors.torch import save_file
 
     from xvo.errors import InputError
-    from xvo.model import XVO, model_config
+    from xvo.model import build_model, model_config
     from xvo.train.pretrain import builtin_encoder_path, load_encoder
 
-    src = XVO(model_config("small"))
+    src = build_model(model_config("small"))
     path = tmp_path / "enc.safetensors"
     save_file({f"encoder.{k}": v.contiguous() for k, v in src.encoder.state_dict().items()}, str(path))
-    dst = XVO(model_config("small"))
+    dst = build_model(model_config("small"))
     load_encoder(dst, path)
     for k, v in src.encoder.state_dict().items():
         assert torch.equal(v, dst.encoder.state_dict()[k])
     with pytest.raises(InputError, match="shape differs"):
-        load_encoder(XVO(model_config("paper")), path)
+        load_encoder(build_model(model_config("paper")), path)
     with pytest.raises(InputError, match="not found"):
         load_encoder(dst, tmp_path / "missing.safetensors")
     (tmp_path / "junk.safetensors").write_bytes(b"not a tensor file")
@@ -201,11 +201,11 @@ def test_builtin_small_encoder_is_shipped_and_computes_flow(tmp_path):
     """The shipped weights load into `small`, and on a drive it never saw (another seed) its flow
     is far closer to the exact flow than zero flow is."""
     from xvo.data.dataset import SequenceDataset
-    from xvo.model import XVO, model_config
+    from xvo.model import build_model, model_config
     from xvo.synth.generate import generate_sequence
     from xvo.train.pretrain import _epe, builtin_encoder_path, flow_outputs, load_encoder
 
-    net = XVO(model_config("small")).eval()
+    net = build_model(model_config("small")).eval()
     load_encoder(net, builtin_encoder_path(net.config))
     generate_sequence("kitti", 6, scale=0.26, seed=4242, out_root=tmp_path, seq_name="00", audio=False)
     ds = SequenceDataset(tmp_path, size=(96, 160), audio_len=0, labels=["flow"], label_size=(24, 40))
@@ -247,13 +247,13 @@ def test_pyramid_epe_is_zero_on_the_label_pyramid_and_trains_every_level(dtype):
 def test_two_stage_model_starts_from_a_one_stage_encoder_file(tmp_path):
     from safetensors.torch import save_file
 
-    from xvo.model import XVO, model_config
+    from xvo.model import build_model, model_config
     from xvo.train.pretrain import load_encoder
 
-    one = XVO(model_config("small"))
+    one = build_model(model_config("small"))
     path = tmp_path / "enc.safetensors"
     save_file({f"encoder.{k}": v.contiguous() for k, v in one.encoder.state_dict().items()}, str(path))
-    two = XVO(model_config("small", overrides=["encoder.stages=2"]))
+    two = build_model(model_config("small", overrides=["encoder.stages=2"]))
     before = {k: v.clone() for k, v in two.encoder.state_dict().items() if k.startswith("stage2.")}
     load_encoder(two, path)
     state = two.encoder.state_dict()

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from xvo.errors import InputError
-from xvo.model import XVO
+from xvo.model import load_model
 from xvo.train import resume, setup
 from xvo.train.config import OptimConfig, SplitConfig, TrainConfig
 from xvo.train.trainer import train
@@ -38,7 +38,7 @@ def _steps(out: Path) -> list[int]:
 
 
 def _assert_same_model(a: Path, b: Path) -> None:
-    sa, sb = XVO.from_pretrained(a).state_dict(), XVO.from_pretrained(b).state_dict()
+    sa, sb = load_model(a).state_dict(), load_model(b).state_dict()
     assert sa.keys() == sb.keys()
     differ = [k for k in sa if not torch.equal(sa[k], sb[k])]
     assert not differ, f"tensors differ from the uninterrupted run's: {differ[:5]}"

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from xvo.errors import InputError
-from xvo.model import XVO, model_config
+from xvo.model import build_model, load_model, model_config
 from xvo.train.config import OptimConfig, SplitConfig, TrainConfig
 from xvo.train.setup import load_init
 from xvo.train.targets import loss_targets
@@ -37,7 +37,7 @@ def test_training_reduces_the_loss_and_writes_a_loadable_model(tiny_dataset, tmp
     log = _log(tmp_path / "run")
     vo = [r["loss/vo"] for r in log if "loss/vo" in r]
     assert np.mean(vo[-3:]) < np.mean(vo[:3])
-    model = XVO.from_pretrained(res.model_path)
+    model = load_model(res.model_path)
     assert model.config.input_size == (48, 80)
     meta = json.loads((tmp_path / "run" / "model.json").read_text())
     assert meta["training"]["global_step"] == 12
@@ -71,10 +71,10 @@ def test_resume_false_starts_over(tiny_dataset, tmp_path):
 
 def test_student_starts_from_the_teacher(tiny_dataset, tmp_path):
     teacher = train(_cfg(tiny_dataset, tmp_path / "teacher", max_steps=1), progress=False)
-    student = XVO(model_config("small", aux=["seg", "depth"], overrides=TINY_MODEL))
+    student = build_model(model_config("small", aux=["seg", "depth"], overrides=TINY_MODEL))
     fresh = load_init(student, teacher.model_path)
     assert fresh and all(k.startswith("decoders.") for k in fresh)
-    t = XVO.from_pretrained(teacher.model_path)
+    t = load_model(teacher.model_path)
     for k, v in t.state_dict().items():
         assert torch.equal(student.state_dict()[k], v)
     res = train(_cfg(tiny_dataset, tmp_path / "student", aux=["seg", "flow", "depth", "audio"],
@@ -87,7 +87,7 @@ def test_student_starts_from_the_teacher(tiny_dataset, tmp_path):
 
 def test_init_from_another_configuration_is_refused(tiny_dataset, tmp_path):
     teacher = train(_cfg(tiny_dataset, tmp_path / "teacher", max_steps=1), progress=False)
-    other = XVO(model_config("small"))  # 96 x 160 input: other token count, other head shape
+    other = build_model(model_config("small"))  # 96 x 160 input: other token count, other head shape
     with pytest.raises(InputError, match="does not fit this model"):
         load_init(other, teacher.model_path)
 
@@ -175,7 +175,7 @@ def test_torchrun_two_processes_on_cpu(tiny_dataset, tmp_path):
     assert out.stdout.count("trained 6 steps") == 1  # 14 pairs / 2 ranks / batch 2 = 3 steps per epoch
     steps = [r["step"] for r in _log(tmp_path / "run") if "loss/total" in r]
     assert steps == [1, 2, 3, 4, 5, 6]
-    assert XVO.from_pretrained(tmp_path / "run" / "model.safetensors").config.input_size == (48, 80)
+    assert load_model(tmp_path / "run" / "model.safetensors").config.input_size == (48, 80)
 
 
 def test_missing_dataset_leaves_no_empty_run_folder(tmp_path):

@@ -41,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
 
     from ..errors import InputError, XvoError
     from ..fileio import check_out_dir
-    from ..model import XVO
+    from ..model import load_model
     from ..model.export import check_onnx, export_onnx
 
     need = 17 if args.raw else 18
@@ -56,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
     if out.is_dir():
         raise InputError("--out must be a file name (e.g. model.onnx), but a folder is there", out)
     check_out_dir(out.parent, "--out's folder")
-    model = XVO.from_pretrained(args.model).float()
+    model = load_model(args.model).float()
     path = export_onnx(model, args.out, opset=args.opset, preprocess=not args.raw)
     print(f"wrote {path}")
     if model.config.rotation == "fisher-mode":

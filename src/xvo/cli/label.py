@@ -120,7 +120,7 @@ def _pose(args: argparse.Namespace, device) -> None:
     import math
 
     from ..errors import InputError
-    from ..model import XVO
+    from ..model import load_model
     from ..model.checkpoint import checkpoint_paths
     from ..train.label import pseudo_label, teacher_fingerprint
 
@@ -128,7 +128,7 @@ def _pose(args: argparse.Namespace, device) -> None:
         raise InputError(f"--tau must be a finite number of nats, got {args.tau}")
     if args.keep is not None and not 0.0 < args.keep <= 1.0:
         raise InputError(f"--keep must lie in (0, 1], got {args.keep}")
-    model = XVO.from_pretrained(args.model, map_location=device)
+    model = load_model(args.model, map_location=device)
     weights, _ = checkpoint_paths(args.model)
     rule = "fraction" if args.keep is not None else "entropy"
     s = pseudo_label(model, args.data, seqs=args.seqs, rule=rule, tau=args.tau,

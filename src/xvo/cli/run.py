@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     check_input(src, args.seqs, args.glob, args.name)  # before the model loads: the cheaper mistakes first
 
     from ..device import resolve_device
-    from ..model import XVO
+    from ..model import load_model
     from ..model.runtime import resolve_precision
 
     if args.model is None:
@@ -88,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
 
         args.model = str(default_model_path(check=True))
         print(f"model: the shipped default ({Path(args.model).name}; docs/model-card.md)")
-    model = XVO.from_pretrained(args.model, map_location=resolve_device(args.device))  # a bad checkpoint fails first
+    model = load_model(args.model, map_location=resolve_device(args.device))  # a bad checkpoint fails first
     used = resolve_precision(args.precision, next(model.parameters()).device, model.config.input_size)
     print(f"precision: {used}" + (" (auto: native bf16 here)" if args.precision == "auto" and used == "bf16" else ""))
     jobs = input_frames(src, out, seqs=args.seqs, glob=args.glob, fps=args.fps, max_side=args.max_side, name=args.name)

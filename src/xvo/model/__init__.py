@@ -1,9 +1,13 @@
-"""The XVO network (``XVO``), its configuration (``model_config``) and losses (``xvo_loss``)."""
+"""The pose networks (``XVO``, the ``PlainCNN`` peer; built by ``build_model``, loaded by
+``load_model``), their configuration (``model_config``) and losses (``xvo_loss``)."""
 
 from .config import AUX_TASKS, LossConfig, ModelConfig, model_config
-from .xvo import XVO, PairPrediction, XVOOutput, mirror_average
+from .network import PairPrediction, PoseNetwork, XVOOutput, build_model, load_model, mirror_average
+from .peer import PlainCNN
+from .xvo import XVO
 
-__all__ = ["AUX_TASKS", "LossConfig", "ModelConfig", "PairPrediction", "XVO", "XVOOutput", "mirror_average", "model_config"]
+__all__ = ["AUX_TASKS", "LossConfig", "ModelConfig", "PairPrediction", "PlainCNN", "PoseNetwork", "XVO", "XVOOutput",
+           "build_model", "load_model", "mirror_average", "model_config"]
 
 
 def __getattr__(name: str):

@@ -1,5 +1,5 @@
 """The model the package ships: what ``xvo run``, ``xvo label``, :class:`xvo.stream.Odometry` and
-:meth:`XVO.from_pretrained` use when no model is named.
+:func:`xvo.model.load_model` use when no model is named.
 
 It is the ``flow-cnn`` network (a plain CNN on OpenCV's DIS optical flow) trained in the synthetic
 world along real driving trajectories; docs/model-card.md says what it was trained on, its

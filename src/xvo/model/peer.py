@@ -13,8 +13,8 @@ road below the horizon). Flow looks alike on synthetic and real pixels where the
 which is what carries rotation from the synthetic world to real video (docs/method.md).
 
 >>> import torch
->>> from xvo.model import XVO, model_config
->>> net = XVO(model_config("plain-cnn")).eval()
+>>> from xvo.model import build_model, model_config
+>>> net = build_model(model_config("plain-cnn")).eval()
 >>> type(net).__name__, tuple(net(torch.rand(2, 6, 96, 160)).pose.shape)
 ('PlainCNN', (2, 6))
 """
@@ -27,7 +27,7 @@ import torch.nn as nn
 
 from .config import ModelConfig
 from .heads import VOHead
-from .xvo import XVO
+from .network import PoseNetwork, parameter_count
 
 POOL = (3, 5)
 FLOW_UNIT = 4.0
@@ -38,11 +38,11 @@ def _block(cin: int, cout: int, stride: int) -> list[nn.Module]:
     return [nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True)]
 
 
-class PlainCNN(XVO):
+class PlainCNN(PoseNetwork, architecture="plain-cnn"):
+    """The peer network (module docstring): a CNN body, then the shared pose head."""
+
     def __init__(self, config: ModelConfig):
-        nn.Module.__init__(self)
-        config.validate()
-        self.config = config
+        super().__init__(config)
         layers, c = [], 6 if config.cnn_input == "frames" else 4 + int(config.flow_texture)
         for ch in config.cnn_channels:
             layers += _block(c, ch, 2) + _block(ch, ch, 1)
@@ -55,7 +55,7 @@ class PlainCNN(XVO):
         self.decoders = nn.ModuleDict()
 
     def forward(self, pair: torch.Tensor, aux: bool = True, flow: torch.Tensor | None = None):
-        """:meth:`XVO.forward`; ``flow`` (B, 2, H, W) pixels, NaN where DIS's should be used: a flow
+        """:meth:`PoseNetwork.forward`; ``flow`` (B, 2, H, W) pixels, NaN where DIS's should be used: a flow
         to read instead of DIS's (training on the synthetic world's exact flow, ``exact_flow_prob``)."""
         if flow is None:
             return super().forward(pair, aux)
@@ -70,9 +70,7 @@ class PlainCNN(XVO):
         return self.body(pair - 0.5)
 
     def parameter_counts(self) -> dict[str, int]:
-        def n(m: nn.Module) -> int:
-            return sum(p.numel() for p in m.parameters())
-
+        n = parameter_count
         return {"body": n(self.body), "head": n(self.head), "teacher": n(self), "total": n(self)}
 
 

@@ -175,13 +175,13 @@ def released_config(euler_unit: str = "deg") -> ModelConfig:
 
 def import_xvo_checkpoint(path: str | Path, out: str | Path, euler_unit: str = "deg") -> tuple[Path, ImportReport]:
     """``xvo import xvo-official``: a released training checkpoint (teacher or student) ->
-    ``out`` (.safetensors + .json) for :meth:`XVO.from_pretrained <xvo.model.XVO.from_pretrained>`."""
+    ``out`` (.safetensors + .json) for :func:`xvo.model.load_model`."""
     from .checkpoint import check_finite_weights
-    from .xvo import XVO
+    from .network import build_model
 
     raw = load_checkpoint(path)
     state = plain_state_dict(raw, path)
-    model = XVO(released_config(euler_unit))
+    model = build_model(released_config(euler_unit))
     own = model.state_dict()
     ours, report = convert_state(state, released_name_map(model.config.transformer.depth), own, path)
     report.epoch = raw.get("epoch") if isinstance(raw, dict) else None
@@ -203,12 +203,12 @@ def import_maskflownet(path: str | Path, out: str | Path) -> tuple[Path, ImportR
 
     from ..fileio import atomic_path
     from .checkpoint import check_finite_weights
-    from .xvo import XVO
+    from .network import build_model
 
     state = plain_state_dict(load_checkpoint(path), path)
     if not all(k.startswith(STAGE2) for k in state):  # the released code adds this prefix on loading
         state = {STAGE2 + k: v for k, v in state.items()}
-    own = {f"encoder.{k}": v for k, v in XVO(released_config()).encoder.state_dict().items()}
+    own = {f"encoder.{k}": v for k, v in build_model(released_config()).encoder.state_dict().items()}
     names = {k: v for k, v in released_name_map().items() if k.startswith(STAGE2)}
     ours, report = convert_state(state, names, own, path, strict_unknown=False)
     check_finite_weights(ours, path)

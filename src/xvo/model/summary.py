@@ -7,7 +7,7 @@ from typing import Any
 import torch
 
 from .config import ModelConfig
-from .xvo import XVO
+from .network import build_model
 
 
 def _shape(x: Any) -> Any:
@@ -20,7 +20,7 @@ def _shape(x: Any) -> Any:
 
 def model_summary(config: ModelConfig, batch: int = 1) -> dict[str, Any]:
     """``{"config", "parameters": {part: count}, "shapes": [(stage, shape), ...]}`` from one no-grad forward."""
-    model = XVO(config).eval()
+    model = build_model(config).eval()
     stages: list[tuple[str, Any]] = []
     hooks = []
     seen: set[str] = set()

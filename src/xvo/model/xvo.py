@@ -1,4 +1,5 @@
-"""The XVO network: flow encoder -> tokens -> VO head (+ auxiliary decoders), and inference helpers.
+"""The XVO network: flow encoder -> tokens -> VO head (+ auxiliary decoders); the interface it
+shares with the peer (inference, checkpoints) is :class:`xvo.model.network.PoseNetwork`.
 
 >>> import torch
 >>> from xvo.model import XVO, model_config
@@ -10,99 +11,22 @@
 
 from __future__ import annotations
 
-import dataclasses
-import math
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any
-
-import numpy as np
 import torch
 import torch.nn as nn
 
-from ..errors import InputError
-from .checkpoint import checkpoint_paths, config_diff, load_weights, read_sidecar, save_model
-from .config import ModelConfig, config_from_dict
+from .config import ModelConfig
 from .decoders import AudioDecoder, DenseDecoder
 from .encoder import FlowEncoder, PairStem
 from .heads import VOHead
+from .network import PoseNetwork, XVOOutput, parameter_count
 from .transformer import ConvTokenEncoder, Maps, TokenEncoder
 
 
-@dataclass
-class XVOOutput:
-    """Network outputs, batch first. Auxiliary fields are ``None`` where the task is off."""
-
-    pose: torch.Tensor
-    """(B, 6) raw regression: translation (m), Euler angles in ``config.euler_unit``."""
-    fisher: torch.Tensor
-    """(B, 3, 3) matrix-Fisher parameter A of the rotation."""
-    euler_unit: str = "deg"
-    pose_scale: torch.Tensor | None = None
-    """(6,) label std of a standardising head: the VO loss is computed on z-scores."""
-    seg: torch.Tensor | None = None
-    """(B, 2, h, w) dynamic-object probability per input frame."""
-    flow: torch.Tensor | None = None
-    """(B, 2, h, w) forward flow in pixels of the decoder output grid."""
-    depth: torch.Tensor | None = None
-    """(B, 2, h, w) log depth (metres) per input frame."""
-    audio: torch.Tensor | None = None
-    """(B, 2, L) stereo waveform."""
-
-    @property
-    def translation(self) -> torch.Tensor:
-        """(B, 3) metres, camera frame of frame 1 (x right, y down, z forward)."""
-        return self.pose[:, :3]
-
-    @property
-    def euler(self) -> torch.Tensor:
-        """(B, 3) Euler angles (x, y, z) in degrees, R = Rz @ Ry @ Rx."""
-        e = self.pose[:, 3:]
-        return e if self.euler_unit == "deg" else e * (180.0 / math.pi)
-
-
-@dataclass
-class PairPrediction:
-    """One prediction (arrays, float64) or a batch of them (leading axis N) from :meth:`XVO.predict_pairs`."""
-
-    pose: np.ndarray
-    """(4, 4) / (N, 4, 4) relative pose T_rel = inv(T_1) @ T_2: frame 2 in frame-1 coordinates."""
-    translation: np.ndarray
-    """(3,) / (N, 3) metres."""
-    euler: np.ndarray
-    """(3,) / (N, 3) degrees (x, y, z), R = Rz @ Ry @ Rx."""
-    fisher: np.ndarray
-    """(3, 3) / (N, 3, 3) matrix-Fisher A."""
-    entropy: np.ndarray
-    """() / (N,) nats, relative to the uniform distribution on SO(3) (0 = no information)."""
-    spread: np.ndarray
-    """(3,) / (N, 3) per-axis angular spread in degrees."""
-    aux: dict[str, np.ndarray] = field(default_factory=dict)
-    """Auxiliary outputs (``seg``, ``flow``, ``depth``, ``audio``) when requested."""
-
-    def __getitem__(self, i: int) -> PairPrediction:
-        return PairPrediction(self.pose[i], self.translation[i], self.euler[i], self.fisher[i],
-                              self.entropy[i], self.spread[i], {k: v[i] for k, v in self.aux.items()})
-
-    def __len__(self) -> int:
-        return 1 if self.pose.ndim == 2 else len(self.pose)
-
-
-class XVO(nn.Module):
+class XVO(PoseNetwork, architecture="xvo"):
     """Two-frame pose network (docs/method.md, "The network"); ``config.aux`` adds the decoders."""
 
-    def __new__(cls, config: ModelConfig | None = None, *args, **kwargs):
-        # XVO(config) builds the architecture the config names (the peer is a subclass).
-        if cls is XVO and config is not None and config.architecture == "plain-cnn":
-            from .peer import PlainCNN
-
-            cls = PlainCNN
-        return super().__new__(cls)
-
     def __init__(self, config: ModelConfig):
-        super().__init__()
-        config.validate()
-        self.config = config
+        super().__init__(config)
         grid = config.token_grid
         self.encoder = FlowEncoder(config.encoder)
         self.pair_stem = PairStem(config.pair_stem) if config.pair_stem else None
@@ -121,25 +45,6 @@ class XVO(nn.Module):
                 self.decoders[task] = DenseDecoder(config.dense, width, grid, config.dense_out_size, 2,
                                                    sigmoid=task == "seg")
 
-    def forward(self, pair: torch.Tensor, aux: bool = True) -> XVOOutput:
-        """(B, 6, H, W) RGB pair in [0, 1] (frame 1 then frame 2 on channels) at ``config.input_size``.
-
-        ``aux=False`` skips the auxiliary decoders (pose and uncertainty only).
-        """
-        h, w = self.config.input_size
-        if pair.dim() != 4 or pair.shape[1] != 6 or tuple(pair.shape[-2:]) != (h, w):
-            raise ValueError(f"XVO: expected input (B, 6, {h}, {w}), got {tuple(pair.shape)}")
-        return self._outputs(self.features(pair), aux)
-
-    def _outputs(self, tokens: torch.Tensor, aux: bool) -> XVOOutput:
-        pose, fisher = self.head(tokens)
-        out = XVOOutput(pose=pose, fisher=fisher, euler_unit=self.config.euler_unit,
-                        pose_scale=self.head.pose_std if self.head.standardize else None)
-        if aux:
-            for task, dec in self.decoders.items():
-                setattr(out, task, dec(tokens))
-        return out
-
     def features(self, pair: torch.Tensor) -> torch.Tensor:
         """(B, 6, H, W) -> (B, N, D) tokens: what the head and the decoders read."""
         return self.transformer(self._with_stem(self.encoder(pair), pair))
@@ -149,13 +54,16 @@ class XVO(nn.Module):
         encoder reads them as their concatenation on channels (without making it)."""
         return encoder_map if self.pair_stem is None else (encoder_map, self.pair_stem(pair))
 
+    @property
+    def flow_encoder(self) -> nn.Module:
+        return self.encoder
+
     # ------------------------------------------------------------------ per-frame features
     @property
     def reuses_frame_features(self) -> bool:
-        """Whether a frame sequence can compute each frame's stage-1 pyramid once
-        (:meth:`frame_pyramid` + :meth:`forward_pyramids`); False for architectures without the
-        flow encoder (the plain-CNN peer), which see each pair as a whole."""
-        return isinstance(getattr(self, "encoder", None), FlowEncoder) and type(self).features is XVO.features
+        """A frame sequence computes each frame's stage-1 pyramid once (:meth:`frame_pyramid` +
+        :meth:`forward_pyramids`), unless a subclass reads the pair another way."""
+        return type(self).features is XVO.features
 
     def frame_pyramid(self, frames: torch.Tensor) -> list[torch.Tensor]:
         """(F, 3, H, W) frames in [0, 1] at ``config.input_size`` -> their stage-1 feature pyramids
@@ -173,113 +81,9 @@ class XVO(nn.Module):
         pair = torch.cat((im1, im2), 1) if self.pair_stem is not None else None
         return self._outputs(self.transformer(self._with_stem(m, pair)), aux)
 
-    def prepare_frames(self, frames: Any) -> torch.Tensor:
-        """uint8 frames (H, W, 3) or (N, H, W, 3), any size -> (N, 3, h, w) float input in [0, 1],
-        resized as :meth:`prepare` resizes them."""
-        a = _as_frames(frames)
-        h, w = self.config.input_size
-        p = next(self.parameters())
-        return torch.from_numpy(_resize(a, h, w, self.config.input_fit)).to(p.device).permute(0, 3, 1, 2).to(p.dtype).div_(255.0)
-
-    def pair_arrays(self, out: XVOOutput, aux: bool = False) -> dict[str, np.ndarray]:
-        """Network outputs -> float64 arrays: ``pose6`` (B, 6) translation + Euler degrees, ``fisher``
-        (B, 3, 3), ``entropy`` (B,) nats, ``spread`` (B, 3) degrees, and the auxiliary outputs."""
-        from .. import fisher as mf
-
-        A = out.fisher.double()
-        items = {"pose6": torch.cat((out.translation, out.euler), 1).double(), "fisher": A,
-                 "entropy": mf.entropy(A), "spread": mf.axis_spread(A, degrees=True)}
-        if aux:
-            items.update({t: getattr(out, t).float() for t in self.config.aux})
-        return {k: v.cpu().numpy() for k, v in items.items()}
-
-    # ------------------------------------------------------------------ inference
-    def prepare(self, img1: Any, img2: Any) -> torch.Tensor:
-        """uint8 frames (H, W, 3) or (N, H, W, 3), any size -> (N, 6, h, w) float input.
-
-        Each whole frame is resized to ``config.input_size`` (no crop, the aspect ratio follows
-        the network: the model has no intrinsics to keep consistent): area averaging when
-        shrinking, bilinear when enlarging, with OpenCV.
-        """
-        a, b = _as_frames(img1), _as_frames(img2)
-        if a.shape != b.shape:
-            raise ValueError(f"predict: frames differ in shape: {a.shape} vs {b.shape}")
-        h, w = self.config.input_size
-        fit = self.config.input_fit
-        x = np.concatenate([_resize(a, h, w, fit), _resize(b, h, w, fit)], axis=-1)  # (N, h, w, 6)
-        p = next(self.parameters())
-        return torch.from_numpy(x).to(p.device).permute(0, 3, 1, 2).to(p.dtype).div_(255.0)
-
-    @torch.no_grad()
-    def predict_pairs(self, img1: Any, img2: Any, aux: bool = False, batch_size: int = 8) -> PairPrediction:
-        """Relative pose and uncertainty for N frame pairs (uint8 (N, H, W, 3) arrays or lists of frames).
-
-        Runs the default inference path of :mod:`xvo.model.runtime` (float32, channels-last on
-        the CPU); a frame sequence is cheaper through :func:`xvo.infer.predict_frames`, which
-        computes each frame's features once."""
-        from . import runtime
-        was_training = self.training
-        self.eval()
-        try:
-            a, b = _as_frames(img1), _as_frames(img2)
-            parts: dict[str, list[np.ndarray]] = {}
-            fast = runtime.use_channels_last(next(self.parameters()).device, self.config.input_size)
-            with runtime.channels_last_weights(self, fast):
-                for s in range(0, len(a), batch_size):
-                    x = self.prepare(a[s : s + batch_size], b[s : s + batch_size])
-                    out = self(runtime.to_channels_last(x) if fast else x, aux=aux)
-                    for k, v in self.pair_arrays(out, aux).items():
-                        parts.setdefault(k, []).append(v)
-        finally:
-            self.train(was_training)
-        return pair_prediction({k: np.concatenate(v) for k, v in parts.items()}, self.config)
-
-    def predict_pair(self, img1: np.ndarray, img2: np.ndarray, aux: bool = False) -> PairPrediction:
-        """Relative pose of frame 2 w.r.t. frame 1 for two uint8 (H, W, 3) RGB frames of any size."""
-        if np.asarray(img1).ndim != 3:
-            raise ValueError(f"predict_pair: expected one (H, W, 3) frame, got shape {np.asarray(img1).shape}")
-        return self.predict_pairs(img1, img2, aux=aux, batch_size=1)[0]
-
-    # ------------------------------------------------------------------ checkpoints
-    @classmethod
-    def from_pretrained(cls, path: str | Path | None = None, config: ModelConfig | None = None,
-                        map_location: str | torch.device = "cpu") -> XVO:
-        """Load a checkpoint written by :meth:`save` (``.safetensors`` + ``.json``, or their folder)
-        onto ``map_location``, in eval mode; ``path=None``: the model the package ships
-        (:mod:`xvo.model.default`). The one loader of the package: every way a checkpoint can be
-        wrong is one :class:`~xvo.errors.InputError` naming the file (weights without their
-        sidecar, a sidecar that is binary or not a JSON object, NaN or infinite weights, missing
-        or extra tensors: :func:`~xvo.model.checkpoint.read_sidecar`,
-        :func:`~xvo.model.checkpoint.load_weights`).
-
-        With ``config`` given, a checkpoint of another configuration is an error listing the
-        differing keys.
-        """
-        if path is None:
-            from .default import default_model_path
-
-            path = default_model_path(check=True)
-        meta = read_sidecar(path)
-        weights, sidecar = checkpoint_paths(path)
-        stored = config_from_dict(meta["config"])
-        if config is not None:
-            keys = config_diff(dataclasses.asdict(stored), dataclasses.asdict(config))
-            if keys:
-                raise InputError(f"checkpoint configuration differs from the requested one in: {', '.join(keys)}",
-                                 sidecar)
-        model = cls(stored)
-        load_weights(model, weights, map_location=map_location)
-        return model.to(map_location).eval()
-
-    def save(self, path: str | Path, training: dict[str, Any] | None = None) -> Path:
-        """Write ``path`` (.safetensors) and its ``.json`` sidecar atomically; returns the weights path."""
-        return save_model(self, path, training=training)
-
     def parameter_counts(self) -> dict[str, int]:
         """Parameters per part: encoder, transformer, head, each decoder, teacher, total."""
-        def n(m: nn.Module) -> int:
-            return sum(p.numel() for p in m.parameters())
-
+        n = parameter_count
         counts = {"encoder": n(self.encoder), "encoder.stage1": n(self.encoder.stage1),
                   "encoder.stage2": n(self.encoder.stage2) if self.encoder.stages == 2 else 0,
                   "pair_stem": n(self.pair_stem) if self.pair_stem is not None else 0,
@@ -291,85 +95,4 @@ class XVO(nn.Module):
         return counts
 
 
-MIRROR_SIGNS = np.array([-1.0, 1.0, 1.0, 1.0, -1.0, -1.0])
-"""Signs that map a ``pose6`` (tx, ty, tz, ex, ey, ez) seen in mirrored images back: F R F, F t
-with F = diag(-1, 1, 1) negates tx, the yaw ey and the roll ez (exact for R = Rz Ry Rx)."""
-
-
-def mirror_average(arrays: dict[str, np.ndarray], mirrored: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Average :meth:`XVO.pair_arrays` of N pairs with those of the same pairs mirrored left-right.
-
-    The mirrored prediction is mapped back (``pose6`` times :data:`MIRROR_SIGNS`, A -> F A F)
-    and the two are averaged: ``pose6`` and the matrix-Fisher parameter A (the mean of the two
-    parameters, not their product, which would count one pair as two independent views and
-    double the confidence); entropy and spread are those of the mean A. Auxiliary outputs are
-    not averaged (dense maps would need mirroring back).
-
-    >>> import numpy as np
-    >>> A = np.diag([5.0, 4.0, 3.0])[None]
-    >>> a = {"pose6": np.array([[0.2, 0.0, 1.0, 0.0, 1.0, 0.1]]), "fisher": A}
-    >>> m = {"pose6": np.array([[-0.2, 0.0, 1.2, 0.0, -1.0, -0.1]]), "fisher": A}
-    >>> mirror_average(a, m)["pose6"].round(3).tolist()
-    [[0.2, 0.0, 1.1, 0.0, 1.0, 0.1]]
-    """
-    from .. import fisher as mf
-    from ..geometry import MIRROR
-
-    if arrays["pose6"].shape != mirrored["pose6"].shape:
-        raise ValueError(f"mirror_average: {arrays['pose6'].shape} pairs vs {mirrored['pose6'].shape} mirrored")
-    A = 0.5 * (arrays["fisher"] + MIRROR @ mirrored["fisher"] @ MIRROR)
-    At = torch.from_numpy(A)
-    return {"pose6": 0.5 * (arrays["pose6"] + mirrored["pose6"] * MIRROR_SIGNS), "fisher": A,
-            "entropy": mf.entropy(At).numpy(), "spread": mf.axis_spread(At, degrees=True).numpy()}
-
-
-def pair_prediction(arrays: dict[str, np.ndarray], config: ModelConfig) -> PairPrediction:
-    """:meth:`XVO.pair_arrays` output (batch N) -> a :class:`PairPrediction` of N pairs of a model
-    of ``config``: the one place where raw outputs become poses (pairs and streams alike)."""
-    from ..geometry import euler_to_rotation, make_pose, rotation_to_euler
-
-    pose6 = arrays["pose6"]
-    t, e = pose6[:, :3], pose6[:, 3:]
-    if config.rotation == "fisher-mode":  # the released code's test path: the mode of A, U V^T
-        from .. import fisher as mf
-
-        R = mf.mode(torch.from_numpy(arrays["fisher"])).numpy()
-        e = rotation_to_euler(R, degrees=True)
-    else:
-        R = euler_to_rotation(e, degrees=True)
-    pose = make_pose(R, t)
-    aux_out = {k: arrays[k] for k in config.aux if k in arrays}
-    return PairPrediction(pose, t, e, arrays["fisher"], arrays["entropy"], arrays["spread"], aux_out)
-
-
-def _as_frames(x: Any) -> np.ndarray:
-    """uint8 (H, W, 3), (N, H, W, 3) or a list of (H, W, 3) -> (N, H, W, 3) uint8."""
-    if isinstance(x, (list, tuple)):
-        x = np.stack([np.asarray(f) for f in x])
-    x = np.asarray(x)
-    if x.ndim == 3:
-        x = x[None]
-    if x.ndim != 4 or x.shape[-1] != 3:
-        raise ValueError(f"predict: expected RGB frames (H, W, 3) or (N, H, W, 3), got shape {x.shape}")
-    if x.dtype != np.uint8:
-        raise ValueError(f"predict: expected uint8 frames, got {x.dtype}")
-    return x
-
-
-def _resize(frames: np.ndarray, h: int, w: int, fit: str = "stretch") -> np.ndarray:
-    """(N, H, W, 3) -> (N, h, w, 3); ``fit="crop"`` takes each frame's centred band of the aspect
-    ratio of (h, w) first (square pixels, as :func:`xvo.data.augment.fit_window` in training)."""
-    import cv2
-
-    n, fh, fw, _ = frames.shape
-    if fit == "crop":
-        bh, bw = min(fh, int(round(fw * h / w))), min(fw, int(round(fh * w / h)))
-        y0, x0 = (fh - bh) // 2, (fw - bw) // 2
-        frames, fh, fw = frames[:, y0 : y0 + bh, x0 : x0 + bw], bh, bw
-    if (fh, fw) == (h, w):
-        return frames
-    interp = cv2.INTER_AREA if fh * fw > h * w else cv2.INTER_LINEAR
-    return np.stack([cv2.resize(f, (w, h), interpolation=interp) for f in frames])
-
-
-__all__ = ["PairPrediction", "XVO", "XVOOutput", "pair_prediction"]
+__all__ = ["XVO"]

@@ -209,12 +209,12 @@ def _verdict(model_err: dict, const_err: dict) -> tuple[bool, str]:
 def _real_clip_summary(cfg: DemoConfig, clip: tuple[Path, Path], model, train_rel: np.ndarray) -> dict:
     """The real clip's figures with the demo's model and, where it is installed, the shipped one."""
     from ..device import resolve_device
-    from ..model import XVO
+    from ..model import load_model
     from ..model.default import default_model_path
 
     models = {f"demo {cfg.model}": model}
     if default_model_path().is_file():
-        models["shipped default model"] = XVO.from_pretrained().to(resolve_device(cfg.device)).eval()
+        models["shipped default model"] = load_model().to(resolve_device(cfg.device)).eval()
     return {"frames": str(clip[0]), "gt": str(clip[1]), "models": real_clip_report(models, clip[0], clip[1], train_rel)}
 
 
@@ -229,7 +229,7 @@ def run_demo(cfg: DemoConfig, say=print, progress: bool = True) -> dict:
     from ..eval.report import format_table
     from ..infer import predict_sequence, write_prediction
     from ..layout import read_sequence
-    from ..model import XVO
+    from ..model import load_model
 
     out = Path(cfg.out)
     data = out / "data"
@@ -245,7 +245,7 @@ def run_demo(cfg: DemoConfig, say=print, progress: bool = True) -> dict:
 
     t = time.perf_counter()
     say(f"[3/4] predicting held-out drive {test_seq}")
-    model = XVO.from_pretrained(trained.model_path).to(resolve_device(cfg.device)).eval()
+    model = load_model(trained.model_path).to(resolve_device(cfg.device)).eval()
     pred = predict_sequence(model, data, test_seq, progress=progress)
     gt = read_sequence(data, test_seq).poses
     paths = write_prediction(pred, out / "prediction", name=test_seq, gt=gt)

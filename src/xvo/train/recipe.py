@@ -245,7 +245,7 @@ def step_label(cfg: RecipeConfig, paths: Paths, seed: int, rnd: int, progress: b
     from ..fisher import TAU_U
     from ..geometry import relative_poses, rotation_angle, vector_to_pose
     from ..layout import list_sequences
-    from ..model import XVO
+    from ..model import load_model
     from ..trajectory import read_trajectory
     from .label import pseudo_label, teacher_fingerprint
 
@@ -255,7 +255,7 @@ def step_label(cfg: RecipeConfig, paths: Paths, seed: int, rnd: int, progress: b
     filt, every = base / "filter", base / "all"
     _link_sequences(filt, pool)
     _link_sequences(every, pool)
-    model = XVO.from_pretrained(teacher).to(resolve_device(cfg.device)).eval()
+    model = load_model(teacher).to(resolve_device(cfg.device)).eval()
     if not model.config.architecture == "xvo":
         raise InputError(f"the teacher {teacher} is not an XVO model: it has no uncertainty to filter by")
     summary = pseudo_label(model, filt, rule=cfg.filter.rule, tau=cfg.filter.tau, fraction=cfg.filter.fraction,
@@ -296,9 +296,9 @@ def step_eval(cfg: RecipeConfig, paths: Paths, row: str, seed: int, rnd: int, pr
     from ..device import resolve_device
     from ..infer import predict_frames, predict_sequence
     from ..layout import list_sequences, read_sequence
-    from ..model import XVO
+    from ..model import load_model
 
-    model = XVO.from_pretrained(paths.model(row, rnd, seed)).to(resolve_device(cfg.device)).eval()
+    model = load_model(paths.model(row, rnd, seed)).to(resolve_device(cfg.device)).eval()
     result: dict = {"row": row, "round": rnd, "seed": seed, "targets": {}, "absent": {}}
     for t in cfg.targets:
         root = paths.domain(t)

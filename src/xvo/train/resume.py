@@ -26,7 +26,7 @@ from ..model.safeload import UnsafeCheckpointError, check_torch_archive
 from .config import TrainConfig
 
 if TYPE_CHECKING:
-    from ..model import XVO
+    from ..model import PoseNetwork
 
 RESUME_DIR = "last"
 RESUME_FORMAT = "xvo-resume/1"
@@ -54,7 +54,7 @@ class ResumePoint:
     world: int = 1
 
 
-def save_point(model: XVO, optim, run: Path, epoch: int, step_in_epoch: int, global_step: int, cfg: TrainConfig,
+def save_point(model: PoseNetwork, optim, run: Path, epoch: int, step_in_epoch: int, global_step: int, cfg: TrainConfig,
           trained_s: float = 0.0, world: int = 1) -> Path:
     """Write the resume point atomically as a whole: weights and optimiser state go into a fresh
     folder whose manifest (written last) holds the step, the configuration and every file's

@@ -17,16 +17,18 @@ from ..errors import InputError
 from .config import SplitConfig, TrainConfig
 
 if TYPE_CHECKING:
-    from ..model import XVO
+    from ..model import PoseNetwork
 
 
-def build_model(cfg: TrainConfig) -> XVO:
-    from ..model import XVO, model_config
+def model_for_run(cfg: TrainConfig) -> PoseNetwork:
+    """The network a run trains: ``cfg.model`` (a preset or a model YAML) with its overrides and
+    auxiliary tasks, fresh weights."""
+    from ..model import build_model, model_config
 
-    return XVO(model_config(cfg.model, aux=cfg.aux, overrides=cfg.model_overrides))
+    return build_model(model_config(cfg.model, aux=cfg.aux, overrides=cfg.model_overrides))
 
 
-def load_init(model: XVO, path: str | Path) -> list[str]:
+def load_init(model: PoseNetwork, path: str | Path) -> list[str]:
     """Load a checkpoint into ``model``, allowing only decoders the checkpoint lacks (a teacher
     initialising a student). Returns the names of the freshly initialised tensors."""
     from safetensors import safe_open
@@ -137,11 +139,11 @@ def freeze(model: torch.nn.Module, prefixes: list[str]) -> list[str]:
     return frozen
 
 
-def _optimizer(cfg: TrainConfig, model: torch.nn.Module) -> torch.optim.Optimizer:
-    """One parameter group per learning-rate factor (``lr_scale``: the encoder's may differ);
+def _optimizer(cfg: TrainConfig, model: PoseNetwork) -> torch.optim.Optimizer:
+    """One parameter group per learning-rate factor (``lr_scale``: the flow encoder's may differ);
     frozen parameters are left out."""
     o = cfg.optim
-    enc = getattr(model, "encoder", None)
+    enc = model.flow_encoder
     enc_ids = {id(p) for p in enc.parameters()} if enc is not None else set()
     groups = [{"params": [p for p in model.parameters() if id(p) not in enc_ids and p.requires_grad],
                "lr_scale": 1.0}]
@@ -180,7 +182,7 @@ def pose_statistics(ds) -> tuple[np.ndarray, np.ndarray]:
 STD_FLOOR = np.array([0.01, 0.01, 0.01, 0.01, 0.01, 0.01])
 
 
-def _set_pose_statistics(model: XVO, ds, flip: float) -> None:
+def _set_pose_statistics(model: PoseNetwork, ds, flip: float) -> None:
     mean, std = pose_statistics(ds)
     std = np.maximum(std, STD_FLOOR)
     if flip:  # mirrored pairs negate tx, yaw and roll: their mean tends to 0
@@ -191,7 +193,7 @@ def _set_pose_statistics(model: XVO, ds, flip: float) -> None:
     model.head.set_pose_statistics(torch.from_numpy(mean), torch.from_numpy(std))
 
 
-def load_encoder_init(model: XVO, spec: str) -> Path:
+def load_encoder_init(model: PoseNetwork, spec: str) -> Path:
     """Load flow-encoder weights (``builtin`` or a file of ``xvo pretrain-encoder``) into ``model``."""
     from .pretrain import builtin_encoder_path, load_encoder
 

@@ -56,16 +56,16 @@ from .setup import (
     _optimizer,
     _set_pose_statistics,
     build_dataset,
-    build_model,
     freeze,
     load_encoder_init,
     load_init,
+    model_for_run,
 )
 from .targets import loss_targets, model_input
 from .validate import validate
 
 if TYPE_CHECKING:
-    from ..model import XVO
+    from ..model import PoseNetwork
 
 
 @dataclass
@@ -152,7 +152,7 @@ def _init_process(cfg: TrainConfig) -> _Process:
 
 def _build(cfg: TrainConfig):
     """The model and the training pairs, refused up front where they cannot train together."""
-    model = build_model(cfg)
+    model = model_for_run(cfg)
     if cfg.batch_size < 2 and any(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) for m in model.modules()):
         raise InputError(f"batch_size {cfg.batch_size}: model {model.config.name!r} has BatchNorm layers, "
                          "which need at least 2 pairs a batch")
@@ -172,7 +172,7 @@ class _Start:
     trained_s: float = 0.0
 
 
-def _restore(cfg: TrainConfig, proc: _Process, run: Path, model: XVO, ds) -> tuple[torch.optim.Optimizer, _Start]:
+def _restore(cfg: TrainConfig, proc: _Process, run: Path, model: PoseNetwork, ds) -> tuple[torch.optim.Optimizer, _Start]:
     """Resume from the run's resume point (weights, optimiser state, counters) or start afresh
     (``init`` / ``init_encoder``, the pose statistics); freeze, move to the device and build the
     optimiser. A resume whose configuration changes the run is refused unless ``resume: force``."""
@@ -229,7 +229,7 @@ class _Loop:
     progress bar, the logger and the health monitor. :meth:`run_epochs` trains,
     :meth:`finish` saves the final model and returns the :class:`TrainResult`."""
 
-    def __init__(self, cfg: TrainConfig, proc: _Process, run: Path, model: XVO, optim: torch.optim.Optimizer, ds,
+    def __init__(self, cfg: TrainConfig, proc: _Process, run: Path, model: PoseNetwork, optim: torch.optim.Optimizer, ds,
                  start: _Start, progress: bool):
         from tqdm import tqdm
 

@@ -18,7 +18,7 @@ from ..fileio import read_json, write_text_atomic
 from .config import SplitConfig
 
 if TYPE_CHECKING:
-    from ..model import XVO
+    from ..model import PoseNetwork
 
 
 def _best_score(path: Path) -> float | None:
@@ -33,7 +33,7 @@ def _best_score(path: Path) -> float | None:
 
 
 @torch.no_grad()
-def validate(model: XVO, splits: list[SplitConfig], run: Path, epoch: int, logger: Any = None,
+def validate(model: PoseNetwork, splits: list[SplitConfig], run: Path, epoch: int, logger: Any = None,
              step: int = 0) -> dict[str, Any]:
     """Predict every validation sequence, evaluate it against its ground truth (no alignment);
     ``logger.log(record, step)`` gets the mean figures."""

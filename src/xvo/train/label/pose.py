@@ -31,7 +31,7 @@ from ...errors import InputError
 from ...fileio import read_json, write_json_atomic
 
 if TYPE_CHECKING:
-    from ...model import XVO
+    from ...model import PoseNetwork
 
 
 def teacher_fingerprint(weights: str | Path) -> str:
@@ -54,7 +54,7 @@ class LabelSummary:
         return self.kept / self.pairs if self.pairs else 0.0
 
 
-def pseudo_label(model: XVO, root: str | Path, seqs: list[str] | None = None, rule: Literal["entropy", "fraction"] = "entropy",
+def pseudo_label(model: PoseNetwork, root: str | Path, seqs: list[str] | None = None, rule: Literal["entropy", "fraction"] = "entropy",
                  tau: float | None = None, fraction: float = 0.3, batch_size: int = 8, teacher_id: str = "",
                  progress: bool = True, teacher_source: str = "", precision: str = "auto") -> LabelSummary:
     """Label every pair of ``root``'s sequences with ``model`` and apply the filter.
