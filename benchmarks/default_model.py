@@ -29,6 +29,8 @@ STEPS = 2000
 SEED = 0
 TEXTURE = True
 """Train in the learning benchmark's textured worlds (``learning.py --texture``)."""
+STREETS = False
+"""Half the training worlds residential streets (``learning.py --streets``)."""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -40,6 +42,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=str(REPO / "out" / "default-model"))
     ap.add_argument("--texture", action=argparse.BooleanOptionalAction, default=TEXTURE,
                     help=f"the textured training worlds (default {'on' if TEXTURE else 'off'})")
+    ap.add_argument("--streets", action=argparse.BooleanOptionalAction, default=STREETS,
+                    help=f"half the training worlds residential streets (default {'on' if STREETS else 'off'})")
     ap.add_argument("--install", action="store_true", help="copy the weights into src/xvo/weights/ (the package)")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(REPO / "benchmarks"))
@@ -57,7 +61,8 @@ def main(argv: list[str] | None = None) -> int:
     from xvo.train.trainer import train
 
     out = Path(args.out)
-    root, names, sets = learning.render(REPO / "out" / "bench-learning" / "data", args.workers, texture=args.texture)
+    root, names, sets = learning.render(REPO / "out" / "bench-learning" / "data", args.workers, texture=args.texture,
+                                        streets=args.streets)
     preset, settings = learning.ROWS[args.row]
     cfg = from_dict(TrainConfig, {**learning.row_config(args.row, root, names), "name": DEFAULT_NAME,
                                   "out": str(out / "run"), "epochs": 100000, "max_steps": args.steps,
@@ -68,7 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"trained {res.steps} steps in {time.perf_counter() - t:.0f} s", flush=True)
     model = load_model(res.model_path).eval()
     train_rel = np.concatenate([relative_poses(read_sequence(root, n).poses) for n in names])
-    figures = {"row": args.row, "preset": preset, "settings": settings, "texture": args.texture, "steps": res.steps,
+    figures = {"row": args.row, "preset": preset, "settings": settings, "texture": args.texture,
+               "streets": args.streets, "steps": res.steps,
                "seed": args.seed,
                "train_sequences": len(names), "train_pairs": int(len(train_rel)),
                "synthetic": learning.evaluate_model(model, sets, train_rel),

@@ -277,6 +277,12 @@ ROWS = {
     "flow-cnn-tex-speed": ("flow-cnn", {**COMMON, "augment": NO_CROP, "strides": [1, 2],
                                         "model_overrides": ["flow_texture=true"]}),
     "flow-cnn-tex": ("flow-cnn", {**COMMON, "augment": NO_CROP, "model_overrides": ["flow_texture=true"]}),
+    # DIS's own flow in every pair, divided by the share of the exact motion it read there
+    # (exact_flow_use: rescale): DIS-looking input with the right gain (DIS reads 0.8 of the synthetic
+    # road's motion and nearly all of a real road's, so a network fitted to raw synthetic DIS reads
+    # real roads 1.2x too fast; fitted to exact flow, it meets DIS's holes only on real frames).
+    "flow-cnn-tex-rescale": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 1.0,
+                                           "exact_flow_use": "rescale", "model_overrides": ["flow_texture=true"]}),
     "flow-cnn-tex-exact50": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
                                           "model_overrides": ["flow_texture=true"]}),
     # The shipped recipe in each precision (``precision: auto`` picks per machine): equal wall-clock

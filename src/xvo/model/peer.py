@@ -54,14 +54,16 @@ class PlainCNN(PoseNetwork, architecture="plain-cnn"):
         self.head = VOHead(config.head, c * POOL[0] * POOL[1])
         self.decoders = nn.ModuleDict()
 
-    def forward(self, pair: torch.Tensor, aux: bool = True, flow: torch.Tensor | None = None):
+    def forward(self, pair: torch.Tensor, aux: bool = True, flow: torch.Tensor | None = None,
+                rescale_dis: bool = False):
         """:meth:`PoseNetwork.forward`; ``flow`` (B, 2, H, W) pixels, NaN where DIS's should be used: a flow
-        to read instead of DIS's (training on the synthetic world's exact flow, ``exact_flow_prob``)."""
+        to read instead of DIS's (training on the synthetic world's exact flow, ``exact_flow_prob``);
+        with ``rescale_dis``, DIS's flow rescaled to it instead (:func:`rescale_to_exact`)."""
         if flow is None:
             return super().forward(pair, aux)
         if self.config.cnn_input != "flow":
             raise ValueError("PlainCNN: a flow input needs cnn_input: flow")
-        return self._outputs(self.body(flow_input(pair, flow, self.config.flow_texture)), aux)
+        return self._outputs(self.body(flow_input(pair, flow, self.config.flow_texture, rescale_dis)), aux)
 
     def features(self, pair: torch.Tensor) -> torch.Tensor:
         """(B, 6, H, W) in [0, 1] -> (B, C * 15) pooled features (centred input, or its flow)."""
@@ -85,11 +87,13 @@ def _pool(input_size: tuple[int, int], stages: int) -> nn.Module:
     return nn.AdaptiveAvgPool2d(POOL)
 
 
-def flow_input(pair: torch.Tensor, exact: torch.Tensor | None = None, texture: bool = False) -> torch.Tensor:
+def flow_input(pair: torch.Tensor, exact: torch.Tensor | None = None, texture: bool = False,
+               rescale_dis: bool = False) -> torch.Tensor:
     """(B, 6, H, W) RGB pair in [0, 1] -> (B, 4, H, W): DIS flow (dx, dy) / FLOW_UNIT from frame 1
     to frame 2, then x and y in [-1, 1]. The flow is computed on the CPU without gradient.
-    ``exact`` (B, 2, H, W) pixels replaces DIS's flow wherever it is not NaN. ``texture``: a fifth
-    channel (B, 5, H, W), :func:`texture_strength` of frame 1, before the coordinates."""
+    ``exact`` (B, 2, H, W) pixels replaces DIS's flow wherever it is not NaN (``rescale_dis``:
+    DIS's flow of those pairs is rescaled to it instead, :func:`rescale_to_exact`). ``texture``: a
+    fifth channel (B, 5, H, W), :func:`texture_strength` of frame 1, before the coordinates."""
     from .dis import dis_flow
 
     B, _, H, W = pair.shape
@@ -100,13 +104,38 @@ def flow_input(pair: torch.Tensor, exact: torch.Tensor | None = None, texture: b
     flow = flow.permute(0, 3, 1, 2)
     if exact is not None:
         exact = exact.detach().float().cpu()
-        flow = torch.where(torch.isnan(exact), flow, exact)
+        flow = rescale_to_exact(flow, exact) if rescale_dis else torch.where(torch.isnan(exact), flow, exact)
     channels = [flow / FLOW_UNIT]
     if texture:
         channels.append(torch.from_numpy(texture_strength(g[:, 0]))[:, None])
     ys = torch.linspace(-1.0, 1.0, H).view(1, 1, H, 1).expand(B, 1, H, W)
     xs = torch.linspace(-1.0, 1.0, W).view(1, 1, 1, W).expand(B, 1, H, W)
     return torch.cat((*channels, xs, ys), 1).to(device=pair.device, dtype=pair.dtype)
+
+
+MIN_EXACT_FLOW = 0.5
+"""Pixels of exact flow below which a pixel does not count in DIS's gain (its ratio is noise)."""
+
+
+def rescale_to_exact(dis: torch.Tensor, exact: torch.Tensor) -> torch.Tensor:
+    """(B, 2, H, W) DIS flow divided, pair by pair, by the share of the exact motion it reads: the
+    median over pixels with an exact flow of at least MIN_EXACT_FLOW of (DIS . exact) / |exact|^2,
+    clamped to [0.2, 5]. Pairs whose exact flow is NaN everywhere (or has no such pixel) keep DIS's.
+
+    >>> exact = torch.ones(1, 2, 4, 4)
+    >>> rescale_to_exact(0.5 * exact, exact).mean().item()  # DIS read half the motion
+    1.0
+    """
+    out = dis.clone()
+    valid = ~torch.isnan(exact).any(1)  # (B, H, W)
+    e = torch.nan_to_num(exact)
+    norm2 = (e * e).sum(1)
+    along = (dis * e).sum(1) / norm2.clamp(min=1e-12)
+    use = valid & (norm2 >= MIN_EXACT_FLOW**2)
+    for b in range(len(dis)):
+        if bool(use[b].any()):
+            out[b] = dis[b] / float(along[b][use[b]].median().clamp(0.2, 5.0))
+    return out
 
 
 TEXTURE_BLOCK = 5
@@ -133,4 +162,4 @@ def texture_strength(grey: np.ndarray) -> np.ndarray:
     return out
 
 
-__all__ = ["FLOW_UNIT", "PlainCNN", "flow_input", "texture_strength"]
+__all__ = ["FLOW_UNIT", "PlainCNN", "flow_input", "rescale_to_exact", "texture_strength"]

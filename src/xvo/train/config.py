@@ -101,6 +101,11 @@ class TrainConfig:
     is the synthetic world's exact flow (the sequence's flow labels) instead of DIS's estimate. On
     the world's flat-coloured surfaces DIS reads about 0.6-0.9 of the true motion, on real texture
     nearly all of it; a network fitted to DIS's synthetic flow alone reads real motion too long."""
+    exact_flow_use: str = "replace"
+    """What a pair drawn by ``exact_flow_prob`` reads: ``replace``, the exact flow instead of DIS's;
+    ``rescale``, DIS's flow divided by the share of the exact motion DIS read in that pair (its
+    holes, noise and texture dependence kept, its gain made right: the input looks like DIS's on
+    real frames, where it reads nearly all of the motion)."""
     unc_start_step: int = 0
     """Switch the matrix-Fisher term on at this step (let the pose fit first)."""
     collapse_threshold: float = 0.05
@@ -156,6 +161,8 @@ class TrainConfig:
         check_range("workers", self.workers, 0, 1024)
         if not 0.0 <= self.exact_flow_prob <= 1.0:
             raise InputError(f"exact_flow_prob must lie in [0, 1], got {self.exact_flow_prob}")
+        if self.exact_flow_use not in ("replace", "rescale"):
+            raise InputError(f"exact_flow_use must be replace or rescale, got {self.exact_flow_use!r}")
         if not 0.0 <= self.speed_balance <= 1.0:
             raise InputError(f"speed_balance must lie in [0, 1], got {self.speed_balance}")
 

@@ -341,7 +341,7 @@ class _Loop:
         ctx = torch.autocast(device.type, dtype=self.amp_dtype) if self.amp_dtype is not None else nullcontext()
         exact = self._exact_flow(batch, device)
         with ctx:
-            out = self.net(x) if exact is None else self.net(x, flow=exact)
+            out = self.net(x) if exact is None else self.net(x, flow=exact, rescale_dis=cfg.exact_flow_use == "rescale")
         loss_cfg = model.config.loss
         if self.global_step < cfg.unc_start_step:
             loss_cfg = dataclasses.replace(loss_cfg, lambda_u=0.0)
