@@ -127,6 +127,38 @@ def test_exact_flow_replaces_dis_where_given_and_only_there():
     assert not torch.allclose(net(pair, flow=exact).pose, net(pair).pose)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("gain", [0.5, 0.8, 1.25])
+def test_rescale_to_exact_gives_dis_the_exact_gain_pair_by_pair(dtype, gain):
+    from xvo.model.peer import rescale_to_exact
+
+    g = torch.Generator().manual_seed(0)
+    exact = (torch.randn(3, 2, 12, 20, generator=g) * 4).to(dtype)
+    noise = 0.05 * torch.randn(exact.shape, generator=g).to(dtype)
+    dis = gain * exact + noise
+    dis[:, :, :3] = 0.0  # a hole, as DIS leaves on a flat patch: kept, not filled
+    exact[2] = float("nan")  # a pair that reads DIS as it is
+    out = rescale_to_exact(dis, exact)
+    assert out.dtype == dtype
+    torch.testing.assert_close(out[2], dis[2])
+    assert torch.all(out[:2, :, :3] == 0.0)
+    ratio = (out[:2, :, 3:] / exact[:2, :, 3:]).median()
+    assert abs(float(ratio) - 1.0) < 0.03
+    tiny = torch.full((1, 2, 4, 4), 0.1, dtype=dtype)  # no pixel with enough motion to measure the gain
+    torch.testing.assert_close(rescale_to_exact(0.3 * tiny, tiny), 0.3 * tiny)
+
+
+def test_rescaled_dis_is_what_a_flow_network_reads_when_asked():
+    pair = _textured_pair(2)
+    exact = 2.0 * flow_input(pair)[:, :2] * FLOW_UNIT  # DIS would read half of this motion
+    x = flow_input(pair, exact, rescale_dis=True)
+    torch.testing.assert_close(x[:, :2], 2.0 * flow_input(pair)[:, :2], atol=1e-5, rtol=1e-5)
+    with pytest.raises(InputError, match="exact_flow_use must be replace or rescale"):
+        from xvo.train.config import TrainConfig
+
+        TrainConfig(exact_flow_use="blend")
+
+
 def test_exact_flow_prob_is_a_probability_for_flow_networks_only(tmp_path):
     from xvo.train.config import SplitConfig, TrainConfig
     from xvo.train.setup import build_dataset

@@ -281,3 +281,39 @@ def test_sequence_rendered_without_texture_is_not_reused_for_another(tmp_path):
     generate_sequence("kitti", None, 0.03, 0, tmp_path, "00", trajectory=T, audio=False)  # skipped, no error
     with pytest.raises(InputError, match="texture=0.0"):
         generate_sequence("kitti", None, 0.03, 0, tmp_path, "00", trajectory=T, audio=False, texture=2.0)
+
+
+@pytest.mark.parametrize("seed", [3, 11])
+def test_a_residential_street_brings_the_far_side_closer(seed):
+    """On a street (one lane each way) the camera drives 1.6 m right of the centreline instead of
+    5.25 m: what it sees above the horizon on its left (the far side's trees and houses) is about
+    12 m to the side instead of about 20 m; on its right (its own kerb) about as near."""
+    from xvo.synth import build_scene
+    from xvo.synth.presets import AVENUE, STREET
+
+    side, lat = {}, {}
+    for street in ("avenue", "street"):
+        scene = build_scene("kitti", None, 0.26, seed=seed, trajectory=_straight(3, 1.0), sensor=False,
+                            time_of_day="day", weather="clear", street=street)
+        d = scene.renderer.render(0).depth.numpy()
+        K = scene.settings.K
+        h, w = d.shape
+        u = np.arange(w)[None, :] - K[0, 2]
+        x = u * d / K[0, 0]  # metres to the right of the camera
+        above = d[: int(K[1, 2])]  # above the horizon: no ground, sky is far
+        xs = x[: int(K[1, 2])]
+        seen = np.isfinite(above) & (above < 80.0)
+        side[street] = {"left": float(np.median(-xs[seen & (xs < -1.0)])), "right": float(np.median(xs[seen & (xs > 1.0)]))}
+        lat[street] = float(np.median(scene.path.lat_cam))
+    assert lat["avenue"] == pytest.approx(AVENUE.lanes[-1], abs=0.05)
+    assert lat["street"] == pytest.approx(STREET.lanes[-1], abs=0.05)
+    assert 8.0 < side["street"]["left"] < 15.0 and side["avenue"]["left"] > 1.4 * side["street"]["left"], side
+    assert abs(side["street"]["right"] - side["avenue"]["right"]) < 3.5, side
+
+
+def test_an_unknown_street_is_refused(tmp_path, capsys):
+    with pytest.raises(InputError, match="street must be one of avenue, street"):
+        generate_sequence("kitti", 3, 0.05, 0, tmp_path, "00", street="boulevard")
+    with pytest.raises(SystemExit) as e:
+        main(["synth", "--preset", "kitti", "--frames", "3", "--street", "boulevard", "--out", str(tmp_path / "o")])
+    assert e.value.code == 2 and "invalid choice: 'boulevard'" in capsys.readouterr().err
