@@ -59,8 +59,10 @@ class PairStream:
     (:func:`xvo.model.mirror_average`): a test-time augmentation for models trained with mirrored
     flips, at twice the cost, that cancels the part of the error that is not mirror-symmetric. On
     the CPU, at large inputs, the activations and the convolution weights are channels-last
-    (:mod:`xvo.model.runtime`: the same outputs, faster); the weights stay so from the first push
-    until :meth:`close` (or the end of a ``with`` block)."""
+    (:mod:`xvo.model.runtime`: the same outputs, faster), and in bf16 the convolution and linear
+    weights outside the float32 head are held as bf16 copies (what autocast would cast them to on
+    every frame); the weights stay so from the first push until :meth:`close` (or the end of a
+    ``with`` block), so the model is not for other use meanwhile."""
 
     def __init__(self, model: PoseNetwork, precision: str = "auto", mirror: bool = False):
         from .model.runtime import resolve_precision, use_channels_last
@@ -76,8 +78,8 @@ class PairStream:
         self.reset()
 
     def close(self) -> None:
-        """Give the model back its weight layout (channels-last conversion is kept between pushes:
-        converting the ``paper`` weights costs ~0.1 s). The stream still works after it."""
+        """Give the model back its weights' layout and float32 tensors (kept converted between
+        pushes: converting the ``paper`` weights costs ~0.1 s). The stream still works after it."""
         if self._layout is not None:
             self._layout.close()
             self._layout = None
@@ -103,7 +105,12 @@ class PairStream:
         pairs they end, or ``None`` when there is none yet (the first frame of a sequence)."""
         from .model.frames import as_frames
         from .model.network import mirror_average, pair_prediction
-        from .model.runtime import channels_last_weights, inference_context, to_channels_last
+        from .model.runtime import (
+            channels_last_weights,
+            inference_context,
+            lower_precision_weights,
+            to_channels_last,
+        )
 
         try:
             a = as_frames(frames)
@@ -121,9 +128,12 @@ class PairStream:
             x = model.prepare_frames(a)  # (K, 3, h, w): each frame resized once
             if self.channels_last:
                 x = to_channels_last(x)
-            if self.channels_last and self._layout is None:
+            if (self.channels_last or self.precision == "bf16") and self._layout is None:
+                # weights in the stream's layout and precision once, not once a frame
                 self._layout = contextlib.ExitStack()
-                self._layout.enter_context(channels_last_weights(model))
+                self._layout.enter_context(channels_last_weights(model, self.channels_last))
+                if self.precision == "bf16":
+                    self._layout.enter_context(lower_precision_weights(model))
             with inference_context(self.device, self.precision):
                 arrays = self._pairs(x, "plain")
                 if self.mirror:

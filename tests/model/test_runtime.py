@@ -166,3 +166,38 @@ def test_bf16_training_keeps_dilated_convolutions_out_of_channels_last():
     assert runtime.train_channels_last("off", "cpu", "bf16", xvo_net) is False
     with pytest.raises(InputError, match="channels_last: on with precision bf16"):
         runtime.train_channels_last("on", "cpu", "bf16", xvo_net)
+
+
+@pytest.mark.parametrize("preset", ["small", "flow-cnn"])
+def test_lower_precision_weights_give_what_autocast_gives_and_come_back(preset):
+    from xvo.model.runtime import lower_precision_weights
+
+    torch.manual_seed(0)
+    net = build_model(model_config(preset, overrides=["input_size=[48,80]"] if preset == "small" else None)).eval()
+    h, w = net.config.input_size
+    x = torch.rand(2, 6, h, w)
+    before = {n: p.data for n, p in net.named_parameters()}
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+        reference = net(x, aux=False)
+        with lower_precision_weights(net):
+            dtypes = {n: p.dtype for n, p in net.named_parameters()}
+            out = net(x, aux=False)
+    assert torch.equal(out.pose, reference.pose) and torch.equal(out.fisher, reference.fisher)
+    assert all(dtypes[n] == torch.float32 for n in dtypes if n.startswith("head."))  # the float32 block
+    assert any(d == torch.bfloat16 for d in dtypes.values())
+    # the very float32 storage again, not a copy cast back
+    assert all(p.data_ptr() == before[n].data_ptr() and p.dtype == torch.float32 for n, p in net.named_parameters())
+
+
+def test_a_bf16_stream_gives_the_weights_back_in_float32_when_closed():
+    from xvo.stream import PairStream
+
+    net = build_model(model_config("small", overrides=["input_size=[48,80]"])).eval()
+    before = {n: p.detach().clone() for n, p in net.named_parameters()}
+    stream = PairStream(net, "bf16")
+    frames = np.random.default_rng(0).integers(0, 256, (3, 60, 100, 3), dtype=np.uint8)
+    assert len(stream.push(frames)) == 2
+    assert any(p.dtype == torch.bfloat16 for p in net.parameters())  # held for the stream's life
+    stream.close()
+    for n, p in net.named_parameters():
+        assert p.dtype == torch.float32 and torch.equal(p, before[n]), n

@@ -164,8 +164,14 @@ class PoseNetwork(nn.Module):
         resized as :meth:`prepare` resizes them."""
         a = as_frames(frames)
         h, w = self.config.input_size
-        p = next(self.parameters())
+        p = self._input_like()
         return torch.from_numpy(resize_frames(a, h, w, self.config.input_fit)).to(p.device).permute(0, 3, 1, 2).to(p.dtype).div_(255.0)
+
+    def _input_like(self) -> torch.Tensor:
+        """A parameter whose device and dtype the network's input takes: the head's, which stays in
+        the model's own precision while a stream holds the body's weights in bf16
+        (:func:`xvo.model.runtime.lower_precision_weights`)."""
+        return next(self.head.parameters())
 
     def pair_arrays(self, out: XVOOutput, aux: bool = False) -> dict[str, np.ndarray]:
         """Network outputs -> float64 arrays: ``pose6`` (B, 6) translation + Euler degrees, ``fisher``
@@ -193,7 +199,7 @@ class PoseNetwork(nn.Module):
         h, w = self.config.input_size
         fit = self.config.input_fit
         x = np.concatenate([resize_frames(a, h, w, fit), resize_frames(b, h, w, fit)], axis=-1)  # (N, h, w, 6)
-        p = next(self.parameters())
+        p = self._input_like()
         return torch.from_numpy(x).to(p.device).permute(0, 3, 1, 2).to(p.dtype).div_(255.0)
 
     @torch.no_grad()

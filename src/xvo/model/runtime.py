@@ -118,6 +118,7 @@ def float32_block(forward: Callable[..., Any]) -> Callable[..., Any]:
         with torch.autocast(device, enabled=False):
             return forward(self, *args, **kwargs)
 
+    run.runs_in_float32 = True  # lower_precision_weights leaves such a module's weights alone
     return run
 
 
@@ -200,7 +201,31 @@ def channels_last_weights(model: nn.Module, enabled: bool = True) -> Iterator[No
             w.data = w.data.contiguous()
 
 
+@contextlib.contextmanager
+def lower_precision_weights(model: nn.Module, dtype: torch.dtype = torch.bfloat16) -> Iterator[None]:
+    """Within the block the convolution and linear weights (and biases) of ``model`` are ``dtype``
+    copies, except inside modules whose forward is a :func:`float32_block`; the float32 tensors
+    come back on exit (values, parameter objects and names unchanged). Autocast casts those
+    weights to its dtype on every call otherwise, once per frame in a stream; the cast gives the
+    same values, so the outputs under autocast do not change."""
+    keep = {id(p) for m in model.modules() if getattr(type(m).forward, "runs_in_float32", False)
+            for p in m.parameters()}
+    changed: list[tuple[nn.Parameter, torch.Tensor]] = []
+    for m in model.modules():
+        if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d, nn.Linear)):
+            for p in (m.weight, m.bias):
+                if p is not None and id(p) not in keep and p.dtype == torch.float32:
+                    changed.append((p, p.data))
+                    p.data = p.data.to(dtype)
+    try:
+        yield
+    finally:
+        for p, data in changed:
+            p.data = data
+
+
 __all__ = ["BF16_CPU_FLAGS", "BF16_MIN_PIXELS", "CHANNELS_LAST_MIN_PIXELS", "PRECISIONS", "TRAIN_PRECISIONS", "channels_last_weights",
            "cpu_description", "cpu_flags", "cpu_model", "float32_block", "has_dilated_convolution", "inference_context",
+           "lower_precision_weights",
            "native_bf16",
            "resolve_precision", "to_channels_last", "train_channels_last", "train_precision", "use_channels_last"]
