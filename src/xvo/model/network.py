@@ -98,7 +98,7 @@ class PoseNetwork(nn.Module):
     """Base of the package's pose networks: a pair of frames in, relative pose and its
     matrix-Fisher uncertainty out (:class:`XVOOutput`), plus NumPy inference.
 
-    A subclass names its architecture (``class build_model(PoseNetwork, architecture="xvo")``), builds
+    A subclass names its architecture (``class XVO(PoseNetwork, architecture="xvo")``), builds
     its layers from the config, and gives :meth:`features` (a pair -> what the head reads);
     ``self.head`` (:class:`~xvo.model.heads.VOHead`) and ``self.decoders`` are the same kind in
     every architecture."""
