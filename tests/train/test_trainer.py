@@ -57,6 +57,22 @@ def test_a_killed_run_resumes_from_its_last_checkpoint(tiny_dataset, tmp_path):
     assert steps == [1, 2, 3, 4, 5, 6, 7]
 
 
+def test_a_checkpoint_from_before_a_setting_existed_resumes_at_the_settings_default(tiny_dataset, tmp_path):
+    """A training setting added after a checkpoint was written is absent from its stored config: at
+    its default (the behaviour the run had) it is no change; set otherwise, it is one."""
+    from xvo.errors import InputError
+
+    out = tmp_path / "run"
+    train(_cfg(tiny_dataset, out, max_steps=4), progress=False)
+    manifest = out / "last" / "manifest.json"
+    m = json.loads(manifest.read_text())
+    del m["config"]["exact_flow_use"]  # as a checkpoint written before the setting existed
+    manifest.write_text(json.dumps(m))
+    with pytest.raises(InputError, match=r"exact_flow_use \(None -> 'rescale'\)"):
+        train(_cfg(tiny_dataset, out, max_steps=7, exact_flow_use="rescale"), progress=False)
+    assert train(_cfg(tiny_dataset, out, max_steps=7), progress=False).steps == 7
+
+
 def test_resume_false_starts_over(tiny_dataset, tmp_path):
     out = tmp_path / "run"
     train(_cfg(tiny_dataset, out, max_steps=4), progress=False)

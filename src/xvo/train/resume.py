@@ -154,9 +154,14 @@ def load_state(path: Path, device: torch.device | str) -> dict[str, Any]:
     return state
 
 
-def nested_get(d: dict[str, Any], key: str) -> Any:
+_ABSENT = object()
+
+
+def nested_get(d: dict[str, Any], key: str, missing: Any = None) -> Any:
     for part in key.split("."):
-        d = d.get(part) if isinstance(d, dict) else None  # type: ignore[assignment]
+        if not (isinstance(d, dict) and part in d):
+            return missing
+        d = d[part]
     return d
 
 
@@ -167,7 +172,10 @@ def resume_changes(point: ResumePoint, cfg: TrainConfig, world: int) -> list[str
     changes = []
     if point.config is not None:
         new = dataclasses.asdict(cfg)
+        defaults = dataclasses.asdict(type(cfg)())
         for key in config_diff(point.config, new):
+            if nested_get(point.config, key, _ABSENT) is _ABSENT and nested_get(new, key) == nested_get(defaults, key):
+                continue  # a setting added after the checkpoint was written, at the behaviour it had then
             if key.split(".")[0] not in RESUME_MAY_DIFFER:
                 a, b = repr(nested_get(point.config, key)), repr(nested_get(new, key))
                 changes.append(f"{key} ({a[:40]} -> {b[:40]})")
