@@ -3,10 +3,11 @@
 The correlation runs as small matrix products: each row of ``f1`` is cut into tiles of
 :data:`TILE` pixels, and a tile's products with the ``TILE + 2 md`` pixels of a row of ``f2``
 around it hold every horizontal shift of that tile on one band of the product. The products go
-to the BLAS / oneDNN kernels, which accumulate in float32 under bf16 autocast too: 1.7-3.4x faster than a multiply-and-sum per
-shift on the CPU (``benchmarks/correlation.py``), for ``(2 md + TILE) / (2 md + 1)`` times the multiplications. ONNX tracing
-takes the multiply-and-sum loop (``as_strided`` views do not export); the two agree to float
-rounding (tested).
+to the BLAS / oneDNN kernels, which accumulate in float32 under bf16 autocast too: 1.7-3.4x
+faster than a multiply-and-sum per shift on the CPU (``benchmarks/correlation.py``), for
+``(2 md + TILE) / (2 md + 1)`` times the multiplications. ONNX tracing takes the
+multiply-and-sum loop (``as_strided`` views do not export); the two agree to float rounding
+(tested).
 """
 
 from __future__ import annotations
