@@ -295,6 +295,11 @@ ROWS = {
     # the features' scale (the entropy fell with the size of the turn: docs/benchmarks.md, "Uncertainty").
     "flow-cnn-tex-exact50-hnorm": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
                                                 "model_overrides": ["flow_texture=true", "head.norm=layer"]}),
+    # ... and the translation's own uncertainty (head.translation_sigma): the matrix-Fisher entropy
+    # describes the rotation only, and did not rank the translation errors.
+    "flow-cnn-tex-exact50-hnorm-tsigma": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
+                                                       "model_overrides": ["flow_texture=true", "head.norm=layer",
+                                                                           "head.translation_sigma=true"]}),
     "flow-cnn-fit-exact": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 1.0,
                                         "model_overrides": ["input_fit=crop"]}),
     "flow-cnn-fit-exact50": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,

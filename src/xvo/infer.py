@@ -57,7 +57,10 @@ def checked_prediction(predict, what: str, source: str | Path | None, model_name
                          "check the checkpoint's weights", source) from None
     pred = out[0] if isinstance(out, tuple) else out
     k = len(pred.relative)
-    for key, arr in (("pose", pred.relative), ("fisher", pred.fisher), ("entropy", pred.entropy)):
+    checked = [("pose", pred.relative), ("fisher", pred.fisher), ("entropy", pred.entropy)]
+    if pred.translation_sigma is not None:
+        checked.append(("translation sigma", pred.translation_sigma))
+    for key, arr in checked:
         bad = np.nonzero(~np.isfinite(np.asarray(arr).reshape(k, -1)).all(1))[0]
         if bad.size:
             raise InputError(f"{model_name} gives a non-finite {key} on {what}, pair {int(bad[0])} ({bad.size} of {k} "
@@ -80,6 +83,9 @@ class TrajectoryPrediction:
     """(N-1, 3) per-axis angular spread in degrees."""
     times: np.ndarray | None = None
     """(N,) seconds, where the source has them."""
+    translation_sigma: np.ndarray | None = None
+    """(N-1,) metres: the std of each pair's translation error the model expects (None: a model
+    without ``head.translation_sigma``)."""
 
     def __len__(self) -> int:
         return len(self.poses)
@@ -103,7 +109,7 @@ def predict_frames(model: PoseNetwork, frames: Iterable[np.ndarray], batch_size:
         raise InputError(f"batch size must be at least 1, got {batch_size}")
 
     stream = PairStream(model, precision, mirror=mirror)
-    rel, fisher, entropy, spread = [], [], [], []
+    rel, fisher, entropy, spread, sigma = [], [], [], [], []
     batch: list[np.ndarray] = []
     bar = tqdm(total=None if total is None else max(total - 1, 0), unit="pair", disable=not progress,
                desc="predict")
@@ -117,6 +123,8 @@ def predict_frames(model: PoseNetwork, frames: Iterable[np.ndarray], batch_size:
         fisher.append(p.fisher)
         entropy.append(p.entropy)
         spread.append(p.spread)
+        if p.translation_sigma is not None:
+            sigma.append(p.translation_sigma)
         bar.update(len(p))
 
     with stream:
@@ -135,7 +143,7 @@ def predict_frames(model: PoseNetwork, frames: Iterable[np.ndarray], batch_size:
         raise InputError("need at least two frames to predict a motion")
     R = np.concatenate(rel)
     return TrajectoryPrediction(integrate_relative(R), R, np.concatenate(fisher), np.concatenate(entropy),
-                                np.concatenate(spread), times)
+                                np.concatenate(spread), times, np.concatenate(sigma) if sigma else None)
 
 
 def predict_live(model: PoseNetwork, frames: Iterable[np.ndarray], times: np.ndarray | None = None, progress: bool = False,
@@ -149,7 +157,7 @@ def predict_live(model: PoseNetwork, frames: Iterable[np.ndarray], times: np.nda
     from .stream import Odometry
 
     odo = Odometry(model, precision, mirror=mirror)
-    poses, rel, fisher, entropy, spread = [], [], [], [], []
+    poses, rel, fisher, entropy, spread, sigma = [], [], [], [], [], []
     with odo, tqdm(total=None if total is None else max(total - 1, 0), unit="pair", disable=not progress,
               desc="predict") as bar:
         for k, f in enumerate(frames):
@@ -160,11 +168,13 @@ def predict_live(model: PoseNetwork, frames: Iterable[np.ndarray], times: np.nda
                 fisher.append(step.fisher)
                 entropy.append(step.entropy)
                 spread.append(step.spread)
+                if step.translation_sigma is not None:
+                    sigma.append(step.translation_sigma)
                 bar.update(1)
     if not rel:
         raise InputError("need at least two frames to predict a motion")
     pred = TrajectoryPrediction(np.stack(poses), np.stack(rel), np.stack(fisher), np.asarray(entropy),
-                                np.stack(spread), times)
+                                np.stack(spread), times, np.asarray(sigma) if sigma else None)
     return pred, dict(odo.latency)
 
 
@@ -361,7 +371,8 @@ def predict_sequence(model: PoseNetwork, root: str | Path, seq: str, batch_size:
 
 def write_prediction(pred: TrajectoryPrediction, out_dir: str | Path, name: str = "trajectory",
                      gt: np.ndarray | None = None, plot: bool = True, plot_format: str = "png") -> dict[str, Path]:
-    """Write ``<name>.txt`` (KITTI), ``<name>.tum`` (TUM), ``<name>_uncertainty.csv`` and a plot
+    """Write ``<name>.txt`` (KITTI), ``<name>.tum`` (TUM), ``<name>_uncertainty.csv`` (with a
+    ``sigma_t_m`` column, the translation's std, for a model that predicts it) and a plot
     ``<name>.<plot_format>`` (png, pdf or svg). Without times, frame k is at k / 10 s."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -370,10 +381,13 @@ def write_prediction(pred: TrajectoryPrediction, out_dir: str | Path, name: str 
     write_kitti(paths["kitti"], pred.poses)
     write_tum(paths["tum"], times, pred.poses)
     step = np.linalg.norm(pred.relative[:, :3, 3], axis=1)
-    rows = ["pair,frame_from,frame_to,time,step_m,entropy,spread_x_deg,spread_y_deg,spread_z_deg"]
+    sigma = pred.translation_sigma
+    rows = ["pair,frame_from,frame_to,time,step_m,entropy,spread_x_deg,spread_y_deg,spread_z_deg"
+            + (",sigma_t_m" if sigma is not None else "")]
     for k in range(len(pred.relative)):
         sx, sy, sz = pred.spread[k]
-        rows.append(f"{k},{k},{k + 1},{times[k + 1]:.6f},{step[k]:.6f},{pred.entropy[k]:.6f},{sx:.6f},{sy:.6f},{sz:.6f}")
+        rows.append(f"{k},{k},{k + 1},{times[k + 1]:.6f},{step[k]:.6f},{pred.entropy[k]:.6f},{sx:.6f},{sy:.6f},{sz:.6f}"
+                    + (f",{sigma[k]:.6f}" if sigma is not None else ""))
     with atomic_path(paths["uncertainty"]) as tmp:
         tmp.write_text("\n".join(rows) + "\n")
     if plot:

@@ -193,6 +193,9 @@ class OdometryStep:
     """(3,) per-axis angular spread in degrees."""
     latency_s: float
     """Seconds this push took (preprocessing, network, uncertainty, integration)."""
+    translation_sigma: float | None = None
+    """Metres: the std of the pair's translation error the model expects (models with
+    ``head.translation_sigma``)."""
 
 
 class Odometry:
@@ -261,8 +264,9 @@ class Odometry:
         s["mean_s"] += (latency - s["mean_s"]) / s["pairs"]
         s["max_s"] = max(s["max_s"], latency)
         s["last_s"] = latency
+        sigma = None if p.translation_sigma is None else float(p.translation_sigma[0])
         return OdometryStep(index, t, self.pose.copy(), p.pose[0], p.translation[0], p.euler[0], p.fisher[0],
-                            float(p.entropy[0]), p.spread[0], latency)
+                            float(p.entropy[0]), p.spread[0], latency, sigma)
 
 
 def prefetch(items: Iterable[T], depth: int = 4) -> Iterator[T]:

@@ -42,7 +42,7 @@ CFG = LossConfig(stft_n_fft=64, stft_hop=16)
 def test_total_is_weighted_sum_and_backward_finite(dtype):
     out, batch = make_out(dtype), make_batch(dtype)
     t = xvo_loss(out, batch, CFG)
-    assert set(t) == {"vo", "step", "unc", "audio", "audio_mse", "audio_stft", "seg", "flow", "depth", "total"}
+    assert set(t) == {"vo", "step", "unc", "unc_t", "audio", "audio_mse", "audio_stft", "seg", "flow", "depth", "total"}
     expect = (t["vo"] + CFG.lambda_u * t["unc"] + CFG.lambda_a * t["audio"] + CFG.lambda_s * t["seg"]
               + CFG.lambda_f * t["flow"] + CFG.lambda_d * t["depth"])
     torch.testing.assert_close(t["total"], expect)
@@ -54,7 +54,7 @@ def test_total_is_weighted_sum_and_backward_finite(dtype):
 
 def test_teacher_terms_only():
     t = xvo_loss(make_out(aux=()), make_batch(), CFG)
-    assert set(t) == {"vo", "step", "unc", "total"}
+    assert set(t) == {"vo", "step", "unc", "unc_t", "total"}
 
 
 def test_vo_term_by_hand_mean_and_sum():

@@ -81,11 +81,11 @@ def test_head_runs_in_float32_under_bf16_autocast(batch):
         tokens = net.features(x)
         with torch.autocast("cpu", dtype=torch.bfloat16):
             out = net(x, aux=False)
-            head_pose, head_fisher = net.head(tokens.bfloat16())
+            head_pose, head_fisher, _ = net.head(tokens.bfloat16())
     assert out.pose.dtype == out.fisher.dtype == torch.float32
     assert head_pose.dtype == torch.float32
     # the head's float32 on bf16-rounded tokens: only the input rounding remains
-    exact_pose, exact_fisher = net.head(tokens.bfloat16().float())
+    exact_pose, exact_fisher, _ = net.head(tokens.bfloat16().float())
     torch.testing.assert_close(head_pose, exact_pose, rtol=0, atol=0)
     torch.testing.assert_close(head_fisher, exact_fisher.view_as(head_fisher), rtol=0, atol=0)
     # the whole network in bf16 stays near float32 (random init: outputs of order 0.1)
@@ -96,7 +96,7 @@ def test_head_outside_autocast_is_unchanged():
     torch.manual_seed(0)
     net = build_model(model_config("small", overrides=["input_size=[48,80]"])).eval()
     tokens = torch.randn(2, *net.features(torch.rand(1, 6, 48, 80)).shape[1:], dtype=torch.float64)
-    pose, _ = net.head.double()(tokens)
+    pose, _, _ = net.head.double()(tokens)
     assert pose.dtype == torch.float64  # no cast to float32 outside autocast
 
 

@@ -92,6 +92,10 @@ class HeadConfig:
     and the output starts at the mean step, not at 0."""
     fisher_init_std: float = 0.01
     """Std of the initial weights of the 9-number matrix-Fisher output (small A at start)."""
+    translation_sigma: bool = False
+    """A seventh output, log sigma: the translation's own uncertainty, an isotropic Gaussian of
+    std sigma (metres) about the predicted translation, fitted by its NLL (``loss.lambda_t``). The
+    matrix-Fisher describes the rotation only, so without it nothing ranks translation errors."""
 
 
 @dataclass
@@ -134,6 +138,9 @@ class LossConfig:
     vo_reduction: Literal["mean", "sum"] = "mean"
     """``mean`` averages the six squared errors (released code); ``sum`` is the paper's norm."""
     lambda_u: float = 0.1
+    lambda_t: float = 0.1
+    """Weight of the translation NLL (with ``head.translation_sigma``), computed on the detached
+    translation error: it fits sigma to the errors without pulling the pose towards easy pairs."""
     rho: float = RHO
     lambda_a: float = 0.01
     lambda_s: float = 0.01

@@ -1,7 +1,7 @@
 """Training losses (docs/method.md, "The losses"), with per-sample / per-pixel masks for missing
 labels.
 
-L = L_vo + lambda_step L_step + lambda_u L_unc + lambda_a L_audio + lambda_s L_seg + lambda_f L_flow + lambda_d L_depth
+L = L_vo + lambda_step L_step + lambda_u L_unc + lambda_t L_unc_t + lambda_a L_audio + lambda_s L_seg + lambda_f L_flow + lambda_d L_depth
 
 Label conventions (the ``batch`` mapping, every tensor batch first):
 
@@ -106,13 +106,14 @@ def stft_magnitude(x: torch.Tensor, n_fft: int, hop: int) -> torch.Tensor:
 
 
 def _pose_terms(out: XVOOutput, batch: dict, cfg: LossConfig, zero: torch.Tensor) -> dict[str, torch.Tensor]:
-    """``vo``, ``step`` and ``unc`` (the matrix-Fisher NLL) over the pairs with a valid pose label."""
+    """``vo``, ``step``, ``unc`` (the matrix-Fisher NLL) and ``unc_t`` (the translation NLL, with a
+    sigma output) over the pairs with a valid pose label."""
     from .. import fisher
     from ..geometry import euler_to_rotation
 
     pose, A = out.pose, out.fisher
     if "translation" not in batch or "euler" not in batch:
-        return {"vo": zero, "unc": zero, "step": zero}
+        return {"vo": zero, "unc": zero, "step": zero, "unc_t": zero}
     t = torch.as_tensor(batch["translation"], device=pose.device).to(pose.dtype)
     e = torch.as_tensor(batch["euler"], device=pose.device).to(pose.dtype)
     if t.shape != pose[:, :3].shape or e.shape != pose[:, 3:].shape:
@@ -126,7 +127,23 @@ def _pose_terms(out: XVOOutput, batch: dict, cfg: LossConfig, zero: torch.Tensor
              "step": _masked_mean(log_step_loss(pose[:, :3], t, cfg.step_eps), pv)}
     R = euler_to_rotation(e.to(A.dtype), degrees=True)
     terms["unc"] = _masked_mean(fisher.nll(A, R, rho=cfg.rho), pv.to(A.dtype)).to(pose.dtype)
+    terms["unc_t"] = zero if out.translation_log_sigma is None else \
+        _masked_mean(translation_nll(out.translation_log_sigma, pose[:, :3].detach(), t), pv)
     return terms
+
+
+def translation_nll(log_sigma: torch.Tensor, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """(B,) NLL, up to a constant, of the (B, 3) translation ``target`` under an isotropic Gaussian
+    about ``pred`` of std exp(``log_sigma``) (B,): 3 log sigma + |target - pred|^2 / (2 sigma^2).
+    Its minimum over sigma is at sigma^2 = |error|^2 / 3.
+
+    >>> e = torch.tensor([[0.3, 0.0, 0.0]])
+    >>> best = torch.log(torch.tensor([0.3 / 3**0.5]))
+    >>> bool(translation_nll(best, torch.zeros(1, 3), e) < translation_nll(best + 0.5, torch.zeros(1, 3), e))
+    True
+    """
+    err2 = (target - pred).pow(2).sum(1)
+    return 3.0 * log_sigma + 0.5 * err2 * torch.exp(-2.0 * log_sigma)
 
 
 def _audio_terms(out: XVOOutput, batch: dict, cfg: LossConfig, zero: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -172,12 +189,12 @@ _DENSE_TERMS = {"seg": _seg_term, "flow": _flow_term, "depth": _depth_term}
 
 
 def xvo_loss(out: XVOOutput, batch: dict, cfg: LossConfig) -> dict[str, torch.Tensor]:
-    """Every loss term of the enabled tasks (``vo``, ``step``, ``unc``, ``audio``, ``audio_mse``,
+    """Every loss term of the enabled tasks (``vo``, ``step``, ``unc``, ``unc_t``, ``audio``, ``audio_mse``,
     ``audio_stft``, ``seg``, ``flow``, ``depth``) and their weighted sum ``total``; all scalars. A
     task the model predicts but the batch has no label for contributes a zero term."""
     zero = out.pose.sum() * 0.0
     terms = _pose_terms(out, batch, cfg, zero)
-    total = terms["vo"] + cfg.lambda_u * terms["unc"]
+    total = terms["vo"] + cfg.lambda_u * terms["unc"] + cfg.lambda_t * terms["unc_t"]
     if cfg.lambda_step:
         total = total + cfg.lambda_step * terms["step"]
     if out.audio is not None:

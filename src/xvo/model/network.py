@@ -51,6 +51,8 @@ class XVOOutput:
     """(B, 2, h, w) log depth (metres) per input frame."""
     audio: torch.Tensor | None = None
     """(B, 2, L) stereo waveform."""
+    translation_log_sigma: torch.Tensor | None = None
+    """(B,) log of the translation's std in metres (``head.translation_sigma``)."""
 
     @property
     def translation(self) -> torch.Tensor:
@@ -82,10 +84,14 @@ class PairPrediction:
     """(3,) / (N, 3) per-axis angular spread in degrees."""
     aux: dict[str, np.ndarray] = field(default_factory=dict)
     """Auxiliary outputs (``seg``, ``flow``, ``depth``, ``audio``) when requested."""
+    translation_sigma: np.ndarray | None = None
+    """() / (N,) metres: the std of the translation error the model expects (None: a model without
+    ``head.translation_sigma``)."""
 
     def __getitem__(self, i: int) -> PairPrediction:
+        sigma = None if self.translation_sigma is None else self.translation_sigma[i]
         return PairPrediction(self.pose[i], self.translation[i], self.euler[i], self.fisher[i],
-                              self.entropy[i], self.spread[i], {k: v[i] for k, v in self.aux.items()})
+                              self.entropy[i], self.spread[i], {k: v[i] for k, v in self.aux.items()}, sigma)
 
     def __len__(self) -> int:
         return 1 if self.pose.ndim == 2 else len(self.pose)
@@ -131,9 +137,10 @@ class PoseNetwork(nn.Module):
         return self._outputs(self.features(pair), aux)
 
     def _outputs(self, tokens: torch.Tensor, aux: bool) -> XVOOutput:
-        pose, fisher = self.head(tokens)
+        pose, fisher, log_sigma = self.head(tokens)
         out = XVOOutput(pose=pose, fisher=fisher, euler_unit=self.config.euler_unit,
-                        pose_scale=self.head.pose_std if self.head.standardize else None)
+                        pose_scale=self.head.pose_std if self.head.standardize else None,
+                        translation_log_sigma=log_sigma)
         if aux:
             for task, dec in self.decoders.items():
                 setattr(out, task, dec(tokens))
@@ -175,12 +182,15 @@ class PoseNetwork(nn.Module):
 
     def pair_arrays(self, out: XVOOutput, aux: bool = False) -> dict[str, np.ndarray]:
         """Network outputs -> float64 arrays: ``pose6`` (B, 6) translation + Euler degrees, ``fisher``
-        (B, 3, 3), ``entropy`` (B,) nats, ``spread`` (B, 3) degrees, and the auxiliary outputs."""
+        (B, 3, 3), ``entropy`` (B,) nats, ``spread`` (B, 3) degrees, ``translation_sigma`` (B,) metres
+        (with ``head.translation_sigma``), and the auxiliary outputs."""
         from .. import fisher as mf
 
         A = out.fisher.double()
         items = {"pose6": torch.cat((out.translation, out.euler), 1).double(), "fisher": A,
                  "entropy": mf.entropy(A), "spread": mf.axis_spread(A, degrees=True)}
+        if out.translation_log_sigma is not None:
+            items["translation_sigma"] = out.translation_log_sigma.double().exp()
         if aux:
             items.update({t: getattr(out, t).float() for t in self.config.aux})
         return {k: v.cpu().numpy() for k, v in items.items()}
@@ -295,7 +305,8 @@ def mirror_average(arrays: dict[str, np.ndarray], mirrored: dict[str, np.ndarray
     The mirrored prediction is mapped back (``pose6`` times :data:`MIRROR_SIGNS`, A -> F A F)
     and the two are averaged: ``pose6`` and the matrix-Fisher parameter A (the mean of the two
     parameters, not their product, which would count one pair as two independent views and
-    double the confidence); entropy and spread are those of the mean A. Auxiliary outputs are
+    double the confidence); entropy and spread are those of the mean A; the translation's sigma
+    is the mean of the two. Auxiliary outputs are
     not averaged (dense maps would need mirroring back).
 
     >>> import numpy as np
@@ -312,8 +323,11 @@ def mirror_average(arrays: dict[str, np.ndarray], mirrored: dict[str, np.ndarray
         raise ValueError(f"mirror_average: {arrays['pose6'].shape} pairs vs {mirrored['pose6'].shape} mirrored")
     A = 0.5 * (arrays["fisher"] + MIRROR @ mirrored["fisher"] @ MIRROR)
     At = torch.from_numpy(A)
-    return {"pose6": 0.5 * (arrays["pose6"] + mirrored["pose6"] * MIRROR_SIGNS), "fisher": A,
-            "entropy": mf.entropy(At).numpy(), "spread": mf.axis_spread(At, degrees=True).numpy()}
+    out = {"pose6": 0.5 * (arrays["pose6"] + mirrored["pose6"] * MIRROR_SIGNS), "fisher": A,
+           "entropy": mf.entropy(At).numpy(), "spread": mf.axis_spread(At, degrees=True).numpy()}
+    if "translation_sigma" in arrays:
+        out["translation_sigma"] = 0.5 * (arrays["translation_sigma"] + mirrored["translation_sigma"])
+    return out
 
 
 def pair_prediction(arrays: dict[str, np.ndarray], config: ModelConfig) -> PairPrediction:
@@ -332,7 +346,8 @@ def pair_prediction(arrays: dict[str, np.ndarray], config: ModelConfig) -> PairP
         R = euler_to_rotation(e, degrees=True)
     pose = make_pose(R, t)
     aux_out = {k: arrays[k] for k in config.aux if k in arrays}
-    return PairPrediction(pose, t, e, arrays["fisher"], arrays["entropy"], arrays["spread"], aux_out)
+    return PairPrediction(pose, t, e, arrays["fisher"], arrays["entropy"], arrays["spread"], aux_out,
+                          arrays.get("translation_sigma"))
 
 
 __all__ = ["MIRROR_SIGNS", "PairPrediction", "PoseNetwork", "XVOOutput", "build_model", "load_model", "mirror_average",

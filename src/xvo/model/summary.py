@@ -43,7 +43,7 @@ def model_summary(config: ModelConfig, batch: int = 1) -> dict[str, Any]:
     if hasattr(model.transformer, "embed"):  # the ViT; the conv token encoder has no patch embedding
         hooks.append(model.transformer.embed.register_forward_hook(record("transformer.patch_embed")))
     hooks.append(model.transformer.register_forward_hook(record("transformer (tokens)")))
-    hooks.append(model.head.register_forward_hook(record("head.pose / head.fisher")))
+    hooks.append(model.head.register_forward_hook(record("head.pose / head.fisher", lambda o: o[:2])))
     for task, dec in model.decoders.items():
         hooks.append(dec.register_forward_hook(record(f"decoder.{task}")))
     h, w = config.input_size
