@@ -272,33 +272,33 @@ ROWS = {
     "flow-cnn-exact50-speed": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5, "strides": [1, 2]}),
     "flow-cnn-exact50-speed3": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
                                              "strides": [1, 2, 3]}),
-    # DIS only, with the texture channel (flow_texture: where flow can be trusted), faster pairs too;
+    # DIS only, with the texture channel (cnn.texture: where flow can be trusted), faster pairs too;
     # meant for the textured training worlds (--texture).
     "flow-cnn-tex-speed": ("flow-cnn", {**COMMON, "augment": NO_CROP, "strides": [1, 2],
-                                        "model_overrides": ["flow_texture=true"]}),
-    "flow-cnn-tex": ("flow-cnn", {**COMMON, "augment": NO_CROP, "model_overrides": ["flow_texture=true"]}),
+                                        "model_overrides": ["cnn.texture=true"]}),
+    "flow-cnn-tex": ("flow-cnn", {**COMMON, "augment": NO_CROP, "model_overrides": ["cnn.texture=true"]}),
     # DIS's own flow in every pair, divided by the share of the exact motion it read there
     # (exact_flow_use: rescale): DIS-looking input with the right gain (DIS reads 0.8 of the synthetic
     # road's motion and nearly all of a real road's, so a network fitted to raw synthetic DIS reads
     # real roads 1.2x too fast; fitted to exact flow, it meets DIS's holes only on real frames).
     "flow-cnn-tex-rescale": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 1.0,
-                                           "exact_flow_use": "rescale", "model_overrides": ["flow_texture=true"]}),
+                                           "exact_flow_use": "rescale", "model_overrides": ["cnn.texture=true"]}),
     "flow-cnn-tex-exact50": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
-                                          "model_overrides": ["flow_texture=true"]}),
+                                          "model_overrides": ["cnn.texture=true"]}),
     # The shipped recipe in each precision (``precision: auto`` picks per machine): equal wall-clock
     # budgets on a CPU with native bf16, where a bf16 step is faster (docs/benchmarks.md, "bf16").
     "flow-cnn-tex-exact50-fp32": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
-                                               "model_overrides": ["flow_texture=true"], "precision": "float32"}),
+                                               "model_overrides": ["cnn.texture=true"], "precision": "float32"}),
     "flow-cnn-tex-exact50-bf16": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
-                                               "model_overrides": ["flow_texture=true"], "precision": "bf16"}),
+                                               "model_overrides": ["cnn.texture=true"], "precision": "bf16"}),
     # The shipped recipe with LayerNorm in the head: the matrix-Fisher concentration no longer grows with
     # the features' scale (the entropy fell with the size of the turn: docs/benchmarks.md, "Uncertainty").
     "flow-cnn-tex-exact50-hnorm": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
-                                                "model_overrides": ["flow_texture=true", "head.norm=layer"]}),
+                                                "model_overrides": ["cnn.texture=true", "head.norm=layer"]}),
     # ... and the translation's own uncertainty (head.translation_sigma): the matrix-Fisher entropy
     # describes the rotation only, and did not rank the translation errors.
     "flow-cnn-tex-exact50-hnorm-tsigma": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
-                                                       "model_overrides": ["flow_texture=true", "head.norm=layer",
+                                                       "model_overrides": ["cnn.texture=true", "head.norm=layer",
                                                                            "head.translation_sigma=true"]}),
     "flow-cnn-fit-exact": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 1.0,
                                         "model_overrides": ["input_fit=crop"]}),

@@ -8,7 +8,9 @@ only where low entropy means low error. Per test set, from :func:`xvo.eval.pairs
 Spearman's rho of the entropy with the per-pair translation error and with the rotation error
 (the target is >= 0.3), the mean error of the lower-entropy half over the higher half's (what a
 filter at the median keeps: <= 0.8 is the target), and a reliability plot: the median error per
-entropy decile (it should rise). Test sets: the learning benchmark's held-out synthetic drives
+entropy decile (it should rise). For a model with a translation sigma (``head.translation_sigma``)
+the same figures of sigma against the translation error, the uncertainty a translation filter
+reads (key ``sigma``, third panel). Test sets: the learning benchmark's held-out synthetic drives
 (``out/bench-learning/data/held-out``, where rendered) and real KITTI 07 frames 0-159 with its
 60 % crop (../shared/data). Writes results.json, results.md and reliability.png to --out.
 """
@@ -51,19 +53,28 @@ def test_sets() -> tuple[dict[str, list[tuple[list[np.ndarray], np.ndarray]]], d
     return sets, skipped
 
 
+def unit_of(key: str) -> str:
+    return "m" if key == "trans" else "deg"
+
+
 def plot(results: dict, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    sigma = any("sigma" in r for r in results["sets"].values())
+    fig, axes = plt.subplots(1, 3 if sigma else 2, figsize=(15 if sigma else 10, 3.6))
     for name, r in results["sets"].items():
-        for ax, key, unit in ((axes[0], "trans", "m"), (axes[1], "rot", "deg")):
-            v = r[f"{key}_median_by_bin"]
-            ax.plot(np.arange(1, len(v) + 1), v, marker="o", label=f"{name} (rho {r[f'spearman_{key}'] or 0:+.2f})")
-            ax.set_xlabel("entropy decile (1 = most confident)")
-            ax.set_ylabel(f"median {'translation' if key == 'trans' else 'rotation'} error ({unit})")
+        panels = [(axes[0], r, "trans", "entropy"), (axes[1], r, "rot", "entropy")]
+        if "sigma" in r:
+            panels.append((axes[2], r["sigma"], "trans", "translation sigma"))
+        for ax, ranking, key, by in panels:
+            v = ranking[f"{key}_median_by_bin"]
+            ax.plot(np.arange(1, len(v) + 1), v, marker="o",
+                    label=f"{name} (rho {ranking[f'spearman_{key}'] or 0:+.2f})")
+            ax.set_xlabel(f"{by} decile (1 = most confident)")
+            ax.set_ylabel(f"median {'translation' if key == 'trans' else 'rotation'} error ({unit_of(key)})")
     for ax in axes:
         ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
@@ -76,14 +87,17 @@ def plot(results: dict, path: Path) -> None:
 def markdown(results: dict) -> str:
     lines = [f"Model: {results['model']}; {results['cpu']}; {results['date']}.", "",
              "| test set | pairs | Spearman(H, trans err) | Spearman(H, rot err) | kept / dropped half, trans | "
-             "kept / dropped half, rot |", "|---|---|---|---|---|---|"]
+             "kept / dropped half, rot | Spearman(sigma, trans err) | kept / dropped half by sigma, trans |",
+             "|---|---|---|---|---|---|---|---|"]
 
     def f(v):
         return "-" if v is None else f"{v:.2f}"
 
     for name, r in results["sets"].items():
+        s = r.get("sigma", {})
         lines.append(f"| {name} | {r['pairs']} | {f(r['spearman_trans'])} | {f(r['spearman_rot'])} | "
-                     f"{f(r['trans_kept_over_dropped'])} | {f(r['rot_kept_over_dropped'])} |")
+                     f"{f(r['trans_kept_over_dropped'])} | {f(r['rot_kept_over_dropped'])} | "
+                     f"{f(s.get('spearman_trans'))} | {f(s.get('trans_kept_over_dropped'))} |")
     lines += [f"- {k}: skipped, {v}" for k, v in results["skipped"].items()]
     return "\n".join(lines) + "\n"
 
@@ -105,16 +119,21 @@ def main(argv: list[str] | None = None) -> int:
     results = {"model": args.model or "the shipped default model", "cpu": cpu_description(),
                "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "sets": {}, "skipped": skipped}
     for name, items in sets.items():
-        h, te, re_ = [], [], []
+        h, sigma, te, re_ = [], [], [], []
         for frames, gt in items:
             pred = predict_frames(model, frames, batch_size=16)
             t, r = per_pair_errors(pred.relative, relative_poses(gt[: len(frames)]))
             h.append(pred.entropy)
+            if pred.translation_sigma is not None:
+                sigma.append(pred.translation_sigma)
             te.append(t)
             re_.append(r)
-        results["sets"][name] = entropy_ranking(np.concatenate(h), np.concatenate(te), np.concatenate(re_))
-        print(json.dumps({"set": name, **{k: v for k, v in results["sets"][name].items() if not isinstance(v, list)}}),
-              flush=True)
+        te, re_ = np.concatenate(te), np.concatenate(re_)
+        results["sets"][name] = entropy_ranking(np.concatenate(h), te, re_)
+        if sigma:
+            results["sets"][name]["sigma"] = entropy_ranking(np.concatenate(sigma), te, re_)
+        print(json.dumps({"set": name, **{k: v for k, v in results["sets"][name].items()
+                                          if not isinstance(v, list | dict)}}), flush=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "results.json", results)

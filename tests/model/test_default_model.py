@@ -45,7 +45,7 @@ def _video(path: Path, frames: int = 24, size=(96, 160)) -> Path:
 
 def test_the_shipped_model_is_the_flow_cnn_with_its_training_record(default_model):
     meta = json.loads(default_model_path(check=True).with_suffix(".json").read_text())
-    assert default_model.config.name == "flow-cnn" and default_model.config.cnn_input == "flow"
+    assert default_model.config.name == "flow-cnn" and default_model.config.cnn.input == "flow"
     assert meta["training"]["global_step"] > 0
     pred = default_model.predict_pair(*[np.full((40, 120, 3), v, np.uint8) for v in (90, 90)])
     assert np.isfinite(pred.translation).all() and np.isfinite(pred.entropy).all()

@@ -48,7 +48,7 @@ def test_the_demo_plain_cnn_exports_and_matches_pytorch(tmp_path, capsys):
     from xvo.model import build_model, model_config
 
     torch.manual_seed(0)
-    net = build_model(model_config("plain-cnn", overrides=["cnn_channels=[8,8,8,8]"])).eval()
+    net = build_model(model_config("plain-cnn", overrides=["cnn.channels=[8,8,8,8]"])).eval()
     ck = net.save(tmp_path / "cnn.safetensors")
     out = tmp_path / "cnn.onnx"
     assert main(["export", "--model", str(ck), "--out", str(out)]) == 0

@@ -11,7 +11,7 @@ from xvo.model import build_model, load_model, model_config
 from xvo.model.dis import dis_flow, rgb_to_grey
 from xvo.model.peer import FLOW_UNIT, flow_input
 
-SMALL = ["input_size=[48,160]", "cnn_channels=[8,16,16,16,16]"]
+SMALL = ["input_size=[48,160]", "cnn.channels=[8,16,16,16,16]"]
 
 
 def _textured_pair(shift: int, h: int = 48, w: int = 160, seed: int = 0) -> torch.Tensor:
@@ -42,7 +42,7 @@ def test_flow_input_reads_the_motion_of_the_picture(shift):
 def test_flow_cnn_predicts_a_pose_per_pair_and_trains_its_body(dtype, batch):
     torch.manual_seed(0)
     net = build_model(model_config("flow-cnn", overrides=SMALL)).to(dtype)
-    assert type(net).__name__ == "PlainCNN" and net.config.cnn_input == "flow"
+    assert type(net).__name__ == "PlainCNN" and net.config.cnn.input == "flow"
     pair = torch.cat([_textured_pair(k, seed=k) for k in range(batch)]).to(dtype)
     out = net(pair)
     assert out.pose.shape == (batch, 6) and out.pose.dtype == dtype
@@ -60,11 +60,11 @@ def test_flow_cnn_sees_the_motion_not_the_picture():
 
 def test_the_preset_is_kittis_aspect_and_flow_belongs_to_the_cnn():
     cfg = model_config("flow-cnn")
-    assert cfg.input_size == (96, 320) and cfg.cnn_input == "flow" and cfg.architecture == "plain-cnn"
-    with pytest.raises(InputError, match="cnn_input"):
-        model_config("small", overrides=["cnn_input=flow"])
-    with pytest.raises(InputError, match="cnn_input"):
-        model_config("plain-cnn", overrides=["cnn_input=pixels"])
+    assert cfg.input_size == (96, 320) and cfg.cnn.input == "flow" and cfg.architecture == "plain-cnn"
+    with pytest.raises(InputError, match="cnn.input"):
+        model_config("small", overrides=["cnn.input=flow"])
+    with pytest.raises(InputError, match="cnn.input"):
+        model_config("plain-cnn", overrides=["cnn.input=pixels"])
 
 
 def test_dis_flow_checks_its_input_and_labeller_grey_is_opencvs():
@@ -165,13 +165,13 @@ def test_exact_flow_prob_is_a_probability_for_flow_networks_only(tmp_path):
 
     with pytest.raises(InputError, match="exact_flow_prob"):
         TrainConfig(exact_flow_prob=1.5)
-    with pytest.raises(InputError, match="cnn_input: flow"):
+    with pytest.raises(InputError, match="cnn.input: flow"):
         build_dataset([SplitConfig(root=str(tmp_path))], model_config("small"), TrainConfig(exact_flow_prob=0.5),
                       train=True)
 
 
 def test_texture_channel_marks_where_flow_can_be_read():
-    """flow_texture: a fifth channel, high on texture, zero on a flat patch and along a straight
+    """cnn.texture: a fifth channel, high on texture, zero on a flat patch and along a straight
     edge (the aperture problem), before the coordinates; the body reads five channels."""
     pair = _textured_pair(2)
     flat = pair.clone()
@@ -184,16 +184,16 @@ def test_texture_channel_marks_where_flow_can_be_read():
     edge[:, :, :, 80:] = 1.0  # one vertical edge: texture in one direction only
     assert float(flow_input(edge, texture=True)[0, 2].max()) < 0.05
     assert torch.equal(x[:, :2], flow_input(flat)[:, :2]) and torch.equal(x[:, 3:], flow_input(flat)[:, 2:])
-    net = build_model(model_config("flow-cnn", overrides=[*SMALL, "flow_texture=true"])).eval()
+    net = build_model(model_config("flow-cnn", overrides=[*SMALL, "cnn.texture=true"])).eval()
     assert net.body[0].weight.shape[1] == 5 and net(pair).pose.shape == (1, 6)
-    with pytest.raises(InputError, match="flow_texture"):
-        model_config("plain-cnn", overrides=["flow_texture=true"])
+    with pytest.raises(InputError, match="cnn.texture"):
+        model_config("plain-cnn", overrides=["cnn.texture=true"])
 
 
 def test_texture_channel_model_saves_and_loads(tmp_path):
     torch.manual_seed(0)
-    net = build_model(model_config("flow-cnn", overrides=[*SMALL, "flow_texture=true"])).eval()
+    net = build_model(model_config("flow-cnn", overrides=[*SMALL, "cnn.texture=true"])).eval()
     net.save(tmp_path / "m.safetensors")
     back = load_model(tmp_path / "m.safetensors").eval()
     pair = _textured_pair(1)
-    assert back.config.flow_texture and torch.equal(back(pair).pose, net(pair).pose)
+    assert back.config.cnn.texture and torch.equal(back(pair).pose, net(pair).pose)

@@ -108,7 +108,7 @@ def test_batch_independence(small_teacher):
         (["transformer.dropout=-0.1"], "model.transformer.dropout"),
         (["transformer.norm_eps=-1e-5"], "model.transformer.norm_eps"),
         (["encoder.pyramid=[16,-32,64,96,128,196]"], r"model.encoder.pyramid\[1\]"),
-        (["cnn_channels=[8,0]"], r"model.cnn_channels\[1\]"),
+        (["cnn.channels=[8,0]"], r"model.cnn.channels\[1\]"),
         (["head.hidden=0"], "model.head.hidden"),
         (["loss.lambda_u=-1"], "model.loss.lambda_u"),
         (["loss.step_eps=0"], "model.loss.step_eps"),
@@ -129,20 +129,20 @@ def test_checkpoint_sidecar_with_an_impossible_width_is_one_error_naming_the_fie
 
     from xvo.model import build_model
 
-    net = build_model(model_config("plain-cnn", overrides=["cnn_channels=[4,4,4,4]"]))
+    net = build_model(model_config("plain-cnn", overrides=["cnn.channels=[4,4,4,4]"]))
     path = net.save(tmp_path / "m.safetensors")
     side = path.with_suffix(".json")
     meta = json.loads(side.read_text())
-    meta["config"]["cnn_channels"] = [4, 1_000_000_000, 4, 4]
+    meta["config"]["cnn"]["channels"] = [4, 1_000_000_000, 4, 4]
     side.write_text(json.dumps(meta))
-    with pytest.raises(InputError, match=r"model.cnn_channels\[1\]"):
+    with pytest.raises(InputError, match=r"model.cnn.channels\[1\]"):
         load_model(path)
 
 
 @pytest.mark.parametrize("widths", [[16, 32, 64, 128], [8, 16]])
 def test_plain_cnn_stage_widths_come_from_the_config(widths):
     torch.manual_seed(0)
-    net = build_model(model_config("plain-cnn", overrides=[f"cnn_channels={widths}", "input_size=[48,80]"])).eval()
+    net = build_model(model_config("plain-cnn", overrides=[f"cnn.channels={widths}", "input_size=[48,80]"])).eval()
     convs = [m for m in net.body.modules() if isinstance(m, torch.nn.Conv2d)]
     assert [c.out_channels for c in convs] == [w for w in widths for _ in range(2)]
     x = torch.rand(3, 6, 48, 80)
@@ -154,8 +154,8 @@ def test_plain_cnn_stage_widths_come_from_the_config(widths):
 
 @pytest.mark.parametrize("widths", ["[]", "[16, 0]"])
 def test_plain_cnn_rejects_empty_or_zero_widths(widths):
-    with pytest.raises(InputError, match="cnn_channels"):
-        model_config("plain-cnn", overrides=[f"cnn_channels={widths}"])
+    with pytest.raises(InputError, match="cnn.channels"):
+        model_config("plain-cnn", overrides=[f"cnn.channels={widths}"])
 
 
 def test_config_yaml_with_base(tmp_path):

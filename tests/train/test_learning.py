@@ -172,6 +172,15 @@ def test_freeze_fixes_the_named_parameters_and_rejects_unknown_prefixes():
         freeze(net, ["encoder.stage9"])
 
 
+def test_init_encoder_on_a_network_without_a_flow_encoder_is_one_error_not_an_attribute_error():
+    from xvo.errors import InputError
+    from xvo.model import build_model, model_config
+    from xvo.train.setup import load_encoder_init
+
+    with pytest.raises(InputError, match="plain-cnn architecture has no flow encoder"):
+        load_encoder_init(build_model(model_config("plain-cnn")), "builtin")
+
+
 def test_encoder_weights_load_strictly_with_clear_errors(tmp_path):
     from safetensors.torch import save_file
 

@@ -155,24 +155,32 @@ class LossConfig:
 
 
 @dataclass
+class PlainCNNConfig:
+    """The body of the ``plain-cnn`` architecture (:mod:`xvo.model.peer`)."""
+
+    channels: list[int] = field(default_factory=lambda: [32, 64, 128, 256])
+    """Stage widths (each stage: a stride-2 and a stride-1 conv block). Half widths train 4x
+    faster per step (``xvo demo --quick``)."""
+    input: Literal["frames", "flow"] = "frames"
+    """What the body reads: ``frames``, the stacked RGB pair (6 channels); ``flow``, OpenCV's DIS
+    optical flow between the two grey frames at ``input_size`` plus two channels of pixel
+    coordinates (4 channels; preset ``flow-cnn``): an input that looks alike in the synthetic
+    world and on real video."""
+    texture: bool = False
+    """With ``input: flow``: a fifth channel, the local texture strength of frame 1 (the smaller
+    eigenvalue of its structure tensor, log-compressed): where a patch-matching flow can be
+    trusted. On smooth asphalt, blur or compression DIS reads little of the true motion; with
+    this channel the network can tell flow that is small from flow that is missing."""
+
+
+@dataclass
 class ModelConfig:
     name: str = "paper"
     architecture: Literal["xvo", "plain-cnn"] = "xvo"
-    """``xvo``: flow encoder -> tokens -> head; ``plain-cnn``: the learning benchmark's peer, a
-    plain 8-layer CNN with BatchNorm on the stacked pair (no flow, no transformer, no decoders)."""
-    cnn_channels: list[int] = field(default_factory=lambda: [32, 64, 128, 256])
-    """Stage widths of the ``plain-cnn`` peer (each stage: a stride-2 and a stride-1 conv block);
-    unused by ``xvo``. Half widths train 4x faster per step (``xvo demo --quick``)."""
-    cnn_input: Literal["frames", "flow"] = "frames"
-    """What the ``plain-cnn`` body reads: ``frames``, the stacked RGB pair (6 channels); ``flow``,
-    OpenCV's DIS optical flow between the two grey frames at ``input_size`` plus two channels of
-    pixel coordinates (4 channels; preset ``flow-cnn``): an input that looks alike in the synthetic
-    world and on real video. Unused by ``xvo``."""
-    flow_texture: bool = False
-    """With ``cnn_input: flow``: a fifth channel, the local texture strength of frame 1 (the
-    smaller eigenvalue of its structure tensor, log-compressed): where a patch-matching flow can
-    be trusted. On smooth asphalt, blur or compression DIS reads little of the true motion; with
-    this channel the network can tell flow that is small from flow that is missing."""
+    """``xvo``: flow encoder -> tokens -> head (its sections: ``encoder``, ``pair_stem``,
+    ``transformer``, ``dense``, ``audio``); ``plain-cnn``: the learning benchmark's peer, a plain
+    CNN with BatchNorm on the stacked pair or on its optical flow (its section: ``cnn``). Both
+    share the input, the head and the losses."""
     input_size: tuple[int, int] = (384, 640)
     """Network input (rows, cols); frames of any size are resized to it."""
     input_fit: Literal["stretch", "crop"] = "stretch"
@@ -197,6 +205,7 @@ class ModelConfig:
     head: HeadConfig = field(default_factory=HeadConfig)
     dense: DenseDecoderConfig = field(default_factory=DenseDecoderConfig)
     audio: AudioDecoderConfig = field(default_factory=AudioDecoderConfig)
+    cnn: PlainCNNConfig = field(default_factory=PlainCNNConfig)
     loss: LossConfig = field(default_factory=LossConfig)
 
     def __post_init__(self) -> None:
@@ -225,7 +234,7 @@ class ModelConfig:
         if len(self.input_size) != 2:
             raise InputError(f"model.input_size: [rows, cols], got {self.input_size}")
         check_ints("model.input_size", self.input_size, 8, MAX_SIDE)
-        check_ints("model.cnn_channels", self.cnn_channels, 1, MAX_WIDTH)
+        check_ints("model.cnn.channels", self.cnn.channels, 1, MAX_WIDTH)
         check_ints("model.pair_stem", self.pair_stem, 1, MAX_WIDTH)
         enc, tr, head, audio = self.encoder, self.transformer, self.head, self.audio
         for name in ("pyramid", "dense", "context"):
@@ -283,18 +292,28 @@ class ModelConfig:
             raise InputError(f"model.pair_stem: two stage widths [c1, c2] or [], got {self.pair_stem}")
         if self.input_fit not in ("stretch", "crop"):
             raise InputError(f"model.input_fit: 'stretch' or 'crop', got {self.input_fit!r}")
-        if self.cnn_input not in ("frames", "flow"):
-            raise InputError(f"model.cnn_input: 'frames' or 'flow', got {self.cnn_input!r}")
-        if self.cnn_input == "flow" and self.architecture != "plain-cnn":
-            raise InputError("model.cnn_input: flow is an input of the plain-cnn architecture")
-        if self.flow_texture and self.cnn_input != "flow":
-            raise InputError("model.flow_texture: a channel of the flow input (cnn_input: flow)")
-        if self.architecture == "plain-cnn":  # no encoder map, tokens or decoders to fit
-            if not self.cnn_channels or min(self.cnn_channels) < 1:
-                raise InputError(f"model.cnn_channels: one positive width per stage, got {self.cnn_channels}")
-            if self.aux:
-                raise InputError("model.aux: the plain-cnn peer has no auxiliary decoders")
-            return
+        checks = {"xvo": self._validate_xvo, "plain-cnn": self._validate_plain_cnn}
+        if self.architecture not in checks:
+            raise InputError(f"model.architecture: one of {', '.join(checks)}, got {self.architecture!r}")
+        checks[self.architecture]()
+
+    def _validate_plain_cnn(self) -> None:
+        """The peer has no encoder map, tokens or decoders to fit: only its own section."""
+        cnn = self.cnn
+        if not cnn.channels or min(cnn.channels) < 1:
+            raise InputError(f"model.cnn.channels: one positive width per stage, got {cnn.channels}")
+        if cnn.input not in ("frames", "flow"):
+            raise InputError(f"model.cnn.input: 'frames' or 'flow', got {cnn.input!r}")
+        if cnn.texture and cnn.input != "flow":
+            raise InputError("model.cnn.texture: a channel of the flow input (cnn.input: flow)")
+        if self.aux:
+            raise InputError("model.aux: the plain-cnn peer has no auxiliary decoders")
+
+    def _validate_xvo(self) -> None:
+        """The encoder map, the token grid and the decoders' output must tile one another."""
+        if self.cnn != PlainCNNConfig():
+            raise InputError("model.cnn: settings of the plain-cnn architecture (cnn.input: flow included); "
+                             "this config's architecture is xvo")
         h, w = self.encoder_size
         ph, pw = self.transformer.patch
         if h % ph or w % pw:
@@ -369,8 +388,8 @@ def _plain_cnn() -> ModelConfig:
 def _flow_cnn() -> ModelConfig:
     """The plain CNN on DIS flow at 96 x 320 (KITTI's aspect ratio): the default model of ``xvo run``."""
     cfg = _plain_cnn()
-    cfg.name, cfg.cnn_input, cfg.input_size = "flow-cnn", "flow", (96, 320)
-    cfg.cnn_channels = [32, 64, 96, 128, 192]
+    cfg.name, cfg.input_size = "flow-cnn", (96, 320)
+    cfg.cnn = PlainCNNConfig(channels=[32, 64, 96, 128, 192], input="flow")
     return cfg
 
 
@@ -423,6 +442,7 @@ __all__ = [
     "LossConfig",
     "ModelConfig",
     "PRESETS",
+    "PlainCNNConfig",
     "TransformerConfig",
     "config_from_dict",
     "load_config",

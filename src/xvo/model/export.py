@@ -256,7 +256,7 @@ def export_onnx(model: nn.Module, path: str | Path, opset: int = 18, batch: int 
     from ..errors import InputError
 
     path = Path(path)
-    if getattr(model.config, "cnn_input", "frames") == "flow":
+    if model.config.cnn.input == "flow":
         raise InputError("this model reads OpenCV's DIS optical flow, which ONNX cannot express; run it with "
                          "xvo run or xvo.stream.Odometry (export works for the xvo and plain-cnn networks)")
     if preprocess and model.config.input_fit != "stretch":

@@ -1,12 +1,12 @@
 """The learning benchmark's peer: a plain CNN on the stacked frame pair (no flow, no tokens),
-and the same CNN on classical optical flow (``flow-cnn``, ``cnn_input: flow``).
+and the same CNN on classical optical flow (``flow-cnn``, ``cnn.input: flow``).
 
-Four stride-2 stages of two 3x3 conv + BatchNorm + ReLU blocks (``cnn_channels``, by default
+Four stride-2 stages of two 3x3 conv + BatchNorm + ReLU blocks (``cnn.channels``, by default
 32 -> 256), adaptive average pooling to 3 x 5, then the same :class:`~xvo.model.heads.VOHead`
 as XVO (pose + matrix Fisher). It is what a new model has to beat: if XVO, with its flow encoder, is no better than
 this at the same budget, the flow encoder is not earning its cost.
 
-With ``cnn_input: flow`` the body reads OpenCV's DIS flow between the two grey frames (computed
+With ``cnn.input: flow`` the body reads OpenCV's DIS flow between the two grey frames (computed
 in :meth:`PlainCNN.features`, no gradient flows into it) and two channels of pixel coordinates,
 so that a convolution knows where in the picture a flow vector lies (the focus of expansion, the
 road below the horizon). Flow looks alike on synthetic and real pixels where the frames do not,
@@ -43,11 +43,11 @@ class PlainCNN(PoseNetwork, architecture="plain-cnn"):
 
     def __init__(self, config: ModelConfig):
         super().__init__(config)
-        layers, c = [], 6 if config.cnn_input == "frames" else 4 + int(config.flow_texture)
-        for ch in config.cnn_channels:
+        layers, c = [], 6 if config.cnn.input == "frames" else 4 + int(config.cnn.texture)
+        for ch in config.cnn.channels:
             layers += _block(c, ch, 2) + _block(ch, ch, 1)
             c = ch
-        self.body = nn.Sequential(*layers, _pool(config.input_size, len(config.cnn_channels)), nn.Flatten(1))
+        self.body = nn.Sequential(*layers, _pool(config.input_size, len(config.cnn.channels)), nn.Flatten(1))
         for m in self.body.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
@@ -61,14 +61,14 @@ class PlainCNN(PoseNetwork, architecture="plain-cnn"):
         with ``rescale_dis``, DIS's flow rescaled to it instead (:func:`rescale_to_exact`)."""
         if flow is None:
             return super().forward(pair, aux)
-        if self.config.cnn_input != "flow":
-            raise ValueError("PlainCNN: a flow input needs cnn_input: flow")
-        return self._outputs(self.body(flow_input(pair, flow, self.config.flow_texture, rescale_dis)), aux)
+        if self.config.cnn.input != "flow":
+            raise ValueError("PlainCNN: a flow input needs cnn.input: flow")
+        return self._outputs(self.body(flow_input(pair, flow, self.config.cnn.texture, rescale_dis)), aux)
 
     def features(self, pair: torch.Tensor) -> torch.Tensor:
         """(B, 6, H, W) in [0, 1] -> (B, C * 15) pooled features (centred input, or its flow)."""
-        if self.config.cnn_input == "flow":
-            return self.body(flow_input(pair, texture=self.config.flow_texture))
+        if self.config.cnn.input == "flow":
+            return self.body(flow_input(pair, texture=self.config.cnn.texture))
         return self.body(pair - 0.5)
 
     def parameter_counts(self) -> dict[str, int]:

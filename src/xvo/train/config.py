@@ -97,7 +97,7 @@ class TrainConfig:
     cruising; a creeping car (0.05-0.3 m a step at 10 Hz) is rare, and a network unsure of a
     step reads it towards the common speed (:func:`xvo.data.dataset.speed_balance_weights`)."""
     exact_flow_prob: float = 0.0
-    """Networks on optical flow (``cnn_input: flow``): the probability that a training pair's input
+    """Networks on optical flow (``cnn.input: flow``): the probability that a training pair's input
     is the synthetic world's exact flow (the sequence's flow labels) instead of DIS's estimate. On
     the world's flat-coloured surfaces DIS reads about 0.6-0.9 of the true motion, on real texture
     nearly all of it; a network fitted to DIS's synthetic flow alone reads real motion too long."""

@@ -75,7 +75,7 @@ class DemoConfig:
         # the CI budget; 48 short drives (more speeds and turns) matter more than resolution
         # here (docs/benchmarks.md)
         return cls(**{"train_sequences": 48, "frames": 24, "test_frames": 100, "scale": 0.2, "budget_s": None,
-                      "steps": 500, "input_size": (64, 112), "model_overrides": ["cnn_channels=[16,32,64,128]"], **kw})
+                      "steps": 500, "input_size": (64, 112), "model_overrides": ["cnn.channels=[16,32,64,128]"], **kw})
 
 
 def train_config_for(cfg: DemoConfig, root: Path, seqs: list[str], run: Path):

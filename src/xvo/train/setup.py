@@ -50,8 +50,8 @@ def build_dataset(splits: list[SplitConfig], model_cfg, cfg: TrainConfig, train:
     labels = [name for name, task in (("mask", "seg"), ("flow", "flow"), ("depth", "depth")) if task in aux]
     exact_flow = train and cfg.exact_flow_prob > 0
     if exact_flow:  # the flow labels are the network's input: at its input size (it has no decoders)
-        if model_cfg.cnn_input != "flow":
-            raise InputError("exact_flow_prob: only a network on optical flow (model cnn_input: flow) reads flow")
+        if model_cfg.cnn.input != "flow":
+            raise InputError("exact_flow_prob: only a network on optical flow (model cnn.input: flow) reads flow")
         labels = ["flow"]
     augment = cfg.augment if train else None
     parts = []
@@ -197,6 +197,9 @@ def load_encoder_init(model: PoseNetwork, spec: str) -> Path:
     """Load flow-encoder weights (``builtin`` or a file of ``xvo pretrain-encoder``) into ``model``."""
     from .pretrain import builtin_encoder_path, load_encoder
 
+    if model.flow_encoder is None:
+        raise InputError(f"init_encoder: the {model.architecture} architecture has no flow encoder to "
+                         "initialise; set init_encoder: null")
     path = builtin_encoder_path(model.config) if spec == "builtin" else Path(spec)
     load_encoder(model, path)
     return path
