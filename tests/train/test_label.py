@@ -46,6 +46,32 @@ def test_fraction_rule_keeps_the_most_confident_pairs(teacher, unlabelled):
     assert summary["kept"] == 7 and summary["rule"] == "fraction"
 
 
+@pytest.fixture(scope="module")
+def sigma_teacher():
+    torch.manual_seed(0)
+    return build_model(model_config("small", overrides=[*TINY_MODEL, "head.translation_sigma=true"])).eval()
+
+
+def test_sigma_fraction_keeps_the_pairs_of_smallest_translation_sigma(sigma_teacher, unlabelled):
+    s = pseudo_label(sigma_teacher, unlabelled, rule="sigma-fraction", fraction=0.5, progress=False, teacher_id="t")
+    labels = [read_pseudo_labels(pseudo_path(unlabelled, q)) for q in ("00", "01")]
+    sigma = np.concatenate([lab.translation_sigma for lab in labels])
+    kept = np.concatenate([lab.keep for lab in labels])
+    assert s.kept == 7 and len(np.unique(sigma)) > 1
+    assert sigma[kept].max() <= sigma[~kept].min()
+    summary = json.loads((unlabelled / "pseudo" / "summary.json").read_text())
+    assert summary["rule"] == "sigma-fraction" and "sigma_t_quantiles" in summary
+    # a second run resumes from the archives (their sigma) and keeps the same pairs
+    again = pseudo_label(sigma_teacher, unlabelled, rule="sigma-fraction", fraction=0.5, progress=False, teacher_id="t")
+    assert again.kept == 7 and again.threshold == s.threshold
+
+
+def test_sigma_fraction_needs_a_teacher_with_a_translation_sigma(teacher, unlabelled):
+    with pytest.raises(InputError, match="no translation sigma"):
+        pseudo_label(teacher, unlabelled, rule="sigma-fraction", progress=False)
+    assert not (unlabelled / "pseudo").exists()
+
+
 def test_entropy_rule_and_the_student_dataset_sees_kept_labels(teacher, unlabelled):
     probe = pseudo_label(teacher, unlabelled, rule="fraction", fraction=1.0, progress=False, teacher_id="t")
     h = np.sort(np.concatenate([read_pseudo_labels(pseudo_path(unlabelled, q)).entropy for q in ("00", "01")]))
@@ -78,3 +104,29 @@ def test_library_errors_name_the_parameters(teacher, unlabelled, kw, msg):
     with pytest.raises(InputError, match=msg) as e:
         pseudo_label(teacher, unlabelled, progress=False, **kw)
     assert "--" not in str(e.value)
+
+
+@pytest.mark.parametrize("sigma, match", [
+    (np.array([0.1, -0.2]), "'sigma_t' must be positive"),
+    (np.array([0.1, np.nan]), "'sigma_t' holds NaN"),
+    (np.array([0.1, 0.2, 0.3]), r"'sigma_t' must have shape \(2,\)"),
+])
+def test_a_bad_translation_sigma_in_an_archive_is_one_error_naming_the_file(tmp_path, sigma, match):
+    path = tmp_path / "labels.npz"
+    np.savez(path, pairs=np.array([[0, 1], [1, 2]]), pose=np.zeros((2, 6)), fisher=np.zeros((2, 9)),
+             entropy=np.zeros(2), sigma_t=sigma)
+    with pytest.raises(InputError, match=match) as e:
+        read_pseudo_labels(path)
+    assert "labels.npz" in str(e.value)
+
+
+def test_label_cli_ranks_by_sigma_with_keep(sigma_teacher, unlabelled, tmp_path, capsys):
+    from xvo.cli import main
+
+    model = sigma_teacher.save(tmp_path / "teacher.safetensors")
+    args = ["label", "--model", str(model), "--data", str(unlabelled), "--device", "cpu", "--quiet"]
+    assert main([*args, "--rank-by", "sigma"]) == 2
+    assert "give --keep" in capsys.readouterr().err
+    assert main([*args, "--keep", "0.5", "--rank-by", "sigma"]) == 0
+    assert "kept 7 (50.0 %) with translation sigma <=" in capsys.readouterr().out
+    assert json.loads((unlabelled / "pseudo" / "summary.json").read_text())["rule"] == "sigma-fraction"

@@ -27,6 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--tau", type=float, default=None, help=f"keep pairs with entropy below this (default {TAU_U} nats)")
     g.add_argument("--keep", type=float, default=None, metavar="Q", help="keep the most confident fraction Q instead")
+    p.add_argument("--rank-by", choices=("entropy", "sigma"), default="entropy",
+                   help="with --keep: rank the pairs by the rotation entropy (default) or by the translation sigma "
+                        "(a teacher with head.translation_sigma)")
     p.add_argument("--batch", type=int, default=8, help="frame pairs per forward pass (default 8)")
     p.add_argument("--device", default="auto", help="auto (default: a GPU when there is one), cpu, cuda or cuda:N")
     add_precision_argument(p)
@@ -128,11 +131,14 @@ def _pose(args: argparse.Namespace, device) -> None:
         raise InputError(f"--tau must be a finite number of nats, got {args.tau}")
     if args.keep is not None and not 0.0 < args.keep <= 1.0:
         raise InputError(f"--keep must lie in (0, 1], got {args.keep}")
+    if args.rank_by == "sigma" and args.keep is None:
+        raise InputError("--rank-by sigma ranks the pairs for --keep Q; give --keep")
     model = load_model(args.model, map_location=device)
     weights, _ = checkpoint_paths(args.model)
-    rule = "fraction" if args.keep is not None else "entropy"
+    rule = "entropy" if args.keep is None else "sigma-fraction" if args.rank_by == "sigma" else "fraction"
     s = pseudo_label(model, args.data, seqs=args.seqs, rule=rule, tau=args.tau,
                      fraction=args.keep if args.keep is not None else 0.3, batch_size=args.batch,
                      precision=args.precision, progress=not args.quiet, teacher_id=teacher_fingerprint(weights), teacher_source=str(weights))
     print(f"labelled {s.pairs} pairs in {s.sequences} sequences; kept {s.kept} ({100 * s.kept_fraction:.1f} %) "
-          f"with entropy {'<' if rule == 'entropy' else '<='} {s.threshold:.4f}")
+          + (f"with translation sigma <= {s.threshold:.4f} m" if rule == "sigma-fraction"
+             else f"with entropy {'<' if rule == 'entropy' else '<='} {s.threshold:.4f}"))

@@ -268,7 +268,8 @@ def step_label(cfg: RecipeConfig, paths: Paths, seed: int, rnd: int, progress: b
         out = pseudo_path(every, seq)
         if not out.is_file():
             write_pseudo_labels(every, seq, lab.pairs, lab.pose, lab.fisher, lab.entropy,
-                                keep=np.ones(len(lab.pairs), bool), teacher=lab.teacher)
+                                keep=np.ones(len(lab.pairs), bool), teacher=lab.teacher,
+                                translation_sigma=lab.translation_sigma)
         gt = relative_poses(read_trajectory(paths.pool_gt / "poses" / f"{seq}.txt").poses)
         gt_rel = gt[lab.pairs[:, 0]]  # pairs (i, i+1)
         pred = vector_to_pose(lab.pose, degrees=True)
@@ -280,6 +281,8 @@ def step_label(cfg: RecipeConfig, paths: Paths, seed: int, rnd: int, progress: b
         rows["rot_err"].append(np.degrees(rotation_angle(np.einsum("nji,njk->nik", pred[:, :3, :3], gt_rel[:, :3, :3]))))
         rows["keep"].append(lab.keep)
         rows["keep_tau"].append(lab.entropy < (TAU_U if cfg.filter.tau is None else cfg.filter.tau))
+        if lab.translation_sigma is not None:
+            rows.setdefault("sigma_t", []).append(lab.translation_sigma)
     arrays = {k: np.concatenate(v) for k, v in rows.items()}
     from ..fileio import atomic_path
 

@@ -83,9 +83,10 @@ class RowSpec:
 
 @dataclass
 class FilterSpec:
-    rule: Literal["entropy", "fraction"] = "entropy"
+    rule: Literal["entropy", "fraction", "sigma-fraction"] = "entropy"
     """``entropy``: keep H < tau (the paper's tau_u); ``fraction``: keep the most confident
-    ``fraction`` of the pool's pairs."""
+    ``fraction`` of the pool's pairs; ``sigma-fraction``: the ``fraction`` with the smallest
+    translation sigma (a teacher with ``head.translation_sigma``)."""
     tau: float | None = None
     """Entropy threshold in nats (None: the paper's tau_u = -5.668)."""
     fraction: float = 0.5

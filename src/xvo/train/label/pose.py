@@ -8,7 +8,10 @@ A and the entropy H of that distribution, written to ``<root>/pseudo/<seq>/label
 - ``entropy``: keep H < tau (the paper's tau_u = -5.668 nats, meaningful for rho = 1.025 and
   an accurate log-normaliser, see docs/fisher.md, "The threshold tau_u");
 - ``fraction``: keep the most confident q of all pairs of the pool (a threshold that does not
-  depend on rho or on how far the teacher trained).
+  depend on rho or on how far the teacher trained);
+- ``sigma-fraction``: keep the q of all pairs with the smallest translation sigma (a teacher
+  with ``head.translation_sigma``): the matrix-Fisher entropy describes the rotation only, and
+  a pseudo-label's translation error is what the student's metric scale learns from.
 
 The teacher is identified by the SHA-256 of its weights file (:func:`teacher_fingerprint`), not
 by its path: the same checkpoint under another path is the same teacher, and a checkpoint
@@ -54,7 +57,11 @@ class LabelSummary:
         return self.kept / self.pairs if self.pairs else 0.0
 
 
-def pseudo_label(model: PoseNetwork, root: str | Path, seqs: list[str] | None = None, rule: Literal["entropy", "fraction"] = "entropy",
+RULES = ("entropy", "fraction", "sigma-fraction")
+
+
+def pseudo_label(model: PoseNetwork, root: str | Path, seqs: list[str] | None = None,
+                 rule: Literal["entropy", "fraction", "sigma-fraction"] = "entropy",
                  tau: float | None = None, fraction: float = 0.3, batch_size: int = 8, teacher_id: str = "",
                  progress: bool = True, teacher_source: str = "", precision: str = "auto") -> LabelSummary:
     """Label every pair of ``root``'s sequences with ``model`` and apply the filter.
@@ -71,9 +78,12 @@ def pseudo_label(model: PoseNetwork, root: str | Path, seqs: list[str] | None = 
     from ...layout import list_sequences, read_sequence
 
     root = Path(root)
-    if rule not in ("entropy", "fraction"):
-        raise InputError(f"unknown filter rule {rule!r} (entropy or fraction)")
-    if rule == "fraction" and not 0.0 < fraction <= 1.0:
+    if rule not in RULES:
+        raise InputError(f"unknown filter rule {rule!r} (one of {', '.join(RULES)})")
+    if rule == "sigma-fraction" and not model.config.head.translation_sigma:
+        raise InputError("filter rule sigma-fraction: the teacher has no translation sigma "
+                         "(head.translation_sigma); use entropy or fraction", teacher_source or None)
+    if rule != "entropy" and not 0.0 < fraction <= 1.0:
         raise InputError(f"keep fraction must lie in (0, 1], got {fraction}")
     tau = TAU_U if tau is None else float(tau)
     if not math.isfinite(tau):
@@ -86,14 +96,16 @@ def pseudo_label(model: PoseNetwork, root: str | Path, seqs: list[str] | None = 
     _claim_for_teacher(root, teacher_id, teacher_source)
     source = teacher_source or "the teacher"
 
-    entropies: dict[str, np.ndarray] = {}
+    scores: dict[str, np.ndarray] = {}  # what the filter ranks: the entropy, or the translation sigma
     for seq in tqdm(names, unit="seq", desc="pseudo-label", disable=not progress):
         path = pseudo_path(root, seq)
         if path.is_file():
             old = read_pseudo_labels(path)
             if old.teacher and old.teacher != teacher_id:
                 raise InputError(f"labelled by another teacher ({old.teacher}); remove {root / 'pseudo'} first", path)
-            entropies[seq] = old.entropy
+            if rule == "sigma-fraction" and old.translation_sigma is None:
+                raise InputError("labelled without a translation sigma; remove the pseudo/ folder to label again", path)
+            scores[seq] = old.translation_sigma if rule == "sigma-fraction" else old.entropy
             continue
         pred = checked_prediction(lambda: predict_sequence(model, root, seq, batch_size=batch_size,  # noqa: B023
                                                            precision=precision),
@@ -102,10 +114,10 @@ def pseudo_label(model: PoseNetwork, root: str | Path, seqs: list[str] | None = 
         pairs = np.stack([np.arange(n), np.arange(1, n + 1)], 1)
         pose = pose_to_vector(pred.relative, degrees=True)
         write_pseudo_labels(root, seq, pairs, pose, pred.fisher.reshape(n, 9), pred.entropy,
-                            keep=pred.entropy < tau, teacher=teacher_id)
-        entropies[seq] = pred.entropy
+                            keep=pred.entropy < tau, teacher=teacher_id, translation_sigma=pred.translation_sigma)
+        scores[seq] = pred.translation_sigma if rule == "sigma-fraction" else pred.entropy
 
-    return _apply_filter(root, entropies, rule, tau, fraction, teacher_id)
+    return _apply_filter(root, scores, rule, tau, fraction, teacher_id)
 
 
 def _claim_for_teacher(root: Path, teacher_id: str, teacher_source: str) -> None:
@@ -122,28 +134,30 @@ def _claim_for_teacher(root: Path, teacher_id: str, teacher_source: str) -> None
         write_json_atomic(marker, {"teacher": teacher_id, "source": teacher_source})
 
 
-def _apply_filter(root: Path, entropies: dict[str, np.ndarray], rule: str, tau: float, fraction: float,
+def _apply_filter(root: Path, scores: dict[str, np.ndarray], rule: str, tau: float, fraction: float,
                   teacher_id: str) -> LabelSummary:
     """Set every sequence's ``keep`` flags by the rule (entropy below ``tau``, or the most confident
-    ``fraction`` of all pairs) and write ``pseudo/summary.json``."""
+    ``fraction`` of all pairs by ``scores``: entropies, or translation sigmas) and write
+    ``pseudo/summary.json``."""
     from ...data.pseudo import pseudo_path, read_pseudo_labels, write_pseudo_labels
 
-    every = np.concatenate(list(entropies.values())) if entropies else np.zeros(0)
+    every = np.concatenate(list(scores.values())) if scores else np.zeros(0)
     if every.size == 0:
         raise InputError("no frame pairs to label", root)
     threshold = tau if rule == "entropy" else float(np.quantile(every, fraction, method="lower"))
     kept = 0
-    for seq, h in entropies.items():
+    for seq, h in scores.items():
         keep = h < tau if rule == "entropy" else h <= threshold
         kept += int(keep.sum())
         labels = read_pseudo_labels(pseudo_path(root, seq))
         if not np.array_equal(labels.keep, keep):
             write_pseudo_labels(root, seq, labels.pairs, labels.pose, labels.fisher, labels.entropy, keep=keep,
-                                teacher=labels.teacher or teacher_id)
-    summary = LabelSummary(len(entropies), int(every.size), kept, threshold, rule)
+                                teacher=labels.teacher or teacher_id, translation_sigma=labels.translation_sigma)
+    summary = LabelSummary(len(scores), int(every.size), kept, threshold, rule)
+    key = "sigma_t_quantiles" if rule == "sigma-fraction" else "entropy_quantiles"
     write_json_atomic(root / "pseudo" / "summary.json", {
         "teacher": teacher_id, "rule": rule, "threshold": threshold, "sequences": summary.sequences,
         "pairs": summary.pairs, "kept": kept, "kept_fraction": summary.kept_fraction,
-        "entropy_quantiles": {str(q): float(np.quantile(every, q)) for q in (0.05, 0.25, 0.5, 0.75, 0.95)},
+        key: {str(q): float(np.quantile(every, q)) for q in (0.05, 0.25, 0.5, 0.75, 0.95)},
     })
     return summary
