@@ -1,4 +1,4 @@
-"""Does the entropy mean something? How well a model's per-pair rotation entropy ranks its errors.
+"""Does an uncertainty mean something? How well a model's per-pair uncertainties rank its errors.
 
     .venv/bin/python benchmarks/uncertainty.py                     # the shipped model
     .venv/bin/python benchmarks/uncertainty.py --model runs/a/model.safetensors --out out/bench-unc
@@ -9,8 +9,10 @@ Spearman's rho of the entropy with the per-pair translation error and with the r
 (the target is >= 0.3), the mean error of the lower-entropy half over the higher half's (what a
 filter at the median keeps: <= 0.8 is the target), and a reliability plot: the median error per
 entropy decile (it should rise). For a model with a translation sigma (``head.translation_sigma``)
-the same figures of sigma against the translation error, the uncertainty a translation filter
-reads (key ``sigma``, third panel). Test sets: the learning benchmark's held-out synthetic drives
+the same figures of sigma against the translation error (key ``sigma``), and for every model
+those of the forward-backward disagreement: metres between each pair's translation and that of
+the inverted prediction of the pair played backwards (key ``reversal``; the labeller's
+``consistency-fraction`` rule). Test sets: the learning benchmark's held-out synthetic drives
 (``out/bench-learning/data/held-out``, where rendered) and real KITTI 07 frames 0-159 with its
 60 % crop (../shared/data). Writes results.json, results.md and reliability.png to --out.
 """
@@ -64,11 +66,12 @@ def plot(results: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     sigma = any("sigma" in r for r in results["sets"].values())
-    fig, axes = plt.subplots(1, 3 if sigma else 2, figsize=(15 if sigma else 10, 3.6))
+    fig, axes = plt.subplots(1, 4 if sigma else 3, figsize=(20 if sigma else 15, 3.6))
     for name, r in results["sets"].items():
-        panels = [(axes[0], r, "trans", "entropy"), (axes[1], r, "rot", "entropy")]
+        panels = [(axes[0], r, "trans", "entropy"), (axes[1], r, "rot", "entropy"),
+                  (axes[2], r["reversal"], "trans", "forward-backward disagreement")]
         if "sigma" in r:
-            panels.append((axes[2], r["sigma"], "trans", "translation sigma"))
+            panels.append((axes[3], r["sigma"], "trans", "translation sigma"))
         for ax, ranking, key, by in panels:
             v = ranking[f"{key}_median_by_bin"]
             ax.plot(np.arange(1, len(v) + 1), v, marker="o",
@@ -87,16 +90,18 @@ def plot(results: dict, path: Path) -> None:
 def markdown(results: dict) -> str:
     lines = [f"Model: {results['model']}; {results['cpu']}; {results['date']}.", "",
              "| test set | pairs | Spearman(H, trans err) | Spearman(H, rot err) | kept / dropped half, trans | "
-             "kept / dropped half, rot | Spearman(sigma, trans err) | kept / dropped half by sigma, trans |",
-             "|---|---|---|---|---|---|---|---|"]
+             "kept / dropped half, rot | Spearman(reversal, trans err) | kept / dropped by reversal, trans | "
+             "Spearman(sigma, trans err) | kept / dropped half by sigma, trans |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
 
     def f(v):
         return "-" if v is None else f"{v:.2f}"
 
     for name, r in results["sets"].items():
-        s = r.get("sigma", {})
+        s, v = r.get("sigma", {}), r["reversal"]
         lines.append(f"| {name} | {r['pairs']} | {f(r['spearman_trans'])} | {f(r['spearman_rot'])} | "
                      f"{f(r['trans_kept_over_dropped'])} | {f(r['rot_kept_over_dropped'])} | "
+                     f"{f(v['spearman_trans'])} | {f(v['trans_kept_over_dropped'])} | "
                      f"{f(s.get('spearman_trans'))} | {f(s.get('trans_kept_over_dropped'))} |")
     lines += [f"- {k}: skipped, {v}" for k, v in results["skipped"].items()]
     return "\n".join(lines) + "\n"
@@ -106,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     from xvo.eval.pairs import entropy_ranking, per_pair_errors
     from xvo.fileio import write_json_atomic
     from xvo.geometry import relative_poses
-    from xvo.infer import predict_frames
+    from xvo.infer import predict_frames, reversed_pair_disagreement
     from xvo.model import load_model
     from xvo.model.runtime import cpu_description
 
@@ -119,17 +124,19 @@ def main(argv: list[str] | None = None) -> int:
     results = {"model": args.model or "the shipped default model", "cpu": cpu_description(),
                "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "sets": {}, "skipped": skipped}
     for name, items in sets.items():
-        h, sigma, te, re_ = [], [], [], []
+        h, sigma, fb, te, re_ = [], [], [], [], []
         for frames, gt in items:
             pred = predict_frames(model, frames, batch_size=16)
             t, r = per_pair_errors(pred.relative, relative_poses(gt[: len(frames)]))
             h.append(pred.entropy)
+            fb.append(reversed_pair_disagreement(model, frames, pred.relative, batch_size=16))
             if pred.translation_sigma is not None:
                 sigma.append(pred.translation_sigma)
             te.append(t)
             re_.append(r)
         te, re_ = np.concatenate(te), np.concatenate(re_)
         results["sets"][name] = entropy_ranking(np.concatenate(h), te, re_)
+        results["sets"][name]["reversal"] = entropy_ranking(np.concatenate(fb), te, re_)
         if sigma:
             results["sets"][name]["sigma"] = entropy_ranking(np.concatenate(sigma), te, re_)
         print(json.dumps({"set": name, **{k: v for k, v in results["sets"][name].items()

@@ -148,3 +148,21 @@ def test_project_and_orthonormality_error():
 def test_torch_gradients_flow_through_euler():
     a = torch.tensor([[0.1, 0.2, 0.3]], dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(lambda x: g.euler_to_rotation(x), (a,))
+
+
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("batch", [(1,), (6,), (2, 3)])
+def test_forward_backward_disagreement_is_the_gap_to_the_exact_inverse(backend, dtype, batch):
+    rng = np.random.default_rng(4)
+    n = int(np.prod(batch))
+    fwd = g.make_pose(_random_rotations(n, 2), rng.normal(size=(n, 3))).reshape(*batch, 4, 4)
+    exact = g.invert_pose(fwd)
+    zero = _np(g.forward_backward_disagreement(_backend(fwd.astype(dtype), backend), _backend(exact.astype(dtype), backend)))
+    assert zero.shape == batch and float(np.abs(zero).max()) < 100 * _tol(dtype)
+    # a backward reading whose translation is off by d (in the backward frame) disagrees by |d|
+    d = rng.normal(size=(*batch, 3)) * 0.3
+    off = exact.copy()
+    off[..., :3, 3] += d
+    gap = _np(g.forward_backward_disagreement(_backend(fwd.astype(dtype), backend), _backend(off.astype(dtype), backend)))
+    np.testing.assert_allclose(gap, np.linalg.norm(d, axis=-1), atol=1e3 * _tol(dtype))

@@ -233,6 +233,23 @@ def relative_poses(T: Array) -> Array:
     return invert_pose(T[:-1]) @ T[1:]
 
 
+def forward_backward_disagreement(forward: Array, backward: Array) -> Array:
+    """(..., 4, 4) predictions of pairs (a -> b) and of the same pairs reversed (b -> a) -> (...)
+    metres between the forward translation and the translation of the inverted backward pose.
+    A model that reads the motion right predicts the reversed pair as the inverse; how far it
+    is from that is a label-free measure of how wrong this pair's reading is.
+
+    >>> import numpy as np
+    >>> fwd = make_pose(np.eye(3), np.array([0.0, 0.0, 1.0]))[None]
+    >>> float(forward_backward_disagreement(fwd, invert_pose(fwd))[0])  # exactly the inverse
+    0.0
+    >>> round(float(forward_backward_disagreement(fwd, fwd)[0]), 6)  # reads the reversal as forward
+    2.0
+    """
+    d = forward[..., :3, 3] - invert_pose(backward)[..., :3, 3]
+    return (d * d).sum(-1) ** 0.5
+
+
 def integrate_relative(T_rel: Array, T0: Array | None = None) -> Array:
     """Relative poses (N-1, 4, 4) -> absolute poses (N, 4, 4), T_i = T_{i-1} @ T_rel[i-1].
 

@@ -369,6 +369,20 @@ def predict_sequence(model: PoseNetwork, root: str | Path, seq: str, batch_size:
                           precision=precision, mirror=mirror)
 
 
+def reversed_pair_disagreement(model: PoseNetwork, frames: list[Path] | list[np.ndarray], forward: np.ndarray,
+                               batch_size: int = 8, precision: str = "auto") -> np.ndarray:
+    """(N-1,) metres: :func:`xvo.geometry.forward_backward_disagreement` of the N-1 ``forward``
+    pair predictions (N-1, 4, 4) of N ``frames`` (image files or uint8 arrays) against the
+    model's predictions of the same pairs played backwards (one more pass over the sequence)."""
+    from .geometry import forward_backward_disagreement
+
+    backwards = frames[::-1]
+    if backwards and isinstance(backwards[0], str | Path):
+        backwards = read_frames(backwards)
+    back = predict_frames(model, backwards, batch_size, total=len(frames), precision=precision).relative
+    return forward_backward_disagreement(forward, back[::-1])
+
+
 def write_prediction(pred: TrajectoryPrediction, out_dir: str | Path, name: str = "trajectory",
                      gt: np.ndarray | None = None, plot: bool = True, plot_format: str = "png") -> dict[str, Path]:
     """Write ``<name>.txt`` (KITTI), ``<name>.tum`` (TUM), ``<name>_uncertainty.csv`` (with a

@@ -60,7 +60,7 @@ def test_sigma_fraction_keeps_the_pairs_of_smallest_translation_sigma(sigma_teac
     assert s.kept == 7 and len(np.unique(sigma)) > 1
     assert sigma[kept].max() <= sigma[~kept].min()
     summary = json.loads((unlabelled / "pseudo" / "summary.json").read_text())
-    assert summary["rule"] == "sigma-fraction" and "sigma_t_quantiles" in summary
+    assert summary["rule"] == "sigma-fraction" and "translation_sigma_quantiles" in summary
     # a second run resumes from the archives (their sigma) and keeps the same pairs
     again = pseudo_label(sigma_teacher, unlabelled, rule="sigma-fraction", fraction=0.5, progress=False, teacher_id="t")
     assert again.kept == 7 and again.threshold == s.threshold
@@ -130,3 +130,30 @@ def test_label_cli_ranks_by_sigma_with_keep(sigma_teacher, unlabelled, tmp_path,
     assert main([*args, "--keep", "0.5", "--rank-by", "sigma"]) == 0
     assert "kept 7 (50.0 %) with translation sigma <=" in capsys.readouterr().out
     assert json.loads((unlabelled / "pseudo" / "summary.json").read_text())["rule"] == "sigma-fraction"
+
+
+def test_consistency_fraction_keeps_the_pairs_that_agree_with_their_reversal(teacher, unlabelled):
+    from xvo.geometry import forward_backward_disagreement, vector_to_pose
+    from xvo.infer import predict_frames, read_frames, sequence_frames
+
+    s = pseudo_label(teacher, unlabelled, rule="consistency-fraction", fraction=0.5, progress=False, teacher_id="t")
+    labels = {q: read_pseudo_labels(pseudo_path(unlabelled, q)) for q in ("00", "01")}
+    fb = np.concatenate([lab.reversal_disagreement for lab in labels.values()])
+    kept = np.concatenate([lab.keep for lab in labels.values()])
+    assert s.kept == 7 and fb[kept].max() <= fb[~kept].min()
+    # the stored disagreement is that of the teacher's own predictions, forwards and backwards
+    files = sequence_frames(unlabelled, "00")[0]
+    back = predict_frames(teacher, read_frames(files[::-1])).relative[::-1]
+    expect = forward_backward_disagreement(vector_to_pose(labels["00"].pose, degrees=True), back)
+    np.testing.assert_allclose(labels["00"].reversal_disagreement, expect, atol=1e-5)
+
+
+def test_label_cli_ranks_by_consistency(teacher, unlabelled, tmp_path, capsys):
+    from xvo.cli import main
+
+    model = teacher.save(tmp_path / "teacher.safetensors")
+    args = ["label", "--model", str(model), "--data", str(unlabelled), "--device", "cpu", "--quiet"]
+    assert main([*args, "--keep", "0.5", "--rank-by", "consistency"]) == 0
+    assert "with reversal disagreement <=" in capsys.readouterr().out
+    summary = json.loads((unlabelled / "pseudo" / "summary.json").read_text())
+    assert summary["rule"] == "consistency-fraction" and "reversal_disagreement_quantiles" in summary

@@ -8,6 +8,9 @@ from pathlib import Path
 
 from ._options import add_precision_argument
 
+RANKED_RULES = {"entropy": "fraction", "sigma": "sigma-fraction", "consistency": "consistency-fraction"}
+"""``--keep Q --rank-by WHAT``: the labeller's rule (xvo.train.label.pose.RULES)."""
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     from ..constants import TAU_U
@@ -27,9 +30,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--tau", type=float, default=None, help=f"keep pairs with entropy below this (default {TAU_U} nats)")
     g.add_argument("--keep", type=float, default=None, metavar="Q", help="keep the most confident fraction Q instead")
-    p.add_argument("--rank-by", choices=("entropy", "sigma"), default="entropy",
-                   help="with --keep: rank the pairs by the rotation entropy (default) or by the translation sigma "
-                        "(a teacher with head.translation_sigma)")
+    p.add_argument("--rank-by", choices=("entropy", "sigma", "consistency"), default="entropy",
+                   help="with --keep: rank the pairs by the rotation entropy (default), by the translation sigma "
+                        "(a teacher with head.translation_sigma) or by how well each pair's prediction agrees with "
+                        "the inverse of the pair played backwards (twice the cost)")
     p.add_argument("--batch", type=int, default=8, help="frame pairs per forward pass (default 8)")
     p.add_argument("--device", default="auto", help="auto (default: a GPU when there is one), cpu, cuda or cuda:N")
     add_precision_argument(p)
@@ -131,14 +135,15 @@ def _pose(args: argparse.Namespace, device) -> None:
         raise InputError(f"--tau must be a finite number of nats, got {args.tau}")
     if args.keep is not None and not 0.0 < args.keep <= 1.0:
         raise InputError(f"--keep must lie in (0, 1], got {args.keep}")
-    if args.rank_by == "sigma" and args.keep is None:
-        raise InputError("--rank-by sigma ranks the pairs for --keep Q; give --keep")
+    if args.rank_by != "entropy" and args.keep is None:
+        raise InputError(f"--rank-by {args.rank_by} ranks the pairs for --keep Q; give --keep")
     model = load_model(args.model, map_location=device)
     weights, _ = checkpoint_paths(args.model)
-    rule = "entropy" if args.keep is None else "sigma-fraction" if args.rank_by == "sigma" else "fraction"
+    rule = "entropy" if args.keep is None else RANKED_RULES[args.rank_by]
     s = pseudo_label(model, args.data, seqs=args.seqs, rule=rule, tau=args.tau,
                      fraction=args.keep if args.keep is not None else 0.3, batch_size=args.batch,
                      precision=args.precision, progress=not args.quiet, teacher_id=teacher_fingerprint(weights), teacher_source=str(weights))
     print(f"labelled {s.pairs} pairs in {s.sequences} sequences; kept {s.kept} ({100 * s.kept_fraction:.1f} %) "
-          + (f"with translation sigma <= {s.threshold:.4f} m" if rule == "sigma-fraction"
-             else f"with entropy {'<' if rule == 'entropy' else '<='} {s.threshold:.4f}"))
+          + (f"with entropy {'<' if rule == 'entropy' else '<='} {s.threshold:.4f}" if args.rank_by == "entropy"
+             else f"with {'translation sigma' if args.rank_by == 'sigma' else 'reversal disagreement'} "
+                  f"<= {s.threshold:.4f} m"))

@@ -13,6 +13,9 @@ fisher      (P, 9)    float, matrix-Fisher parameter A, row-major
 entropy     (P,)      float, entropy of the rotation distribution (nats, relative to uniform)
 sigma_t     (P,)      optional float, the teacher's translation sigma (metres; a teacher with
                       ``head.translation_sigma``)
+fb_t        (P,)      optional float, metres between the teacher's translation and that of its
+                      inverted prediction of the pair played backwards
+                      (:func:`xvo.geometry.forward_backward_disagreement`)
 keep        (P,)      optional bool, the filter's decision (absent: all kept)
 teacher     ()        optional str, the teacher's fingerprint (``sha256:<hex>`` of its weights)
 ==========  ========  =====================================================================
@@ -35,6 +38,8 @@ from ..layout import SequencePaths
 
 PSEUDO_FILE = "labels.npz"
 _SHAPES = {"pairs": 2, "pose": 6, "fisher": 9}
+SCORES = ("sigma_t", "fb_t")
+"""The optional per-pair uncertainties a filter may rank by, besides the entropy."""
 
 
 @dataclass
@@ -48,6 +53,7 @@ class PseudoLabels:
     keep: np.ndarray
     teacher: str = ""
     translation_sigma: np.ndarray | None = None
+    reversal_disagreement: np.ndarray | None = None
 
     def lookup(self) -> dict[tuple[int, int], int]:
         """(i, j) -> row, for the kept rows."""
@@ -60,7 +66,8 @@ def pseudo_path(root: str | Path, seq: str) -> Path:
 
 def write_pseudo_labels(root: str | Path, seq: str, pairs: np.ndarray, pose: np.ndarray, fisher: np.ndarray,
                         entropy: np.ndarray, keep: np.ndarray | None = None, teacher: str = "",
-                        translation_sigma: np.ndarray | None = None) -> Path:
+                        translation_sigma: np.ndarray | None = None,
+                        reversal_disagreement: np.ndarray | None = None) -> Path:
     """Write ``pseudo/<seq>/labels.npz`` atomically; returns its path."""
     arrays = {
         "pairs": np.asarray(pairs, np.int64).reshape(-1, 2),
@@ -70,8 +77,9 @@ def write_pseudo_labels(root: str | Path, seq: str, pairs: np.ndarray, pose: np.
     }
     if keep is not None:
         arrays["keep"] = np.asarray(keep, bool).reshape(-1)
-    if translation_sigma is not None:
-        arrays["sigma_t"] = np.asarray(translation_sigma, np.float64).reshape(-1)
+    for key, score in (("sigma_t", translation_sigma), ("fb_t", reversal_disagreement)):
+        if score is not None:
+            arrays[key] = np.asarray(score, np.float64).reshape(-1)
     n = {len(a) for a in arrays.values()}
     if len(n) != 1:
         raise ValueError(f"pseudo-label arrays differ in length: { {k: len(a) for k, a in arrays.items()} }")
@@ -94,30 +102,32 @@ def read_pseudo_labels(path: str | Path) -> PseudoLabels:
     missing = [k for k in ("pairs", "pose", "fisher", "entropy") if k not in data]
     if missing:
         raise InputError(f"pseudo-label archive lacks {missing} (expected keys pairs, pose, fisher, entropy[, keep])", path)
-    for key in ("pairs", "pose", "fisher", "entropy", "keep", "sigma_t"):
+    for key in ("pairs", "pose", "fisher", "entropy", "keep", *SCORES):
         if key in data and data[key].dtype.kind not in "iufb":
             raise InputError(f"'{key}' must hold numbers, got dtype {data[key].dtype}", path)
     P = data["pairs"].shape[0] if data["pairs"].ndim == 2 else -1
     for key, width in _SHAPES.items():
         if data[key].shape != (P, width):
             raise InputError(f"'{key}' must have shape (P, {width}), got {data[key].shape}", path)
-    for key in ("entropy", "sigma_t"):
+    for key in ("entropy", *SCORES):
         if key in data and data[key].shape != (P,):
             raise InputError(f"'{key}' must have shape ({P},), got {data[key].shape}", path)
     keep = data.get("keep", np.ones(P, bool)).astype(bool)
     if keep.shape != (P,):
         raise InputError(f"'keep' must have shape ({P},), got {keep.shape}", path)
-    for key in ("pose", "fisher", "entropy", "sigma_t"):
+    for key in ("pose", "fisher", "entropy", *SCORES):
         if key in data and not np.isfinite(data[key]).all():
             raise InputError(f"'{key}' holds NaN or infinite values", path)
     if "sigma_t" in data and (data["sigma_t"] <= 0).any():
         raise InputError("'sigma_t' must be positive metres", path)
+    if "fb_t" in data and (data["fb_t"] < 0).any():
+        raise InputError("'fb_t' must be non-negative metres", path)
     teacher = data.get("teacher")
     if teacher is not None and (teacher.shape != () or teacher.dtype.kind != "U"):
         raise InputError(f"'teacher' must be one string, got {teacher.dtype} {teacher.shape}", path)
     pairs = data["pairs"].astype(np.int64)
     if (pairs[:, 1] <= pairs[:, 0]).any() or (pairs < 0).any():
         raise InputError("'pairs' must hold frame indices (i, j) with 0 <= i < j", path)
-    sigma = data["sigma_t"].astype(np.float64) if "sigma_t" in data else None
+    sigma, fb = (data[k].astype(np.float64) if k in data else None for k in SCORES)
     return PseudoLabels(pairs, data["pose"].astype(np.float64), data["fisher"].astype(np.float64),
-                        data["entropy"].astype(np.float64), keep, "" if teacher is None else str(teacher), sigma)
+                        data["entropy"].astype(np.float64), keep, "" if teacher is None else str(teacher), sigma, fb)

@@ -4,6 +4,7 @@ in miniature).
 The steps form a graph (:func:`plan`)::
 
     render:source  render:pool  render:target:<name> ...
+    ingest:pool                               (real videos into the pool, with ``pool_real``)
     train:teacher:s<k>                        (source)                     per seed k
     label:r1:s<k>                             (the teacher labels the pool; the labels are
                                                checked against the pool's hidden poses)
@@ -70,6 +71,10 @@ def plan(cfg: RecipeConfig, rows: list[str] | None = None) -> list[Step]:
         students.append(cfg.next_teacher)
     steps = [Step("render:source", "render", [], {"domain": "source"}),
              Step("render:pool", "render", [], {"domain": "pool"})]
+    pool_ready = ["render:pool"]
+    if cfg.pool_real.videos:
+        steps.append(Step("ingest:pool", "ingest", ["render:pool"], {}))
+        pool_ready.append("ingest:pool")
     steps += [Step(f"render:target:{t}", "render", [], {"domain": t}) for t in cfg.targets]
     targets = [s.name for s in steps if s.name.startswith("render:target:")]
     models = []
@@ -80,7 +85,7 @@ def plan(cfg: RecipeConfig, rows: list[str] | None = None) -> list[Step]:
         prev = teacher
         for rnd in range(1, cfg.rounds + 1):
             label = f"label:r{rnd}:s{k}"
-            steps.append(Step(label, "label", [prev, "render:pool"], {"seed": k, "round": rnd}))
+            steps.append(Step(label, "label", [prev, *pool_ready], {"seed": k, "round": rnd}))
             for row in students:
                 tag = model_tag(row, rnd)
                 name = f"train:{tag}:s{k}"
@@ -190,6 +195,24 @@ def step_render(cfg: RecipeConfig, paths: Paths, domain: str, progress: bool) ->
     return {"sequences": names}
 
 
+REAL_PREFIX = "real-"
+"""Sequence names of the real pool videos start with it (no rendered drive's name does)."""
+
+
+def step_ingest_pool(cfg: RecipeConfig, paths: Paths, progress: bool) -> dict:
+    """Decode the real pool videos into the pool's root, beside the rendered drives."""
+    from ..data.ingest import IngestOptions, ingest_video, sequence_names
+
+    spec = cfg.pool_real
+    options = IngestOptions(fps=spec.fps, max_side=spec.max_side)
+    videos = [cfg.data_path(v) for v in spec.videos]
+    # one at a time and resumable: a complete sequence of the same source is skipped
+    results = [ingest_video(v, paths.domain("pool"), REAL_PREFIX + n, options)
+               for v, n in zip(videos, sequence_names(videos), strict=True)]
+    return {"sequences": [r.seq for r in results], "frames": {r.seq: r.frames for r in results},
+            "silent_audio": sorted(r.seq for r in results if (r.meta or {}).get("audio_silent"))}
+
+
 # --------------------------------------------------------------------------- training
 
 
@@ -240,13 +263,8 @@ def _link_sequences(root: Path, target: Path) -> None:
 def step_label(cfg: RecipeConfig, paths: Paths, seed: int, rnd: int, progress: bool) -> dict:
     """Label the pool with this round's teacher, write the unfiltered copy, check both against
     the hidden poses (``check.npz``: per pair entropy, errors, kept flags)."""
-    from ..data.pseudo import pseudo_path, read_pseudo_labels, write_pseudo_labels
     from ..device import resolve_device
-    from ..fisher import TAU_U
-    from ..geometry import relative_poses, rotation_angle, vector_to_pose
-    from ..layout import list_sequences
     from ..model import load_model
-    from ..trajectory import read_trajectory
     from .label import pseudo_label, teacher_fingerprint
 
     teacher = paths.model("teacher", 1, seed) if rnd == 1 else paths.model(cfg.next_teacher, rnd - 1, seed)
@@ -261,17 +279,34 @@ def step_label(cfg: RecipeConfig, paths: Paths, seed: int, rnd: int, progress: b
     summary = pseudo_label(model, filt, rule=cfg.filter.rule, tau=cfg.filter.tau, fraction=cfg.filter.fraction,
                            batch_size=cfg.label_batch, teacher_id=teacher_fingerprint(teacher), progress=progress,
                            teacher_source=str(teacher))
-    seqs = list_sequences(filt)
+    real = _check_labels(cfg, paths, filt, every, base / "check.npz")
+    return {"teacher": str(teacher), "pairs": summary.pairs, "kept": summary.kept,
+            "kept_fraction": summary.kept_fraction, "threshold": summary.threshold, "rule": summary.rule, **real}
+
+
+def _check_labels(cfg: RecipeConfig, paths: Paths, filt: Path, every: Path, check: Path) -> dict:
+    """Write the unfiltered copy of every label, and ``check``: per synthetic pair its entropy,
+    errors against the hidden poses and kept flags. Real pool videos have no hidden poses: the
+    result counts their pairs and the share the filter kept."""
+    from ..data.pseudo import pseudo_path, read_pseudo_labels, write_pseudo_labels
+    from ..fileio import atomic_path
+    from ..fisher import TAU_U
+    from ..geometry import relative_poses, rotation_angle, vector_to_pose
+    from ..layout import list_sequences
+    from ..trajectory import read_trajectory
+
     rows = {k: [] for k in ("entropy", "trans_err", "rot_err", "step_err", "keep", "keep_tau", "gt_step")}
-    for seq in seqs:
+    real_pairs = real_kept = 0
+    for seq in list_sequences(filt):
         lab = read_pseudo_labels(pseudo_path(filt, seq))
-        out = pseudo_path(every, seq)
-        if not out.is_file():
+        if not pseudo_path(every, seq).is_file():
             write_pseudo_labels(every, seq, lab.pairs, lab.pose, lab.fisher, lab.entropy,
                                 keep=np.ones(len(lab.pairs), bool), teacher=lab.teacher,
                                 translation_sigma=lab.translation_sigma)
-        gt = relative_poses(read_trajectory(paths.pool_gt / "poses" / f"{seq}.txt").poses)
-        gt_rel = gt[lab.pairs[:, 0]]  # pairs (i, i+1)
+        if seq.startswith(REAL_PREFIX):
+            real_pairs, real_kept = real_pairs + len(lab.keep), real_kept + int(lab.keep.sum())
+            continue
+        gt_rel = relative_poses(read_trajectory(paths.pool_gt / "poses" / f"{seq}.txt").poses)[lab.pairs[:, 0]]
         pred = vector_to_pose(lab.pose, degrees=True)
         t_p, t_g = pred[:, :3, 3], gt_rel[:, :3, 3]
         rows["entropy"].append(lab.entropy)
@@ -281,15 +316,12 @@ def step_label(cfg: RecipeConfig, paths: Paths, seed: int, rnd: int, progress: b
         rows["rot_err"].append(np.degrees(rotation_angle(np.einsum("nji,njk->nik", pred[:, :3, :3], gt_rel[:, :3, :3]))))
         rows["keep"].append(lab.keep)
         rows["keep_tau"].append(lab.entropy < (TAU_U if cfg.filter.tau is None else cfg.filter.tau))
-        if lab.translation_sigma is not None:
-            rows.setdefault("sigma_t", []).append(lab.translation_sigma)
-    arrays = {k: np.concatenate(v) for k, v in rows.items()}
-    from ..fileio import atomic_path
-
-    with atomic_path(base / "check.npz") as tmp, open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-    return {"teacher": str(teacher), "pairs": summary.pairs, "kept": summary.kept,
-            "kept_fraction": summary.kept_fraction, "threshold": summary.threshold, "rule": summary.rule}
+        for key, values in (("sigma_t", lab.translation_sigma), ("fb_t", lab.reversal_disagreement)):
+            if values is not None:
+                rows.setdefault(key, []).append(values)
+    with atomic_path(check) as tmp, open(tmp, "wb") as f:
+        np.savez(f, **{k: np.concatenate(v) for k, v in rows.items()})
+    return {"real_pairs": real_pairs, "real_kept": real_kept}
 
 
 # --------------------------------------------------------------------------- evaluation
@@ -341,6 +373,8 @@ def run_step(cfg_data: dict, out: str, step: dict, progress: bool, threads: int 
         info = step_render(cfg, paths, a["domain"], progress)
     elif kind == "train":
         info = step_train(cfg, paths, a["row"], a["seed"], a["round"], progress)
+    elif kind == "ingest":
+        info = step_ingest_pool(cfg, paths, progress)
     elif kind == "label":
         info = step_label(cfg, paths, a["seed"], a["round"], progress)
     elif kind == "eval":

@@ -69,6 +69,21 @@ class RealSpec:
 
 
 @dataclass
+class RealPoolSpec:
+    """Real unlabelled videos added to the pool: ingested beside its rendered drives (``xvo
+    ingest``: frames, times, audio) and pseudo-labelled with them. They have no ground truth,
+    so the labels' check against the hidden poses counts them apart (the report gives their
+    number and the share the filter keeps)."""
+
+    videos: list[str] = field(default_factory=list)
+    """Video files (relative to ``data_dir`` unless absolute)."""
+    fps: float = 10.0
+    """Frames per second decoded (the synthetic world's 10 Hz)."""
+    max_side: int = 320
+    """Longest side of the decoded frames in pixels (training resizes them to the model's input)."""
+
+
+@dataclass
 class RowSpec:
     """One row of the table: a training config and the pseudo-labels it reads."""
 
@@ -83,10 +98,11 @@ class RowSpec:
 
 @dataclass
 class FilterSpec:
-    rule: Literal["entropy", "fraction", "sigma-fraction"] = "entropy"
+    rule: Literal["entropy", "fraction", "sigma-fraction", "consistency-fraction"] = "entropy"
     """``entropy``: keep H < tau (the paper's tau_u); ``fraction``: keep the most confident
     ``fraction`` of the pool's pairs; ``sigma-fraction``: the ``fraction`` with the smallest
-    translation sigma (a teacher with ``head.translation_sigma``)."""
+    translation sigma (a teacher with ``head.translation_sigma``); ``consistency-fraction``: the
+    ``fraction`` whose prediction best agrees with the inverse of the pair played backwards."""
     tau: float | None = None
     """Entropy threshold in nats (None: the paper's tau_u = -5.668)."""
     fraction: float = 0.5
@@ -104,6 +120,8 @@ class RecipeConfig:
     """The labelled domain the teacher trains on."""
     pool: DomainSpec = field(default_factory=lambda: DomainSpec(preset="youtube"))
     """The unlabelled pool (its poses are moved aside: the report's hidden ground truth)."""
+    pool_real: RealPoolSpec = field(default_factory=RealPoolSpec)
+    """Real videos added to the unlabelled pool (none by default)."""
     targets: dict[str, DomainSpec] = field(default_factory=dict)
     """Evaluation domains, never trained on."""
     home: str = ""
@@ -175,10 +193,22 @@ class RecipeConfig:
         bad = [n for n in [*self.targets, *self.real] if not n.replace("-", "").replace("_", "").isalnum()]
         if bad or set(self.targets) & set(self.real):
             raise InputError(f"{where}: target and real names must be distinct words (letters, digits, - and _)")
+        self._check_pool_videos(where)
         for name, d in {"source": self.source, "pool": self.pool, **{f"targets.{k}": v for k, v in self.targets.items()}}.items():
             if d.sequences < 1 or d.frames < 2:
                 raise InputError(f"{where}: {name}: sequences >= 1 and frames >= 2 needed")
             check_crossings_per_km(d.crossings_per_km, f"{where}: {name}.crossings_per_km")
+
+    def _check_pool_videos(self, where: str) -> None:
+        """Every real pool video is a file; the ingest settings are valid."""
+        from ..data.ingest import IngestOptions
+
+        spec = self.pool_real
+        IngestOptions(fps=spec.fps, max_side=spec.max_side)  # checks both
+        missing = [v for v in spec.videos if not self.data_path(v).is_file()]
+        if missing:
+            raise InputError(f"{where}: pool_real.videos: no such video file {str(self.data_path(missing[0]))!r} "
+                             f"({len(missing)} of {len(spec.videos)} missing; set data_dir or absolute paths)")
 
     def data_path(self, p: str) -> Path:
         path = Path(p)

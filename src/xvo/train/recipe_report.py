@@ -144,6 +144,10 @@ def _label_checks(cfg, paths) -> tuple[dict[str, dict], dict[str, dict], dict[st
                 return float(np.mean(c[key][mask])) if mask.any() else None
 
             ranking = entropy_ranking(h, c["trans_err"], c["rot_err"])
+            score_key = FILTER_SCORES.get(s["rule"], "entropy")
+            by_score = entropy_ranking(c[score_key], c["trans_err"], c["rot_err"]) if score_key in c else ranking
+            marker = paths.marker(f"label:r{rnd}:s{k}")
+            real = read_json(marker, "step marker", expect=dict) if marker.is_file() else {}
             labels[name] = {
                 "round": rnd, "seed": k, "pairs": int(len(h)), "rule": s["rule"], "threshold": s["threshold"],
                 "kept_fraction": float(keep.mean()), "kept_fraction_tau_u": float(keep_tau.mean()),
@@ -156,6 +160,8 @@ def _label_checks(cfg, paths) -> tuple[dict[str, dict], dict[str, dict], dict[st
                 "spearman_entropy_rot_err": ranking["spearman_rot"],
                 "entropy_histogram": {"counts": counts.tolist(), "edges": edges.tolist()},
                 "gt_step_mean": float(np.mean(c["gt_step"])),
+                "filter_score": score_key, "spearman_filter_trans_err": by_score["spearman_trans"],
+                "real_pairs": int(real.get("real_pairs", 0)), "real_kept": int(real.get("real_kept", 0)),
             }
             checks[name] = c
             thresholds[name] = float(s["threshold"])
@@ -238,21 +244,29 @@ def write_report(cfg, paths, rows: list[str] | None = None) -> dict:
     return {"report": str(out / "report.md"), "rows": len(table), "effects": len(effects)}
 
 
+FILTER_SCORES = {"sigma-fraction": "sigma_t", "consistency-fraction": "fb_t"}
+"""The ``check.npz`` column a filter rule ranks by (the entropy for the others)."""
+
+
 def _pseudo_label_lines(r: dict) -> list[str]:
     """The report's section on the pseudo-labels against the pool's hidden ground truth."""
     lines = ["## Pseudo-labels against the pool's hidden ground truth", "",
              "| teacher | pairs | rule | threshold | kept | kept at tau_u | trans. err all / kept / dropped (m) | "
-             "rot. err all / kept / dropped (deg) | Spearman(H, trans. err) | Spearman(H, rot. err) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "rot. err all / kept / dropped (deg) | Spearman(H, trans. err) | Spearman(H, rot. err) | "
+             "Spearman(filter score, trans. err) | real pairs kept |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, p in r["pseudo_labels"].items():
         lines.append(
             f"| {name} | {p['pairs']} | {p['rule']} | {p['threshold']:.3f} | {100 * p['kept_fraction']:.1f} % | "
             f"{100 * p['kept_fraction_tau_u']:.1f} % | {_fmt(p['trans_err_all'], 3)} / {_fmt(p['trans_err_kept'], 3)}"
             f" / {_fmt(p['trans_err_dropped'], 3)} | {_fmt(p['rot_err_all'], 4)} / {_fmt(p['rot_err_kept'], 4)} / "
             f"{_fmt(p['rot_err_dropped'], 4)} | {_fmt(p['spearman_entropy_trans_err'], 2)} | "
-            f"{_fmt(p['spearman_entropy_rot_err'], 2)} |")
-    lines += ["", "The filter is worth having only where low entropy means low error: a positive Spearman "
-              "correlation and a lower error of the kept pairs than of the dropped ones.", ""]
+            f"{_fmt(p['spearman_entropy_rot_err'], 2)} | {_fmt(p.get('spearman_filter_trans_err'), 2)} "
+            f"({p.get('filter_score', 'entropy')}) | "
+            + (f"{p['real_kept']} of {p['real_pairs']} |" if p.get("real_pairs") else "- |"))
+    lines += ["", "The filter is worth having only where its score ranks the error: a positive Spearman "
+              "correlation and a lower error of the kept pairs than of the dropped ones. The errors are those of "
+              "the pool's rendered drives; its real videos have no ground truth.", ""]
     if "pseudo_labels" in r["figures"]:
         lines += [f"![pseudo-labels]({r['figures']['pseudo_labels']})", ""]
     return lines

@@ -11,7 +11,12 @@ A and the entropy H of that distribution, written to ``<root>/pseudo/<seq>/label
   depend on rho or on how far the teacher trained);
 - ``sigma-fraction``: keep the q of all pairs with the smallest translation sigma (a teacher
   with ``head.translation_sigma``): the matrix-Fisher entropy describes the rotation only, and
-  a pseudo-label's translation error is what the student's metric scale learns from.
+  a pseudo-label's translation error is what the student's metric scale learns from;
+- ``consistency-fraction``: keep the q of all pairs whose forward prediction best agrees with
+  the inverse of the teacher's prediction of the pair played backwards
+  (:func:`xvo.geometry.forward_backward_disagreement`): a label-free check that still ranks the
+  errors where the teacher meets a camera it never saw, where its own sigma is sure and wrong
+  (docs/training.md, "Which pseudo-labels to keep").
 
 The teacher is identified by the SHA-256 of its weights file (:func:`teacher_fingerprint`), not
 by its path: the same checkpoint under another path is the same teacher, and a checkpoint
@@ -57,27 +62,14 @@ class LabelSummary:
         return self.kept / self.pairs if self.pairs else 0.0
 
 
-RULES = ("entropy", "fraction", "sigma-fraction")
+RULES = {"entropy": "entropy", "fraction": "entropy", "sigma-fraction": "translation_sigma",
+         "consistency-fraction": "reversal_disagreement"}
+"""Filter rules and the :class:`~xvo.data.pseudo.PseudoLabels` field each ranks the pairs by."""
+Rule = Literal["entropy", "fraction", "sigma-fraction", "consistency-fraction"]
 
 
-def pseudo_label(model: PoseNetwork, root: str | Path, seqs: list[str] | None = None,
-                 rule: Literal["entropy", "fraction", "sigma-fraction"] = "entropy",
-                 tau: float | None = None, fraction: float = 0.3, batch_size: int = 8, teacher_id: str = "",
-                 progress: bool = True, teacher_source: str = "", precision: str = "auto") -> LabelSummary:
-    """Label every pair of ``root``'s sequences with ``model`` and apply the filter.
-
-    ``teacher_id`` identifies the teacher (the CLI passes :func:`teacher_fingerprint`);
-    ``teacher_source`` (its path) is recorded and named in errors about its outputs; ``precision``
-    as :func:`xvo.model.runtime.resolve_precision`."""
-    from tqdm import tqdm
-
-    from ...data.pseudo import pseudo_path, read_pseudo_labels, write_pseudo_labels
-    from ...fisher import TAU_U
-    from ...geometry import pose_to_vector
-    from ...infer import checked_prediction, predict_sequence
-    from ...layout import list_sequences, read_sequence
-
-    root = Path(root)
+def _check_arguments(model: PoseNetwork, rule: str, tau: float, fraction: float, batch_size: int,
+                     teacher_source: str) -> None:
     if rule not in RULES:
         raise InputError(f"unknown filter rule {rule!r} (one of {', '.join(RULES)})")
     if rule == "sigma-fraction" and not model.config.head.translation_sigma:
@@ -85,39 +77,78 @@ def pseudo_label(model: PoseNetwork, root: str | Path, seqs: list[str] | None = 
                          "(head.translation_sigma); use entropy or fraction", teacher_source or None)
     if rule != "entropy" and not 0.0 < fraction <= 1.0:
         raise InputError(f"keep fraction must lie in (0, 1], got {fraction}")
-    tau = TAU_U if tau is None else float(tau)
     if not math.isfinite(tau):
         raise InputError(f"tau must be a finite number of nats, got {tau}")
     if batch_size < 1:
         raise InputError(f"batch_size must be at least 1, got {batch_size}")
+
+
+def pseudo_label(model: PoseNetwork, root: str | Path, seqs: list[str] | None = None, rule: Rule = "entropy",
+                 tau: float | None = None, fraction: float = 0.3, batch_size: int = 8, teacher_id: str = "",
+                 progress: bool = True, teacher_source: str = "", precision: str = "auto") -> LabelSummary:
+    """Label every pair of ``root``'s sequences with ``model`` and apply the filter.
+
+    ``teacher_id`` identifies the teacher (the CLI passes :func:`teacher_fingerprint`);
+    ``teacher_source`` (its path) is recorded and named in errors about its outputs; ``precision``
+    as :func:`xvo.model.runtime.resolve_precision`. The rule ``consistency-fraction`` also
+    predicts every sequence played backwards (twice the cost)."""
+    from tqdm import tqdm
+
+    from ...data.pseudo import pseudo_path, read_pseudo_labels
+    from ...fisher import TAU_U
+    from ...layout import list_sequences, read_sequence
+
+    root = Path(root)
+    tau = TAU_U if tau is None else float(tau)
+    _check_arguments(model, rule, tau, fraction, batch_size, teacher_source)
     names = seqs or list_sequences(root)
     for seq in names:
         read_sequence(root, seq)  # names and sequences checked before anything is written
     _claim_for_teacher(root, teacher_id, teacher_source)
-    source = teacher_source or "the teacher"
 
-    scores: dict[str, np.ndarray] = {}  # what the filter ranks: the entropy, or the translation sigma
+    scores: dict[str, np.ndarray] = {}  # what the filter ranks (RULES)
     for seq in tqdm(names, unit="seq", desc="pseudo-label", disable=not progress):
         path = pseudo_path(root, seq)
         if path.is_file():
-            old = read_pseudo_labels(path)
-            if old.teacher and old.teacher != teacher_id:
-                raise InputError(f"labelled by another teacher ({old.teacher}); remove {root / 'pseudo'} first", path)
-            if rule == "sigma-fraction" and old.translation_sigma is None:
-                raise InputError("labelled without a translation sigma; remove the pseudo/ folder to label again", path)
-            scores[seq] = old.translation_sigma if rule == "sigma-fraction" else old.entropy
-            continue
-        pred = checked_prediction(lambda: predict_sequence(model, root, seq, batch_size=batch_size,  # noqa: B023
-                                                           precision=precision),
-                                  f"sequence {seq}", teacher_source or None, source)
-        n = len(pred.relative)
-        pairs = np.stack([np.arange(n), np.arange(1, n + 1)], 1)
-        pose = pose_to_vector(pred.relative, degrees=True)
-        write_pseudo_labels(root, seq, pairs, pose, pred.fisher.reshape(n, 9), pred.entropy,
-                            keep=pred.entropy < tau, teacher=teacher_id, translation_sigma=pred.translation_sigma)
-        scores[seq] = pred.translation_sigma if rule == "sigma-fraction" else pred.entropy
-
+            labels = read_pseudo_labels(path)
+            if labels.teacher and labels.teacher != teacher_id:
+                raise InputError(f"labelled by another teacher ({labels.teacher}); remove {root / 'pseudo'} first", path)
+        else:
+            labels = _label_sequence(model, root, seq, tau, batch_size, precision, teacher_id, teacher_source,
+                                     reversal=rule == "consistency-fraction")
+        score = getattr(labels, RULES[rule])
+        if score is None:
+            raise InputError(f"labelled without the {RULES[rule].replace('_', ' ')} that rule {rule} ranks by; "
+                             "remove the pseudo/ folder to label again", path)
+        scores[seq] = score
     return _apply_filter(root, scores, rule, tau, fraction, teacher_id)
+
+
+def _label_sequence(model: PoseNetwork, root: Path, seq: str, tau: float, batch_size: int, precision: str,
+                    teacher_id: str, teacher_source: str, reversal: bool):
+    """Predict one sequence's pairs (and with ``reversal`` the same pairs backwards), write its
+    ``labels.npz`` with every pair kept below ``tau``; returns its labels."""
+    from ...data.pseudo import PseudoLabels, write_pseudo_labels
+    from ...geometry import pose_to_vector
+    from ...infer import (
+        checked_prediction,
+        predict_sequence,
+        reversed_pair_disagreement,
+        sequence_frames,
+    )
+
+    pred = checked_prediction(lambda: predict_sequence(model, root, seq, batch_size=batch_size, precision=precision),
+                              f"sequence {seq}", teacher_source or None, teacher_source or "the teacher")
+    fb = None
+    if reversal:
+        fb = reversed_pair_disagreement(model, sequence_frames(root, seq)[0], pred.relative, batch_size, precision)
+    n = len(pred.relative)
+    labels = PseudoLabels(np.stack([np.arange(n), np.arange(1, n + 1)], 1), pose_to_vector(pred.relative, degrees=True),
+                          pred.fisher.reshape(n, 9), pred.entropy, pred.entropy < tau, teacher_id,
+                          pred.translation_sigma, fb)
+    write_pseudo_labels(root, seq, labels.pairs, labels.pose, labels.fisher, labels.entropy, keep=labels.keep,
+                        teacher=teacher_id, translation_sigma=labels.translation_sigma, reversal_disagreement=fb)
+    return labels
 
 
 def _claim_for_teacher(root: Path, teacher_id: str, teacher_source: str) -> None:
@@ -152,9 +183,10 @@ def _apply_filter(root: Path, scores: dict[str, np.ndarray], rule: str, tau: flo
         labels = read_pseudo_labels(pseudo_path(root, seq))
         if not np.array_equal(labels.keep, keep):
             write_pseudo_labels(root, seq, labels.pairs, labels.pose, labels.fisher, labels.entropy, keep=keep,
-                                teacher=labels.teacher or teacher_id, translation_sigma=labels.translation_sigma)
+                                teacher=labels.teacher or teacher_id, translation_sigma=labels.translation_sigma,
+                                reversal_disagreement=labels.reversal_disagreement)
     summary = LabelSummary(len(scores), int(every.size), kept, threshold, rule)
-    key = "sigma_t_quantiles" if rule == "sigma-fraction" else "entropy_quantiles"
+    key = f"{RULES[rule]}_quantiles"
     write_json_atomic(root / "pseudo" / "summary.json", {
         "teacher": teacher_id, "rule": rule, "threshold": threshold, "sequences": summary.sequences,
         "pairs": summary.pairs, "kept": kept, "kept_fraction": summary.kept_fraction,
