@@ -41,7 +41,7 @@ student_train:               # students start from the teacher: fewer steps, a g
   - optim.lr=2e-3
   - optim.warmup_steps=5
   - unc_start_step=0
-filter: {rule: fraction, fraction: 0.5}
+filter: {rule: consistency-fraction, fraction: 0.5}   # the pairs whose reversal agrees best (docs/training.md)
 label_batch: 16
 eval_batch: 16
 effect_metric: ate

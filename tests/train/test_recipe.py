@@ -1,8 +1,10 @@
-"""Issue 10: ``xvo experiment recipe``, the XVO recipe as one resumable experiment.
+"""``xvo experiment recipe``, the XVO recipe as one resumable experiment.
 
-The toy grid runs end to end (render, teacher, label, students, evaluate, report); the report's
-structure is checked, a rerun does nothing, and the teacher beats the constant-motion baseline
-on its own domain (a model that ignores its input scores about 1.0x the baseline there)."""
+The toy grid runs end to end (render, ingest a real dashcam clip into the pool where
+../shared/data has it, teacher, label, students, evaluate, report); the report's structure is
+checked, the filter keeps pseudo-labels of lower error than it drops (on the pool's rendered
+drives, whose truth is known), a rerun does nothing, and the teacher beats the constant-motion
+baseline on its own domain (a model that ignores its input scores about 1.0x the baseline)."""
 
 from __future__ import annotations
 
@@ -18,6 +20,13 @@ from xvo.errors import InputError
 from xvo.train.recipe import Paths, plan, run_recipe
 from xvo.train.recipe_config import RecipeConfig, RowSpec, load_recipe_config
 from xvo.train.recipe_report import effect_verdict
+
+sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
+from realdata import SHARED_DATA  # noqa: E402
+
+REAL_CLIP = SHARED_DATA / "real" / "dashcam" / "solidWhiteRight.mp4"
+TOY = [f"pool_real.videos=[{REAL_CLIP}]"] if REAL_CLIP.is_file() else []
+"""The toy grid's overrides here: a real dashcam clip (8.8 s, real audio) joins its pool."""
 
 
 def test_every_shipped_grid_loads_and_plans():
@@ -91,14 +100,14 @@ def toy_run(tmp_path_factory):
     """The toy grid run once for the tests below (report, seconds of the first run)."""
     out = tmp_path_factory.mktemp("recipe") / "toy"
     t = time.perf_counter()
-    report = run_recipe(load_recipe_config("toy"), out, progress=False, say=lambda *_: None)
+    report = run_recipe(load_recipe_config("toy", TOY), out, progress=False, say=lambda *_: None)
     return out, report, time.perf_counter() - t
 
 
 @pytest.mark.slow
 def test_toy_recipe_runs_end_to_end_and_resumes(toy_run):
     out, report, first_s = toy_run
-    cfg = load_recipe_config("toy")
+    cfg = load_recipe_config("toy", TOY)
 
     # the report's structure: every row, every target, every metric, the baseline
     rows = ["teacher", "student_no_filter", "student", "student_audio"]
@@ -114,7 +123,15 @@ def test_toy_recipe_runs_end_to_end_and_resumes(toy_run):
     # the pseudo-labels, checked against the pool's hidden poses
     (lab,) = report["pseudo_labels"].values()
     assert lab["pairs"] == cfg.pool.sequences * (cfg.pool.frames - 1)
-    assert lab["kept_fraction"] == pytest.approx(cfg.filter.fraction, abs=0.05)
+    kept = lab["kept_fraction"] * lab["pairs"] + lab["real_kept"]
+    assert kept / (lab["pairs"] + lab["real_pairs"]) == pytest.approx(cfg.filter.fraction, abs=0.05)
+    if TOY:  # the real clip was ingested into the pool and labelled with it, apart from the check
+        assert lab["real_pairs"] == 88 and 0 < lab["real_kept"] <= lab["real_pairs"]
+    # the filter works where the truth is known: the kept pseudo-labels are better than the dropped
+    # (consistency-fraction measured 0.25 against 0.69 m; the entropy's kept half is no better)
+    assert cfg.filter.rule == "consistency-fraction" and lab["filter_score"] == "fb_t"
+    assert lab["trans_err_kept"] < lab["trans_err_dropped"], lab
+    assert lab["spearman_filter_trans_err"] > 0, lab
     assert sum(lab["entropy_histogram"]["counts"]) == lab["pairs"]
     assert lab["trans_err_all"] > 0 and lab["trans_err_kept"] is not None
     pool_poses = out / "data" / "pool" / "poses"
@@ -146,7 +163,7 @@ def test_toy_recipe_runs_end_to_end_and_resumes(toy_run):
     stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
     said: list[str] = []
     t = time.perf_counter()
-    run_recipe(load_recipe_config("toy"), out, progress=False, say=said.append)
+    run_recipe(load_recipe_config("toy", TOY), out, progress=False, say=said.append)
     assert time.perf_counter() - t < 0.2 * first_s + 10
     assert "0 to run" in said[0]
     changed = [p for p, m in stamps.items() if p.stat().st_mtime_ns != m and p.name != "recipe.yaml"]
@@ -155,12 +172,12 @@ def test_toy_recipe_runs_end_to_end_and_resumes(toy_run):
     # a lost step is redone alone (the evaluation of one model), and the report follows
     Paths(out).marker("eval:student:s0").unlink()
     said.clear()
-    run_recipe(load_recipe_config("toy"), out, progress=False, say=said.append)
+    run_recipe(load_recipe_config("toy", TOY), out, progress=False, say=said.append)
     assert "2 to run" in said[0]
     assert Paths(out).marker("eval:student:s0").is_file()
     # other settings in the same folder are refused
     with pytest.raises(InputError, match="other settings"):
-        run_recipe(load_recipe_config("toy", ["source.sequences=3"]), out, progress=False, say=lambda *_: None)
+        run_recipe(load_recipe_config("toy", [*TOY, "source.sequences=3"]), out, progress=False, say=lambda *_: None)
 
 
 # A plan that could never run is refused before it is printed (it printed and exited 0).
@@ -173,6 +190,8 @@ RECIPE_NEVER_RUNS = [
      "max_steps must be a finite number"),
     ("a student override that is wrong", lambda tmp: ["--out", str(tmp / "e"), "student_train=[optim.lr=nan]"],
      "rows.student"),
+    ("a real pool video that is not there", lambda tmp: ["--out", str(tmp / "e"), f"pool_real.videos=[{tmp}/gone.mp4]"],
+     "pool_real.videos: no such video file"),
 ]
 
 
