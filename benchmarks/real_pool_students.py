@@ -18,7 +18,8 @@ rate. Rows:
 (The flow network has no auxiliary decoders, so the audio / flow students of the XVO recipe have
 no row here.) Every row is measured on the real benchmark (benchmarks/real.py: KITTI 07, its
 crop, the dashcam speeds), which none of them trained on: the dashcam pool is the training pool,
-so its speeds are not a held-out figure. Writes results.json and results.md to --out.
+so its speeds are not a held-out figure. Writes results.json and results.md to --out; a rerun
+keeps the rows already measured there (more ``--seeds`` add rows).
 """
 
 from __future__ import annotations
@@ -92,9 +93,14 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     roots = pools(out)
     dashcam = real.decode_dashcam(out / "dashcam")
-    results = {"teacher": real.evaluate(load_model(), dashcam=dashcam)}
+    done = out / "results.json"
+    results = json.loads(done.read_text()) if done.is_file() else {}  # rows of earlier runs are kept
+    if "teacher" not in results:
+        results["teacher"] = real.evaluate(load_model(), dashcam=dashcam)
     for seed in args.seeds:
         for name, pool in (("source-only", None), ("student-all", roots["all"]), ("student-filter", roots["filter"])):
+            if f"{name}-s{seed}" in results:
+                continue
             model = load_model(train_student(name, pool, args.steps, seed, out))
             results[f"{name}-s{seed}"] = real.evaluate(model, dashcam=dashcam)
             (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
