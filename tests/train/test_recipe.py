@@ -16,13 +16,11 @@ import time
 import numpy as np
 import pytest
 
+from realdata import SHARED_DATA
 from xvo.errors import InputError
 from xvo.train.recipe import Paths, plan, run_recipe
 from xvo.train.recipe_config import RecipeConfig, RowSpec, load_recipe_config
 from xvo.train.recipe_report import effect_verdict
-
-sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
-from realdata import SHARED_DATA  # noqa: E402
 
 REAL_CLIP = SHARED_DATA / "real" / "dashcam" / "solidWhiteRight.mp4"
 TOY = [f"pool_real.videos=[{REAL_CLIP}]"] if REAL_CLIP.is_file() else []
