@@ -273,9 +273,7 @@ def step_label(cfg: RecipeConfig, paths: Paths, seed: int, rnd: int, progress: b
     filt, every = base / "filter", base / "all"
     _link_sequences(filt, pool)
     _link_sequences(every, pool)
-    model = load_model(teacher).to(resolve_device(cfg.device)).eval()
-    if not model.config.architecture == "xvo":
-        raise InputError(f"the teacher {teacher} is not an XVO model: it has no uncertainty to filter by")
+    model = load_model(teacher).to(resolve_device(cfg.device)).eval()  # either architecture: one head
     summary = pseudo_label(model, filt, rule=cfg.filter.rule, tau=cfg.filter.tau, fraction=cfg.filter.fraction,
                            batch_size=cfg.label_batch, teacher_id=teacher_fingerprint(teacher), progress=progress,
                            teacher_source=str(teacher))
