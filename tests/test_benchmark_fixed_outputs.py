@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 import torch
 
 from realdata import benchmark_module
@@ -22,20 +23,15 @@ def _run_folder(root, seconds: float, weight: float):
     return root
 
 
-def test_runs_that_differ_only_in_folder_and_duration_compare_equal(tmp_path, capsys):
+@pytest.mark.parametrize("seconds_b, weight_b, rc, said", [
+    (7.0, 0.25, 0, ["3 files identical, 0 differ"]),  # another folder, another duration: the same run
+    (1.5, 0.5, 1, ["differs: state.pt", "differs: trajectory.txt"]),  # a changed tensor and trajectory
+])
+def test_only_what_a_run_computed_counts_as_a_difference(tmp_path, capsys, seconds_b, weight_b, rc, said):
     a = _run_folder(tmp_path / "a", 1.5, 0.25)
-    b = _run_folder(tmp_path / "b", 7.0, 0.25)
+    b = _run_folder(tmp_path / "b", seconds_b, weight_b)
     for d in (a, b):
         fixed.write_manifest(d)
-    assert fixed.compare(a, b) == 0
-    assert "3 files identical, 0 differ" in capsys.readouterr().out
-
-
-def test_a_changed_tensor_or_trajectory_is_a_difference(tmp_path, capsys):
-    a = _run_folder(tmp_path / "a", 1.5, 0.25)
-    b = _run_folder(tmp_path / "b", 1.5, 0.5)
-    for d in (a, b):
-        fixed.write_manifest(d)
-    assert fixed.compare(a, b) == 1
+    assert fixed.compare(a, b) == rc
     out = capsys.readouterr().out
-    assert "differs: state.pt" in out and "differs: trajectory.txt" in out
+    assert all(s in out for s in said), out

@@ -55,6 +55,12 @@ class PseudoLabels:
     translation_sigma: np.ndarray | None = None
     reversal_disagreement: np.ndarray | None = None
 
+    @property
+    def scores(self) -> dict[str, np.ndarray]:
+        """The optional per-pair scores that are present, by archive key (:data:`SCORES`)."""
+        present = {"sigma_t": self.translation_sigma, "fb_t": self.reversal_disagreement}
+        return {k: v for k, v in present.items() if v is not None}
+
     def lookup(self) -> dict[tuple[int, int], int]:
         """(i, j) -> row, for the kept rows."""
         return {(int(i), int(j)): r for r, (i, j) in enumerate(self.pairs) if self.keep[r]}
@@ -88,6 +94,13 @@ def write_pseudo_labels(root: str | Path, seq: str, pairs: np.ndarray, pose: np.
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         np.savez(f, **arrays, **extra)
     return path
+
+
+def save_pseudo_labels(root: str | Path, seq: str, labels: PseudoLabels) -> Path:
+    """:func:`write_pseudo_labels` of every field of ``labels``."""
+    return write_pseudo_labels(root, seq, labels.pairs, labels.pose, labels.fisher, labels.entropy, keep=labels.keep,
+                               teacher=labels.teacher, translation_sigma=labels.translation_sigma,
+                               reversal_disagreement=labels.reversal_disagreement)
 
 
 def read_pseudo_labels(path: str | Path) -> PseudoLabels:

@@ -286,7 +286,7 @@ def _check_labels(cfg: RecipeConfig, paths: Paths, filt: Path, every: Path, chec
     """Write the unfiltered copy of every label, and ``check``: per synthetic pair its entropy,
     errors against the hidden poses and kept flags. Real pool videos have no hidden poses: the
     result counts their pairs and the share the filter kept."""
-    from ..data.pseudo import pseudo_path, read_pseudo_labels, write_pseudo_labels
+    from ..data.pseudo import pseudo_path, read_pseudo_labels, save_pseudo_labels
     from ..fileio import atomic_path
     from ..fisher import TAU_U
     from ..geometry import relative_poses, rotation_angle, vector_to_pose
@@ -298,9 +298,7 @@ def _check_labels(cfg: RecipeConfig, paths: Paths, filt: Path, every: Path, chec
     for seq in list_sequences(filt):
         lab = read_pseudo_labels(pseudo_path(filt, seq))
         if not pseudo_path(every, seq).is_file():
-            write_pseudo_labels(every, seq, lab.pairs, lab.pose, lab.fisher, lab.entropy,
-                                keep=np.ones(len(lab.pairs), bool), teacher=lab.teacher,
-                                translation_sigma=lab.translation_sigma)
+            save_pseudo_labels(every, seq, dataclasses.replace(lab, keep=np.ones(len(lab.pairs), bool)))
         if seq.startswith(REAL_PREFIX):
             real_pairs, real_kept = real_pairs + len(lab.keep), real_kept + int(lab.keep.sum())
             continue
@@ -314,9 +312,8 @@ def _check_labels(cfg: RecipeConfig, paths: Paths, filt: Path, every: Path, chec
         rows["rot_err"].append(np.degrees(rotation_angle(np.einsum("nji,njk->nik", pred[:, :3, :3], gt_rel[:, :3, :3]))))
         rows["keep"].append(lab.keep)
         rows["keep_tau"].append(lab.entropy < (TAU_U if cfg.filter.tau is None else cfg.filter.tau))
-        for key, values in (("sigma_t", lab.translation_sigma), ("fb_t", lab.reversal_disagreement)):
-            if values is not None:
-                rows.setdefault(key, []).append(values)
+        for key, values in lab.scores.items():
+            rows.setdefault(key, []).append(values)
     with atomic_path(check) as tmp, open(tmp, "wb") as f:
         np.savez(f, **{k: np.concatenate(v) for k, v in rows.items()})
     return {"real_pairs": real_pairs, "real_kept": real_kept}

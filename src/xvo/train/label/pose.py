@@ -28,6 +28,7 @@ was kept.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -128,7 +129,7 @@ def _label_sequence(model: PoseNetwork, root: Path, seq: str, tau: float, batch_
                     teacher_id: str, teacher_source: str, reversal: bool):
     """Predict one sequence's pairs (and with ``reversal`` the same pairs backwards), write its
     ``labels.npz`` with every pair kept below ``tau``; returns its labels."""
-    from ...data.pseudo import PseudoLabels, write_pseudo_labels
+    from ...data.pseudo import PseudoLabels, save_pseudo_labels
     from ...geometry import pose_to_vector
     from ...infer import (
         checked_prediction,
@@ -146,8 +147,7 @@ def _label_sequence(model: PoseNetwork, root: Path, seq: str, tau: float, batch_
     labels = PseudoLabels(np.stack([np.arange(n), np.arange(1, n + 1)], 1), pose_to_vector(pred.relative, degrees=True),
                           pred.fisher.reshape(n, 9), pred.entropy, pred.entropy < tau, teacher_id,
                           pred.translation_sigma, fb)
-    write_pseudo_labels(root, seq, labels.pairs, labels.pose, labels.fisher, labels.entropy, keep=labels.keep,
-                        teacher=teacher_id, translation_sigma=labels.translation_sigma, reversal_disagreement=fb)
+    save_pseudo_labels(root, seq, labels)
     return labels
 
 
@@ -168,9 +168,9 @@ def _claim_for_teacher(root: Path, teacher_id: str, teacher_source: str) -> None
 def _apply_filter(root: Path, scores: dict[str, np.ndarray], rule: str, tau: float, fraction: float,
                   teacher_id: str) -> LabelSummary:
     """Set every sequence's ``keep`` flags by the rule (entropy below ``tau``, or the most confident
-    ``fraction`` of all pairs by ``scores``: entropies, or translation sigmas) and write
+    ``fraction`` of all pairs by ``scores``, the rule's field of :data:`RULES`) and write
     ``pseudo/summary.json``."""
-    from ...data.pseudo import pseudo_path, read_pseudo_labels, write_pseudo_labels
+    from ...data.pseudo import pseudo_path, read_pseudo_labels, save_pseudo_labels
 
     every = np.concatenate(list(scores.values())) if scores else np.zeros(0)
     if every.size == 0:
@@ -182,9 +182,7 @@ def _apply_filter(root: Path, scores: dict[str, np.ndarray], rule: str, tau: flo
         kept += int(keep.sum())
         labels = read_pseudo_labels(pseudo_path(root, seq))
         if not np.array_equal(labels.keep, keep):
-            write_pseudo_labels(root, seq, labels.pairs, labels.pose, labels.fisher, labels.entropy, keep=keep,
-                                teacher=labels.teacher or teacher_id, translation_sigma=labels.translation_sigma,
-                                reversal_disagreement=labels.reversal_disagreement)
+            save_pseudo_labels(root, seq, dataclasses.replace(labels, keep=keep, teacher=labels.teacher or teacher_id))
     summary = LabelSummary(len(scores), int(every.size), kept, threshold, rule)
     key = f"{RULES[rule]}_quantiles"
     write_json_atomic(root / "pseudo" / "summary.json", {
