@@ -14,7 +14,7 @@ flow-cnn input, 96 x 320) divided by the true step length (m):
 
 Regions (rows, columns at 96 x 320): ``road`` the road just ahead (62-96, 110-210), ``left`` and
 ``right`` the lower two thirds of the side strips (15-96, 0-70 and 250-320), ``far`` the centre
-above the road (15-50, 110-210). Writes results.json and results.md to --out.
+above the road (15-50, 110-210), ``top`` the upper third, whole width (0-33: trees, facades, sky). Writes results.json and results.md to --out.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ if str(REPO / "benchmarks") not in sys.path:
     sys.path.insert(0, str(REPO / "benchmarks"))
 SIZE = (96, 320)
 REGIONS = {"road": (62, 96, 110, 210), "left": (15, 96, 0, 70), "right": (15, 96, 250, 320),
-           "far": (15, 50, 110, 210)}
+           "far": (15, 50, 110, 210), "top": (0, 33, 0, 320)}
 """(row0, row1, col0, col1) at SIZE."""
 MIN_STEP, MAX_YAW = 0.2, 0.3  # m, deg a pair: moving, nearly straight (flow from translation)
 

@@ -300,6 +300,10 @@ ROWS = {
     "flow-cnn-tex-exact50-hnorm-tsigma": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
                                                        "model_overrides": ["cnn.texture=true", "head.norm=layer",
                                                                            "head.translation_sigma=true"]}),
+    # ... and the translation's flow above the horizon scaled by a random factor in [1/2, 2] per pair
+    # (flow_depth_jitter): the upper scene's depth varies from street to street; the road's does not.
+    "flow-cnn-tex-exact50-hjitter": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
+                                                  "flow_depth_jitter": 2.0, "model_overrides": ["cnn.texture=true"]}),
     "flow-cnn-fit-exact": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 1.0,
                                         "model_overrides": ["input_fit=crop"]}),
     "flow-cnn-fit-exact50": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,

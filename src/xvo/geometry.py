@@ -250,6 +250,31 @@ def forward_backward_disagreement(forward: Array, backward: Array) -> Array:
     return (d * d).sum(-1) ** 0.5
 
 
+def rotation_flow(R: Array, K: Array, height: int, width: int) -> Array:
+    """(B, 3, 3) relative rotations (camera 1 -> camera 2, as ``T_rel[..., :3, :3]``) and (B, 3, 3)
+    intrinsics -> (B, height, width, 2) the optical flow (dx, dy) in pixels that the rotation alone
+    makes: pixel p moves to K R^T K^-1 p. It is the whole flow of points at infinity; a translation
+    adds flow that shrinks with the depth.
+
+    >>> import numpy as np
+    >>> K = np.array([[[100.0, 0, 31.5], [0, 100, 15.5], [0, 0, 1]]])
+    >>> flow = rotation_flow(euler_to_rotation(np.array([[0.0, 1.0, 0.0]]), degrees=True), K, 32, 64)
+    >>> flow.shape, round(float(flow[0, 15, 31, 0]), 2)  # turning right: the centre moves left
+    ((1, 32, 64, 2), -1.75)
+    """
+    xp = _xp(R)
+    R, K = _as_float(R), _as_float(K)
+    if _is_torch(R):
+        ys, xs = xp.meshgrid(xp.arange(height, dtype=R.dtype, device=R.device),
+                             xp.arange(width, dtype=R.dtype, device=R.device), indexing="ij")
+    else:
+        ys, xs = np.meshgrid(np.arange(height, dtype=R.dtype), np.arange(width, dtype=R.dtype), indexing="ij")
+    p = xp.stack([xs, ys, xs * 0 + 1], -1)  # (H, W, 3)
+    M = K @ _transpose(R) @ xp.linalg.inv(K)  # (B, 3, 3)
+    q = (M[:, None, None] @ p[None, ..., None])[..., 0]  # (B, H, W, 3)
+    return q[..., :2] / q[..., 2:] - p[None, ..., :2]
+
+
 def integrate_relative(T_rel: Array, T0: Array | None = None) -> Array:
     """Relative poses (N-1, 4, 4) -> absolute poses (N, 4, 4), T_i = T_{i-1} @ T_rel[i-1].
 

@@ -205,6 +205,25 @@ def warp_image(img: np.ndarray, win: Window, size: tuple[int, int]) -> np.ndarra
     return np.ascontiguousarray(crop)
 
 
+def window_intrinsics(K: np.ndarray, win: Window, frame: tuple[int, int], size: tuple[int, int]) -> np.ndarray:
+    """(3, 3) intrinsics of a frame of ``frame`` = (H, W) pixels -> those of its ``win`` resized to
+    ``size`` = (h, w), as :func:`warp_image` makes it (pixel centres kept; a flip mirrors cx).
+
+    >>> K = np.array([[100.0, 0, 159.5], [0, 100, 47.5], [0, 0, 1]])
+    >>> window_intrinsics(K, FULL, (96, 320), (48, 160)).round(2).tolist()
+    [[50.0, 0.0, 79.5], [0.0, 50.0, 23.5], [0.0, 0.0, 1.0]]
+    """
+    y0, x0, ch, cw = win.pixels(*frame)
+    sx, sy = size[1] / cw, size[0] / ch
+    out = np.array(K, np.float64)
+    out[0, 0], out[0, 1], out[1, 1] = K[0, 0] * sx, K[0, 1] * sx, K[1, 1] * sy
+    out[0, 2] = (K[0, 2] - x0 + 0.5) * sx - 0.5
+    out[1, 2] = (K[1, 2] - y0 + 0.5) * sy - 0.5
+    if win.flip:
+        out[0, 2] = size[1] - 1 - out[0, 2]
+    return out
+
+
 def photometric(img: np.ndarray, gain: float, gamma: float) -> np.ndarray:
     """A uint8 image with its exposure changed: 255 gain (x / 255)^gamma, clipped (one lookup).
 

@@ -75,6 +75,7 @@ from .augment import (
     warp_flow,
     warp_image,
     warp_nearest,
+    window_intrinsics,
 )
 from .pseudo import PseudoLabels, pseudo_path, read_pseudo_labels
 
@@ -111,6 +112,9 @@ class SequenceDataset(Dataset):
             ``x.float().div_(255)``.
         fit: ``stretch`` resizes whole frames to ``size``; ``crop`` first takes their centred band
             of ``size``'s aspect ratio (the model's ``input_fit``, :func:`~xvo.data.augment.fit_window`).
+        intrinsics: give each item ``K`` (3, 3), the first frame's intrinsics as the network sees it
+            (after the crop, resize and flip), and ``K_valid`` (False where the sequence has no
+            calib.txt).
 
     Every sequence is validated up front (contiguous frames, one time and at most one pose per
     frame); errors name the sequence and file.
@@ -124,7 +128,8 @@ class SequenceDataset(Dataset):
                  size: tuple[int, int] | None = (384, 640), augment: AugmentConfig | None = None,
                  audio_len: int | None = DEFAULT_AUDIO_LEN, labels: Sequence[str] = LABELS,
                  label_size: tuple[int, int] | None = None, require_poses: bool = False,
-                 pseudo: bool = True, seed: int = 0, uint8_images: bool = False, fit: str = "stretch"):
+                 pseudo: bool = True, seed: int = 0, uint8_images: bool = False, fit: str = "stretch",
+                 intrinsics: bool = False):
         if stride < 1:
             raise ValueError(f"stride must be >= 1, got {stride}")
         unknown = set(labels) - set(LABELS)
@@ -142,6 +147,7 @@ class SequenceDataset(Dataset):
         if fit not in ("stretch", "crop"):
             raise ValueError(f"fit must be 'stretch' or 'crop', got {fit!r}")
         self.fit = fit
+        self.intrinsics = bool(intrinsics)
         self.epoch = 0
         available = list_sequences(self.root)
         names = list(seqs) if seqs is not None else available
@@ -240,6 +246,9 @@ class SequenceDataset(Dataset):
         if rot is not None:
             T = rot.pose(T)
         out.update(_pose_fields("", T, win.flip, info.poses is not None or win.still))
+        if self.intrinsics:
+            K = np.zeros((3, 3)) if seq.K is None else window_intrinsics(seq.K, win, im1.shape[:2], size)
+            out.update(K=torch.from_numpy(K.astype(np.float32)), K_valid=torch.tensor(seq.K is not None))
 
         out.update(self._pseudo_fields(seq, i, j, win, rot))
         if self.audio_len:

@@ -21,6 +21,8 @@ which is what carries rotation from the synthetic world to real video (docs/meth
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 import torch.nn as nn
@@ -55,15 +57,17 @@ class PlainCNN(PoseNetwork, architecture="plain-cnn"):
         self.decoders = nn.ModuleDict()
 
     def forward(self, pair: torch.Tensor, aux: bool = True, flow: torch.Tensor | None = None,
-                rescale_dis: bool = False):
+                rescale_dis: bool = False, depth_gain: DepthGain | None = None):
         """:meth:`PoseNetwork.forward`; ``flow`` (B, 2, H, W) pixels, NaN where DIS's should be used: a flow
         to read instead of DIS's (training on the synthetic world's exact flow, ``exact_flow_prob``);
-        with ``rescale_dis``, DIS's flow rescaled to it instead (:func:`rescale_to_exact`)."""
-        if flow is None:
+        with ``rescale_dis``, DIS's flow rescaled to it instead (:func:`rescale_to_exact`);
+        ``depth_gain``: the flow's translation part scaled (training, ``flow_depth_jitter``)."""
+        if flow is None and depth_gain is None:
             return super().forward(pair, aux)
         if self.config.cnn.input != "flow":
             raise ValueError("PlainCNN: a flow input needs cnn.input: flow")
-        return self._outputs(self.body(flow_input(pair, flow, self.config.cnn.texture, rescale_dis)), aux)
+        x = flow_input(pair, flow, self.config.cnn.texture, rescale_dis, depth_gain)
+        return self._outputs(self.body(x), aux)
 
     def features(self, pair: torch.Tensor) -> torch.Tensor:
         """(B, 6, H, W) in [0, 1] -> (B, C * 15) pooled features (centred input, or its flow)."""
@@ -87,13 +91,31 @@ def _pool(input_size: tuple[int, int], stages: int) -> nn.Module:
     return nn.AdaptiveAvgPool2d(POOL)
 
 
+@dataclass(frozen=True)
+class DepthGain:
+    """A pair's flow as if the scene were nearer or farther in places: the flow minus the part the
+    rotation alone makes (``rotation`` (B, 2, H, W) px, :func:`xvo.geometry.rotation_flow`) is
+    multiplied by ``gain`` (B, 1, H, W). The translation's flow is inversely proportional to the
+    depth, so a gain k is the same drive past a scene 1/k as deep there; the rotation's flow does
+    not depend on the depth and is kept (:func:`xvo.train.flow_jitter.above_horizon_gain`)."""
+
+    gain: torch.Tensor
+    rotation: torch.Tensor
+
+    def apply(self, flow: torch.Tensor) -> torch.Tensor:
+        """(B, 2, H, W) flow in pixels -> the same with its translation part scaled."""
+        rot = self.rotation.to(flow)
+        return rot + self.gain.to(flow) * (flow - rot)
+
+
 def flow_input(pair: torch.Tensor, exact: torch.Tensor | None = None, texture: bool = False,
-               rescale_dis: bool = False) -> torch.Tensor:
+               rescale_dis: bool = False, depth_gain: DepthGain | None = None) -> torch.Tensor:
     """(B, 6, H, W) RGB pair in [0, 1] -> (B, 4, H, W): DIS flow (dx, dy) / FLOW_UNIT from frame 1
     to frame 2, then x and y in [-1, 1]. The flow is computed on the CPU without gradient.
     ``exact`` (B, 2, H, W) pixels replaces DIS's flow wherever it is not NaN (``rescale_dis``:
-    DIS's flow of those pairs is rescaled to it instead, :func:`rescale_to_exact`). ``texture``: a
-    fifth channel (B, 5, H, W), :func:`texture_strength` of frame 1, before the coordinates."""
+    DIS's flow of those pairs is rescaled to it instead, :func:`rescale_to_exact`). ``depth_gain``:
+    then the flow's translation part is scaled (:class:`DepthGain`). ``texture``: a fifth channel
+    (B, 5, H, W), :func:`texture_strength` of frame 1, before the coordinates."""
     from .dis import dis_flow
 
     B, _, H, W = pair.shape
@@ -105,6 +127,8 @@ def flow_input(pair: torch.Tensor, exact: torch.Tensor | None = None, texture: b
     if exact is not None:
         exact = exact.detach().float().cpu()
         flow = rescale_to_exact(flow, exact) if rescale_dis else torch.where(torch.isnan(exact), flow, exact)
+    if depth_gain is not None:
+        flow = depth_gain.apply(flow)
     channels = [flow / FLOW_UNIT]
     if texture:
         channels.append(torch.from_numpy(texture_strength(g[:, 0]))[:, None])
@@ -162,4 +186,4 @@ def texture_strength(grey: np.ndarray) -> np.ndarray:
     return out
 
 
-__all__ = ["FLOW_UNIT", "PlainCNN", "flow_input", "rescale_to_exact", "texture_strength"]
+__all__ = ["FLOW_UNIT", "DepthGain", "PlainCNN", "flow_input", "rescale_to_exact", "texture_strength"]

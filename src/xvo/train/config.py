@@ -106,6 +106,12 @@ class TrainConfig:
     ``rescale``, DIS's flow divided by the share of the exact motion DIS read in that pair (its
     holes, noise and texture dependence kept, its gain made right: the input looks like DIS's on
     real frames, where it reads nearly all of the motion)."""
+    flow_depth_jitter: float = 1.0
+    """Networks on optical flow: the flow's translation part above the horizon is multiplied, per
+    training pair, by k with log k uniform in [-log x, log x] (1: off). That is the same drive past
+    trees and facades 1/k as far away, with the same label, so the network cannot take the speed
+    from how near the upper scene stands, which differs between streets and between the
+    synthetic world and real towns (:mod:`xvo.train.flow_jitter`). Needs calib.txt and poses."""
     unc_start_step: int = 0
     """Switch the matrix-Fisher term on at this step (let the pose fit first)."""
     collapse_threshold: float = 0.05
@@ -163,6 +169,7 @@ class TrainConfig:
             raise InputError(f"exact_flow_prob must lie in [0, 1], got {self.exact_flow_prob}")
         if self.exact_flow_use not in ("replace", "rescale"):
             raise InputError(f"exact_flow_use must be replace or rescale, got {self.exact_flow_use!r}")
+        check_range("flow_depth_jitter", self.flow_depth_jitter, 1.0, 10.0)
         if not 0.0 <= self.speed_balance <= 1.0:
             raise InputError(f"speed_balance must lie in [0, 1], got {self.speed_balance}")
 

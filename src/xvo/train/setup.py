@@ -53,6 +53,9 @@ def build_dataset(splits: list[SplitConfig], model_cfg, cfg: TrainConfig, train:
         if model_cfg.cnn.input != "flow":
             raise InputError("exact_flow_prob: only a network on optical flow (model cnn.input: flow) reads flow")
         labels = ["flow"]
+    jitter = train and cfg.flow_depth_jitter > 1.0
+    if jitter and model_cfg.cnn.input != "flow":
+        raise InputError("flow_depth_jitter: only a network on optical flow (model cnn.input: flow) reads flow")
     augment = cfg.augment if train else None
     parts = []
     for s in splits:
@@ -62,7 +65,8 @@ def build_dataset(splits: list[SplitConfig], model_cfg, cfg: TrainConfig, train:
                                      augment=augment, audio_len=model_cfg.audio.length if "audio" in aux else 0,
                                      labels=labels, pseudo=s.pseudo,
                                      label_size=tuple(model_cfg.input_size if exact_flow else model_cfg.dense_out_size),
-                                     seed=cfg.seed, uint8_images=True, fit=model_cfg.input_fit))
+                                     seed=cfg.seed, uint8_images=True, fit=model_cfg.input_fit,
+                                     intrinsics=jitter))
     ds = parts[0] if len(parts) == 1 else ConcatPairs(parts)
     if len(ds) == 0:
         raise InputError("the training data has no frame pairs")

@@ -340,8 +340,16 @@ class _Loop:
         targets = loss_targets(batch, device)
         ctx = torch.autocast(device.type, dtype=self.amp_dtype) if self.amp_dtype is not None else nullcontext()
         exact = self._exact_flow(batch, device)
+        extra: dict[str, Any] = {}
+        if exact is not None:
+            extra.update(flow=exact, rescale_dis=cfg.exact_flow_use == "rescale")
+        if cfg.flow_depth_jitter > 1.0:
+            from .flow_jitter import depth_jitter
+
+            g = torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + self.global_step + 7)
+            extra["depth_gain"] = depth_jitter(batch, tuple(x.shape[-2:]), cfg.flow_depth_jitter, g)
         with ctx:
-            out = self.net(x) if exact is None else self.net(x, flow=exact, rescale_dis=cfg.exact_flow_use == "rescale")
+            out = self.net(x, **extra)
         loss_cfg = model.config.loss
         if self.global_step < cfg.unc_start_step:
             loss_cfg = dataclasses.replace(loss_cfg, lambda_u=0.0)
