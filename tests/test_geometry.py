@@ -166,3 +166,37 @@ def test_forward_backward_disagreement_is_the_gap_to_the_exact_inverse(backend, 
     off[..., :3, 3] += d
     gap = _np(g.forward_backward_disagreement(_backend(fwd.astype(dtype), backend), _backend(off.astype(dtype), backend)))
     np.testing.assert_allclose(gap, np.linalg.norm(d, axis=-1), atol=1e3 * _tol(dtype))
+
+
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("batch", [1, 4])
+def test_rotation_flow_is_where_points_at_infinity_move(backend, dtype, batch):
+    """Each pixel's ray, turned into the second camera (X2 = R^T X for a relative pose with R) and
+    projected again: the flow of a point at infinity, which no translation moves."""
+    R = _random_rotations(batch, seed=3)
+    R = np.stack([g.so3_exp(0.05 * g.so3_log(r)) for r in R])  # driving-sized turns, a few degrees
+    K = np.array([[[180.0, 0.0, 161.0], [0.0, 175.0, 46.5], [0.0, 0.0, 1.0]]]).repeat(batch, 0)
+    flow = _np(g.rotation_flow(_backend(R.astype(dtype), backend), _backend(K.astype(dtype), backend), 24, 40))
+    assert flow.shape == (batch, 24, 40, 2) and flow.dtype == dtype
+    ys, xs = np.mgrid[0:24, 0:40].astype(np.float64)
+    rays = np.stack([xs, ys, np.ones_like(xs)], -1) @ np.linalg.inv(K[0]).T
+    for b in range(batch):
+        q = (1e6 * rays) @ R[b] @ K[0].T  # (R^T X)^T K^T for points 1000 km away
+        expect = q[..., :2] / q[..., 2:] - np.stack([xs, ys], -1)
+        np.testing.assert_allclose(flow[b], expect, atol=1e-3 if dtype == np.float32 else 1e-6)
+    still = _np(g.rotation_flow(_backend(np.eye(3)[None].astype(dtype), backend), _backend(K[:1].astype(dtype), backend),
+                                6, 8))
+    assert np.abs(still).max() < 1e-4
+
+
+def test_rotation_flow_agrees_with_the_camera_rotation_augmentation():
+    """The turned second camera of :class:`xvo.data.augment.CameraRotation` over a static scene at
+    infinity: its label flow is the rotation flow of the pose it gives the pair."""
+    from xvo.data.augment import CameraRotation
+
+    K = np.array([[120.0, 0.0, 79.5], [0.0, 120.0, 23.5], [0.0, 0.0, 1.0]])
+    rot = CameraRotation(K, (1.5, -0.4))
+    label = rot.flow(np.zeros((48, 160, 2), np.float32))
+    R = rot.pose(np.eye(4))[:3, :3]
+    np.testing.assert_allclose(g.rotation_flow(R[None], K[None], 48, 160)[0], label, atol=1e-3)

@@ -513,3 +513,27 @@ def test_reversed_pair_inverts_its_pseudo_label(tmp_path, make_sequence):
 def test_bad_reverse_config():
     with pytest.raises(ValueError, match="reverse_prob"):
         AugmentConfig(reverse_prob=-0.1)
+
+
+@pytest.mark.parametrize("win", [Window(), Window(top=0.1, left=0.2, height=0.7, width=0.7),
+                                 Window(flip=True), Window(top=0.05, left=0.1, height=0.8, width=0.75, flip=True)],
+                         ids=["full", "crop", "flip", "crop-flip"])
+def test_window_intrinsics_project_points_where_the_warped_image_shows_them(win):
+    """A blob at the projection of 3-D points, drawn into the stored frame and warped as training
+    warps it, lies where the window's intrinsics project the same points (mirrored, x -> -x, when
+    the window flips: a flipped pair is the same drive through the mirrored world)."""
+    from xvo.data.augment import window_intrinsics
+
+    K = np.array([[150.0, 0.0, 161.3], [0.0, 148.0, 50.2], [0.0, 0.0, 1.0]])
+    H, W, size = 100, 330, (48, 160)
+    Kw = window_intrinsics(K, win, (H, W), size)
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    for X in ([1.0, 0.3, 8.0], [-0.8, -0.2, 5.0], [0.2, 0.5, 12.0]):
+        u, v, z = K @ np.array(X)
+        blob = np.exp(-((xx - u / z) ** 2 + (yy - v / z) ** 2) / (2 * 4.0**2))
+        img = np.repeat((255 * blob).astype(np.uint8)[..., None], 3, -1)
+        out = warp_image(img, win, size)[..., 0].astype(np.float64)
+        oy, ox = np.mgrid[0 : size[0], 0 : size[1]]
+        centroid = np.array([(ox * out).sum(), (oy * out).sum()]) / out.sum()
+        up, vp, zp = Kw @ (np.array(X) * ([-1, 1, 1] if win.flip else 1))
+        np.testing.assert_allclose(centroid, [up / zp, vp / zp], atol=0.15)

@@ -53,6 +53,7 @@ IMPOSSIBLE_TRAIN_SETTINGS = [
     ("seed=-1", "seed"), ("workers=-1", "workers"), ("max_steps=0", "max_steps"),
     ("time_budget_s=-5", "time_budget_s"), ("ckpt_every=-1", "ckpt_every"), ("keep_every_s=nan", "keep_every_s"),
     ("collapse_threshold=nan", "collapse_threshold"), ("exact_flow_prob=2", "exact_flow_prob"),
+    ("flow_depth_jitter=0.5", "flow_depth_jitter"), ("flow_depth_jitter=nan", "flow_depth_jitter"),
 ]
 
 
