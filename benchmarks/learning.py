@@ -304,6 +304,16 @@ ROWS = {
     # (flow_depth_jitter): the upper scene's depth varies from street to street; the road's does not.
     "flow-cnn-tex-exact50-hjitter": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
                                                   "flow_depth_jitter": 2.0, "model_overrides": ["cnn.texture=true"]}),
+    # Half the pairs the exact flow, the other half DIS's rescaled to the exact gain (no pair reads DIS
+    # at its synthetic shortfall, which the shipped model learned to make up for: fed DIS at the exact
+    # gain on synthetic drives it reads 1.23x too far, as it reads real KITTI 07, 1.22x), with and
+    # without the jitter above the horizon.
+    "flow-cnn-tex-exact50-rr": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
+                                             "exact_flow_use": "replace-rescale",
+                                             "model_overrides": ["cnn.texture=true"]}),
+    "flow-cnn-tex-exact50-rr-hjitter": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
+                                                     "exact_flow_use": "replace-rescale", "flow_depth_jitter": 2.0,
+                                                     "model_overrides": ["cnn.texture=true"]}),
     "flow-cnn-fit-exact": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 1.0,
                                         "model_overrides": ["input_fit=crop"]}),
     "flow-cnn-fit-exact50": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,

@@ -153,10 +153,21 @@ def test_rescaled_dis_is_what_a_flow_network_reads_when_asked():
     exact = 2.0 * flow_input(pair)[:, :2] * FLOW_UNIT  # DIS would read half of this motion
     x = flow_input(pair, exact, rescale_dis=True)
     torch.testing.assert_close(x[:, :2], 2.0 * flow_input(pair)[:, :2], atol=1e-5, rtol=1e-5)
-    with pytest.raises(InputError, match="exact_flow_use must be replace or rescale"):
+    with pytest.raises(InputError, match="exact_flow_use must be replace, rescale or replace-rescale"):
         from xvo.train.config import TrainConfig
 
         TrainConfig(exact_flow_use="blend")
+
+
+def test_a_mask_of_pairs_reads_rescaled_dis_and_the_others_the_exact_flow():
+    """``exact_flow_use: replace-rescale``: no pair of the batch reads DIS at its own gain."""
+    pair = torch.cat((_textured_pair(2), _textured_pair(3, seed=1)))
+    dis = flow_input(pair)[:, :2] * FLOW_UNIT
+    exact = 2.0 * dis  # DIS would read half of this motion
+    x = flow_input(pair, exact, rescale_dis=torch.tensor([True, False]))
+    torch.testing.assert_close(x[0, :2], 2.0 * dis[0] / FLOW_UNIT, atol=1e-5, rtol=1e-5)  # DIS, its gain made right
+    torch.testing.assert_close(x[1, :2], exact[1] / FLOW_UNIT)  # the exact flow itself
+    assert not torch.allclose(x[0, :2], x[1, :2])
 
 
 def test_exact_flow_prob_is_a_probability_for_flow_networks_only(tmp_path):

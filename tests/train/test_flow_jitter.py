@@ -3,6 +3,8 @@ the same drive past a nearer or farther scene, the road and the rotation keep th
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -101,6 +103,28 @@ def test_training_with_the_jitter_reads_intrinsics_and_runs(tiny_dataset, tmp_pa
     assert bool(item["K_valid"]) and item["K"][0, 0] > 0 and 0 < item["K"][1, 2] < 48
     res = train(cfg, progress=False)
     assert res.steps == 3 and np.isfinite(res.last_loss)
+
+
+def test_replace_rescale_gives_every_pair_with_an_exact_flow_one_or_the_other(tiny_dataset, tmp_path):
+    from xvo.train.trainer import _Loop
+
+    cfg = TrainConfig(name="r", out=str(tmp_path / "run"), model="flow-cnn", model_overrides=FLOW_MODEL,
+                      data=[SplitConfig(root=str(tiny_dataset), seqs=["00"])], epochs=1, max_steps=1, batch_size=6,
+                      workers=0, device="cpu", exact_flow_prob=0.5, exact_flow_use="replace-rescale")
+    ds = build_dataset(cfg.data, model_config("flow-cnn", overrides=FLOW_MODEL), cfg, train=True)
+    batch = torch.utils.data.default_collate([ds[i] for i in range(6)])
+    trainer = _Loop.__new__(_Loop)  # only the flow draw is exercised: no model, no loader
+    trainer.cfg, trainer.global_step = cfg, 0
+    args = trainer._exact_flow(batch, "cpu")
+    carried = ~torch.isnan(args["flow"]).flatten(1).all(1)
+    assert torch.equal(carried, batch["flow_valid"].bool()) and bool(carried.all())
+    drawn = carried & ~args["rescale_dis"]
+    assert 0 < int(drawn.sum()) < 6  # some pairs read the exact flow, the rest DIS rescaled to it
+    replace = dataclasses.replace(cfg, exact_flow_use="replace")
+    trainer.cfg = replace
+    plain = trainer._exact_flow(batch, "cpu")
+    assert plain["rescale_dis"] is False
+    assert torch.equal(~torch.isnan(plain["flow"]).flatten(1).all(1), drawn)  # the same draw
 
 
 def test_the_jitter_is_a_factor_of_at_least_one_for_flow_networks_only(tmp_path):

@@ -57,10 +57,11 @@ class PlainCNN(PoseNetwork, architecture="plain-cnn"):
         self.decoders = nn.ModuleDict()
 
     def forward(self, pair: torch.Tensor, aux: bool = True, flow: torch.Tensor | None = None,
-                rescale_dis: bool = False, depth_gain: DepthGain | None = None):
+                rescale_dis: bool | torch.Tensor = False, depth_gain: DepthGain | None = None):
         """:meth:`PoseNetwork.forward`; ``flow`` (B, 2, H, W) pixels, NaN where DIS's should be used: a flow
         to read instead of DIS's (training on the synthetic world's exact flow, ``exact_flow_prob``);
-        with ``rescale_dis``, DIS's flow rescaled to it instead (:func:`rescale_to_exact`);
+        with ``rescale_dis`` (all pairs, or a (B,) mask of them), DIS's flow rescaled to it instead
+        (:func:`rescale_to_exact`);
         ``depth_gain``: the flow's translation part scaled (training, ``flow_depth_jitter``)."""
         if flow is None and depth_gain is None:
             return super().forward(pair, aux)
@@ -109,11 +110,11 @@ class DepthGain:
 
 
 def flow_input(pair: torch.Tensor, exact: torch.Tensor | None = None, texture: bool = False,
-               rescale_dis: bool = False, depth_gain: DepthGain | None = None) -> torch.Tensor:
+               rescale_dis: bool | torch.Tensor = False, depth_gain: DepthGain | None = None) -> torch.Tensor:
     """(B, 6, H, W) RGB pair in [0, 1] -> (B, 4, H, W): DIS flow (dx, dy) / FLOW_UNIT from frame 1
     to frame 2, then x and y in [-1, 1]. The flow is computed on the CPU without gradient.
-    ``exact`` (B, 2, H, W) pixels replaces DIS's flow wherever it is not NaN (``rescale_dis``:
-    DIS's flow of those pairs is rescaled to it instead, :func:`rescale_to_exact`). ``depth_gain``:
+    ``exact`` (B, 2, H, W) pixels replaces DIS's flow wherever it is not NaN (``rescale_dis``, True
+    or a (B,) mask of pairs: DIS's flow of those pairs is rescaled to it instead, :func:`rescale_to_exact`). ``depth_gain``:
     then the flow's translation part is scaled (:class:`DepthGain`). ``texture``: a fifth channel
     (B, 5, H, W), :func:`texture_strength` of frame 1, before the coordinates."""
     from .dis import dis_flow
@@ -126,7 +127,12 @@ def flow_input(pair: torch.Tensor, exact: torch.Tensor | None = None, texture: b
     flow = flow.permute(0, 3, 1, 2)
     if exact is not None:
         exact = exact.detach().float().cpu()
-        flow = rescale_to_exact(flow, exact) if rescale_dis else torch.where(torch.isnan(exact), flow, exact)
+        replaced = torch.where(torch.isnan(exact), flow, exact)
+        if isinstance(rescale_dis, torch.Tensor):
+            mask = rescale_dis.cpu().bool().view(-1, 1, 1, 1)
+            flow = torch.where(mask, rescale_to_exact(flow, exact), replaced)
+        else:
+            flow = rescale_to_exact(flow, exact) if rescale_dis else replaced
     if depth_gain is not None:
         flow = depth_gain.apply(flow)
     channels = [flow / FLOW_UNIT]

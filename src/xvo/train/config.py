@@ -105,7 +105,10 @@ class TrainConfig:
     """What a pair drawn by ``exact_flow_prob`` reads: ``replace``, the exact flow instead of DIS's;
     ``rescale``, DIS's flow divided by the share of the exact motion DIS read in that pair (its
     holes, noise and texture dependence kept, its gain made right: the input looks like DIS's on
-    real frames, where it reads nearly all of the motion)."""
+    real frames, where it reads nearly all of the motion); ``replace-rescale``, the drawn pairs
+    read the exact flow and every other pair with an exact flow DIS's rescaled, so that no pair
+    reads DIS at its synthetic gain (a network that learns to recognise DIS's look and to make up
+    for its shortfall reads real DIS, which has none, too far)."""
     flow_depth_jitter: float = 1.0
     """Networks on optical flow: the flow's translation part above the horizon is multiplied, per
     training pair, by k with log k uniform in [-log x, log x] (1: off). That is the same drive past
@@ -167,8 +170,8 @@ class TrainConfig:
         check_range("workers", self.workers, 0, 1024)
         if not 0.0 <= self.exact_flow_prob <= 1.0:
             raise InputError(f"exact_flow_prob must lie in [0, 1], got {self.exact_flow_prob}")
-        if self.exact_flow_use not in ("replace", "rescale"):
-            raise InputError(f"exact_flow_use must be replace or rescale, got {self.exact_flow_use!r}")
+        if self.exact_flow_use not in ("replace", "rescale", "replace-rescale"):
+            raise InputError(f"exact_flow_use must be replace, rescale or replace-rescale, got {self.exact_flow_use!r}")
         check_range("flow_depth_jitter", self.flow_depth_jitter, 1.0, 10.0)
         if not 0.0 <= self.speed_balance <= 1.0:
             raise InputError(f"speed_balance must lie in [0, 1], got {self.speed_balance}")

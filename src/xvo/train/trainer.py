@@ -309,20 +309,25 @@ class _Loop:
                     break
             self._end_epoch(epoch, step_in_epoch)
 
-    def _exact_flow(self, batch, device) -> torch.Tensor | None:
-        """(B, 2, H, W) exact flow for the pairs drawn to read it (``exact_flow_prob``), NaN for
-        the others (they read DIS's); None when no pair of the batch does."""
-        p = self.cfg.exact_flow_prob
+    def _exact_flow(self, batch, device) -> dict[str, Any]:
+        """The flow arguments of the network for ``exact_flow_prob``: ``flow`` (B, 2, H, W), the
+        exact flow for the pairs drawn to read it, NaN for the others (they read DIS's), and
+        ``rescale_dis``; none when no pair of the batch reads it. With ``replace-rescale`` every
+        pair with an exact flow carries it, and ``rescale_dis`` marks those not drawn."""
+        p, use_mode = self.cfg.exact_flow_prob, self.cfg.exact_flow_use
         if p <= 0 or "flow" not in batch:
-            return None
+            return {}
         g = torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + self.global_step)
-        use = (torch.rand(len(batch["flow"]), generator=g) < p) & batch["flow_valid"].bool()
-        if not bool(use.any()):
-            return None
+        valid = batch["flow_valid"].bool()
+        use = (torch.rand(len(batch["flow"]), generator=g) < p) & valid
+        carry = valid if use_mode == "replace-rescale" else use
+        if not bool(carry.any()):
+            return {}
         flow = batch["flow"].float().clone()
         flow[~batch["flow_mask"].bool().unsqueeze(1).expand_as(flow)] = float("nan")  # off the frame: DIS there
-        flow[~use] = float("nan")
-        return flow.to(device)
+        flow[~carry] = float("nan")
+        rescale = (carry & ~use) if use_mode == "replace-rescale" else use_mode == "rescale"
+        return {"flow": flow.to(device), "rescale_dis": rescale}
 
     def _step(self, batch, epoch: int) -> bool:
         """One optimiser step on ``batch``; False when it was skipped (a non-finite loss or gradient)."""
@@ -339,10 +344,7 @@ class _Loop:
             x = to_channels_last(x)
         targets = loss_targets(batch, device)
         ctx = torch.autocast(device.type, dtype=self.amp_dtype) if self.amp_dtype is not None else nullcontext()
-        exact = self._exact_flow(batch, device)
-        extra: dict[str, Any] = {}
-        if exact is not None:
-            extra.update(flow=exact, rescale_dis=cfg.exact_flow_use == "rescale")
+        extra = self._exact_flow(batch, device)
         if cfg.flow_depth_jitter > 1.0:
             from .flow_jitter import depth_jitter
 
