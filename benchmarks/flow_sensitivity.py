@@ -34,8 +34,8 @@ BATCH = 16
 def scales(model, frames: list[np.ndarray], gt: np.ndarray, K: np.ndarray) -> dict[str, float]:
     """{"as is": scale, "<region> x<k>": scale with that region's translation flow times k}."""
     import torch
-
     from flow_regions import REGIONS
+
     from xvo.data.augment import FULL, window_intrinsics
     from xvo.geometry import relative_poses, rotation_flow
     from xvo.model.peer import FLOW_UNIT, DepthGain, flow_input
