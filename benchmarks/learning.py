@@ -304,6 +304,10 @@ ROWS = {
     # (flow_depth_jitter): the upper scene's depth varies from street to street; the road's does not.
     "flow-cnn-tex-exact50-hjitter": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
                                                   "flow_depth_jitter": 2.0, "model_overrides": ["cnn.texture=true"]}),
+    # ... with the recipe's random crops (a zoom of up to 1 / 0.7 in 70 % of the pairs): other focal
+    # lengths, for a network whose speed now comes from the road, whose flow scales with the focal length.
+    "flow-cnn-tex-exact50-hjitter-crop": ("flow-cnn", {**COMMON, "exact_flow_prob": 0.5, "flow_depth_jitter": 2.0,
+                                                       "model_overrides": ["cnn.texture=true"]}),
     # Half the pairs the exact flow, the other half DIS's rescaled to the exact gain (no pair reads DIS
     # at its synthetic shortfall, which the shipped model learned to make up for: fed DIS at the exact
     # gain on synthetic drives it reads 1.23x too far, as it reads real KITTI 07, 1.22x), with and
