@@ -329,6 +329,17 @@ class _Loop:
         rescale = (carry & ~use) if use_mode == "replace-rescale" else use_mode == "rescale"
         return {"flow": flow.to(device), "rescale_dis": rescale}
 
+    def _flow_args(self, batch, device, size: tuple[int, int]) -> dict[str, Any]:
+        """The keyword arguments a flow network's forward takes in training: the exact flow
+        (:meth:`_exact_flow`) and the upper scene's depth jitter (``flow_depth_jitter``)."""
+        args = self._exact_flow(batch, device)
+        if self.cfg.flow_depth_jitter > 1.0:
+            from .flow_jitter import depth_jitter
+
+            g = torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + self.global_step + 7)
+            args["depth_gain"] = depth_jitter(batch, size, self.cfg.flow_depth_jitter, g)
+        return args
+
     def _step(self, batch, epoch: int) -> bool:
         """One optimiser step on ``batch``; False when it was skipped (a non-finite loss or gradient)."""
         from ..model.losses import xvo_loss
@@ -344,14 +355,8 @@ class _Loop:
             x = to_channels_last(x)
         targets = loss_targets(batch, device)
         ctx = torch.autocast(device.type, dtype=self.amp_dtype) if self.amp_dtype is not None else nullcontext()
-        extra = self._exact_flow(batch, device)
-        if cfg.flow_depth_jitter > 1.0:
-            from .flow_jitter import depth_jitter
-
-            g = torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + self.global_step + 7)
-            extra["depth_gain"] = depth_jitter(batch, tuple(x.shape[-2:]), cfg.flow_depth_jitter, g)
         with ctx:
-            out = self.net(x, **extra)
+            out = self.net(x, **self._flow_args(batch, device, tuple(x.shape[-2:])))
         loss_cfg = model.config.loss
         if self.global_step < cfg.unc_start_step:
             loss_cfg = dataclasses.replace(loss_cfg, lambda_u=0.0)
