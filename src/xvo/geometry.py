@@ -269,7 +269,7 @@ def rotation_flow(R: Array, K: Array, height: int, width: int) -> Array:
                              xp.arange(width, dtype=R.dtype, device=R.device), indexing="ij")
     else:
         ys, xs = np.meshgrid(np.arange(height, dtype=R.dtype), np.arange(width, dtype=R.dtype), indexing="ij")
-    p = xp.stack([xs, ys, xs * 0 + 1], -1)  # (H, W, 3)
+    p = xp.stack([xs, ys, xp.ones_like(xs)], -1)  # (H, W, 3)
     M = K @ _transpose(R) @ xp.linalg.inv(K)  # (B, 3, 3)
     q = (M[:, None, None] @ p[None, ..., None])[..., 0]  # (B, H, W, 3)
     return q[..., :2] / q[..., 2:] - p[None, ..., :2]

@@ -114,7 +114,8 @@ def flow_input(pair: torch.Tensor, exact: torch.Tensor | None = None, texture: b
     """(B, 6, H, W) RGB pair in [0, 1] -> (B, 4, H, W): DIS flow (dx, dy) / FLOW_UNIT from frame 1
     to frame 2, then x and y in [-1, 1]. The flow is computed on the CPU without gradient.
     ``exact`` (B, 2, H, W) pixels replaces DIS's flow wherever it is not NaN (``rescale_dis``, True
-    or a (B,) mask of pairs: DIS's flow of those pairs is rescaled to it instead, :func:`rescale_to_exact`). ``depth_gain``:
+    or a (B,) mask of pairs: DIS's flow of those pairs is rescaled to it instead,
+    :func:`rescale_to_exact`); DIS runs only for the pairs that read some of it. ``depth_gain``:
     then the flow's translation part is scaled (:class:`DepthGain`). ``texture``: a fifth channel
     (B, 5, H, W), :func:`texture_strength` of frame 1, before the coordinates."""
     from .dis import dis_flow
@@ -123,16 +124,21 @@ def flow_input(pair: torch.Tensor, exact: torch.Tensor | None = None, texture: b
     grey = pair.detach().float().cpu().reshape(B, 2, 3, H, W)
     weights = torch.tensor([0.299, 0.587, 0.114]).view(1, 1, 3, 1, 1)
     g = (grey * weights).sum(2).mul_(255.0).round_().clamp_(0, 255).to(torch.uint8).numpy()
-    flow = torch.from_numpy(dis_flow(np.ascontiguousarray(g[:, 0]), np.ascontiguousarray(g[:, 1])))
-    flow = flow.permute(0, 3, 1, 2)
-    if exact is not None:
+    if exact is None:
+        rescale, need = torch.zeros(B, dtype=torch.bool), torch.ones(B, dtype=torch.bool)
+    else:
         exact = exact.detach().float().cpu()
+        rescale = torch.as_tensor(rescale_dis).cpu().bool().expand(B)
+        need = rescale | torch.isnan(exact).flatten(1).any(1)  # a pair given an exact flow everywhere needs no DIS
+    dis = torch.zeros(B, H, W, 2)
+    if bool(need.any()):
+        idx = need.nonzero()[:, 0].numpy()
+        dis[need] = torch.from_numpy(dis_flow(np.ascontiguousarray(g[idx, 0]), np.ascontiguousarray(g[idx, 1])))
+    flow = dis.permute(0, 3, 1, 2)
+    if exact is not None:
         replaced = torch.where(torch.isnan(exact), flow, exact)
-        if isinstance(rescale_dis, torch.Tensor):
-            mask = rescale_dis.cpu().bool().view(-1, 1, 1, 1)
-            flow = torch.where(mask, rescale_to_exact(flow, exact), replaced)
-        else:
-            flow = rescale_to_exact(flow, exact) if rescale_dis else replaced
+        flow = torch.where(rescale.view(-1, 1, 1, 1), rescale_to_exact(flow, exact), replaced) \
+            if bool(rescale.any()) else replaced
     if depth_gain is not None:
         flow = depth_gain.apply(flow)
     channels = [flow / FLOW_UNIT]

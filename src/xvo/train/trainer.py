@@ -336,6 +336,7 @@ class _Loop:
         if self.cfg.flow_depth_jitter > 1.0:
             from .flow_jitter import depth_jitter
 
+            # a stream of its own (+ 7): the exact-flow draw of the same step keeps its numbers
             g = torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + self.global_step + 7)
             args["depth_gain"] = depth_jitter(batch, size, self.cfg.flow_depth_jitter, g)
         return args
