@@ -61,13 +61,9 @@ def kitti07() -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
 
 def centre_crop(frames: list[np.ndarray], K: np.ndarray, fraction: float = CROP) -> tuple[list[np.ndarray], np.ndarray]:
     """The central ``fraction`` of each frame (width and height) and the intrinsics of the crop."""
-    h, w = frames[0].shape[:2]
-    ch, cw = int(round(h * fraction)), int(round(w * fraction))
-    y0, x0 = (h - ch) // 2, (w - cw) // 2
-    Kc = K.copy()
-    Kc[0, 2] -= x0
-    Kc[1, 2] -= y0
-    return [np.ascontiguousarray(f[y0 : y0 + ch, x0 : x0 + cw]) for f in frames], Kc
+    from xvo.model.frames import centre_crop as crop
+
+    return crop(frames, fraction, K)
 
 
 def baseline_rel(n: int) -> np.ndarray:

@@ -34,6 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="with --keep: rank the pairs by the rotation entropy (default), by the translation sigma "
                         "(a teacher with head.translation_sigma) or by how well each pair's prediction agrees with "
                         "the inverse of the pair played backwards (twice the cost)")
+    p.add_argument("--per-sequence", action="store_true",
+                   help="with --keep: keep the fraction Q of each sequence instead of the whole pool's (a "
+                        "score in metres is smallest on slow drives: a pool-wide cut keeps whole slow videos)")
     p.add_argument("--batch", type=int, default=8, help="frame pairs per forward pass (default 8)")
     p.add_argument("--device", default="auto", help="auto (default: a GPU when there is one), cpu, cuda or cuda:N")
     add_precision_argument(p)
@@ -137,12 +140,15 @@ def _pose(args: argparse.Namespace, device) -> None:
         raise InputError(f"--keep must lie in (0, 1], got {args.keep}")
     if args.rank_by != "entropy" and args.keep is None:
         raise InputError(f"--rank-by {args.rank_by} ranks the pairs for --keep Q; give --keep")
+    if args.per_sequence and args.keep is None:
+        raise InputError("--per-sequence keeps a fraction of each sequence; give --keep Q")
     model = load_model(args.model, map_location=device)
     weights, _ = checkpoint_paths(args.model)
     rule = "entropy" if args.keep is None else RANKED_RULES[args.rank_by]
     s = pseudo_label(model, args.data, seqs=args.seqs, rule=rule, tau=args.tau,
                      fraction=args.keep if args.keep is not None else 0.3, batch_size=args.batch,
-                     precision=args.precision, progress=not args.quiet, teacher_id=teacher_fingerprint(weights), teacher_source=str(weights))
+                     precision=args.precision, progress=not args.quiet, teacher_id=teacher_fingerprint(weights), teacher_source=str(weights),
+                     per_sequence=args.per_sequence)
     print(f"labelled {s.pairs} pairs in {s.sequences} sequences; kept {s.kept} ({100 * s.kept_fraction:.1f} %) "
           + (f"with entropy {'<' if rule == 'entropy' else '<='} {s.threshold:.4f}" if args.rank_by == "entropy"
              else f"with {'translation sigma' if args.rank_by == 'sigma' else 'reversal disagreement'} "

@@ -306,8 +306,9 @@ class ModelConfig:
             raise InputError(f"model.cnn.input: 'frames' or 'flow', got {cnn.input!r}")
         if cnn.texture and cnn.input != "flow":
             raise InputError("model.cnn.texture: a channel of the flow input (cnn.input: flow)")
-        if self.aux:
-            raise InputError("model.aux: the plain-cnn peer has no auxiliary decoders")
+        if set(self.aux) - {"audio"}:
+            raise InputError(f"model.aux: the plain-cnn peer has only the audio decoder (seg, flow and depth "
+                             f"need a token grid), got {self.aux}")
 
     def _validate_xvo(self) -> None:
         """The encoder map, the token grid and the decoders' output must tile one another."""

@@ -37,4 +37,27 @@ def resize_frames(frames: np.ndarray, h: int, w: int, fit: str = "stretch") -> n
     return np.stack([cv2.resize(f, (w, h), interpolation=interp) for f in frames])
 
 
-__all__ = ["as_frames", "resize_frames"]
+def centre_crop(frames: list[np.ndarray], fraction: float, K: np.ndarray | None = None
+                ) -> tuple[list[np.ndarray], np.ndarray | None]:
+    """The central ``fraction`` of each (H, W, ...) frame in width and height, and the (3, 3)
+    intrinsics ``K`` of the crop (None without ``K``): the same view through a lens of 1 / fraction
+    times the focal length, the test of a calibration-free model on real pixels.
+
+    >>> crop, Kc = centre_crop([np.zeros((10, 20, 3), np.uint8)], 0.6, np.diag([50.0, 50.0, 1.0]))
+    >>> crop[0].shape, float(Kc[0, 2]), float(Kc[0, 0])  # the principal point moves, the focal length stays
+    ((6, 12, 3), -4.0, 50.0)
+    """
+    if not 0.0 < fraction <= 1.0:
+        raise ValueError(f"centre_crop: fraction must lie in (0, 1], got {fraction}")
+    h, w = frames[0].shape[:2]
+    ch, cw = int(round(h * fraction)), int(round(w * fraction))
+    y0, x0 = (h - ch) // 2, (w - cw) // 2
+    Kc = None
+    if K is not None:
+        Kc = np.array(K, np.float64, copy=True)
+        Kc[0, 2] -= x0
+        Kc[1, 2] -= y0
+    return [np.ascontiguousarray(f[y0 : y0 + ch, x0 : x0 + cw]) for f in frames], Kc
+
+
+__all__ = ["as_frames", "centre_crop", "resize_frames"]

@@ -3,7 +3,8 @@ and the same CNN on classical optical flow (``flow-cnn``, ``cnn.input: flow``).
 
 Four stride-2 stages of two 3x3 conv + BatchNorm + ReLU blocks (``cnn.channels``, by default
 32 -> 256), adaptive average pooling to 3 x 5, then the same :class:`~xvo.model.heads.VOHead`
-as XVO (pose + matrix Fisher). It is what a new model has to beat: if XVO, with its flow encoder, is no better than
+as XVO (pose + matrix Fisher); with ``aux: [audio]`` also XVO's audio decoder, reading the 3 x 5
+pooled cells as tokens (the self-training recipe's audio task). It is what a new model has to beat: if XVO, with its flow encoder, is no better than
 this at the same budget, the flow encoder is not earning its cost.
 
 With ``cnn.input: flow`` the body reads OpenCV's DIS flow between the two grey frames (computed
@@ -28,6 +29,7 @@ import torch
 import torch.nn as nn
 
 from .config import ModelConfig
+from .decoders import AudioDecoder
 from .heads import VOHead
 from .network import PoseNetwork, parameter_count
 
@@ -55,6 +57,8 @@ class PlainCNN(PoseNetwork, architecture="plain-cnn"):
                 nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
         self.head = VOHead(config.head, c * POOL[0] * POOL[1])
         self.decoders = nn.ModuleDict()
+        if "audio" in config.aux:  # the only decoder that needs no token grid: it reads the pooled cells
+            self.decoders["audio"] = nn.Sequential(PooledTokens(c), AudioDecoder(config.audio, c, POOL[0] * POOL[1]))
 
     def forward(self, pair: torch.Tensor, aux: bool = True, flow: torch.Tensor | None = None,
                 rescale_dis: bool | torch.Tensor = False, depth_gain: DepthGain | None = None):
@@ -79,6 +83,18 @@ class PlainCNN(PoseNetwork, architecture="plain-cnn"):
     def parameter_counts(self) -> dict[str, int]:
         n = parameter_count
         return {"body": n(self.body), "head": n(self.head), "teacher": n(self), "total": n(self)}
+
+
+class PooledTokens(nn.Module):
+    """(B, C * 15) flattened pooled map -> (B, 15, C): its 3 x 5 cells as tokens, as the audio
+    decoder reads the XVO network's tokens."""
+
+    def __init__(self, channels: int):
+        super().__init__()
+        self.channels = channels
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return features.view(len(features), self.channels, -1).transpose(1, 2)
 
 
 def _pool(input_size: tuple[int, int], stages: int) -> nn.Module:
@@ -198,4 +214,4 @@ def texture_strength(grey: np.ndarray) -> np.ndarray:
     return out
 
 
-__all__ = ["FLOW_UNIT", "DepthGain", "PlainCNN", "flow_input", "rescale_to_exact", "texture_strength"]
+__all__ = ["FLOW_UNIT", "DepthGain", "PlainCNN", "PooledTokens", "flow_input", "rescale_to_exact", "texture_strength"]

@@ -86,7 +86,7 @@ def plan(cfg: RecipeConfig, rows: list[str] | None = None) -> list[Step]:
         for rnd in range(1, cfg.rounds + 1):
             label = f"label:r{rnd}:s{k}"
             steps.append(Step(label, "label", [prev, *pool_ready], {"seed": k, "round": rnd}))
-            for row in students:
+            for row in cfg.rows_of_round(rnd, students):
                 tag = model_tag(row, rnd)
                 name = f"train:{tag}:s{k}"
                 steps.append(Step(name, "train", [label, "render:source", prev],
@@ -144,9 +144,11 @@ def domain_jobs(cfg: RecipeConfig, name: str) -> list:
     from ..trajectory import read_trajectory
 
     d = domain_spec(cfg, name)
+    # a draw of its own: the plain worlds' jobs (texture [0, 0]) are those of a grid without the key
+    texture = np.random.default_rng([d.seed, 2028]).uniform(*d.texture, d.sequences).tolist()
     if d.trajectories is None:
         return [SequenceJob(f"{i:03d}", d.preset, d.frames, sequence_seed(d.seed, i), None, d.focal_scale,
-                            d.traffic_scale, d.crossings_per_km)
+                            d.traffic_scale, d.crossings_per_km, texture[i])
                 for i in range(d.sequences)]
     folder = cfg.data_path(d.trajectories)
     if not folder.is_dir():
@@ -171,7 +173,8 @@ def domain_jobs(cfg: RecipeConfig, name: str) -> list:
         p, T = poses[(i * len(poses)) // d.sequences] if d.sequences <= len(poses) else poses[i % len(poses)]
         start = int(rng.integers(0, len(T) - d.frames + 1))
         jobs.append(SequenceJob(f"{p.stem}_{start:05d}", d.preset, None, sequence_seed(d.seed, i),
-                                T[start:start + d.frames], d.focal_scale, d.traffic_scale, d.crossings_per_km))
+                                T[start:start + d.frames], d.focal_scale, d.traffic_scale, d.crossings_per_km,
+                                texture[i]))
     return jobs
 
 
@@ -227,6 +230,8 @@ def train_config(cfg: RecipeConfig, paths: Paths, row: str, seed: int, rnd: int)
     sources = [SplitConfig(root=str(paths.domain("source")))]
     if row == "teacher":
         tcfg.data, tcfg.init = sources, None
+    elif spec.labels == "none":  # more source training from the teacher: what the student gets without labels
+        tcfg.data, tcfg.init = sources, str(paths.model("teacher", 1, seed))
     else:
         labels = paths.labels(rnd, seed) / ("all" if spec.labels == "all" else "filter")
         tcfg.data = sources + [SplitConfig(root=str(labels), pseudo=True)]
@@ -241,9 +246,25 @@ def train_config(cfg: RecipeConfig, paths: Paths, row: str, seed: int, rnd: int)
 def step_train(cfg: RecipeConfig, paths: Paths, row: str, seed: int, rnd: int, progress: bool) -> dict:
     from .trainer import train
 
+    if row == "teacher" and cfg.teacher_model is not None:
+        return _copy_teacher(cfg.teacher_path(), paths.model("teacher", 1, seed))
     res = train(train_config(cfg, paths, row, seed, rnd), progress=progress)
     return {"model": str(res.model_path), "steps": res.steps,
             "collapsed": bool(res.health and res.health.get("collapse"))}
+
+
+def _copy_teacher(src: Path, dst: Path) -> dict:
+    """``teacher_model``: the given checkpoint (weights and sidecar) as this seed's teacher."""
+    import shutil
+
+    from ..fileio import atomic_path
+    from ..model.checkpoint import checkpoint_paths
+
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    for a, b in zip(checkpoint_paths(src), checkpoint_paths(dst), strict=True):
+        with atomic_path(b) as tmp:
+            shutil.copyfile(a, tmp)
+    return {"model": str(dst), "steps": 0, "collapsed": False, "copied_from": str(src)}
 
 
 # --------------------------------------------------------------------------- pseudo-labels
@@ -275,7 +296,7 @@ def step_label(cfg: RecipeConfig, paths: Paths, seed: int, rnd: int, progress: b
     _link_sequences(every, pool)
     model = load_model(teacher).to(resolve_device(cfg.device)).eval()  # either architecture: one head
     summary = pseudo_label(model, filt, rule=cfg.filter.rule, tau=cfg.filter.tau, fraction=cfg.filter.fraction,
-                           batch_size=cfg.label_batch, teacher_id=teacher_fingerprint(teacher), progress=progress,
+                           per_sequence=cfg.filter.per_sequence, batch_size=cfg.label_batch, teacher_id=teacher_fingerprint(teacher), progress=progress,
                            teacher_source=str(teacher))
     real = _check_labels(cfg, paths, filt, every, base / "check.npz")
     return {"teacher": str(teacher), "pairs": summary.pairs, "kept": summary.kept,
@@ -345,8 +366,28 @@ def step_eval(cfg: RecipeConfig, paths: Paths, row: str, seed: int, rnd: int, pr
         frames, gt = data
         pred = predict_frames(model, frames, batch_size=cfg.eval_batch).poses
         result["targets"][name] = score({name: gt}, {name: pred})
+    result["real_pool"] = _real_pool_speeds(model, paths.domain("pool"), cfg.eval_batch)
     write_json_atomic(paths.eval(row, rnd, seed), result)
     return {"eval": str(paths.eval(row, rnd, seed))}
+
+
+def _real_pool_speeds(model, pool: Path, batch_size: int) -> dict[str, dict]:
+    """The plausibility of the model's reading of each real pool video (no ground truth): its
+    speed's median, range, largest jump and backward share (:func:`xvo.eval.pairs.speed_figures`).
+    The students trained on these videos, so this is not a held-out figure."""
+    from ..eval.pairs import speed_figures
+    from ..infer import predict_sequence
+    from ..layout import list_sequences
+
+    out = {}
+    if not (pool / "sequences").is_dir():
+        return out
+    for seq in list_sequences(pool):
+        if seq.startswith(REAL_PREFIX):
+            pred = predict_sequence(model, pool, seq, batch_size=batch_size)
+            times = pred.times if pred.times is not None else np.arange(len(pred.poses)) / 10.0
+            out[seq[len(REAL_PREFIX):]] = speed_figures(pred.relative, times)
+    return out
 
 
 # --------------------------------------------------------------------------- running

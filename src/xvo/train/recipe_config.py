@@ -21,7 +21,7 @@ from ..errors import InputError
 if TYPE_CHECKING:
     import numpy as np
 
-GRIDS = ("toy", "quick", "paper")
+GRIDS = ("toy", "quick", "real", "paper")
 """The shipped grids: ``configs/experiment_recipe_<grid>.yaml``."""
 
 
@@ -54,6 +54,10 @@ class DomainSpec:
     """Intersections per km along the trajectories (None: the generator's original rule, one
     per whole 250 m of a world, so slices under about 40 m of driving see none)."""
     audio: bool = True
+    texture: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    """Contrast of the worlds' fine surface detail (``xvo.synth.presets.SceneSettings.texture``),
+    drawn uniformly from this [low, high] range per sequence: 0 is the plain, flat-coloured world;
+    a network on DIS flow needs texture to see DIS read the motion as on real frames."""
 
 
 @dataclass
@@ -66,6 +70,9 @@ class RealSpec:
     """KITTI-format ground truth; its first len(frames) poses are used."""
     frames: int | None = None
     """Use only the first this many frames (None: all)."""
+    crop: float = 1.0
+    """The central fraction of every frame in width and height (0.6: the same drive through a lens
+    of 1.67x the focal length, the calibration-free claim on real pixels; 1: the whole frame)."""
 
 
 @dataclass
@@ -90,8 +97,9 @@ class RowSpec:
     config: str = ""
     """A shipped experiment name (``student_audio``) or a YAML file: model, aux, optimiser, ..."""
     labels: Literal["none", "filter", "all"] = "filter"
-    """``none``: the source only (the teacher); ``filter``: the source + the kept pseudo-labels;
-    ``all``: the source + every pseudo-label (no filter)."""
+    """``none``: the source only (the teacher; any other such row starts from the teacher and
+    trains on the source alone, what the student's extra steps do without pseudo-labels);
+    ``filter``: the source + the kept pseudo-labels; ``all``: the source + every pseudo-label."""
     overrides: list[str] = field(default_factory=list)
     """``key=value`` overrides of this row only (after the grid's ``train``)."""
 
@@ -106,6 +114,9 @@ class FilterSpec:
     tau: float | None = None
     """Entropy threshold in nats (None: the paper's tau_u = -5.668)."""
     fraction: float = 0.5
+    per_sequence: bool = False
+    """The ranked rules keep ``fraction`` of each sequence instead of the whole pool's
+    (:mod:`xvo.train.label.pose`: a pool-wide cut of a score in metres keeps whole slow videos)."""
 
 
 @dataclass
@@ -130,6 +141,9 @@ class RecipeConfig:
     """Real recordings evaluated like the targets; a missing one is left out with a note."""
     rows: dict[str, RowSpec] = field(default_factory=dict)
     """The rows; ``teacher`` (labels: none) is required: it labels the pool and starts every student."""
+    teacher_model: str | None = None
+    """A trained model as every seed's teacher instead of training one: ``default`` (the model the
+    package ships) or a checkpoint file. The seeds then differ in their students only."""
     train: list[str] = field(default_factory=list)
     """``key=value`` overrides of every row's training config (model size, steps, optimiser)."""
     student_train: list[str] = field(default_factory=list)
@@ -139,6 +153,9 @@ class RecipeConfig:
     """Pseudo-labelling rounds; round r > 1 relabels the pool with ``next_teacher`` of round r - 1
     and trains every student row again from it."""
     next_teacher: str = "student_audio"
+    next_round_rows: list[str] | None = None
+    """The student rows trained again in rounds after the first (None: every one); the next
+    teacher is always among them."""
     label_batch: int = 16
     eval_batch: int = 16
     device: str = "cpu"
@@ -178,8 +195,6 @@ class RecipeConfig:
         for name, row in self.rows.items():
             if not row.config:
                 raise InputError(f"{where}: rows.{name}.config: a training config is needed")
-            if name != "teacher" and row.labels == "none":
-                raise InputError(f"{where}: rows.{name}: only the teacher trains without pseudo-labels")
             try:  # every row's training config builds, with every override: before any step runs
                 load_config(TrainConfig, experiment_path(row.config), self.row_overrides(name))
             except InputError as e:
@@ -190,6 +205,14 @@ class RecipeConfig:
             raise InputError(f"{where}: home {self.home!r} is not a target ({sorted(self.targets)})")
         if self.rounds > 1 and self.next_teacher not in self.rows:
             raise InputError(f"{where}: next_teacher {self.next_teacher!r} is not a row ({sorted(self.rows)})")
+        unknown = [r for r in self.next_round_rows or [] if r not in self.rows or r == "teacher"]
+        if unknown:
+            raise InputError(f"{where}: next_round_rows: {unknown} are not student rows ({sorted(set(self.rows) - {'teacher'})})")
+        if self.teacher_model is not None:
+            self.teacher_path(where)
+        for name, r in self.real.items():
+            if not 0.05 <= r.crop <= 1.0:
+                raise InputError(f"{where}: real.{name}.crop must lie in [0.05, 1], got {r.crop}")
         bad = [n for n in [*self.targets, *self.real] if not n.replace("-", "").replace("_", "").isalnum()]
         if bad or set(self.targets) & set(self.real):
             raise InputError(f"{where}: target and real names must be distinct words (letters, digits, - and _)")
@@ -198,6 +221,25 @@ class RecipeConfig:
             if d.sequences < 1 or d.frames < 2:
                 raise InputError(f"{where}: {name}: sequences >= 1 and frames >= 2 needed")
             check_crossings_per_km(d.crossings_per_km, f"{where}: {name}.crossings_per_km")
+            if len(d.texture) != 2 or not 0.0 <= d.texture[0] <= d.texture[1] <= 10.0:
+                raise InputError(f"{where}: {name}.texture: a range [low, high] within [0, 10], got {d.texture}")
+
+    def teacher_path(self, where: str = "recipe") -> Path:
+        """The file of ``teacher_model`` (``default``: the shipped model); a missing one is an InputError."""
+        if self.teacher_model == "default":
+            from ..model.default import default_model_path
+
+            return default_model_path(check=True)
+        path = self.data_path(str(self.teacher_model))
+        if not path.is_file():
+            raise InputError(f"{where}: teacher_model: no such checkpoint", path)
+        return path
+
+    def rows_of_round(self, rnd: int, students: list[str]) -> list[str]:
+        """The student rows (of ``students``) trained in round ``rnd``."""
+        if rnd == 1 or self.next_round_rows is None:
+            return students
+        return [r for r in students if r in self.next_round_rows or r == self.next_teacher]
 
     def _check_pool_videos(self, where: str) -> None:
         """Every real pool video is a file; the ingest settings are valid."""
@@ -249,6 +291,10 @@ def real_frames(cfg: RecipeConfig, name: str) -> tuple[list[np.ndarray], np.ndar
     if not folder.is_dir() or not poses.is_file():
         return None
     frames = list(read_frames(image_folder_frames(folder)[: spec.frames]))
+    if spec.crop < 1.0:
+        from ..model.frames import centre_crop
+
+        frames = centre_crop(frames, spec.crop)[0]
     gt = read_trajectory(poses).poses
     if len(gt) < len(frames):
         raise InputError(f"{len(frames)} frames but only {len(gt)} poses", poses)

@@ -25,10 +25,13 @@ from ..fileio import read_json, write_json_atomic, write_text_atomic
 from .recipe_config import model_tag, real_frames
 
 METRICS = (("t_rel", "t_rel (%)", 2), ("r_rel", "r_rel (deg/100 m)", 2), ("ate", "ATE (m)", 2),
-           ("scale_error", "scale error", 3), ("trans_err", "per-pair trans. err (m)", 3))
+           ("scale_error", "scale error", 3), ("trans_err", "per-pair trans. err (m)", 3),
+           ("step_err", "step-length error (fraction of the distance)", 3), ("yaw_err", "per-pair yaw err (deg)", 3))
 
 COMPARISONS = (
     ("student vs teacher", "teacher", "student"),
+    ("more source training vs teacher", "teacher", "source_only"),
+    ("pseudo-labels vs more source training", "source_only", "student"),
     ("filter vs no filter", "student_no_filter", "student"),
     ("audio vs no audio", "student", "student_audio"),
     ("seg vs no seg", "student", "student_seg"),
@@ -94,6 +97,34 @@ def constant_baseline(cfg, paths) -> dict:
     return out
 
 
+def _real_pool_table(evals: dict) -> dict[str, dict[str, dict]]:
+    """tag -> real pool video -> each speed figure's mean and std over the seeds."""
+    out: dict[str, dict[str, dict]] = {}
+    for tag, per_seed in evals.items():
+        videos = sorted({v for e in per_seed.values() for v in e.get("real_pool", {})})
+        out[tag] = {v: {key: mean_std([e.get("real_pool", {}).get(v, {}).get(key) for e in per_seed.values()])
+                        for key in ("median", "max_jump", "backwards")} for v in videos}
+    return {t: v for t, v in out.items() if v}
+
+
+def _real_pool_lines(r: dict) -> list[str]:
+    """The report's table of the real pool videos' speeds (median m/s, largest jump, backward share)."""
+    pool = r.get("real_pool") or {}
+    if not pool:
+        return []
+    videos = sorted({v for per in pool.values() for v in per})
+    lines = ["## The real pool videos: speed read (m/s)", "",
+             "No ground truth: the plausibility of each row's reading, the median speed over the video and in "
+             "brackets the largest jump between consecutive pairs (means over the seeds). The students trained on "
+             "these videos' pseudo-labels, so this is not a held-out figure.", "",
+             "| row | " + " | ".join(videos) + " |", "|---|" + "---|" * len(videos)]
+    for tag, per in pool.items():
+        cells = [f"{_fmt(per[v]['median']['mean'], 1)} ({_fmt(per[v]['max_jump']['mean'], 1)})" if v in per else "-"
+                 for v in videos]
+        lines.append(f"| {tag} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
 def _fmt(v, nd: int) -> str:
     return "-" if v is None else f"{v:.{nd}f}"
 
@@ -108,7 +139,7 @@ def _collect_evals(cfg, paths, rows: list[str]) -> dict[str, dict[int, dict]]:
     """tag -> seed -> the evaluation record of every row (and round) that has one."""
     tags = [(model_tag(r, 1), r, 1) for r in rows]
     for rnd in range(2, cfg.rounds + 1):
-        tags += [(model_tag(r, rnd), r, rnd) for r in rows if r != "teacher"]
+        tags += [(model_tag(r, rnd), r, rnd) for r in cfg.rows_of_round(rnd, [r for r in rows if r != "teacher"])]
     evals: dict[str, dict[int, dict]] = {}
     for tag, row, rnd in tags:
         for k in range(cfg.seeds):
@@ -168,10 +199,13 @@ def _label_checks(cfg, paths) -> tuple[dict[str, dict], dict[str, dict], dict[st
     return labels, checks, thresholds
 
 
-def _effects(evals: dict, domains: list[str], metric: str) -> list[dict]:
-    """Every comparison of :data:`COMPARISONS` whose two rows were evaluated, per domain, paired over seeds."""
+def _effects(evals: dict, domains: list[str], metric: str, cfg=None) -> list[dict]:
+    """Every comparison of :data:`COMPARISONS` (and each further round against the one before)
+    whose two rows were evaluated, per domain, paired over seeds."""
     effects = []
-    for what, a, b in COMPARISONS:
+    rounds = [] if cfg is None else [(f"round {r} vs round {r - 1}", model_tag(cfg.next_teacher, r - 1),
+                                      model_tag(cfg.next_teacher, r)) for r in range(2, cfg.rounds + 1)]
+    for what, a, b in (*COMPARISONS, *rounds):
         if a not in evals or b not in evals:
             continue
         seeds = sorted(set(evals[a]) & set(evals[b]))
@@ -234,9 +268,11 @@ def write_report(cfg, paths, rows: list[str] | None = None) -> dict:
                              for key, _, _ in METRICS}
             table[tag][d]["seeds"] = sorted(per_seed)
     labels, checks, thresholds = _label_checks(cfg, paths)
-    effects = _effects(evals, domains, cfg.effect_metric)
+    effects = _effects(evals, domains, cfg.effect_metric, cfg)
     report = {"name": cfg.name, "seeds": cfg.seeds, "rows": list(table), "domains": domains, "absent": absent,
-              "table": table, "constant": {d: baseline[d] for d in domains if d in baseline},
+              "table": table, "real_pool": _real_pool_table(evals),
+              "ingest": read_json(paths.marker("ingest:pool"), "step marker", expect=dict)
+              if paths.marker("ingest:pool").is_file() else None, "constant": {d: baseline[d] for d in domains if d in baseline},
               "pseudo_labels": labels, "effects": effects, "home": _home_verdict(cfg, table, baseline, cfg.effect_metric),
               "figures": _figures(out, table, baseline, domains, checks, thresholds), "config": to_dict(cfg)}
     write_json_atomic(out / "report.json", report)
@@ -281,6 +317,16 @@ def markdown(r: dict) -> str:
              f"targets never trained on: {', '.join(f'`{d}`' for d in r['domains'])}. "
              "The synthetic world's exact masks, flow and depth stand in for the paper's pretrained labellers "
              "(the seg, flow and depth rows); the audio is the world's engine and road sound.", ""]
+    if cfg.get("teacher_model"):
+        lines += [f"Teacher: `{cfg['teacher_model']}` (`default`: the model the package ships), the same for every "
+                  "seed; the seeds differ in their students' training only.", ""]
+    ingest = r.get("ingest") or {}
+    if ingest.get("sequences"):
+        silent = ingest.get("silent_audio", [])
+        lines += [f"Real videos in the pool: {len(ingest['sequences'])} ({sum(ingest.get('frames', {}).values())} "
+                  f"frames), their audio real except where digitally silent"
+                  + (f" ({', '.join(f'`{v}`' for v in silent)}: the audio task skips them)" if silent else "")
+                  + ".", ""]
     if r["absent"]:
         lines += ["Left out (data absent): " + "; ".join(f"{k} ({v})" for k, v in r["absent"].items()), ""]
     for key, label, nd in METRICS:
@@ -293,6 +339,7 @@ def markdown(r: dict) -> str:
         lines.append("")
         if key in r["figures"]:
             lines += [f"![{label}]({r['figures'][key]})", ""]
+    lines += _real_pool_lines(r)
     lines += _pseudo_label_lines(r)
     lines += ["## Effects", "",
               f"Paired over seeds, metric `{r['effects'][0]['metric'] if r['effects'] else cfg['effect_metric']}` "

@@ -18,6 +18,11 @@ A and the entropy H of that distribution, written to ``<root>/pseudo/<seq>/label
   errors where the teacher meets a camera it never saw, where its own sigma is sure and wrong
   (docs/training.md, "Which pseudo-labels to keep").
 
+The ranked rules keep their fraction of the whole pool, or with ``per_sequence`` of each
+sequence: a score in metres (the disagreement, the sigma) is smallest on slow drives, so a
+pool-wide cut keeps whole videos read slowly and drops whole fast ones, where the cut within
+each video drops that video's worst pairs.
+
 The teacher is identified by the SHA-256 of its weights file (:func:`teacher_fingerprint`), not
 by its path: the same checkpoint under another path is the same teacher, and a checkpoint
 replaced at the same path is another one. ``<root>/pseudo/teacher.json`` records it, and every
@@ -86,13 +91,15 @@ def _check_arguments(model: PoseNetwork, rule: str, tau: float, fraction: float,
 
 def pseudo_label(model: PoseNetwork, root: str | Path, seqs: list[str] | None = None, rule: Rule = "entropy",
                  tau: float | None = None, fraction: float = 0.3, batch_size: int = 8, teacher_id: str = "",
-                 progress: bool = True, teacher_source: str = "", precision: str = "auto") -> LabelSummary:
+                 progress: bool = True, teacher_source: str = "", precision: str = "auto",
+                 per_sequence: bool = False) -> LabelSummary:
     """Label every pair of ``root``'s sequences with ``model`` and apply the filter.
 
     ``teacher_id`` identifies the teacher (the CLI passes :func:`teacher_fingerprint`);
     ``teacher_source`` (its path) is recorded and named in errors about its outputs; ``precision``
     as :func:`xvo.model.runtime.resolve_precision`. The rule ``consistency-fraction`` also
-    predicts every sequence played backwards (twice the cost)."""
+    predicts every sequence played backwards (twice the cost). ``per_sequence``: a ranked rule
+    keeps ``fraction`` of each sequence (module docstring)."""
     from tqdm import tqdm
 
     from ...data.pseudo import pseudo_path, read_pseudo_labels
@@ -122,7 +129,7 @@ def pseudo_label(model: PoseNetwork, root: str | Path, seqs: list[str] | None = 
             raise InputError(f"labelled without the {RULES[rule].replace('_', ' ')} that rule {rule} ranks by; "
                              "remove the pseudo/ folder to label again", path)
         scores[seq] = score
-    return _apply_filter(root, scores, rule, tau, fraction, teacher_id)
+    return _apply_filter(root, scores, rule, tau, fraction, teacher_id, per_sequence)
 
 
 def _label_sequence(model: PoseNetwork, root: Path, seq: str, tau: float, batch_size: int, precision: str,
@@ -166,19 +173,27 @@ def _claim_for_teacher(root: Path, teacher_id: str, teacher_source: str) -> None
 
 
 def _apply_filter(root: Path, scores: dict[str, np.ndarray], rule: str, tau: float, fraction: float,
-                  teacher_id: str) -> LabelSummary:
+                  teacher_id: str, per_sequence: bool = False) -> LabelSummary:
     """Set every sequence's ``keep`` flags by the rule (entropy below ``tau``, or the most confident
-    ``fraction`` of all pairs by ``scores``, the rule's field of :data:`RULES`) and write
-    ``pseudo/summary.json``."""
+    ``fraction`` of all pairs by ``scores``, the rule's field of :data:`RULES`; of each sequence's
+    pairs with ``per_sequence``) and write ``pseudo/summary.json`` (its threshold: the median of
+    the sequences' own with ``per_sequence``)."""
     from ...data.pseudo import pseudo_path, read_pseudo_labels, save_pseudo_labels
 
     every = np.concatenate(list(scores.values())) if scores else np.zeros(0)
     if every.size == 0:
         raise InputError("no frame pairs to label", root)
-    threshold = tau if rule == "entropy" else float(np.quantile(every, fraction, method="lower"))
+    def cut(values: np.ndarray) -> float:
+        return float(np.quantile(values, fraction, method="lower"))
+
+    if rule != "entropy" and per_sequence:
+        cuts = {seq: cut(h) for seq, h in scores.items() if len(h)}
+        threshold = float(np.median(list(cuts.values())))
+    else:
+        cuts, threshold = {}, tau if rule == "entropy" else cut(every)
     kept = 0
     for seq, h in scores.items():
-        keep = h < tau if rule == "entropy" else h <= threshold
+        keep = h < tau if rule == "entropy" else h <= cuts.get(seq, threshold)
         kept += int(keep.sum())
         labels = read_pseudo_labels(pseudo_path(root, seq))
         if not np.array_equal(labels.keep, keep):
@@ -186,7 +201,8 @@ def _apply_filter(root: Path, scores: dict[str, np.ndarray], rule: str, tau: flo
     summary = LabelSummary(len(scores), int(every.size), kept, threshold, rule)
     key = f"{RULES[rule]}_quantiles"
     write_json_atomic(root / "pseudo" / "summary.json", {
-        "teacher": teacher_id, "rule": rule, "threshold": threshold, "sequences": summary.sequences,
+        "teacher": teacher_id, "rule": rule, "threshold": threshold,
+        "per_sequence": bool(per_sequence and rule != "entropy"), "sequences": summary.sequences,
         "pairs": summary.pairs, "kept": kept, "kept_fraction": summary.kept_fraction,
         key: {str(q): float(np.quantile(every, q)) for q in (0.05, 0.25, 0.5, 0.75, 0.95)},
     })
