@@ -208,3 +208,23 @@ def test_texture_channel_model_saves_and_loads(tmp_path):
     back = load_model(tmp_path / "m.safetensors").eval()
     pair = _textured_pair(1)
     assert back.config.cnn.texture and torch.equal(back(pair).pose, net(pair).pose)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_flow_cnn_with_audio_predicts_the_pair_window_from_its_pooled_cells(dtype, tmp_path):
+    """The self-training recipe's audio student of the shipped network: XVO's audio decoder reads
+    the 3 x 5 pooled cells as tokens; its loss trains the body, and the model saves and loads."""
+    torch.manual_seed(0)
+    net = build_model(model_config("flow-cnn", aux=["audio"], overrides=[*SMALL, "cnn.texture=true"])).to(dtype)
+    pair = torch.cat([_textured_pair(k, seed=k) for k in (1, 2)]).to(dtype)
+    out = net(pair)
+    assert out.audio.shape == (2, 2, net.config.audio.length) and out.audio.dtype == dtype
+    out.audio.square().mean().backward()
+    assert net.body[0].weight.grad.abs().sum() > 0  # the audio task shapes the features the pose reads
+    assert net.head.pose.weight.grad is None or net.head.pose.weight.grad.abs().sum() == 0
+    assert net(pair, aux=False).audio is None
+    net.eval().save(tmp_path / "m.safetensors")
+    back = load_model(tmp_path / "m.safetensors").to(dtype).eval()
+    assert back.config.aux == ["audio"] and torch.allclose(back(pair).audio, net(pair).audio, atol=1e-5)
+    with pytest.raises(InputError, match="only the audio decoder"):
+        model_config("flow-cnn", aux=["audio", "depth"])

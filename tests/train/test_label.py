@@ -148,6 +148,20 @@ def test_consistency_fraction_keeps_the_pairs_that_agree_with_their_reversal(tea
     np.testing.assert_allclose(labels["00"].reversal_disagreement, expect, atol=1e-5)
 
 
+def test_per_sequence_keeps_the_fraction_of_each_sequence_where_a_pool_wide_cut_keeps_one_whole(teacher, unlabelled):
+    from xvo.train.label.pose import _apply_filter
+
+    pseudo_label(teacher, unlabelled, rule="fraction", fraction=0.5, progress=False, teacher_id="t")
+    slow, fast = 0.1 * np.arange(7.0), 1.0 + 0.1 * np.arange(7.0)  # one video's scores all below the other's
+    whole = _apply_filter(unlabelled, {"00": slow, "01": fast}, "consistency-fraction", 0.0, 0.5, "t")
+    keep = {q: read_pseudo_labels(pseudo_path(unlabelled, q)).keep for q in ("00", "01")}
+    assert whole.kept == 7 and keep["00"].all() and not keep["01"].any()
+    each = _apply_filter(unlabelled, {"00": slow, "01": fast}, "consistency-fraction", 0.0, 0.5, "t", per_sequence=True)
+    keep = {q: read_pseudo_labels(pseudo_path(unlabelled, q)).keep for q in ("00", "01")}
+    assert each.kept == 8 and keep["00"].tolist() == keep["01"].tolist() == [True] * 4 + [False] * 3
+    assert json.loads((unlabelled / "pseudo" / "summary.json").read_text())["per_sequence"] is True
+
+
 def test_label_cli_ranks_by_consistency(teacher, unlabelled, tmp_path, capsys):
     from xvo.cli import main
 
@@ -157,3 +171,4 @@ def test_label_cli_ranks_by_consistency(teacher, unlabelled, tmp_path, capsys):
     assert "with reversal disagreement <=" in capsys.readouterr().out
     summary = json.loads((unlabelled / "pseudo" / "summary.json").read_text())
     assert summary["rule"] == "consistency-fraction" and "reversal_disagreement_quantiles" in summary
+    assert main([*args, "--per-sequence"]) == 2 and "give --keep Q" in capsys.readouterr().err

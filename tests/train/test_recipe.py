@@ -27,9 +27,15 @@ TOY = [f"pool_real.videos=[{REAL_CLIP}]"] if REAL_CLIP.is_file() else []
 """The toy grid's overrides here: a real dashcam clip (8.8 s, real audio) joins its pool."""
 
 
-def test_every_shipped_grid_loads_and_plans():
-    for grid in ("toy", "quick", "paper"):
-        cfg = load_recipe_config(grid)
+REAL_GRID_DATA = [SHARED_DATA / "real" / "dashcam" / "vankata11__road.mp4", SHARED_DATA / "real" / "kitti07"]
+
+
+@pytest.mark.parametrize("grid", ["toy", "quick", "real", "paper"])
+def test_every_shipped_grid_loads_and_plans(grid):
+    if grid == "real" and not all(p.exists() for p in REAL_GRID_DATA):
+        pytest.skip(f"the real grid's videos are not there ({REAL_GRID_DATA[0].parent})")
+    if True:
+        cfg = load_recipe_config(grid, [f"data_dir={SHARED_DATA}"] if grid == "real" else None)
         steps = plan(cfg)
         names = [s.name for s in steps]
         assert len(names) == len(set(names))
@@ -41,6 +47,89 @@ def test_every_shipped_grid_loads_and_plans():
         for k in range(cfg.seeds):
             assert f"train:teacher:s{k}" in names and f"label:r1:s{k}" in names
             assert all(f"eval:{r}:s{k}" in names for r in cfg.rows)
+
+
+def test_later_rounds_train_only_the_next_round_rows():
+    cfg = load_recipe_config("toy", ["rounds=2", "seeds=1", "next_round_rows=[student]"])
+    names = [s.name for s in plan(cfg)]
+    assert "train:student@r2:s0" in names and "train:student_audio@r2:s0" in names  # the next teacher always
+    assert "train:student_no_filter@r2:s0" not in names and "eval:student_no_filter@r2:s0" not in names
+    with pytest.raises(InputError, match="next_round_rows"):
+        load_recipe_config("toy", ["rounds=2", "next_round_rows=[teacher]"])
+
+
+def test_a_given_teacher_is_every_seeds_teacher_and_a_source_only_row_trains_from_it(tmp_path):
+    import yaml
+
+    from xvo.model.checkpoint import checkpoint_paths
+    from xvo.model.default import default_model_path
+    from xvo.train.recipe import step_train, train_config
+    from xvo.train.recipe_config import grid_path
+
+    grid = yaml.safe_load(grid_path("toy").read_text())
+    grid["rows"]["source_only"] = {"config": "student", "labels": "none"}
+    (tmp_path / "grid.yaml").write_text(yaml.safe_dump(grid))
+    cfg = load_recipe_config(str(tmp_path / "grid.yaml"), ["teacher_model=default"])
+    paths = Paths(tmp_path / "out")
+    for seed in (0, 1):
+        rec = step_train(cfg, paths, "teacher", seed, 1, progress=False)
+        assert rec["steps"] == 0
+        for mine, shipped in zip(checkpoint_paths(paths.model("teacher", 1, seed)), checkpoint_paths(default_model_path()),
+                                 strict=True):
+            assert mine.read_bytes() == shipped.read_bytes()
+    tcfg = train_config(cfg, paths, "source_only", 1, 1)
+    assert [d.root for d in tcfg.data] == [str(paths.domain("source"))]  # no pseudo-labelled pool
+    assert tcfg.init == str(paths.model("teacher", 1, 1))
+    assert "source_only" in [s.name.split(":")[1] for s in plan(cfg) if s.kind == "train"]
+    with pytest.raises(InputError, match="teacher_model: no such checkpoint"):
+        load_recipe_config("toy", [f"teacher_model={tmp_path}/gone.safetensors"])
+
+
+def test_textured_domains_draw_a_contrast_per_sequence_and_plain_ones_stay_plain():
+    from xvo.train.recipe import domain_jobs
+
+    plain = domain_jobs(load_recipe_config("toy"), "source")
+    textured = domain_jobs(load_recipe_config("toy", ["source.texture=[1.0, 3.0]"]), "source")
+    assert all(j.texture == 0.0 for j in plain)
+    tex = np.array([j.texture for j in textured])
+    assert tex.min() >= 1.0 and tex.max() <= 3.0 and tex.std() > 0.2
+    assert [j.seed for j in plain] == [j.seed for j in textured]  # the same worlds otherwise
+    with pytest.raises(InputError, match="texture"):
+        load_recipe_config("toy", ["source.texture=[3.0, 1.0]"])
+
+
+def test_a_slice_drawn_twice_from_a_short_trajectory_is_two_sequences_not_a_name_clash(tmp_path):
+    """A 64-sequence source over KITTI's 04 (271 poses) drew one start twice: rendering stopped with
+    "sequence 04_00072 exists with other settings"."""
+    from xvo.train.recipe import domain_jobs
+    from xvo.trajectory import write_kitti
+
+    (tmp_path / "traj").mkdir()
+    poses = np.tile(np.eye(4), (12, 1, 1))
+    poses[:, 2, 3] = np.arange(12.0)
+    write_kitti(tmp_path / "traj" / "short.txt", poses)
+    cfg = load_recipe_config("toy", [f"data_dir={tmp_path}", "source.trajectories=traj", "source.frames=10",
+                                     "source.sequences=8"])
+    jobs = domain_jobs(cfg, "source")
+    assert len({j.name for j in jobs}) == 8 and len({j.seed for j in jobs}) == 8
+    assert all(j.name.startswith("short_0000") for j in jobs)
+
+
+@pytest.mark.skipif(not (SHARED_DATA / "real" / "kitti07").is_dir(), reason="../shared/data/real/kitti07 is absent")
+def test_a_real_column_can_be_a_centre_crop():
+    from xvo.train.recipe_config import RealSpec, real_frames
+
+    spec = {"images": str(SHARED_DATA / "real" / "kitti07" / "image_0"),
+            "poses": str(SHARED_DATA / "trajectories" / "kitti" / "07.txt"), "frames": 3}
+    cfg = RecipeConfig(real={"whole": RealSpec(**spec), "crop": RealSpec(**spec, crop=0.6)})
+    (whole, gt), (crop, gt_crop) = real_frames(cfg, "whole"), real_frames(cfg, "crop")
+    h, w = whole[0].shape[:2]
+    assert crop[0].shape[:2] == (round(0.6 * h), round(0.6 * w)) and len(crop) == 3
+    y0, x0 = (h - crop[0].shape[0]) // 2, (w - crop[0].shape[1]) // 2
+    np.testing.assert_array_equal(crop[1], whole[1][y0 : y0 + crop[0].shape[0], x0 : x0 + crop[0].shape[1]])
+    np.testing.assert_array_equal(gt, gt_crop)
+    with pytest.raises(InputError, match="crop"):
+        load_recipe_config("toy", ["real={k: {images: a, poses: b, crop: 0}}"])
 
 
 def test_second_round_relabels_with_the_next_teacher():
@@ -145,6 +234,11 @@ def test_toy_recipe_runs_end_to_end_and_resumes(toy_run):
     for heading in ("## ATE (m)", "## t_rel (%)", "## scale error", "## Pseudo-labels against the pool's hidden ground truth",
                     "## Effects", "constant motion", "Teacher on its own domain"):
         assert heading in md
+    if TOY:  # every model's reading of the real pool video, a median speed and its largest jump
+        (video,) = {v for per in report["real_pool"].values() for v in per}
+        assert set(report["real_pool"]) == set(rows) and video == "solidWhiteRight"
+        assert all(0 <= per[video]["median"]["mean"] < 60 for per in report["real_pool"].values())
+        assert "## The real pool videos: speed read (m/s)" in md and "Real videos in the pool: 1 (89 frames)" in md
     for fig in report["figures"].values():
         assert (out / fig).stat().st_size > 1000
     assert json.loads((out / "report.json").read_text())["home"] == report["home"]

@@ -172,7 +172,10 @@ def domain_jobs(cfg: RecipeConfig, name: str) -> list:
         # evenly spread over the files; a file used again gets another slice
         p, T = poses[(i * len(poses)) // d.sequences] if d.sequences <= len(poses) else poses[i % len(poses)]
         start = int(rng.integers(0, len(T) - d.frames + 1))
-        jobs.append(SequenceJob(f"{p.stem}_{start:05d}", d.preset, None, sequence_seed(d.seed, i),
+        name = f"{p.stem}_{start:05d}"
+        if any(j.name == name for j in jobs):  # the same slice drawn again: another world of its own
+            name = f"{name}_{i:03d}"
+        jobs.append(SequenceJob(name, d.preset, None, sequence_seed(d.seed, i),
                                 T[start:start + d.frames], d.focal_scale, d.traffic_scale, d.crossings_per_km,
                                 texture[i]))
     return jobs
