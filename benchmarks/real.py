@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/real.py --model runs/a/model.safetensors --model runs/b/model.safetensors
     .venv/bin/python benchmarks/real.py --default                 # the model the package ships
     .venv/bin/python benchmarks/real.py --model M --mirror --no-dashcam --no-classical
+    .venv/bin/python benchmarks/real.py --model A --model B --model C --ensemble   # ... and their average
 
 Three real test sets (../shared/data/real):
 
@@ -131,28 +132,43 @@ def decode_dashcam(cache: Path) -> dict[str, tuple[list[Path], np.ndarray]]:
     return out
 
 
-def evaluate(model, mirror: bool = False, dashcam: dict | None = None) -> dict:
-    """The real benchmark of one model: {"kitti07": figures, "kitti07-crop": figures,
-    "dashcam": {video: speed figures and speeds}} (the last where ``dashcam`` is given)."""
-    from xvo.eval.pairs import real_clip_figures, speed_figures, speeds
-    from xvo.geometry import relative_poses
-    from xvo.infer import predict_frames, read_frames
+def predict_relative(models: list, frames: list[np.ndarray], mirror: bool = False,
+                     times: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 4, 4) relative poses and (N,) entropies of one model, or of an ensemble: its members'
+    translations and entropies averaged, their rotations averaged and projected onto SO(3)."""
+    from xvo.geometry import make_pose, project_to_so3
+    from xvo.infer import predict_frames
 
+    preds = [predict_frames(m, frames, batch_size=16, mirror=mirror, times=times) for m in models]
+    if len(preds) == 1:
+        return preds[0].relative, preds[0].entropy
+    R = project_to_so3(np.mean([p.relative[:, :3, :3] for p in preds], 0))
+    return make_pose(R, np.mean([p.relative[:, :3, 3] for p in preds], 0)), np.mean([p.entropy for p in preds], 0)
+
+
+def evaluate(model, mirror: bool = False, dashcam: dict | None = None) -> dict:
+    """The real benchmark of one model (or a list of them: their ensemble, :func:`predict_relative`):
+    {"kitti07": figures, "kitti07-crop": figures, "dashcam": {video: speed figures and speeds}}
+    (the last where ``dashcam`` is given)."""
+    from xvo.eval.pairs import real_clip_figures, speed_figures, speeds
+    from xvo.geometry import integrate_relative, relative_poses
+    from xvo.infer import read_frames
+
+    models = model if isinstance(model, list) else [model]
     frames, gt, K = kitti07()
     gt_rel = relative_poses(gt)
     base = baseline_rel(len(gt_rel))
     out: dict = {}
     for tag, fr in (("kitti07", frames), ("kitti07-crop", centre_crop(frames, K)[0])):
-        pred = predict_frames(model, fr, batch_size=16, mirror=mirror)
-        out[tag] = {**real_clip_figures(pred.relative, gt_rel, base),
-                    "mean_entropy": float(np.mean(pred.entropy)),
-                    "path_xz": np.round(pred.poses[:, [0, 2], 3], 3).tolist()}  # top-down, for the plot
+        rel, entropy = predict_relative(models, fr, mirror)
+        out[tag] = {**real_clip_figures(rel, gt_rel, base), "mean_entropy": float(np.mean(entropy)),
+                    "path_xz": np.round(integrate_relative(rel)[:, [0, 2], 3], 3).tolist()}  # top-down, for the plot
     if dashcam:
         out["dashcam"] = {}
         for name, (files, times) in dashcam.items():
-            pred = predict_frames(model, read_frames(files), batch_size=16, mirror=mirror, times=times)
-            out["dashcam"][name] = {**speed_figures(pred.relative, times),
-                                    "speeds": [round(v, 3) for v in speeds(pred.relative, times).tolist()],
+            rel, _ = predict_relative(models, list(read_frames(files)), mirror, times)
+            out["dashcam"][name] = {**speed_figures(rel, times),
+                                    "speeds": [round(v, 3) for v in speeds(rel, times).tolist()],
                                     "times": [round(t, 3) for t in times[1:].tolist()]}
     return out
 
@@ -217,17 +233,18 @@ def plot_paths(results: dict, path: Path) -> None:
 
 def markdown(results: dict) -> str:
     lines = ["| model | test | trans err (m) | const (m) | ratio | step err (%) | scale | step corr | "
-             "yaw err (deg) | no-rot (deg) | yaw ratio | ATE (m) | ATE sim3 (m) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "step line (m) | yaw err (deg) | no-rot (deg) | yaw ratio | ATE (m) | ATE sim3 (m) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in results["models"].items():
         for tag in ("kitti07", "kitti07-crop"):
             f = r[tag]
             lines.append(f"| {name} | {tag} | {f['trans_err']:.3f} | {f['trans_err_const']:.3f} | "
                          f"{f['trans_ratio']:.2f} | {100 * f['step_err']:.1f} | {f['scale']:.2f} | "
-                         f"{f['step_corr']:.2f} | {f['yaw_err']:.3f} | {f['yaw_err_zero']:.3f} | "
+                         f"{f['step_corr']:.2f} | {f.get('step_intercept', float('nan')):.2f} + "
+                         f"{f.get('step_slope', float('nan')):.2f} x true | {f['yaw_err']:.3f} | {f['yaw_err_zero']:.3f} | "
                          f"{f['yaw_ratio']:.3f} | {f['ate']:.2f} | {f['ate_sim3']:.2f} |")
     for tag, c in results.get("classical", {}).items():
-        lines.append(f"| classical (DIS + E, true K) | {tag} | - | - | - | - | - | - | {c['yaw_err']:.3f} | "
+        lines.append(f"| classical (DIS + E, true K) | {tag} | - | - | - | - | - | - | - | {c['yaw_err']:.3f} | "
                      f"- | - | - | - |  (rotation {c['rot_err_median']:.3f} deg median, direction "
                      f"{c['direction_err_median']:.1f} deg median)")
     videos = sorted({v for r in results["models"].values() for v in r.get("dashcam", {})})
@@ -250,6 +267,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--name", action="append", default=[], help="a display name per --model")
     ap.add_argument("--default", action="store_true", help="also the model the package ships")
     ap.add_argument("--mirror", action="store_true", help="average each pair with its mirror (xvo run --mirror)")
+    ap.add_argument("--ensemble", action="store_true",
+                    help="also the ensemble of every --model (their per-pair predictions averaged)")
     ap.add_argument("--no-dashcam", action="store_true")
     ap.add_argument("--no-classical", action="store_true")
     ap.add_argument("--out", default=str(REPO / "out" / "bench-real"))
@@ -283,6 +302,9 @@ def main(argv: list[str] | None = None) -> int:
         model = load_model(path).eval()
         results["models"][name] = {"checkpoint": str(path), **evaluate(model, args.mirror, dashcam)}
         print(f"[{name}] evaluated in {time.perf_counter() - t:.0f} s", flush=True)
+    if args.ensemble and len(args.model) > 1:
+        members = [load_model(m).eval() for m in args.model]
+        results["models"]["ensemble"] = {"checkpoint": list(args.model), **evaluate(members, args.mirror, dashcam)}
     (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
     (out / "results.md").write_text(markdown(results) + "\n")
     plot_speeds(results, out / "speeds.png")

@@ -74,3 +74,26 @@ def test_the_scale_probe_reads_the_shipped_model_as_the_real_benchmark_does_and_
     expect = np.linalg.norm(pred[:, :3, 3], axis=1).sum() / np.linalg.norm(relative_poses(gt)[:, :3, 3], axis=1).sum()
     assert s["as is"] == pytest.approx(expect, rel=1e-4)
     assert s["road x0.5"] < s["as is"] - 0.03 < s["road x1.5"] - 0.06, s
+
+
+def test_an_ensemble_averages_its_members_pairs_and_one_member_is_the_model_itself():
+    import torch
+
+    from xvo.geometry import orthonormality_error
+    from xvo.infer import predict_frames
+    from xvo.model import build_model, model_config
+
+    real = _real()
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 255, (40, 64, 3), dtype=np.uint8) for _ in range(4)]
+    members = []
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        members.append(build_model(model_config("plain-cnn", overrides=["input_size=[32,64]", "cnn.channels=[4,8]"])).eval())
+    one, _ = real.predict_relative(members[:1], frames)
+    np.testing.assert_allclose(one, predict_frames(members[0], frames).relative)
+    both, entropy = real.predict_relative(members, frames)
+    each = [predict_frames(m, frames) for m in members]
+    np.testing.assert_allclose(both[:, :3, 3], (each[0].relative[:, :3, 3] + each[1].relative[:, :3, 3]) / 2)
+    np.testing.assert_allclose(entropy, (each[0].entropy + each[1].entropy) / 2)
+    assert orthonormality_error(both[:, :3, :3]).max() < 1e-6 and both.shape == (3, 4, 4)

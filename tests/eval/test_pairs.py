@@ -45,6 +45,18 @@ def test_predicting_no_rotation_has_yaw_ratio_one_and_speed_correlation_is_measu
     assert pair_errors(pred, gt)["yaw_err"] == pytest.approx(1.5)
 
 
+def test_the_step_line_tells_a_gain_error_from_a_reading_towards_a_typical_speed():
+    gt = np.concatenate([_drive(4, 0.2), _drive(4, 0.6), _drive(4, 1.0)])
+    gain = gt.copy()
+    gain[:, :3, 3] *= 1.25
+    shrunk = gt.copy()
+    shrunk[:, 2, 3] = 0.3 + 0.5 * gt[:, 2, 3]  # slow steps read long, fast ones short
+    f, g = (real_clip_figures(p, gt, constant_prediction(gt, 12)) for p in (gain, shrunk))
+    assert f["step_slope"] == pytest.approx(1.25) and f["step_intercept"] == pytest.approx(0.0, abs=1e-9)
+    assert g["step_slope"] == pytest.approx(0.5) and g["step_intercept"] == pytest.approx(0.3)
+    assert np.isnan(real_clip_figures(gt[:4], gt[:4], gt[:4])["step_slope"])  # one speed: no line
+
+
 def test_speed_figures_find_a_jump_and_a_reversal():
     rel = _drive(6, 1.0)
     rel[3, 2, 3] = -0.5  # one pair moving backwards, 15 m/s slower at 10 fps

@@ -71,7 +71,10 @@ def real_clip_figures(pred_rel: np.ndarray, gt_rel: np.ndarray, baseline_rel: np
 
     ``pred_rel``, ``gt_rel``, ``baseline_rel``: (N, 4, 4) relative poses (``baseline_rel``: the
     constant-motion prediction). Returns :func:`pair_errors` plus ``scale``, ``step_corr``
-    (correlation of predicted and true step lengths), ``yaw_err_zero`` (the error of predicting no
+    (correlation of predicted and true step lengths), ``step_slope`` and ``step_intercept`` (m) of
+    the least-squares line predicted = intercept + slope x true step (a gain error moves the slope
+    alone; a model unsure of the speed reads every step towards a typical one: intercept > 0,
+    slope < 1), ``yaw_err_zero`` (the error of predicting no
     rotation) and ``yaw_ratio``, the constant baseline's ``trans_err_const`` / ``step_err_const`` /
     ``yaw_err_const`` and ``trans_ratio``, and ``ate`` / ``ate_sim3`` (m) of the integrated paths.
 
@@ -88,6 +91,8 @@ def real_clip_figures(pred_rel: np.ndarray, gt_rel: np.ndarray, baseline_rel: np
     lp, lg = np.linalg.norm(pred_rel[:, :3, 3], axis=1), np.linalg.norm(gt_rel[:, :3, 3], axis=1)
     out["scale"] = float(lp.sum() / max(lg.sum(), 1e-9))
     out["step_corr"] = float(np.corrcoef(lp, lg)[0, 1]) if lp.std() > 0 and lg.std() > 0 else float("nan")
+    slope, intercept = np.polyfit(lg, lp, 1) if len(lg) > 1 and lg.std() > 0 else (float("nan"), float("nan"))
+    out["step_slope"], out["step_intercept"] = float(slope), float(intercept)
     out["yaw_err_zero"] = float(np.abs(_yaw(gt_rel)).mean())
     out["yaw_ratio"] = out["yaw_err"] / max(out["yaw_err_zero"], 1e-12)
     const = pair_errors(np.asarray(baseline_rel, np.float64), gt_rel)
