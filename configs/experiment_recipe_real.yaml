@@ -10,6 +10,8 @@
 #   student_no_filter  source + every pseudo-label
 #   student            source + the half of each pool video whose forward and reversed readings agree best
 #   student_audio      the same + the audio task (the pool's real audio, the world's engine sound)
+#   student_audio_strong  the same with the audio term weighted 500x (5.0): at the paper's 0.01 its
+#                      gradient into the network is 1e-4 of the pose's, and it changes nothing
 #   student_audio@r2   a second round: student_audio labels the pool again and teaches a new student
 # (The flow network reads DIS flow as its input: a DIS-flow auxiliary task would ask it for its own
 # input, and it has no token grid for the seg / depth decoders; those rows belong to the XVO model,
@@ -45,6 +47,8 @@ rows:
   student_no_filter: {config: student_no_filter, labels: all}
   student: {config: student, labels: filter}
   student_audio: {config: student_audio, labels: filter}
+  student_audio_strong:      # the paper's audio weight (0.01) leaves the term at 0.04 % of the loss here
+    {config: student_audio, labels: filter, overrides: ["model_overrides=['cnn.texture=true', 'loss.lambda_a=5.0']"]}
 rounds: 2
 next_teacher: student_audio
 next_round_rows: [student_audio]
