@@ -22,7 +22,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description=__doc__.split("\n\n")[1] if __doc__ else None)
     r.add_argument("--out", required=True, help="experiment folder (a rerun resumes there)")
     r.add_argument("--grid", default="quick",
-                   help="toy (CI, minutes), quick (this CPU, hours), paper (a GPU) or a grid YAML file (default quick)")
+                   help="toy (CI, minutes), quick (this CPU, hours), real (the real dashcam videos as the pool, "
+                        "this CPU, about an hour), paper (a GPU) or a grid YAML file (default quick)")
     r.add_argument("--seeds", type=int, default=None, help="training seeds (default: the grid's)")
     r.add_argument("--rows", nargs="+", default=None, metavar="ROW",
                    help="only these rows (the teacher always runs); default: every row of the grid")

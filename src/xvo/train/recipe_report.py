@@ -34,7 +34,7 @@ COMPARISONS = (
     ("pseudo-labels vs more source training", "source_only", "student"),
     ("filter vs no filter", "student_no_filter", "student"),
     ("audio vs no audio", "student", "student_audio"),
-    ("audio at a weight that shapes the features vs no audio", "student", "student_audio_strong"),
+    ("strong audio term vs no audio", "student", "student_audio_strong"),
     ("seg vs no seg", "student", "student_seg"),
     ("flow vs no flow", "student", "student_flow"),
     ("depth vs no depth", "student", "student_depth"),
