@@ -5,16 +5,17 @@ The steps form a graph (:func:`plan`)::
 
     render:source  render:pool  render:target:<name> ...
     ingest:pool                               (real videos into the pool, with ``pool_real``)
-    train:teacher:s<k>                        (source)                     per seed k
+    train:teacher:s<k>                        (source; or a copy of ``teacher_model``)  per seed k
     label:r1:s<k>                             (the teacher labels the pool; the labels are
                                                checked against the pool's hidden poses)
-    train:<row>:s<k>                          (init from the teacher, source + pseudo-labels)
+    train:<row>:s<k>                          (init from the teacher, source + pseudo-labels;
+                                               a row with ``labels: none``: the source alone)
     eval:<row>:s<k>                           (every target, every real recording)
     report                                    (report.md, report.json, figures/)
 
-with ``label:r<r>:s<k>`` and ``train:<row>@r<r>:s<k>`` for further rounds (``rounds``). Each
-step writes into its own folder, atomically where it is one file, and last a marker
-``steps/<step>.json``; a rerun skips every marked step. A killed training resumes from its
+with ``label:r<r>:s<k>`` and ``train:<row>@r<r>:s<k>`` for further rounds (``rounds``; the rows
+of ``next_round_rows``). Each step writes into its own folder, atomically where it is one file,
+and last a marker ``steps/<step>.json``; a rerun skips every marked step. A killed training resumes from its
 checkpoint (the trainer's own resume), a killed labelling from its last labelled sequence, a
 killed rendering from its last complete sequence. Steps whose inputs are there run in
 parallel processes (``jobs``), one torch thread each.
@@ -299,8 +300,8 @@ def step_label(cfg: RecipeConfig, paths: Paths, seed: int, rnd: int, progress: b
     _link_sequences(every, pool)
     model = load_model(teacher).to(resolve_device(cfg.device)).eval()  # either architecture: one head
     summary = pseudo_label(model, filt, rule=cfg.filter.rule, tau=cfg.filter.tau, fraction=cfg.filter.fraction,
-                           per_sequence=cfg.filter.per_sequence, batch_size=cfg.label_batch, teacher_id=teacher_fingerprint(teacher), progress=progress,
-                           teacher_source=str(teacher))
+                           per_sequence=cfg.filter.per_sequence, batch_size=cfg.label_batch,
+                           teacher_id=teacher_fingerprint(teacher), progress=progress, teacher_source=str(teacher))
     real = _check_labels(cfg, paths, filt, every, base / "check.npz")
     return {"teacher": str(teacher), "pairs": summary.pairs, "kept": summary.kept,
             "kept_fraction": summary.kept_fraction, "threshold": summary.threshold, "rule": summary.rule, **real}
