@@ -7,6 +7,7 @@
 # the pseudo-labels. Rows:
 #   teacher            the shipped model as it is
 #   source_only        the same extra steps on the source alone (what more training does by itself)
+#   source_only_jitter the same with the translation's flow above the horizon jittered (flow_depth_jitter)
 #   student_no_filter  source + every pseudo-label
 #   student            source + the half of each pool video whose forward and reversed readings agree best
 #   student_audio      the same + the audio task (the pool's real audio, the world's engine sound)
@@ -15,7 +16,8 @@
 #   student_audio@r2   a second round: student_audio labels the pool again and teaches a new student
 # (The flow network reads DIS flow as its input: a DIS-flow auxiliary task would ask it for its own
 # input, and it has no token grid for the seg / depth decoders; those rows belong to the XVO model,
-# grid quick.) About 70 minutes with 3 seeds and --jobs 2 on a 2-core CPU (docs/recipe-real).
+# grid quick.) With 3 seeds and --jobs 2 on a 2-core CPU, about an hour for the eight rows (measured in
+# parts: 42 min for the first six, 9 min for one row more; docs/recipe-real).
 # data_dir: the folder holding trajectories/{kitti,argoverse2}, real/kitti07 and real/dashcam.
 name: real
 data_dir: ../shared/data
@@ -44,6 +46,8 @@ real:
 rows:
   teacher: {config: teacher_nuscenes, labels: none}
   source_only: {config: student, labels: none}
+  source_only_jitter:        # the same with the upper scene's depth jittered (issue "Real video": flow_depth_jitter)
+    {config: student, labels: none, overrides: [flow_depth_jitter=2.0]}
   student_no_filter: {config: student_no_filter, labels: all}
   student: {config: student, labels: filter}
   student_audio: {config: student_audio, labels: filter}
