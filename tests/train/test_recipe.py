@@ -34,19 +34,22 @@ REAL_GRID_DATA = [SHARED_DATA / "real" / "dashcam" / "vankata11__road.mp4", SHAR
 def test_every_shipped_grid_loads_and_plans(grid):
     if grid == "real" and not all(p.exists() for p in REAL_GRID_DATA):
         pytest.skip(f"the real grid's videos are not there ({REAL_GRID_DATA[0].parent})")
-    if True:
-        cfg = load_recipe_config(grid, [f"data_dir={SHARED_DATA}"] if grid == "real" else None)
-        steps = plan(cfg)
-        names = [s.name for s in steps]
-        assert len(names) == len(set(names))
-        assert names[-1] == "report"
-        seen: set[str] = set()
-        for s in steps:  # dependencies come first: the plan runs in order with one job
-            assert set(s.deps) <= seen, s.name
-            seen.add(s.name)
-        for k in range(cfg.seeds):
-            assert f"train:teacher:s{k}" in names and f"label:r1:s{k}" in names
-            assert all(f"eval:{r}:s{k}" in names for r in cfg.rows)
+    cfg = load_recipe_config(grid, [f"data_dir={SHARED_DATA}"] if grid == "real" else None)
+    if grid == "real":  # a real pool, the given teacher, a second round of the next teacher alone
+        assert cfg.pool_real.videos and cfg.teacher_model == "default" and cfg.real["kitti07crop"].crop == 0.6
+    steps = plan(cfg)
+    names = [s.name for s in steps]
+    assert len(names) == len(set(names))
+    assert names[-1] == "report"
+    seen: set[str] = set()
+    for s in steps:  # dependencies come first: the plan runs in order with one job
+        assert set(s.deps) <= seen, s.name
+        seen.add(s.name)
+    for k in range(cfg.seeds):
+        assert f"train:teacher:s{k}" in names and f"label:r1:s{k}" in names
+        assert all(f"eval:{r}:s{k}" in names for r in cfg.rows)
+    if grid == "real":
+        assert {n.split(":")[1] for n in names if n.startswith("train:") and "@r2" in n} == {"student_audio@r2"}
 
 
 def test_later_rounds_train_only_the_next_round_rows():
