@@ -35,6 +35,7 @@ import json
 import platform
 import sys
 import time
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import numpy as np
@@ -58,13 +59,6 @@ def kitti07() -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
     p0 = next(line for line in (KITTI07 / "calib.txt").read_text().splitlines() if line.startswith("P0"))
     P = np.array(p0.split()[1:], np.float64).reshape(3, 4)
     return frames, gt, P[:, :3]
-
-
-def centre_crop(frames: list[np.ndarray], K: np.ndarray, fraction: float = CROP) -> tuple[list[np.ndarray], np.ndarray]:
-    """The central ``fraction`` of each frame (width and height) and the intrinsics of the crop."""
-    from xvo.model.frames import centre_crop as crop
-
-    return crop(frames, fraction, K)
 
 
 def baseline_rel(n: int) -> np.ndarray:
@@ -132,14 +126,15 @@ def decode_dashcam(cache: Path) -> dict[str, tuple[list[Path], np.ndarray]]:
     return out
 
 
-def predict_relative(models: list, frames: list[np.ndarray], mirror: bool = False,
+def predict_relative(models: list, frames: Callable[[], Iterable[np.ndarray]], mirror: bool = False,
                      times: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(N, 4, 4) relative poses and (N,) entropies of one model, or of an ensemble: its members'
-    translations and entropies averaged, their rotations averaged and projected onto SO(3)."""
+    translations and entropies averaged, their rotations averaged and projected onto SO(3).
+    ``frames()`` gives the frames afresh for each member (a video streams from disk each time)."""
     from xvo.geometry import make_pose, project_to_so3
     from xvo.infer import predict_frames
 
-    preds = [predict_frames(m, frames, batch_size=16, mirror=mirror, times=times) for m in models]
+    preds = [predict_frames(m, frames(), batch_size=16, mirror=mirror, times=times) for m in models]
     if len(preds) == 1:
         return preds[0].relative, preds[0].entropy
     R = project_to_so3(np.mean([p.relative[:, :3, :3] for p in preds], 0))
@@ -153,20 +148,21 @@ def evaluate(model, mirror: bool = False, dashcam: dict | None = None) -> dict:
     from xvo.eval.pairs import real_clip_figures, speed_figures, speeds
     from xvo.geometry import integrate_relative, relative_poses
     from xvo.infer import read_frames
+    from xvo.model.frames import centre_crop
 
     models = model if isinstance(model, list) else [model]
     frames, gt, K = kitti07()
     gt_rel = relative_poses(gt)
     base = baseline_rel(len(gt_rel))
     out: dict = {}
-    for tag, fr in (("kitti07", frames), ("kitti07-crop", centre_crop(frames, K)[0])):
-        rel, entropy = predict_relative(models, fr, mirror)
+    for tag, fr in (("kitti07", frames), ("kitti07-crop", centre_crop(frames, CROP)[0])):
+        rel, entropy = predict_relative(models, lambda fr=fr: fr, mirror)
         out[tag] = {**real_clip_figures(rel, gt_rel, base), "mean_entropy": float(np.mean(entropy)),
                     "path_xz": np.round(integrate_relative(rel)[:, [0, 2], 3], 3).tolist()}  # top-down, for the plot
     if dashcam:
         out["dashcam"] = {}
         for name, (files, times) in dashcam.items():
-            rel, _ = predict_relative(models, list(read_frames(files)), mirror, times)
+            rel, _ = predict_relative(models, lambda files=files: read_frames(files), mirror, times)
             out["dashcam"][name] = {**speed_figures(rel, times),
                                     "speeds": [round(v, 3) for v in speeds(rel, times).tolist()],
                                     "times": [round(t, 3) for t in times[1:].tolist()]}
@@ -294,8 +290,10 @@ def main(argv: list[str] | None = None) -> int:
                      "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "mirror": args.mirror,
                      "models": {}}
     if not args.no_classical:
+        from xvo.model.frames import centre_crop
+
         frames, gt, K = kitti07()
-        crop, Kc = centre_crop(frames, K)
+        crop, Kc = centre_crop(frames, CROP, K)
         results["classical"] = {"kitti07": classical(frames, K, gt), "kitti07-crop": classical(crop, Kc, gt)}
     for name, path in models:
         t = time.perf_counter()

@@ -39,6 +39,7 @@ def test_sets() -> tuple[dict[str, list[tuple[list[np.ndarray], np.ndarray]]], d
 
     from xvo.infer import read_frames, sequence_frames
     from xvo.layout import list_sequences, read_sequence
+    from xvo.model.frames import centre_crop
 
     sets, skipped = {}, {}
     if HELD_OUT.is_dir():
@@ -49,7 +50,7 @@ def test_sets() -> tuple[dict[str, list[tuple[list[np.ndarray], np.ndarray]]], d
     if real.KITTI07.is_dir():
         frames, gt, K = real.kitti07()
         sets["real KITTI 07"] = [(frames, gt)]
-        sets["real KITTI 07, 60 % crop"] = [(real.centre_crop(frames, K)[0], gt)]
+        sets["real KITTI 07, 60 % crop"] = [(centre_crop(frames, real.CROP)[0], gt)]
     else:
         skipped["real KITTI 07"] = f"{real.KITTI07} is missing"
     return sets, skipped

@@ -22,10 +22,11 @@ def _real():
 
 @pytest.mark.parametrize("fraction", [0.6, 1.0])
 def test_a_centre_crop_keeps_the_focal_length_and_moves_the_principal_point(fraction):
-    real = _real()
+    from xvo.model.frames import centre_crop
+
     frames = [np.zeros((370, 1226, 3), np.uint8)]
     K = np.array([[707.0, 0, 601.9], [0, 707.0, 183.1], [0, 0, 1]])
-    crop, Kc = real.centre_crop(frames, K, fraction)
+    crop, Kc = centre_crop(frames, fraction, K)
     h, w = crop[0].shape[:2]
     assert (h, w) == (round(370 * fraction), round(1226 * fraction))
     assert Kc[0, 0] == K[0, 0] and Kc[0, 2] == pytest.approx(K[0, 2] - (1226 - w) // 2)
@@ -90,9 +91,9 @@ def test_an_ensemble_averages_its_members_pairs_and_one_member_is_the_model_itse
     for seed in (0, 1):
         torch.manual_seed(seed)
         members.append(build_model(model_config("plain-cnn", overrides=["input_size=[32,64]", "cnn.channels=[4,8]"])).eval())
-    one, _ = real.predict_relative(members[:1], frames)
+    one, _ = real.predict_relative(members[:1], lambda: frames)
     np.testing.assert_allclose(one, predict_frames(members[0], frames).relative)
-    both, entropy = real.predict_relative(members, frames)
+    both, entropy = real.predict_relative(members, lambda: frames)
     each = [predict_frames(m, frames) for m in members]
     np.testing.assert_allclose(both[:, :3, 3], (each[0].relative[:, :3, 3] + each[1].relative[:, :3, 3]) / 2)
     np.testing.assert_allclose(entropy, (each[0].entropy + each[1].entropy) / 2)

@@ -4,8 +4,9 @@ and the same CNN on classical optical flow (``flow-cnn``, ``cnn.input: flow``).
 Four stride-2 stages of two 3x3 conv + BatchNorm + ReLU blocks (``cnn.channels``, by default
 32 -> 256), adaptive average pooling to 3 x 5, then the same :class:`~xvo.model.heads.VOHead`
 as XVO (pose + matrix Fisher); with ``aux: [audio]`` also XVO's audio decoder, reading the 3 x 5
-pooled cells as tokens (the self-training recipe's audio task). It is what a new model has to beat: if XVO, with its flow encoder, is no better than
-this at the same budget, the flow encoder is not earning its cost.
+pooled cells as tokens (the self-training recipe's audio task). It is what a new model has to
+beat: if XVO, with its flow encoder, is no better than this at the same budget, the flow encoder
+is not earning its cost.
 
 With ``cnn.input: flow`` the body reads OpenCV's DIS flow between the two grey frames (computed
 in :meth:`PlainCNN.features`, no gradient flows into it) and two channels of pixel coordinates,

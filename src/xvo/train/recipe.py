@@ -389,8 +389,7 @@ def _real_pool_speeds(model, pool: Path, batch_size: int) -> dict[str, dict]:
     for seq in list_sequences(pool):
         if seq.startswith(REAL_PREFIX):
             pred = predict_sequence(model, pool, seq, batch_size=batch_size)
-            times = pred.times if pred.times is not None else np.arange(len(pred.poses)) / 10.0
-            out[seq[len(REAL_PREFIX):]] = speed_figures(pred.relative, times)
+            out[seq[len(REAL_PREFIX):]] = speed_figures(pred.relative, pred.times)
     return out
 
 

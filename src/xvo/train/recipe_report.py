@@ -200,12 +200,12 @@ def _label_checks(cfg, paths) -> tuple[dict[str, dict], dict[str, dict], dict[st
     return labels, checks, thresholds
 
 
-def _effects(evals: dict, domains: list[str], metric: str, cfg=None) -> list[dict]:
+def _effects(evals: dict, domains: list[str], metric: str, cfg) -> list[dict]:
     """Every comparison of :data:`COMPARISONS` (and each further round against the one before)
     whose two rows were evaluated, per domain, paired over seeds."""
     effects = []
-    rounds = [] if cfg is None else [(f"round {r} vs round {r - 1}", model_tag(cfg.next_teacher, r - 1),
-                                      model_tag(cfg.next_teacher, r)) for r in range(2, cfg.rounds + 1)]
+    rounds = [(f"round {r} vs round {r - 1}", model_tag(cfg.next_teacher, r - 1), model_tag(cfg.next_teacher, r))
+              for r in range(2, cfg.rounds + 1)]
     for what, a, b in (*COMPARISONS, *rounds):
         if a not in evals or b not in evals:
             continue
@@ -270,10 +270,10 @@ def write_report(cfg, paths, rows: list[str] | None = None) -> dict:
             table[tag][d]["seeds"] = sorted(per_seed)
     labels, checks, thresholds = _label_checks(cfg, paths)
     effects = _effects(evals, domains, cfg.effect_metric, cfg)
+    marker = paths.marker("ingest:pool")
+    ingest = read_json(marker, "step marker", expect=dict) if marker.is_file() else None
     report = {"name": cfg.name, "seeds": cfg.seeds, "rows": list(table), "domains": domains, "absent": absent,
-              "table": table, "real_pool": _real_pool_table(evals),
-              "ingest": read_json(paths.marker("ingest:pool"), "step marker", expect=dict)
-              if paths.marker("ingest:pool").is_file() else None, "constant": {d: baseline[d] for d in domains if d in baseline},
+              "table": table, "real_pool": _real_pool_table(evals), "ingest": ingest, "constant": {d: baseline[d] for d in domains if d in baseline},
               "pseudo_labels": labels, "effects": effects, "home": _home_verdict(cfg, table, baseline, cfg.effect_metric),
               "figures": _figures(out, table, baseline, domains, checks, thresholds), "config": to_dict(cfg)}
     write_json_atomic(out / "report.json", report)

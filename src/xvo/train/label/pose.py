@@ -183,14 +183,14 @@ def _apply_filter(root: Path, scores: dict[str, np.ndarray], rule: str, tau: flo
     every = np.concatenate(list(scores.values())) if scores else np.zeros(0)
     if every.size == 0:
         raise InputError("no frame pairs to label", root)
-    def cut(values: np.ndarray) -> float:
-        return float(np.quantile(values, fraction, method="lower"))
-
-    if rule != "entropy" and per_sequence:
-        cuts = {seq: cut(h) for seq, h in scores.items() if len(h)}
+    cuts: dict[str, float] = {}  # per sequence, with per_sequence
+    if rule == "entropy":
+        threshold = tau
+    elif per_sequence:
+        cuts = {seq: float(np.quantile(h, fraction, method="lower")) for seq, h in scores.items() if len(h)}
         threshold = float(np.median(list(cuts.values())))
     else:
-        cuts, threshold = {}, tau if rule == "entropy" else cut(every)
+        threshold = float(np.quantile(every, fraction, method="lower"))
     kept = 0
     for seq, h in scores.items():
         keep = h < tau if rule == "entropy" else h <= cuts.get(seq, threshold)
