@@ -299,3 +299,21 @@ def test_a_recipe_that_could_never_run_is_one_line_before_its_plan(tmp_path, cap
     out, err = capsys.readouterr()
     assert out == "" and err.count("\n") == 1 and fragment in err, err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
+
+def test_the_pseudo_label_figure_plots_the_filters_own_score_and_its_threshold_on_that_axis(tmp_path, monkeypatch):
+    """A consistency filter's threshold (metres of disagreement) was drawn on the entropy axis."""
+    from xvo.train import plots
+
+    figures = []
+    monkeypatch.setattr(plots, "save_figure_atomic", lambda fig, out, *a, **k: figures.append(fig) or out)
+    rng = np.random.default_rng(0)
+    check = {"entropy": rng.uniform(-6, -5, 40), "fb_t": rng.uniform(0.0, 1.0, 40), "trans_err": rng.uniform(0, 1, 40),
+             "rot_err": rng.uniform(0, 1, 40), "keep": np.arange(40) < 20}
+    plots.plot_pseudo_label_check({"r1/s0": check}, {"r1/s0": 0.5}, tmp_path / "p.png", score="fb_t")
+    ax_h = figures[0].axes[0]
+    assert ax_h.get_xlabel() == "forward-backward disagreement (m)"
+    (line,) = [ln for ln in ax_h.get_lines() if ln.get_linestyle() == "--"]
+    assert line.get_xdata()[0] == 0.5 and 0.0 <= ax_h.get_xlim()[0] < 0.5 < ax_h.get_xlim()[1] <= 1.1
+    plots.plot_pseudo_label_check({"r1/s0": check}, {}, tmp_path / "q.png", score="fb_t")  # per sequence: no line
+    assert not [ln for ln in figures[1].axes[0].get_lines() if ln.get_linestyle() == "--"]

@@ -58,19 +58,27 @@ def _figure(w: float, h: float):
     return fig
 
 
-def plot_pseudo_label_check(checks: dict[str, dict], threshold: dict[str, float], out: str | Path) -> Path:
-    """The pseudo-labels against the pool's hidden ground truth: the entropy histogram of each
-    teacher (its filter threshold dashed), and translation / rotation error against entropy
-    (every pair a dot, kept ones dark; the median of each entropy decile as a line).
+SCORE_LABELS = {"entropy": "entropy H (nats)", "fb_t": "forward-backward disagreement (m)",
+                "sigma_t": "translation sigma (m)"}
+"""Axis labels of the scores a pseudo-label filter ranks by (``check.npz`` columns)."""
 
-    ``checks``: name -> arrays ``entropy``, ``trans_err``, ``rot_err``, ``keep``."""
+
+def plot_pseudo_label_check(checks: dict[str, dict], threshold: dict[str, float], out: str | Path,
+                            score: str = "entropy") -> Path:
+    """The pseudo-labels against the pool's hidden ground truth: the histogram of the score the
+    filter ranks by (``entropy``, ``fb_t`` or ``sigma_t``) of each teacher, its threshold dashed
+    (teachers without one in ``threshold``: no line), and translation / rotation error against
+    that score (every pair a dot, kept ones dark; the median of each score decile as a line).
+
+    ``checks``: name -> arrays ``score``, ``trans_err``, ``rot_err``, ``keep``."""
     import numpy as np
 
+    label = SCORE_LABELS.get(score, score)
     fig = _figure(15, 4.2)
     ax_h, ax_t, ax_r = fig.subplots(1, 3)
     for k, (name, c) in enumerate(checks.items()):
         color = f"C{k}"
-        h = np.asarray(c["entropy"])
+        h = np.asarray(c[score])
         ax_h.hist(h, bins=30, histtype="step", color=color, label=name)
         if name in threshold:
             ax_h.axvline(threshold[name], color=color, ls="--", lw=1)
@@ -84,15 +92,15 @@ def plot_pseudo_label_check(checks: dict[str, dict], threshold: dict[str, float]
             mids = [float(np.median(h[idx == b])) for b in range(10) if (idx == b).any()]
             meds = [float(np.median(e[idx == b])) for b in range(10) if (idx == b).any()]
             ax.plot(mids, meds, "-o", color=color, ms=3, label=f"{name}: decile medians")
-    ax_h.set_xlabel("entropy H (nats)")
+    ax_h.set_xlabel(label)
     ax_h.set_ylabel("pairs")
-    ax_h.set_title("entropy of the pseudo-labels (dashed: threshold)")
-    ax_t.set_xlabel("entropy H (nats)")
+    ax_h.set_title("the filter's score of the pseudo-labels (dashed: threshold)")
+    ax_t.set_xlabel(label)
     ax_t.set_ylabel("translation error (m)")
-    ax_t.set_title("pseudo-label error vs entropy (dark: kept)")
-    ax_r.set_xlabel("entropy H (nats)")
+    ax_t.set_title("pseudo-label error vs the filter's score (dark: kept)")
+    ax_r.set_xlabel(label)
     ax_r.set_ylabel("rotation error (deg)")
-    ax_r.set_title("rotation error vs entropy")
+    ax_r.set_title("rotation error vs the filter's score")
     for ax in (ax_h, ax_t, ax_r):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)

@@ -196,7 +196,8 @@ def _label_checks(cfg, paths) -> tuple[dict[str, dict], dict[str, dict], dict[st
                 "real_pairs": int(real.get("real_pairs", 0)), "real_kept": int(real.get("real_kept", 0)),
             }
             checks[name] = c
-            thresholds[name] = float(s["threshold"])
+            if not s.get("per_sequence"):  # a cut per sequence has no one threshold to draw
+                thresholds[name] = float(s["threshold"])
     return labels, checks, thresholds
 
 
@@ -232,13 +233,14 @@ def _home_verdict(cfg, table: dict, baseline: dict, metric: str) -> dict | None:
                                and tm[metric]["mean"] < bm[metric])}
 
 
-def _figures(out, table: dict, baseline: dict, domains: list[str], checks: dict, thresholds: dict) -> dict[str, str]:
+def _figures(out, table: dict, baseline: dict, domains: list[str], checks: dict, thresholds: dict,
+             score: str) -> dict[str, str]:
     from .plots import plot_pseudo_label_check, plot_recipe_rows
 
     figs = {}
     fig_dir = out / "figures"
     if checks:
-        figs["pseudo_labels"] = str(plot_pseudo_label_check(checks, thresholds, fig_dir / "pseudo_labels.png")
+        figs["pseudo_labels"] = str(plot_pseudo_label_check(checks, thresholds, fig_dir / "pseudo_labels.png", score)
                                     .relative_to(out))
     for key, label, _ in METRICS:
         if key in ("ate", "t_rel", "trans_err") and table:
@@ -275,7 +277,7 @@ def write_report(cfg, paths, rows: list[str] | None = None) -> dict:
     report = {"name": cfg.name, "seeds": cfg.seeds, "rows": list(table), "domains": domains, "absent": absent,
               "table": table, "real_pool": _real_pool_table(evals), "ingest": ingest, "constant": {d: baseline[d] for d in domains if d in baseline},
               "pseudo_labels": labels, "effects": effects, "home": _home_verdict(cfg, table, baseline, cfg.effect_metric),
-              "figures": _figures(out, table, baseline, domains, checks, thresholds), "config": to_dict(cfg)}
+              "figures": _figures(out, table, baseline, domains, checks, thresholds, FILTER_SCORES.get(cfg.filter.rule, "entropy")), "config": to_dict(cfg)}
     write_json_atomic(out / "report.json", report)
     write_text_atomic(out / "report.md", markdown(report))
     return {"report": str(out / "report.md"), "rows": len(table), "effects": len(effects)}
