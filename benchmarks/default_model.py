@@ -31,6 +31,8 @@ TEXTURE = True
 """Train in the learning benchmark's textured worlds (``learning.py --texture``)."""
 STREETS = False
 """Half the training worlds residential streets (``learning.py --streets``)."""
+DRIVES = 1
+"""Training slices: 1, 2 or 4 times the recipe's 289 (``learning.py --drives``)."""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -44,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
                     help=f"the textured training worlds (default {'on' if TEXTURE else 'off'})")
     ap.add_argument("--streets", action=argparse.BooleanOptionalAction, default=STREETS,
                     help=f"half the training worlds residential streets (default {'on' if STREETS else 'off'})")
+    ap.add_argument("--drives", type=int, default=DRIVES, choices=(1, 2, 4),
+                    help=f"1, 2 or 4 times the recipe's 289 training slices (default {DRIVES})")
     ap.add_argument("--install", action="store_true", help="copy the weights into src/xvo/weights/ (the package)")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(REPO / "benchmarks"))
@@ -61,8 +65,8 @@ def main(argv: list[str] | None = None) -> int:
     from xvo.train.trainer import train
 
     out = Path(args.out)
-    root, names, sets = learning.render(REPO / "out" / "bench-learning" / "data", args.workers, texture=args.texture,
-                                        streets=args.streets)
+    root, names, sets = learning.render(REPO / "out" / "bench-learning" / "data", args.workers, args.drives,
+                                        texture=args.texture, streets=args.streets)
     preset, settings = learning.ROWS[args.row]
     cfg = from_dict(TrainConfig, {**learning.row_config(args.row, root, names), "name": DEFAULT_NAME,
                                   "out": str(out / "run"), "epochs": 100000, "max_steps": args.steps,
@@ -74,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     model = load_model(res.model_path).eval()
     train_rel = np.concatenate([relative_poses(read_sequence(root, n).poses) for n in names])
     figures = {"row": args.row, "preset": preset, "settings": settings, "texture": args.texture,
-               "streets": args.streets, "steps": res.steps,
+               "streets": args.streets, "drives": args.drives, "steps": res.steps,
                "seed": args.seed,
                "train_sequences": len(names), "train_pairs": int(len(train_rel)),
                "synthetic": learning.evaluate_model(model, sets, train_rel),

@@ -304,6 +304,12 @@ ROWS = {
     # (flow_depth_jitter): the upper scene's depth varies from street to street; the road's does not.
     "flow-cnn-tex-exact50-hjitter": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
                                                   "flow_depth_jitter": 2.0, "model_overrides": ["cnn.texture=true"]}),
+    # ... with frames of another shape through their centred band of the input's aspect ratio (input_fit:
+    # crop; the training frames are KITTI's shape, so only other videos change: a 16:9 dashcam frame is
+    # no longer squashed to half its vertical focal length).
+    "flow-cnn-tex-exact50-hjitter-fit": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
+                                                      "flow_depth_jitter": 2.0,
+                                                      "model_overrides": ["cnn.texture=true", "input_fit=crop"]}),
     # ... with the recipe's random crops (a zoom of up to 1 / 0.7 in 70 % of the pairs): other focal
     # lengths, for a network whose speed now comes from the road, whose flow scales with the focal length.
     "flow-cnn-tex-exact50-hjitter-crop": ("flow-cnn", {**COMMON, "exact_flow_prob": 0.5, "flow_depth_jitter": 2.0,
@@ -318,6 +324,9 @@ ROWS = {
     "flow-cnn-tex-exact50-rr-hjitter": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
                                                      "exact_flow_use": "replace-rescale", "flow_depth_jitter": 2.0,
                                                      "model_overrides": ["cnn.texture=true"]}),
+    "flow-cnn-tex-exact50-rr-hjitter-fit": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
+                                                         "exact_flow_use": "replace-rescale", "flow_depth_jitter": 2.0,
+                                                         "model_overrides": ["cnn.texture=true", "input_fit=crop"]}),
     "flow-cnn-fit-exact": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 1.0,
                                         "model_overrides": ["input_fit=crop"]}),
     "flow-cnn-fit-exact50": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,

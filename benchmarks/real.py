@@ -4,6 +4,7 @@
     .venv/bin/python benchmarks/real.py --default                 # the model the package ships
     .venv/bin/python benchmarks/real.py --model M --mirror --no-dashcam --no-classical
     .venv/bin/python benchmarks/real.py --model A --model B --model C --ensemble   # ... and their average
+    .venv/bin/python benchmarks/real.py --default --fit stretch   # frames squashed to the input's shape
 
 Three real test sets (../shared/data/real):
 
@@ -31,6 +32,7 @@ network should reach. Writes results.json, results.md and speeds.png to --out.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import sys
@@ -265,6 +267,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mirror", action="store_true", help="average each pair with its mirror (xvo run --mirror)")
     ap.add_argument("--ensemble", action="store_true",
                     help="also the ensemble of every --model (their per-pair predictions averaged)")
+    ap.add_argument("--fit", choices=("stretch", "crop"),
+                    help="read every model's frames through this fit instead of its own input_fit (crop: a "
+                         "frame of another shape through its centred band of the input's aspect ratio)")
     ap.add_argument("--no-dashcam", action="store_true")
     ap.add_argument("--no-classical", action="store_true")
     ap.add_argument("--out", default=str(REPO / "out" / "bench-real"))
@@ -288,6 +293,7 @@ def main(argv: list[str] | None = None) -> int:
     results: dict = {"machine": f"{platform.processor() or platform.machine()}, torch {torch.__version__}, "
                                 f"{torch.get_num_threads()} threads",
                      "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "mirror": args.mirror,
+                     "fit": args.fit,
                      "models": {}}
     if not args.no_classical:
         from xvo.model.frames import centre_crop
@@ -295,13 +301,19 @@ def main(argv: list[str] | None = None) -> int:
         frames, gt, K = kitti07()
         crop, Kc = centre_crop(frames, CROP, K)
         results["classical"] = {"kitti07": classical(frames, K, gt), "kitti07-crop": classical(crop, Kc, gt)}
+    def load(path: str):
+        model = load_model(path).eval()
+        if args.fit:
+            model.config = dataclasses.replace(model.config, input_fit=args.fit)
+        return model
+
     for name, path in models:
         t = time.perf_counter()
-        model = load_model(path).eval()
+        model = load(path)
         results["models"][name] = {"checkpoint": str(path), **evaluate(model, args.mirror, dashcam)}
         print(f"[{name}] evaluated in {time.perf_counter() - t:.0f} s", flush=True)
     if args.ensemble and len(args.model) > 1:
-        members = [load_model(m).eval() for m in args.model]
+        members = [load(m) for m in args.model]
         results["models"]["ensemble"] = {"checkpoint": list(args.model), **evaluate(members, args.mirror, dashcam)}
     (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
     (out / "results.md").write_text(markdown(results) + "\n")
