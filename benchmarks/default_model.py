@@ -4,10 +4,10 @@
     .venv/bin/python benchmarks/default_model.py --install   # ... and copy it into src/xvo/weights/
 
 The recipe is the learning benchmark's (benchmarks/learning.py): the synthetic ``kitti``-preset
-world rendered along 289 slices of REAL trajectories (KITTI 00-06 and 08, nuScenes, Argoverse 2;
-4 minutes to render on 2 cores, cached in out/bench-learning/data), and its row ROW trained for a
-fixed number of steps (not seconds, so that another machine trains the same model; about 20
-minutes on 2 cores). It then reports the learning benchmark's held-out figures and the real
+world rendered along 1,156 slices of REAL trajectories (KITTI 00-06 and 08, nuScenes, Argoverse 2;
+``--drives 4``; 19 minutes to render on 2 cores, cached in out/bench-learning/data), and its row
+ROW trained for a fixed number of steps (not seconds, so that another machine trains the same
+model; about 20-50 minutes on 2 cores, by how much else runs). It then reports the learning benchmark's held-out figures and the real
 benchmark (benchmarks/real.py), and writes them beside the weights (figures.json), which is where
 docs/model-card.md takes its figures from. Needs ../shared/data (the trajectories and real frames).
 """
@@ -24,14 +24,14 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-ROW = "flow-cnn-tex-exact50"
+ROW = "flow-cnn-tex-exact50-rr-hjitter-fit"
 STEPS = 2000
 SEED = 0
 TEXTURE = True
 """Train in the learning benchmark's textured worlds (``learning.py --texture``)."""
 STREETS = False
 """Half the training worlds residential streets (``learning.py --streets``)."""
-DRIVES = 1
+DRIVES = 4
 """Training slices: 1, 2 or 4 times the recipe's 289 (``learning.py --drives``)."""
 
 

@@ -106,3 +106,37 @@ def test_the_shipped_model_reads_real_kitti_frames_better_than_constant_motion(d
     f = real_clip_figures(pred.relative, gt_rel, base)
     assert f["yaw_ratio"] < 0.3, f  # reads the turns (predicting no rotation is 1.0)
     assert f["step_corr"] > 0.5, f  # reads the speed changing (a constant step has none)
+
+
+def test_the_shipped_model_reads_a_16_9_frame_through_its_centred_band_with_square_pixels(default_model):
+    """input_fit: crop. A KITTI-shaped training frame is 3.3:1; a 640 x 360 dashcam frame squashed
+    whole to 96 x 320 would have half the vertical focal length of the frames it learned from."""
+    import cv2
+
+    assert default_model.config.input_fit == "crop"
+    frame = np.random.default_rng(2).integers(0, 255, (360, 640, 3), dtype=np.uint8)
+    band = frame[84:276]  # the centred 640 x 192 band: 320 / 96 = 640 / 192
+    expect = cv2.resize(band, (320, 96), interpolation=cv2.INTER_AREA)
+    got = default_model.prepare_frames(frame)[0].permute(1, 2, 0).mul(255).round().byte().numpy()
+    np.testing.assert_array_equal(got, expect)
+
+
+def test_the_shipped_model_reads_a_real_dashcam_drive_faster_through_its_band_than_squashed(default_model, tmp_path):
+    """Real behaviour on a real video (erinflee__road: a rural road, the car moving throughout, no
+    ground truth): through the band the speed is plausible for a moving car (median over 2 m/s)
+    and faster than with the frame squashed, which shrinks the vertical flow the road makes."""
+    import dataclasses
+
+    from xvo.data.ingest import IngestOptions, ingest_video
+    from xvo.eval.pairs import speed_figures
+    from xvo.infer import predict_frames, read_frames, sequence_frames
+
+    video = shared_file("real/dashcam/erinflee__road.mp4")
+    res = ingest_video(video, tmp_path, options=IngestOptions(fps=10.0, max_side=640, audio=False))
+    files, times = sequence_frames(tmp_path, res.seq)
+    band = speed_figures(predict_frames(default_model, read_frames(files), batch_size=16).relative, times)
+    squashed_model = load_model()
+    squashed_model.config = dataclasses.replace(squashed_model.config, input_fit="stretch")
+    squashed = speed_figures(predict_frames(squashed_model, read_frames(files), batch_size=16).relative, times)
+    assert band["median"] > 2.0 and band["backwards"] == 0.0, band
+    assert band["median"] > 1.1 * squashed["median"], (band, squashed)
