@@ -327,6 +327,11 @@ ROWS = {
     "flow-cnn-tex-exact50-rr-hjitter-fit": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
                                                          "exact_flow_use": "replace-rescale", "flow_depth_jitter": 2.0,
                                                          "model_overrides": ["cnn.texture=true", "input_fit=crop"]}),
+    # ... with the recipe's random crops (other focal lengths: the crop's turns read 0.5x no rotation without).
+    "flow-cnn-tex-exact50-rr-hjitter-fit-crop": ("flow-cnn", {**COMMON, "exact_flow_prob": 0.5,
+                                                              "exact_flow_use": "replace-rescale",
+                                                              "flow_depth_jitter": 2.0,
+                                                              "model_overrides": ["cnn.texture=true", "input_fit=crop"]}),
     "flow-cnn-fit-exact": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 1.0,
                                         "model_overrides": ["input_fit=crop"]}),
     "flow-cnn-fit-exact50": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
