@@ -241,6 +241,12 @@ LEAD_STILL = {**COMMON, **PRETRAINED, "augment": STILL,
 LEAD_AUX10 = {**LEAD_STILL, "aux": ["flow", "depth"], "model_overrides": ["loss.lambda_f=0.1", "loss.lambda_d=1.0"]}
 
 
+# The shipped recipe (benchmarks/default_model.py): half the pairs the exact flow, the other half DIS's
+# rescaled to the exact gain, the upper scene's depth jittered, frames through their centred band.
+RR_HJITTER_FIT = {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5, "exact_flow_use": "replace-rescale",
+                  "flow_depth_jitter": 2.0, "model_overrides": ["cnn.texture=true", "input_fit=crop"]}
+
+
 def aux10_with(*model_overrides: str) -> dict:
     """The -aux10 row's settings with more model overrides after its own."""
     return {**LEAD_AUX10, "model_overrides": [*LEAD_AUX10["model_overrides"], *model_overrides]}
@@ -324,14 +330,10 @@ ROWS = {
     "flow-cnn-tex-exact50-rr-hjitter": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
                                                      "exact_flow_use": "replace-rescale", "flow_depth_jitter": 2.0,
                                                      "model_overrides": ["cnn.texture=true"]}),
-    "flow-cnn-tex-exact50-rr-hjitter-fit": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
-                                                         "exact_flow_use": "replace-rescale", "flow_depth_jitter": 2.0,
-                                                         "model_overrides": ["cnn.texture=true", "input_fit=crop"]}),
+    # ... with frames of another shape through their centred band (the shipped model since 2026-12-25).
+    "flow-cnn-tex-exact50-rr-hjitter-fit": ("flow-cnn", RR_HJITTER_FIT),
     # ... with the recipe's random crops (other focal lengths: the crop's turns read 0.5x no rotation without).
-    "flow-cnn-tex-exact50-rr-hjitter-fit-crop": ("flow-cnn", {**COMMON, "exact_flow_prob": 0.5,
-                                                              "exact_flow_use": "replace-rescale",
-                                                              "flow_depth_jitter": 2.0,
-                                                              "model_overrides": ["cnn.texture=true", "input_fit=crop"]}),
+    "flow-cnn-tex-exact50-rr-hjitter-fit-crop": ("flow-cnn", {**RR_HJITTER_FIT, "augment": COMMON["augment"]}),
     "flow-cnn-fit-exact": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 1.0,
                                         "model_overrides": ["input_fit=crop"]}),
     "flow-cnn-fit-exact50": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
