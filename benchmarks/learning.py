@@ -225,6 +225,8 @@ COMMON = {"optim": {"name": "adamw", "lr": 2e-3, "schedule": "cosine", "warmup_s
 ROTATE = {**COMMON["augment"], "rotate_prob": 0.5, "rotate_yaw_deg": 1.0, "rotate_pitch_deg": 0.3}
 # Flips only: every pair at the camera's own focal length (a crop is a zoom of up to 1 / 0.7).
 NO_CROP = {**COMMON["augment"], "crop_prob": 0.0}
+# The recipe's crops, each teaching rotation only (xvo.data.augment.AugmentConfig.crop_translation).
+CROP_ROTATION = {**COMMON["augment"], "crop_translation": False}
 # Each frame of half the pairs at its own exposure: gain and gamma each within +-10 %.
 PHOTO = {**COMMON["augment"], "photo_prob": 0.5, "photo_gain": 0.1, "photo_gamma": 0.1}
 # One frame twice, labelled no motion, in 10 % / 25 % of the pairs (xvo.data.augment): a floor of
@@ -334,6 +336,12 @@ ROWS = {
     "flow-cnn-tex-exact50-rr-hjitter-fit": ("flow-cnn", RR_HJITTER_FIT),
     # ... with the recipe's random crops (other focal lengths: the crop's turns read 0.5x no rotation without).
     "flow-cnn-tex-exact50-rr-hjitter-fit-crop": ("flow-cnn", {**RR_HJITTER_FIT, "augment": COMMON["augment"]}),
+    # ... crops teaching rotation only (augment.crop_translation: false): the lens a crop adds is
+    # read off the rotation field; translation is learned at the camera's own focal length.
+    "flow-cnn-tex-exact50-rr-hjitter-fit-croprot": ("flow-cnn", {**RR_HJITTER_FIT, "augment": CROP_ROTATION}),
+    # ... the same through crops of 0.5-1 (lenses of up to 2x the focal length)
+    "flow-cnn-tex-exact50-rr-hjitter-fit-croprot-wide": ("flow-cnn", {**RR_HJITTER_FIT, "augment": {
+        **CROP_ROTATION, "crop_min": 0.5}}),
     "flow-cnn-fit-exact": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 1.0,
                                         "model_overrides": ["input_fit=crop"]}),
     "flow-cnn-fit-exact50": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,

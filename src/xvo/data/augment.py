@@ -80,6 +80,11 @@ class AugmentConfig:
     photo_gamma: float = 0.1
     still_prob: float = 0.0
     reverse_prob: float = 0.0
+    # False: a cropped pair teaches rotation only (its translation label is not used). A crop is
+    # a longer lens: the rotation field shows the lens (its curvature across the view), the flow of
+    # a translation does not (a 1.67x lens sees what a 1.67x shallower world shows), so metric
+    # translation through crops is a guess at the lens, which biases every uncropped frame's speed.
+    crop_translation: bool = True
 
     def __post_init__(self) -> None:
         if not all(0.0 <= p <= 1.0 for p in (self.crop_prob, self.flip_prob, self.rotate_prob, self.photo_prob,
@@ -115,6 +120,11 @@ class Window:
     @property
     def rotates(self) -> bool:
         return self.rotation != (0.0, 0.0)
+
+    @property
+    def crops(self) -> bool:
+        """Whether the window is a crop (a zoom: another focal length), not the whole frame."""
+        return self.height < 1.0 or self.width < 1.0
 
     def pixels(self, H: int, W: int) -> tuple[int, int, int, int]:
         """The window in pixels of an (H, W) array: (y0, x0, h, w), at least 1 x 1, inside."""

@@ -12,6 +12,8 @@ R                   (3, 3)        its rotation (R = Rz Ry Rx of ``euler``)
 translation         (3,)          metres
 euler               (3,)          degrees, (x, y, z) order of :mod:`xvo.geometry`
 pose_valid          ()            bool: the sequence has ground-truth poses
+translation_valid   ()            bool: the translation label is used (False: a crop with
+                                  ``augment.crop_translation`` off)
 pseudo_T/R/...      as above      ``pseudo_T``, ``pseudo_R``, ``pseudo_translation``,
                                   ``pseudo_euler`` from ``pseudo/<seq>/labels.npz``
 fisher              (3, 3)        the pseudo-label's matrix-Fisher parameter A
@@ -229,6 +231,7 @@ class SequenceDataset(Dataset):
                              info.frame_path(j))
         size = self.size or im1.shape[:2]
         lsize = self.label_size or size
+        cropped = win.crops  # the sampled zoom, before the band of another shape narrows the window
         if self.fit == "crop":
             win = fit_window(win, *im1.shape[:2], size)
         out: dict[str, Any] = {"seq": info.seq, "i": i, "j": j}
@@ -246,6 +249,8 @@ class SequenceDataset(Dataset):
         if rot is not None:
             T = rot.pose(T)
         out.update(_pose_fields("", T, win.flip, info.poses is not None or win.still))
+        out["translation_valid"] = torch.tensor(not (cropped and self.augment is not None
+                                                     and not self.augment.crop_translation))
         if self.intrinsics:
             K = np.zeros((3, 3)) if seq.K is None else window_intrinsics(seq.K, win, im1.shape[:2], size)
             out.update(K=torch.from_numpy(K.astype(np.float32)), K_valid=torch.tensor(seq.K is not None))

@@ -11,6 +11,7 @@ key                shape             meaning
 ``translation``    (B, 3)            metres, frame 2 in frame-1 coordinates
 ``euler``          (B, 3)            degrees (x, y, z), R = Rz @ Ry @ Rx
 ``pose_valid``     (B,)              optional; False = no pose label (e.g. filtered out)
+``translation_valid`` (B,)           optional; False = rotation label only (a crop: :mod:`xvo.data.augment`)
 ``audio``          (B, 2, L)         stereo waveform in [-1, 1]
 ``audio_valid``    (B,)              optional; False = the clip has no audio
 ``seg``            (B, 2, h, w)      1 = dynamic object, 0 = background, per frame
@@ -55,15 +56,20 @@ def _masked_mean(err: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 def vo_loss(pred: torch.Tensor, translation: torch.Tensor, euler: torch.Tensor, cfg: LossConfig,
-            euler_unit: str = "deg", scale: torch.Tensor | None = None) -> torch.Tensor:
+            euler_unit: str = "deg", scale: torch.Tensor | None = None,
+            translation_valid: torch.Tensor | None = None) -> torch.Tensor:
     """(B,) squared pose error; ``pred`` (B, 6) in metres / ``euler_unit``, labels in metres / degrees.
 
-    ``scale`` (6,): per-axis label std of a standardising head; errors are then in z-scores."""
+    ``scale`` (6,): per-axis label std of a standardising head; errors are then in z-scores.
+    ``translation_valid`` (B,): 0 drops a pair's translation terms (its rotation's stay)."""
     target_e = euler if euler_unit == "deg" else euler * (math.pi / 180.0)
     d = pred - torch.cat((translation, target_e), 1)
     if scale is not None:
         d = d / scale.to(d.dtype)
-    err = torch.cat((d[:, :3] ** 2, cfg.lambda_theta * d[:, 3:] ** 2), 1)
+    dt2 = d[:, :3] ** 2
+    if translation_valid is not None:
+        dt2 = torch.where(translation_valid[:, None] > 0, dt2, torch.zeros_like(dt2))
+    err = torch.cat((dt2, cfg.lambda_theta * d[:, 3:] ** 2), 1)
     return err.mean(1) if cfg.vo_reduction == "mean" else err.sum(1)
 
 
@@ -123,12 +129,13 @@ def _pose_terms(out: XVOOutput, batch: dict, cfg: LossConfig, zero: torch.Tensor
     # Invalid rows may hold anything (NaN included): zero them so no NaN reaches the gradient.
     t = torch.where(pv[:, None] > 0, t, torch.zeros_like(t))
     e = torch.where(pv[:, None] > 0, e, torch.zeros_like(e))
-    terms = {"vo": _masked_mean(vo_loss(pose, t, e, cfg, out.euler_unit, out.pose_scale), pv),
-             "step": _masked_mean(log_step_loss(pose[:, :3], t, cfg.step_eps), pv)}
+    tv = pv * _valid(batch, "translation_valid", pose[:, 0])
+    terms = {"vo": _masked_mean(vo_loss(pose, t, e, cfg, out.euler_unit, out.pose_scale, tv), pv),
+             "step": _masked_mean(log_step_loss(pose[:, :3], t, cfg.step_eps), tv)}
     R = euler_to_rotation(e.to(A.dtype), degrees=True)
     terms["unc"] = _masked_mean(fisher.nll(A, R, rho=cfg.rho), pv.to(A.dtype)).to(pose.dtype)
     terms["unc_t"] = zero if out.translation_log_sigma is None else \
-        _masked_mean(translation_nll(out.translation_log_sigma, pose[:, :3].detach(), t), pv)
+        _masked_mean(translation_nll(out.translation_log_sigma, pose[:, :3].detach(), t), tv)
     return terms
 
 

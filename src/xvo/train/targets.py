@@ -20,7 +20,7 @@ from ..layout import MASK_PEDESTRIAN, MASK_UNKNOWN, MASK_VEHICLE
 def loss_targets(batch: dict[str, Any], device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
     """Batch of dataset items -> the ``batch`` mapping of :func:`xvo.model.losses.xvo_loss`.
 
-    Shapes: translation, euler (B, 3); pose_valid (B,); audio (B, 2, L); seg, flow, depth
+    Shapes: translation, euler (B, 3); pose_valid, translation_valid (B,); audio (B, 2, L); seg, flow, depth
     (B, 2, h, w) with per-pixel validity of the same shape."""
 
     def get(key: str) -> torch.Tensor:
@@ -35,6 +35,8 @@ def loss_targets(batch: dict[str, Any], device: torch.device | str = "cpu") -> d
         e = torch.where(ps_ok[:, None], get("pseudo_euler"), e)
         gt_ok = gt_ok | ps_ok
     out.update(translation=t.float(), euler=e.float(), pose_valid=gt_ok)
+    if "translation_valid" in batch:
+        out["translation_valid"] = get("translation_valid").bool() & gt_ok
 
     if "audio" in batch:
         out["audio"] = get("audio").float()
