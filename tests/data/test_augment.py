@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -537,3 +539,24 @@ def test_window_intrinsics_project_points_where_the_warped_image_shows_them(win)
         centroid = np.array([(ox * out).sum(), (oy * out).sum()]) / out.sum()
         up, vp, zp = Kw @ (np.array(X) * ([-1, 1, 1] if win.flip else 1))
         np.testing.assert_allclose(centroid, [up / zp, vp / zp], atol=0.15)
+
+
+@pytest.mark.parametrize("fit", ["stretch", "crop"])
+def test_crop_translation_off_marks_exactly_the_cropped_pairs(scene_root, fit):
+    """With ``crop_translation`` False a pair's translation label is marked unused exactly when its
+    window is a crop; the band a frame of another shape is read through (``fit="crop"``) is not a
+    crop, and nothing else about the pair changes."""
+    cfg = AugmentConfig(crop_prob=0.5, flip_prob=0.5, crop_translation=False)
+    ds = SequenceDataset(scene_root, size=(48, 80), audio_len=0, augment=cfg, fit=fit, seed=3)
+    same = SequenceDataset(scene_root, size=(48, 80), audio_len=0, fit=fit, seed=3,
+                           augment=dataclasses.replace(cfg, crop_translation=True))
+    flags, crops = [], []
+    for index in range(min(len(ds), 4)):
+        for epoch in range(6):
+            it, ref = ds.item(index, epoch), same.item(index, epoch)
+            win = sample_window(np.random.default_rng([3, epoch, index]), cfg)
+            flags.append(bool(it["translation_valid"]))
+            crops.append(win.crops)
+            assert bool(ref["translation_valid"])
+            assert torch.equal(it["img1"], ref["img1"]) and torch.equal(it["translation"], ref["translation"])
+    assert flags == [not c for c in crops] and any(crops) and not all(crops)

@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import pytest
@@ -214,3 +215,23 @@ def test_shape_mismatch_is_explained():
     batch["flow"] = batch["flow"][..., :4]
     with pytest.raises(ValueError, match="resize dense labels"):
         xvo_loss(out, batch, CFG)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_translation_valid_drops_only_the_translation_of_its_pairs(dtype):
+    """A pair with ``translation_valid`` False (a crop that teaches rotation only) gives no gradient
+    to its translation and the full one to its rotation; all True is the same as no mask."""
+    batch = make_batch(dtype)
+    plain, all_true = make_out(dtype, aux=()), make_out(dtype, aux=())
+    torch.testing.assert_close(xvo_loss(plain, batch, CFG)["vo"],
+                               xvo_loss(all_true, {**batch, "translation_valid": torch.ones(B, dtype=torch.bool)}, CFG)["vo"])
+    out = make_out(dtype, aux=())
+    keep = torch.tensor([True, False, True])
+    terms = xvo_loss(out, {**batch, "translation_valid": keep}, dataclasses.replace(CFG, lambda_step=1.0))
+    terms["total"].backward()
+    g = out.pose.grad
+    assert torch.all(g[1, :3] == 0) and torch.all(g[1, 3:] != 0)
+    assert torch.all(g[0] != 0) and torch.all(g[2] != 0)
+    # the step term averages over the pairs whose translation counts
+    by_hand = log_step_loss(out.pose[keep, :3], batch["translation"][keep], CFG.step_eps).mean()
+    torch.testing.assert_close(terms["step"], by_hand)
