@@ -35,6 +35,7 @@ everything to ``results.json``. Needs ../shared/data (the trajectories and the r
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -93,7 +94,8 @@ def recipe(drives: int = 1, busy_traffic: bool = False, even_crossings: bool = F
     same slices, worlds and test drives otherwise). ``even_crossings``: every training world with
     EVEN_CROSSINGS_PER_KM intersections per km whatever its length (the same slices and test
     drives; new training worlds). ``texture``: every training world with fine surface detail of
-    its own contrast, uniform in TEXTURE (the test drives keep the plain world). ``streets``: a
+    its own contrast, uniform in TEXTURE (the test drives keep the plain world; the set
+    ``held-out-texture`` is the held-out drives with textures of their own). ``streets``: a
     STREET_SHARE of the training worlds are residential streets (the test drives keep the avenue)."""
     from xvo.synth.generate import sequence_seed
     from xvo.synth.jobs import SequenceJob
@@ -174,6 +176,11 @@ def recipe(drives: int = 1, busy_traffic: bool = False, even_crossings: bool = F
     for i, j in enumerate(val):
         j.seed = sequence_seed(55, i)
     sets["validation"] = val
+    if texture:
+        # The held-out drives in the training worlds' look: the plain held-out world is also a
+        # change of appearance (DIS reads 0.6-0.9 of its motion, nearly all of a textured world's).
+        contrast = np.random.default_rng(2030).uniform(*TEXTURE, len(held))
+        sets["held-out-texture"] = [dataclasses.replace(j, texture=float(c)) for j, c in zip(held, contrast, strict=True)]
     return train, held, sets
 
 
