@@ -343,6 +343,8 @@ ROWS = {
     "flow-cnn-tex-exact50-rr-hjitter-fit": ("flow-cnn", RR_HJITTER_FIT),
     # ... with the recipe's random crops (other focal lengths: the crop's turns read 0.5x no rotation without).
     "flow-cnn-tex-exact50-rr-hjitter-fit-crop": ("flow-cnn", {**RR_HJITTER_FIT, "augment": COMMON["augment"]}),
+    # ... DIS's rescaled flow with a gain per row (the near road's shortfall made up where it is)
+    "flow-cnn-tex-exact50-rr-hjitter-fit-rows": ("flow-cnn", {**RR_HJITTER_FIT, "dis_gain_by_row": True}),
     # ... crops teaching rotation only (augment.crop_translation: false): the lens a crop adds is
     # read off the rotation field; translation is learned at the camera's own focal length.
     "flow-cnn-tex-exact50-rr-hjitter-fit-croprot": ("flow-cnn", {**RR_HJITTER_FIT, "augment": CROP_ROTATION}),

@@ -62,17 +62,18 @@ class PlainCNN(PoseNetwork, architecture="plain-cnn"):
             self.decoders["audio"] = nn.Sequential(PooledTokens(c), AudioDecoder(config.audio, c, POOL[0] * POOL[1]))
 
     def forward(self, pair: torch.Tensor, aux: bool = True, flow: torch.Tensor | None = None,
-                rescale_dis: bool | torch.Tensor = False, depth_gain: DepthGain | None = None):
+                rescale_dis: bool | torch.Tensor = False, depth_gain: DepthGain | None = None,
+                rescale_by_row: bool = False):
         """:meth:`PoseNetwork.forward`; ``flow`` (B, 2, H, W) pixels, NaN where DIS's should be used: a flow
         to read instead of DIS's (training on the synthetic world's exact flow, ``exact_flow_prob``);
         with ``rescale_dis`` (all pairs, or a (B,) mask of them), DIS's flow rescaled to it instead
-        (:func:`rescale_to_exact`);
+        (:func:`rescale_to_exact`; ``rescale_by_row``: a gain per row);
         ``depth_gain``: the flow's translation part scaled (training, ``flow_depth_jitter``)."""
         if flow is None and depth_gain is None:
             return super().forward(pair, aux)
         if self.config.cnn.input != "flow":
             raise ValueError("PlainCNN: a flow input needs cnn.input: flow")
-        x = flow_input(pair, flow, self.config.cnn.texture, rescale_dis, depth_gain)
+        x = flow_input(pair, flow, self.config.cnn.texture, rescale_dis, depth_gain, rescale_by_row)
         return self._outputs(self.body(x), aux)
 
     def features(self, pair: torch.Tensor) -> torch.Tensor:
@@ -127,12 +128,13 @@ class DepthGain:
 
 
 def flow_input(pair: torch.Tensor, exact: torch.Tensor | None = None, texture: bool = False,
-               rescale_dis: bool | torch.Tensor = False, depth_gain: DepthGain | None = None) -> torch.Tensor:
+               rescale_dis: bool | torch.Tensor = False, depth_gain: DepthGain | None = None,
+               rescale_by_row: bool = False) -> torch.Tensor:
     """(B, 6, H, W) RGB pair in [0, 1] -> (B, 4, H, W): DIS flow (dx, dy) / FLOW_UNIT from frame 1
     to frame 2, then x and y in [-1, 1]. The flow is computed on the CPU without gradient.
     ``exact`` (B, 2, H, W) pixels replaces DIS's flow wherever it is not NaN (``rescale_dis``, True
     or a (B,) mask of pairs: DIS's flow of those pairs is rescaled to it instead,
-    :func:`rescale_to_exact`); DIS runs only for the pairs that read some of it. ``depth_gain``:
+    :func:`rescale_to_exact`, by row bands with ``rescale_by_row``); DIS runs only for the pairs that read some of it. ``depth_gain``:
     then the flow's translation part is scaled (:class:`DepthGain`). ``texture``: a fifth channel
     (B, 5, H, W), :func:`texture_strength` of frame 1, before the coordinates."""
     from .dis import dis_flow
@@ -154,7 +156,8 @@ def flow_input(pair: torch.Tensor, exact: torch.Tensor | None = None, texture: b
     flow = dis.permute(0, 3, 1, 2)
     if exact is not None:
         replaced = torch.where(torch.isnan(exact), flow, exact)
-        flow = torch.where(rescale.view(-1, 1, 1, 1), rescale_to_exact(flow, exact), replaced) \
+        bands = ROW_BANDS if rescale_by_row else 1
+        flow = torch.where(rescale.view(-1, 1, 1, 1), rescale_to_exact(flow, exact, bands), replaced) \
             if bool(rescale.any()) else replaced
     if depth_gain is not None:
         flow = depth_gain.apply(flow)
@@ -170,14 +173,30 @@ MIN_EXACT_FLOW = 0.5
 """Pixels of exact flow below which a pixel does not count in DIS's gain (its ratio is noise)."""
 
 
-def rescale_to_exact(dis: torch.Tensor, exact: torch.Tensor) -> torch.Tensor:
+ROW_BANDS = 6
+"""Horizontal bands of a frame that get a DIS gain each (``rescale_by_row``)."""
+MIN_BAND_SHARE = 0.05
+"""Share of a band's pixels that must count for the band to get a gain of its own."""
+
+
+def rescale_to_exact(dis: torch.Tensor, exact: torch.Tensor, bands: int = 1) -> torch.Tensor:
     """(B, 2, H, W) DIS flow divided, pair by pair, by the share of the exact motion it reads: the
     median over pixels with an exact flow of at least MIN_EXACT_FLOW of (DIS . exact) / |exact|^2,
     clamped to [0.2, 5]. Pairs whose exact flow is NaN everywhere (or has no such pixel) keep DIS's.
 
+    ``bands`` > 1: a gain per row instead, the median of each of ``bands`` horizontal bands
+    (a band with under MIN_BAND_SHARE of its pixels counting takes the whole frame's), linear
+    between the bands' middle rows. DIS reads a large motion (the near road's) shorter than a small
+    one, so one gain per pair leaves the bottom of the frame short and the top long.
+
     >>> exact = torch.ones(1, 2, 4, 4)
     >>> rescale_to_exact(0.5 * exact, exact).mean().item()  # DIS read half the motion
     1.0
+    >>> exact = torch.ones(1, 2, 8, 4); dis = exact.clone(); dis[:, :, 4:] = 0.5  # the lower half read short
+    >>> rescale_to_exact(dis, exact)[0, 0, [0, -1], 0].tolist()  # one gain: the top too long
+    [2.0, 1.0]
+    >>> rescale_to_exact(dis, exact, bands=2)[0, 0, [0, -1], 0].tolist()  # top and bottom right
+    [1.0, 1.0]
     """
     out = dis.clone()
     valid = ~torch.isnan(exact).any(1)  # (B, H, W)
@@ -185,9 +204,23 @@ def rescale_to_exact(dis: torch.Tensor, exact: torch.Tensor) -> torch.Tensor:
     norm2 = (e * e).sum(1)
     along = (dis * e).sum(1) / norm2.clamp(min=1e-12)
     use = valid & (norm2 >= MIN_EXACT_FLOW**2)
+    H, W = dis.shape[-2:]
+    edges = np.linspace(0, H, bands + 1).round().astype(int)
+    centres = (edges[:-1] + edges[1:] - 1) / 2.0
     for b in range(len(dis)):
-        if bool(use[b].any()):
-            out[b] = dis[b] / float(along[b][use[b]].median().clamp(0.2, 5.0))
+        if not bool(use[b].any()):
+            continue
+        whole = float(along[b][use[b]].median().clamp(0.2, 5.0))
+        if bands == 1:
+            out[b] = dis[b] / whole
+            continue
+        gains = []
+        for y0, y1 in zip(edges[:-1], edges[1:], strict=True):
+            m = use[b, y0:y1]
+            enough = int(m.sum()) >= max(1, MIN_BAND_SHARE * (y1 - y0) * W)
+            gains.append(float(along[b, y0:y1][m].median().clamp(0.2, 5.0)) if enough else whole)
+        per_row = torch.from_numpy(np.interp(np.arange(H), centres, gains)).to(dis)
+        out[b] = dis[b] / per_row.view(1, H, 1)
     return out
 
 

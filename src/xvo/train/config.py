@@ -109,6 +109,13 @@ class TrainConfig:
     read the exact flow and every other pair with an exact flow DIS's rescaled, so that no pair
     reads DIS at its synthetic gain (a network that learns to recognise DIS's look and to make up
     for its shortfall reads real DIS, which has none, too far)."""
+    dis_gain_by_row: bool = False
+    """With ``exact_flow_use`` rescale or replace-rescale: DIS's flow gets a gain per row (the median
+    of six horizontal bands, :func:`xvo.model.peer.rescale_to_exact`) instead of one per pair. DIS
+    reads the near road's large motion shorter than the rest of the frame (on the synthetic
+    worlds the lower half 0.71-0.88 of it against 0.88-0.94 over the frame), so one gain per pair
+    leaves the road short, and a network that takes its speed from the road then reads real
+    roads, which DIS reads in full, too far."""
     flow_depth_jitter: float = 1.0
     """Networks on optical flow: the flow's translation part above the horizon is multiplied, per
     training pair, by k with log k uniform in [-log x, log x] (1: off). That is the same drive past
@@ -172,6 +179,9 @@ class TrainConfig:
             raise InputError(f"exact_flow_prob must lie in [0, 1], got {self.exact_flow_prob}")
         if self.exact_flow_use not in ("replace", "rescale", "replace-rescale"):
             raise InputError(f"exact_flow_use must be replace, rescale or replace-rescale, got {self.exact_flow_use!r}")
+        if self.dis_gain_by_row and (self.exact_flow_prob <= 0 or self.exact_flow_use == "replace"):
+            raise InputError("dis_gain_by_row rescales DIS's flow: it needs exact_flow_prob > 0 and "
+                             "exact_flow_use rescale or replace-rescale")
         check_range("flow_depth_jitter", self.flow_depth_jitter, 1.0, 10.0)
         if not 0.0 <= self.speed_balance <= 1.0:
             raise InputError(f"speed_balance must lie in [0, 1], got {self.speed_balance}")

@@ -327,7 +327,10 @@ class _Loop:
         flow[~batch["flow_mask"].bool().unsqueeze(1).expand_as(flow)] = float("nan")  # off the frame: DIS there
         flow[~carry] = float("nan")
         rescale = (carry & ~use) if use_mode == "replace-rescale" else use_mode == "rescale"
-        return {"flow": flow.to(device), "rescale_dis": rescale}
+        args = {"flow": flow.to(device), "rescale_dis": rescale}
+        if self.cfg.dis_gain_by_row:
+            args["rescale_by_row"] = True
+        return args
 
     def _flow_args(self, batch, device, size: tuple[int, int]) -> dict[str, Any]:
         """The keyword arguments a flow network's forward takes in training: the exact flow
