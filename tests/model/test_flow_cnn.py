@@ -148,6 +148,40 @@ def test_rescale_to_exact_gives_dis_the_exact_gain_pair_by_pair(dtype, gain):
     torch.testing.assert_close(rescale_to_exact(0.3 * tiny, tiny), 0.3 * tiny)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_rescale_by_row_makes_up_a_shortfall_that_grows_down_the_frame(dtype):
+    """DIS reading the lower rows shorter (the near road's large motion): one gain per pair leaves
+    the bottom short and the top long; a gain per row band gets both right, keeps DIS's holes and
+    gives a band without enough motion the whole frame's gain."""
+    from xvo.model.peer import ROW_BANDS, rescale_to_exact
+
+    g = torch.Generator().manual_seed(1)
+    H = 6 * ROW_BANDS
+    exact = (torch.randn(2, 2, H, 20, generator=g) * 4).to(dtype)
+    share = torch.linspace(0.95, 0.6, H, dtype=dtype).view(1, 1, H, 1)  # DIS's share of the motion, by row
+    dis = share * exact
+    dis[:, :, :, :2] = 0.0  # a hole, kept
+    exact[1, :, : H // ROW_BANDS] = 0.1  # the top band of pair 1: too little motion to measure
+    whole, rows = rescale_to_exact(dis, exact), rescale_to_exact(dis, exact, bands=ROW_BANDS)
+
+    def ratio(out, r0, r1, b=0):
+        return float((out[b, :, r0:r1, 2:] / exact[b, :, r0:r1, 2:]).median())
+
+    assert ratio(whole, H - 3, H) < 0.85 and ratio(whole, 0, 3) > 1.15
+    for r0 in range(0, H, 3):
+        assert abs(ratio(rows, r0, r0 + 3) - 1.0) < 0.05
+    assert torch.all(rows[:, :, :, :2] == 0.0) and rows.dtype == dtype
+    torch.testing.assert_close(rows[1, :, 0], whole[1, :, 0])  # the unmeasured top band: the frame's gain
+
+
+def test_dis_gain_by_row_needs_rescaled_dis():
+    from xvo.train.config import TrainConfig
+
+    with pytest.raises(InputError, match="dis_gain_by_row"):
+        TrainConfig(dis_gain_by_row=True)
+    assert TrainConfig(dis_gain_by_row=True, exact_flow_prob=0.5, exact_flow_use="replace-rescale").dis_gain_by_row
+
+
 def test_rescaled_dis_is_what_a_flow_network_reads_when_asked():
     pair = _textured_pair(2)
     exact = 2.0 * flow_input(pair)[:, :2] * FLOW_UNIT  # DIS would read half of this motion
