@@ -81,7 +81,9 @@ def main(argv: list[str] | None = None) -> int:
                "streets": args.streets, "drives": args.drives, "steps": res.steps,
                "seed": args.seed,
                "train_sequences": len(names), "train_pairs": int(len(train_rel)),
-               "synthetic": learning.evaluate_model(model, sets, train_rel),
+               "test_time_mirror": model.config.test_time_mirror,
+               # as a user gets it: through the model's own test-time mirror setting
+               "synthetic": learning.evaluate_model(model, sets, train_rel, mirror=model.config.test_time_mirror),
                "real": learning.real_benchmark(model, out)}
     (out / "figures.json").write_text(json.dumps(figures, indent=1) + "\n")
     learning.print_figures({"eval": figures["synthetic"], "eval_mirror": {}, "real": figures["real"]})

@@ -1,6 +1,6 @@
 """Which part of the picture a flow model takes its metric speed from, on real KITTI 07 frames 0-159.
 
-    .venv/bin/python benchmarks/flow_sensitivity.py                          # the shipped model
+    .venv/bin/python benchmarks/flow_sensitivity.py                          # the shipped model (each pair read once: no test-time mirror)
     .venv/bin/python benchmarks/flow_sensitivity.py --model A.safetensors B.safetensors
 
 A network that reads speed from optical flow learns how much flow a metre of driving makes in each

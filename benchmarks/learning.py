@@ -253,7 +253,8 @@ LEAD_AUX10 = {**LEAD_STILL, "aux": ["flow", "depth"], "model_overrides": ["loss.
 # The shipped recipe (benchmarks/default_model.py): half the pairs the exact flow, the other half DIS's
 # rescaled to the exact gain, the upper scene's depth jittered, frames through their centred band.
 RR_HJITTER_FIT = {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5, "exact_flow_use": "replace-rescale",
-                  "flow_depth_jitter": 2.0, "model_overrides": ["cnn.texture=true", "input_fit=crop"]}
+                  "flow_depth_jitter": 2.0,
+                  "model_overrides": ["cnn.texture=true", "input_fit=crop", "test_time_mirror=true"]}
 
 
 def aux10_with(*model_overrides: str) -> dict:

@@ -128,7 +128,7 @@ def decode_dashcam(cache: Path) -> dict[str, tuple[list[Path], np.ndarray]]:
     return out
 
 
-def predict_relative(models: list, frames: Callable[[], Iterable[np.ndarray]], mirror: bool = False,
+def predict_relative(models: list, frames: Callable[[], Iterable[np.ndarray]], mirror: bool | None = None,
                      times: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(N, 4, 4) relative poses and (N,) entropies of one model, or of an ensemble: its members'
     translations and entropies averaged, their rotations averaged and projected onto SO(3).
@@ -143,7 +143,7 @@ def predict_relative(models: list, frames: Callable[[], Iterable[np.ndarray]], m
     return make_pose(R, np.mean([p.relative[:, :3, 3] for p in preds], 0)), np.mean([p.entropy for p in preds], 0)
 
 
-def evaluate(model, mirror: bool = False, dashcam: dict | None = None) -> dict:
+def evaluate(model, mirror: bool | None = None, dashcam: dict | None = None) -> dict:
     """The real benchmark of one model (or a list of them: their ensemble, :func:`predict_relative`):
     {"kitti07": figures, "kitti07-crop": figures, "dashcam": {video: speed figures and speeds}}
     (the last where ``dashcam`` is given)."""
@@ -264,7 +264,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", action="append", default=[], metavar="CKPT", help="a checkpoint (repeatable)")
     ap.add_argument("--name", action="append", default=[], help="a display name per --model")
     ap.add_argument("--default", action="store_true", help="also the model the package ships")
-    ap.add_argument("--mirror", action="store_true", help="average each pair with its mirror (xvo run --mirror)")
+    ap.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=None,
+                    help="average each pair with its mirror or not (xvo run --mirror); default: each model's "
+                         "own test_time_mirror, as xvo run reads it")
     ap.add_argument("--ensemble", action="store_true",
                     help="also the ensemble of every --model (their per-pair predictions averaged)")
     ap.add_argument("--fit", choices=("stretch", "crop"),

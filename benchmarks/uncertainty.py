@@ -119,18 +119,21 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", help="a checkpoint (default: the shipped model)")
     p.add_argument("--out", default="out/bench-uncertainty")
+    p.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=None,
+                   help="average each pair with its mirror or not (default: the model's test_time_mirror, as xvo run)")
     args = p.parse_args(argv)
     model = load_model(args.model).eval()
     sets, skipped = test_sets()
-    results = {"model": args.model or "the shipped default model", "cpu": cpu_description(),
+    mirror = model.config.test_time_mirror if args.mirror is None else args.mirror
+    results = {"model": args.model or "the shipped default model", "cpu": cpu_description(), "mirror": mirror,
                "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "sets": {}, "skipped": skipped}
     for name, items in sets.items():
         h, sigma, fb, te, re_ = [], [], [], [], []
         for frames, gt in items:
-            pred = predict_frames(model, frames, batch_size=16)
+            pred = predict_frames(model, frames, batch_size=16, mirror=args.mirror)
             t, r = per_pair_errors(pred.relative, relative_poses(gt[: len(frames)]))
             h.append(pred.entropy)
-            fb.append(reversed_pair_disagreement(model, frames, pred.relative, batch_size=16))
+            fb.append(reversed_pair_disagreement(model, frames, pred.relative, batch_size=16, mirror=args.mirror))
             if pred.translation_sigma is not None:
                 sigma.append(pred.translation_sigma)
             te.append(t)

@@ -54,7 +54,7 @@ def test_the_speed_panel_draws_every_video(tmp_path):
 
 def test_the_scale_probe_reads_the_shipped_model_as_the_real_benchmark_does_and_follows_the_road():
     """benchmarks/flow_sensitivity.py on 17 real KITTI 07 frames: unchanged flow gives the scale of
-    predict_frames; the road's flow 1.5x as large (a drive past a road nearer the camera) reads
+    predict_frames without the test-time mirror (the probe reads each pair once); the road's flow 1.5x as large (a drive past a road nearer the camera) reads
     farther, half as large shorter."""
     shared_file("real/kitti07/image_0")
     import sys
@@ -71,7 +71,7 @@ def test_the_scale_probe_reads_the_shipped_model_as_the_real_benchmark_does_and_
     frames, gt = frames[60:77], gt[60:77]
     model = load_model(None).eval()
     s = flow_sensitivity.scales(model, frames, gt, K)
-    pred = predict_frames(model, frames, batch_size=16, precision="float32").relative
+    pred = predict_frames(model, frames, batch_size=16, precision="float32", mirror=False).relative
     expect = np.linalg.norm(pred[:, :3, 3], axis=1).sum() / np.linalg.norm(relative_poses(gt)[:, :3, 3], axis=1).sum()
     assert s["as is"] == pytest.approx(expect, rel=1e-4)
     assert s["road x0.5"] < s["as is"] - 0.03 < s["road x1.5"] - 0.06, s

@@ -200,6 +200,28 @@ def test_run_mirror_equals_live_odometry_mirror(checkpoint, tmp_path):
     np.testing.assert_allclose(live, mirror, atol=1e-5)
 
 
+def test_a_model_with_test_time_mirror_runs_mirrored_unless_told_otherwise(tmp_path):
+    """``test_time_mirror`` in a checkpoint's config: ``xvo run`` without a flag averages each pair
+    with its mirror (as ``--mirror``), ``--no-mirror`` reads each pair once; the stream the same."""
+    torch.manual_seed(0)
+    path = tmp_path / "mirrored.safetensors"
+    build_model(model_config("small", overrides=["input_size=[48,80]", "test_time_mirror=true"])).save(path)
+    frames = _frames(5, seed=6)
+    folder = tmp_path / "frames"
+    for k, f in enumerate(frames):
+        write_image(folder / f"{k:04d}.png", f)
+    got = {}
+    for flag in ("", "--mirror", "--no-mirror"):
+        out = tmp_path / (flag or "default")
+        assert main(["run", str(folder), "--model", str(path), "--out", str(out), "--no-plot", "--quiet",
+                     *([flag] if flag else [])]) == 0
+        got[flag] = read_kitti(out / "frames.txt")
+    np.testing.assert_allclose(got[""], got["--mirror"], atol=1e-6)
+    assert np.abs(got[""][:, :3, 3] - got["--no-mirror"][:, :3, 3]).max() > 1e-4
+    model = load_model(path)
+    assert PairStream(model).mirror and not PairStream(model, mirror=False).mirror
+
+
 def test_prefetch_keeps_order_and_raises_the_producers_error():
     assert list(prefetch(iter(range(50)), depth=3)) == list(range(50))
 

@@ -93,14 +93,15 @@ class TrajectoryPrediction:
 
 def predict_frames(model: PoseNetwork, frames: Iterable[np.ndarray], batch_size: int = 8, progress: bool = False,
                    total: int | None = None, times: np.ndarray | None = None,
-                   precision: str = "auto", mirror: bool = False) -> TrajectoryPrediction:
+                   precision: str = "auto", mirror: bool | None = None) -> TrajectoryPrediction:
     """Predict the trajectory of a stream of uint8 (H, W, 3) RGB frames of one size.
 
     Frames go through the network ``batch_size`` at a time (each frame's stage-1 features are
     computed once and shared by its two pairs: :class:`xvo.stream.PairStream`); ``precision``
     as :func:`xvo.model.runtime.resolve_precision` (``auto``: bf16 where the hardware computes it
     natively); ``mirror``: average each pair's prediction with
-    that of the pair mirrored left-right (twice the cost; :class:`xvo.stream.PairStream`)."""
+    that of the pair mirrored left-right (twice the cost; :class:`xvo.stream.PairStream`; None:
+    the model's ``test_time_mirror``)."""
     from tqdm import tqdm
 
     from .stream import PairStream
@@ -148,7 +149,7 @@ def predict_frames(model: PoseNetwork, frames: Iterable[np.ndarray], batch_size:
 
 def predict_live(model: PoseNetwork, frames: Iterable[np.ndarray], times: np.ndarray | None = None, progress: bool = False,
                  total: int | None = None, precision: str = "auto",
-                 mirror: bool = False) -> tuple[TrajectoryPrediction, dict[str, float]]:
+                 mirror: bool | None = None) -> tuple[TrajectoryPrediction, dict[str, float]]:
     """:func:`predict_frames` through :class:`xvo.stream.Odometry`, one frame at a time as a live
     camera would feed it; returns the prediction and the per-pair latency statistics (``pairs``,
     ``mean_s``, ``max_s``, ``last_s``). The poses are the odometry's running products."""
@@ -361,7 +362,7 @@ def sequence_frames(root: str | Path, seq: str) -> tuple[list[Path], np.ndarray]
 
 
 def predict_sequence(model: PoseNetwork, root: str | Path, seq: str, batch_size: int = 8, progress: bool = False,
-                     mirror: bool = False, precision: str = "auto") -> TrajectoryPrediction:
+                     mirror: bool | None = None, precision: str = "auto") -> TrajectoryPrediction:
     """Predict sequence ``seq`` of a dataset in the common layout (``mirror`` and ``precision`` as
     :func:`predict_frames`)."""
     files, times = sequence_frames(root, seq)
@@ -370,16 +371,17 @@ def predict_sequence(model: PoseNetwork, root: str | Path, seq: str, batch_size:
 
 
 def reversed_pair_disagreement(model: PoseNetwork, frames: list[Path] | list[np.ndarray], forward: np.ndarray,
-                               batch_size: int = 8, precision: str = "auto") -> np.ndarray:
+                               batch_size: int = 8, precision: str = "auto", mirror: bool | None = None) -> np.ndarray:
     """(N-1,) metres: :func:`xvo.geometry.forward_backward_disagreement` of the N-1 ``forward``
     pair predictions (N-1, 4, 4) of N ``frames`` (image files or uint8 arrays) against the
-    model's predictions of the same pairs played backwards (one more pass over the sequence)."""
+    model's predictions of the same pairs played backwards (one more pass over the sequence;
+    ``mirror`` as :func:`predict_frames`, as ``forward`` was predicted)."""
     from .geometry import forward_backward_disagreement
 
     backwards = frames[::-1]
     if backwards and isinstance(backwards[0], str | Path):
         backwards = read_frames(backwards)
-    back = predict_frames(model, backwards, batch_size, total=len(frames), precision=precision).relative
+    back = predict_frames(model, backwards, batch_size, total=len(frames), precision=precision, mirror=mirror).relative
     return forward_backward_disagreement(forward, back[::-1])
 
 

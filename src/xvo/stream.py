@@ -57,14 +57,15 @@ class PairStream:
     for the model's input size; :attr:`precision` holds the choice. ``mirror=True`` also predicts
     every pair mirrored left-right and averages the two predictions
     (:func:`xvo.model.mirror_average`): a test-time augmentation for models trained with mirrored
-    flips, at twice the cost, that cancels the part of the error that is not mirror-symmetric. On
+    flips, at twice the cost, that cancels the part of the error that is not mirror-symmetric
+    (``None``: the model's ``test_time_mirror``, on for the shipped model). On
     the CPU, at large inputs, the activations and the convolution weights are channels-last
     (:mod:`xvo.model.runtime`: the same outputs, faster), and in bf16 the convolution and linear
     weights outside the float32 head are held as bf16 copies (what autocast would cast them to on
     every frame); the weights stay so from the first push until :meth:`close` (or the end of a
     ``with`` block), so the model is not for other use meanwhile."""
 
-    def __init__(self, model: PoseNetwork, precision: str = "auto", mirror: bool = False):
+    def __init__(self, model: PoseNetwork, precision: str = "auto", mirror: bool | None = None):
         from .model.runtime import resolve_precision, use_channels_last
 
         p = next(model.parameters())
@@ -73,7 +74,7 @@ class PairStream:
         self.device = p.device
         self.precision = resolve_precision(precision, p.device, model.config.input_size)
         self.reuse = model.reuses_frame_features
-        self.mirror = bool(mirror)
+        self.mirror = model.config.test_time_mirror if mirror is None else bool(mirror)
         self._layout: contextlib.ExitStack | None = None
         self.reset()
 
@@ -210,7 +211,7 @@ class Odometry:
     max, last) over the pairs, for reporting. ``model=None``: the model the package ships
     (:mod:`xvo.model.default`)."""
 
-    def __init__(self, model: PoseNetwork | None = None, precision: str = "auto", mirror: bool = False):
+    def __init__(self, model: PoseNetwork | None = None, precision: str = "auto", mirror: bool | None = None):
         if model is None:
             from .model import load_model
 

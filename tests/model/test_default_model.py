@@ -75,18 +75,26 @@ def test_xvo_run_on_a_video_needs_no_model_and_prints_distance_and_speed(tmp_pat
     assert len(t) == 12 and np.isfinite(poses).all()
 
 
-def test_odometry_without_a_model_runs_the_shipped_one(default_model):
+def test_odometry_without_a_model_runs_the_shipped_one_through_its_test_time_mirror(default_model):
+    """No model named: the shipped one, each pair averaged with its mirror (its test_time_mirror)
+    unless the caller says otherwise."""
+    from xvo.infer import predict_frames
     from xvo.stream import Odometry
 
     rng = np.random.default_rng(1)
     frames = [rng.integers(0, 255, (60, 180, 3), dtype=np.uint8) for _ in range(3)]
-    ref = default_model.predict_pairs(np.stack(frames[:2]), np.stack(frames[1:]))
-    live = Odometry(precision="float32")  # which model, not which precision (test_runtime.py)
-    first = live.push(frames[0])
-    assert first.relative is None  # the first frame has no pair
-    for f in frames[1:]:
-        last = live.push(f)
-    np.testing.assert_allclose(last.relative[:3, 3], ref.translation[-1], atol=1e-4)
+    assert default_model.config.test_time_mirror
+    ref = {m: predict_frames(default_model, frames, precision="float32", mirror=m).relative[-1] for m in (True, False)}
+    assert not np.allclose(ref[True][:3, 3], ref[False][:3, 3], atol=1e-4)
+    np.testing.assert_allclose(ref[False][:3, 3], default_model.predict_pairs(frames[1], frames[2]).translation[0],
+                               atol=1e-4)
+    for mirror in (None, False):
+        live = Odometry(precision="float32", mirror=mirror)  # which model, not which precision (test_runtime.py)
+        first = live.push(frames[0])
+        assert first.relative is None  # the first frame has no pair
+        for f in frames[1:]:
+            last = live.push(f)
+        np.testing.assert_allclose(last.relative[:3, 3], ref[mirror is None][:3, 3], atol=1e-4)
 
 
 def test_the_shipped_model_reads_real_kitti_frames_better_than_constant_motion(default_model):

@@ -52,9 +52,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="frame pairs per forward pass of an image folder or a sequence (default 8); a video "
                    "streams one frame at a time through xvo.stream.Odometry, with its latency reported")
     add_precision_argument(p)
-    p.add_argument("--mirror", action="store_true",
-                   help="also predict every pair mirrored left-right and average the two (twice the cost; "
-                   "about 5 %% lower translation and 15 %% lower yaw error for models trained with flips)")
+    p.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=None,
+                   help="also predict every pair mirrored left-right and average the two (twice the cost; for "
+                   "models trained with flips). Default: the model's own setting (test_time_mirror; on for the "
+                   "shipped model, whose real KITTI 07 error it lowers from 0.061 to 0.052 m a pair)")
     p.add_argument("--device", default="auto", help="auto (default: a GPU when there is one), cpu, cuda or cuda:N")
     p.add_argument("--no-plot", action="store_true", help="do not draw NAME.png (nor the evaluation figures)")
     p.add_argument("--plot-format", choices=("png", "pdf", "svg"), default="png",

@@ -187,6 +187,11 @@ class ModelConfig:
     """How a frame of another aspect ratio becomes ``input_size``: ``stretch`` resizes the whole
     frame (the paper); ``crop`` takes its centred band of the input's aspect ratio first, so that
     pixels stay square and a 16:9 dashcam frame is not squashed (in training and inference alike)."""
+    test_time_mirror: bool = False
+    """Whether sequence inference (``xvo run``, ``xvo label``, :mod:`xvo.stream`, :mod:`xvo.infer`)
+    averages each pair's prediction with that of the pair mirrored left-right unless the caller
+    says otherwise: twice the cost, for a model trained with mirrored flips (the shipped model:
+    it lowers its errors on real and synthetic drives alike, docs/model-card.md)."""
     aux: list[str] = field(default_factory=list)
     """Auxiliary tasks, any subset of ``audio``, ``seg``, ``flow``, ``depth`` (empty: teacher)."""
     euler_unit: Literal["deg", "rad"] = "deg"
