@@ -233,8 +233,14 @@ def test_texture_recipe_changes_only_the_training_surfaces(recipe_learning):
     values = np.array([j.texture for j in tex[0]])
     lo, hi = learning.TEXTURE
     assert lo <= values.min() and values.max() <= hi and values.std() > 0.3
-    for jobs in (tex[1], *tex[2].values()):  # every test drive in the plain world
+    copies = tex[2].pop("held-out-texture")  # the held-out drives again, in textured worlds
+    assert set(tex[2]) == set(plain[2]) and "held-out-texture" not in plain[2]
+    for jobs in (tex[1], *tex[2].values()):  # every other test drive in the plain world
         assert all(j.texture == 0.0 for j in jobs)
+    assert [(j.name, j.seed) for j in copies] == [(j.name, j.seed) for j in tex[1]]
+    assert all((a.trajectory == b.trajectory).all() for a, b in zip(copies, tex[1], strict=True))
+    shades = np.array([j.texture for j in copies])
+    assert lo <= shades.min() and shades.max() <= hi and shades.std() > 0.3
 
 
 def test_rows_with_strides_train_on_every_gap(tmp_path):
