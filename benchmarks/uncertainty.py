@@ -130,10 +130,10 @@ def main(argv: list[str] | None = None) -> int:
     for name, items in sets.items():
         h, sigma, fb, te, re_ = [], [], [], [], []
         for frames, gt in items:
-            pred = predict_frames(model, frames, batch_size=16, mirror=args.mirror)
+            pred = predict_frames(model, frames, batch_size=16, mirror=mirror)
             t, r = per_pair_errors(pred.relative, relative_poses(gt[: len(frames)]))
             h.append(pred.entropy)
-            fb.append(reversed_pair_disagreement(model, frames, pred.relative, batch_size=16, mirror=args.mirror))
+            fb.append(reversed_pair_disagreement(model, frames, pred.relative, batch_size=16, mirror=mirror))
             if pred.translation_sigma is not None:
                 sigma.append(pred.translation_sigma)
             te.append(t)

@@ -36,7 +36,7 @@ def loss_targets(batch: dict[str, Any], device: torch.device | str = "cpu") -> d
         gt_ok = gt_ok | ps_ok
     out.update(translation=t.float(), euler=e.float(), pose_valid=gt_ok)
     if "translation_valid" in batch:
-        out["translation_valid"] = get("translation_valid").bool() & gt_ok
+        out["translation_valid"] = get("translation_valid").bool()  # the loss combines it with pose_valid
 
     if "audio" in batch:
         out["audio"] = get("audio").float()
