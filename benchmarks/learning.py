@@ -344,6 +344,11 @@ ROWS = {
     "flow-cnn-tex-exact50-rr-hjitter-fit": ("flow-cnn", RR_HJITTER_FIT),
     # ... with the recipe's random crops (other focal lengths: the crop's turns read 0.5x no rotation without).
     "flow-cnn-tex-exact50-rr-hjitter-fit-crop": ("flow-cnn", {**RR_HJITTER_FIT, "augment": COMMON["augment"]}),
+    # ... every slice also as pairs two frames apart (and three), their exact flow the consecutive
+    # flows composed: a 10 Hz camera at twice (three times) the speed. The slices' 95th percentile is
+    # 1.34 m a frame; read every 2nd / 4th frame, KITTI 07 (11 / 23 m/s) reads 0.77 / 0.47 short.
+    "flow-cnn-tex-exact50-rr-hjitter-fit-gaps12": ("flow-cnn", {**RR_HJITTER_FIT, "strides": [1, 2]}),
+    "flow-cnn-tex-exact50-rr-hjitter-fit-gaps123": ("flow-cnn", {**RR_HJITTER_FIT, "strides": [1, 2, 3]}),
     # ... DIS's rescaled flow with a gain per row (the near road's shortfall made up where it is)
     "flow-cnn-tex-exact50-rr-hjitter-fit-rows": ("flow-cnn", {**RR_HJITTER_FIT, "dis_gain_by_row": True}),
     # ... crops teaching rotation only (augment.crop_translation: false): the lens a crop adds is
@@ -642,7 +647,7 @@ def print_figures(rec: dict) -> None:
         print(f"  {tag:20s} trans {m['trans_err']:.3f} m (const {c['trans_err']:.3f}), "
               f"step {100 * m['step_err']:.1f} % ({100 * c['step_err']:.1f}), yaw {m['yaw_err']:.3f} deg "
               f"({c['yaw_err']:.3f}), t_rel {m['t_rel']}", flush=True)
-    for tag in ("kitti07", "kitti07-crop"):
+    for tag in ("kitti07", "kitti07-crop", "kitti07-gap2", "kitti07-gap4"):
         f = rec.get("real", {}).get(tag)
         if f:
             print(f"  real {tag:15s} trans {f['trans_err']:.3f} m ({f['trans_ratio']:.2f}x const), step "

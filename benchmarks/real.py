@@ -6,13 +6,16 @@
     .venv/bin/python benchmarks/real.py --model A --model B --model C --ensemble   # ... and their average
     .venv/bin/python benchmarks/real.py --default --fit stretch   # frames squashed to the input's shape
 
-Three real test sets (../shared/data/real):
+Real test sets (../shared/data/real):
 
 - KITTI 07, frames 0-159 (grey camera, ground truth from trajectories/kitti/07.txt): 90.6 m, a
   slow start, a 90 deg left turn and a right turn. Validation only: never trained on, never used
   to pick settings frame by frame.
 - The same frames cropped to their central 60 % in width and height: the same drive seen
   through a lens of 1.67x the focal length, the calibration-free claim on real pixels.
+- The same frames read every 2nd and every 4th frame (``kitti07-gap2``, ``kitti07-gap4``): the
+  same road driven 2x and 4x as fast (11 and 23 m/s on average), the speeds of arterial roads
+  and highways, where a model that reads every step towards a typical one falls short.
 - Seven dashcam videos without ground truth, decoded at 10 fps (longest side 640 px, as
   ``xvo run`` decodes): the predicted speed over time (plot), its range, its largest jump from
   one pair to the next, and how often it goes backwards.
@@ -47,6 +50,9 @@ SHARED = REPO.parent / "shared" / "data"
 KITTI07 = SHARED / "real" / "kitti07"
 DASHCAM = SHARED / "real" / "dashcam"
 CROP = 0.6
+GAPS = (2, 4)
+"""Frame gaps of the faster-driving sets: KITTI 07 read every 2nd / 4th frame is the same road
+driven 2x / 4x as fast (11 and 23 m/s on average at 10 fps; a highway is driven at 20-30 m/s)."""
 FPS = 10.0
 MAX_SIDE = 640
 
@@ -63,9 +69,10 @@ def kitti07() -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
     return frames, gt, P[:, :3]
 
 
-def baseline_rel(n: int) -> np.ndarray:
+def baseline_rel(n: int, gap: int = 1) -> np.ndarray:
     """(n, 4, 4): the constant-motion baseline, the mean step of the learning benchmark's training
-    trajectories (real KITTI, nuScenes and Argoverse 2 slices; no rendering needed)."""
+    trajectories (real KITTI, nuScenes and Argoverse 2 slices; no rendering needed), taken ``gap``
+    times for pairs ``gap`` frames apart."""
     sys.path.insert(0, str(REPO / "benchmarks"))
     from learning import recipe
 
@@ -73,7 +80,8 @@ def baseline_rel(n: int) -> np.ndarray:
     from xvo.geometry import relative_poses
 
     train, _, _ = recipe()
-    return constant_prediction(np.concatenate([relative_poses(j.trajectory) for j in train]), n)
+    step = constant_prediction(np.concatenate([relative_poses(j.trajectory) for j in train]), n)
+    return np.stack([np.linalg.matrix_power(T, gap) for T in step])
 
 
 def classical(frames: list[np.ndarray], K: np.ndarray, gt: np.ndarray) -> dict[str, float]:
@@ -154,12 +162,15 @@ def evaluate(model, mirror: bool | None = None, dashcam: dict | None = None) -> 
 
     models = model if isinstance(model, list) else [model]
     frames, gt, K = kitti07()
-    gt_rel = relative_poses(gt)
-    base = baseline_rel(len(gt_rel))
     out: dict = {}
-    for tag, fr in (("kitti07", frames), ("kitti07-crop", centre_crop(frames, CROP)[0])):
+    sets = [("kitti07", frames, gt), ("kitti07-crop", centre_crop(frames, CROP)[0], gt)]
+    sets += [(f"kitti07-gap{k}", frames[::k], gt[::k]) for k in GAPS]
+    for tag, fr, poses in sets:
+        gt_rel = relative_poses(poses)
+        gap = len(frames) // len(fr) if tag.startswith("kitti07-gap") else 1
         rel, entropy = predict_relative(models, lambda fr=fr: fr, mirror)
-        out[tag] = {**real_clip_figures(rel, gt_rel, base), "mean_entropy": float(np.mean(entropy)),
+        out[tag] = {**real_clip_figures(rel, gt_rel, baseline_rel(len(gt_rel), gap)),
+                    "mean_entropy": float(np.mean(entropy)),
                     "path_xz": np.round(integrate_relative(rel)[:, [0, 2], 3], 3).tolist()}  # top-down, for the plot
     if dashcam:
         out["dashcam"] = {}
@@ -234,7 +245,9 @@ def markdown(results: dict) -> str:
              "step line (m) | yaw err (deg) | no-rot (deg) | yaw ratio | ATE (m) | ATE sim3 (m) |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in results["models"].items():
-        for tag in ("kitti07", "kitti07-crop"):
+        for tag in ("kitti07", "kitti07-crop", *(f"kitti07-gap{k}" for k in GAPS)):
+            if tag not in r:  # results written before the frame-gap sets
+                continue
             f = r[tag]
             lines.append(f"| {name} | {tag} | {f['trans_err']:.3f} | {f['trans_err_const']:.3f} | "
                          f"{f['trans_ratio']:.2f} | {100 * f['step_err']:.1f} | {f['scale']:.2f} | "

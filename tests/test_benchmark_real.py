@@ -98,3 +98,17 @@ def test_an_ensemble_averages_its_members_pairs_and_one_member_is_the_model_itse
     np.testing.assert_allclose(both[:, :3, 3], (each[0].relative[:, :3, 3] + each[1].relative[:, :3, 3]) / 2)
     np.testing.assert_allclose(entropy, (each[0].entropy + each[1].entropy) / 2)
     assert orthonormality_error(both[:, :3, :3]).max() < 1e-6 and both.shape == (3, 4, 4)
+
+
+def test_the_constant_baseline_of_a_frame_gap_is_that_many_constant_steps():
+    """The faster-driving sets (KITTI 07 every 2nd / 4th frame) compare a model with the constant
+    step taken ``gap`` times: twice the length of travel, twice the turn."""
+    shared_file("trajectories/kitti")
+    from xvo.geometry import rotation_to_euler
+
+    real = _real()
+    one, two = real.baseline_rel(3), real.baseline_rel(3, 2)
+    np.testing.assert_allclose(two, one @ one, atol=1e-12)
+    assert np.linalg.norm(two[0, :3, 3]) == pytest.approx(2 * np.linalg.norm(one[0, :3, 3]), rel=1e-3)
+    np.testing.assert_allclose(rotation_to_euler(two[:1, :3, :3], degrees=True),
+                               2 * rotation_to_euler(one[:1, :3, :3], degrees=True), atol=1e-3)

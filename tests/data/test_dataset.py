@@ -48,9 +48,11 @@ def test_item_shapes_and_pose_label(tmp_path, make_sequence, stride, size):
         assert set(it["mask"].unique().tolist()) <= {0, 1, 2}
         assert it["depth"].shape == it["depth_mask"].shape == (2, H, W)
         assert it["flow"].shape == (2, H, W) and it["flow_mask"].shape == (H, W)
-        assert bool(it["flow_valid"]) == (stride == 1)  # flow files are i -> i+1 only
-        if stride > 1:
-            assert not it["flow"].any() and not it["flow_mask"].any()
+        assert it["flow_valid"]  # flow files are i -> i+1; a stride of 2 composes two of them
+        if size is None:  # each step moves (x, y) by (0.1 x - 2, 0.05 y + 1); two steps compose to
+            u, v = (0.1 * 30 - 2, 0.05 * 10 + 1) if stride == 1 else (0.21 * 30 - 4.2, 0.1025 * 10 + 2.05)
+            np.testing.assert_allclose(it["flow"][:, 10, 30].numpy(), [u, v], atol=0.05)
+            assert bool(it["flow_mask"][10, 30]) and not it["flow_mask"][:, :2].any()
 
 
 def test_missing_labels_are_masked_zeros(tmp_path, make_sequence):

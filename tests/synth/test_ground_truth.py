@@ -30,6 +30,25 @@ def test_flow_equals_depth_reprojection_on_static_pixels(busy_scene, busy_frames
     assert np.abs(flow[static]).max() > 1.0  # the camera moves: the test is not vacuous
 
 
+def test_composed_flow_of_a_two_frame_gap_equals_depth_reprojection(busy_scene, busy_frames):
+    """The exact flow of a pair two frames apart (a training stride of 2) is the two consecutive
+    flows composed: it must equal frame 0's depth reprojected through the two-frame motion."""
+    from xvo.data.augment import compose_flow
+
+    f0, f1 = busy_frames[0], busy_frames[1]
+    flow, valid = compose_flow(f0.flow.numpy(), f0.flow_valid.numpy(), f1.flow.numpy(), f1.flow_valid.numpy())
+    depth = f0.depth.double().numpy()
+    poses = busy_scene.path.poses
+    rep, _ = reproject_static(depth, busy_scene.settings.K, invert_pose(poses[0]) @ poses[2])
+    static = (f0.mask.numpy() == 0) & (depth > 0) & valid
+    assert static.mean() > 0.3
+    err = np.linalg.norm(rep - flow, axis=-1)[static]
+    # bilinear reads across depth edges give a few outliers; the bulk is sub-pixel exact
+    assert np.median(err) < 0.02 and np.percentile(err, 95) < 0.2, (np.median(err), np.percentile(err, 95))
+    single = np.linalg.norm(f0.flow.double().numpy(), axis=-1)[static]
+    assert np.median(np.linalg.norm(rep, axis=-1)[static]) > 1.5 * np.median(single)  # two steps, not one
+
+
 def test_mask_covers_exactly_the_moving_objects(busy_scene, busy_frames):
     for i, fr in enumerate(busy_frames[:3]):
         mask = fr.mask.numpy()

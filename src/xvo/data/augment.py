@@ -262,6 +262,34 @@ def warp_flow(flow: np.ndarray, valid: np.ndarray, win: Window, size: tuple[int,
     return out, v
 
 
+def compose_flow(first: np.ndarray, first_valid: np.ndarray, second: np.ndarray,
+                 second_valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Forward flows i -> j and j -> k (H, W, 2) pixels with valid maps (H, W) -> the flow i -> k.
+
+    Each pixel follows ``first`` to p + first(p), then ``second`` read there bilinearly, so
+    moving objects compose as the static scene does. The result is valid where both are (the
+    second at the nearest pixel) and the midway point lies inside the frame; elsewhere it is 0.
+
+    >>> f = np.full((4, 6, 2), [1.0, 0.0], np.float32); ok = np.ones((4, 6), bool)
+    >>> out, v = compose_flow(f, ok, f, ok)
+    >>> float(out[0, 0, 0]), bool(v[:, :5].all()), bool(v[:, 5].any())  # the last column leaves the frame
+    (2.0, True, False)
+    """
+    import cv2
+
+    H, W = first.shape[:2]
+    xs, ys = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    mx, my = xs + first[..., 0], ys + first[..., 1]
+    inside = (mx >= 0) & (mx <= W - 1) & (my >= 0) & (my <= H - 1)
+    step = np.stack([cv2.remap(np.ascontiguousarray(second[..., c]), mx, my, cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_REPLICATE) for c in range(2)], -1)
+    later = second_valid[np.clip(np.rint(my), 0, H - 1).astype(int), np.clip(np.rint(mx), 0, W - 1).astype(int)]
+    valid = first_valid & inside & later
+    out = (first + step).astype(np.float32)
+    out[~valid] = 0.0
+    return out, valid
+
+
 class CameraRotation:
     """The second camera turned about its centre by ``rotation`` = (yaw, pitch) degrees, for an
     image of intrinsics ``K`` (3, 3): re-renders its image, mask and depth and maps the labels.

@@ -23,7 +23,8 @@ audio               (2, L)        float32 stereo window between the frames' time
 audio_valid         ()            bool
 mask                (2, h, w)     uint8 class ids of both frames (0 bg, 1 vehicle, 2 ped, 255 unknown)
 mask_valid          ()            bool
-flow                (2, h, w)     forward flow i -> j in output pixels (u, v); stride 1 only
+flow                (2, h, w)     forward flow i -> j in output pixels (u, v); a stride > 1 composes
+                                  the consecutive flows (:func:`xvo.data.augment.compose_flow`)
 flow_mask           (h, w)        bool, per-pixel validity of the flow
 flow_valid          ()            bool
 depth               (2, h, w)     metres, both frames
@@ -69,6 +70,7 @@ from .augment import (
     AugmentConfig,
     CameraRotation,
     Window,
+    compose_flow,
     fit_window,
     mirror_fisher,
     mirror_relative_pose,
@@ -316,11 +318,15 @@ class SequenceDataset(Dataset):
     @staticmethod
     def _flow_fields(info, i: int, j: int, win: Window, rot: CameraRotation | None, lsize: tuple[int, int],
                      frame_size: tuple[int, int]) -> dict[str, Any]:
-        flow_file = info.paths.flow_dir / frame_name(i)
-        ok = win.still or (info.has_flow and j == i + 1 and flow_file.is_file())
+        files = [info.paths.flow_dir / frame_name(k) for k in range(i, j)]
+        ok = win.still or (info.has_flow and all(f.is_file() for f in files))
         if ok:
-            f, v = (np.zeros((*frame_size, 2), np.float32), np.ones(frame_size, bool)) if win.still \
-                else read_flow(flow_file)
+            if win.still:
+                f, v = np.zeros((*frame_size, 2), np.float32), np.ones(frame_size, bool)
+            else:  # a frame gap of more than one: the consecutive flows composed
+                f, v = read_flow(files[0])
+                for later in files[1:]:
+                    f, v = compose_flow(f, v, *read_flow(later))
             if rot is not None:
                 f = rot.flow(f)
             f, v = warp_flow(f, v, win, lsize)
