@@ -319,7 +319,7 @@ class SequenceDataset(Dataset):
     def _flow_fields(info, i: int, j: int, win: Window, rot: CameraRotation | None, lsize: tuple[int, int],
                      frame_size: tuple[int, int]) -> dict[str, Any]:
         files = [info.paths.flow_dir / frame_name(k) for k in range(i, j)]
-        ok = win.still or (info.has_flow and all(f.is_file() for f in files))
+        ok = win.still or (info.has_flow and j > i and all(f.is_file() for f in files))  # forward flow only
         if ok:
             if win.still:
                 f, v = np.zeros((*frame_size, 2), np.float32), np.ones(frame_size, bool)
