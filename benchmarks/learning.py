@@ -346,7 +346,7 @@ ROWS = {
     "flow-cnn-tex-exact50-rr-hjitter-fit-crop": ("flow-cnn", {**RR_HJITTER_FIT, "augment": COMMON["augment"]}),
     # ... every slice also as pairs two frames apart (and three), their exact flow the consecutive
     # flows composed: a 10 Hz camera at twice (three times) the speed. The slices' 95th percentile is
-    # 1.34 m a frame; read every 2nd / 4th frame, KITTI 07 (11 / 23 m/s) reads 0.77 / 0.47 short.
+    # 1.34 m a frame; the shipped model reads KITTI 07 every 2nd / 4th frame (11 / 23 m/s) at scale 0.77 / 0.47.
     "flow-cnn-tex-exact50-rr-hjitter-fit-gaps12": ("flow-cnn", {**RR_HJITTER_FIT, "strides": [1, 2]}),
     "flow-cnn-tex-exact50-rr-hjitter-fit-gaps123": ("flow-cnn", {**RR_HJITTER_FIT, "strides": [1, 2, 3]}),
     # ... DIS's rescaled flow with a gain per row (the near road's shortfall made up where it is)
