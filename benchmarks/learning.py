@@ -284,7 +284,8 @@ ROWS = {
     "flow-cnn-exact75": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.75}),
     # Faster training motion: every slice also as pairs two (and three) frames apart, a 10 Hz camera at
     # twice (three times) the speed. The slices' 95th percentile is 1.35 m a frame (13.5 m/s); highway
-    # dashcams drive 20-30 m/s. Those pairs read DIS's flow (the exact flow is a one-frame label).
+    # dashcams drive 20-30 m/s. Those pairs read DIS's flow when these rows were run (2026-12-20); since
+    # 2026-12-25 the dataset composes their exact flow from the consecutive flows (the -gaps rows below).
     "flow-cnn-exact50-speed": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5, "strides": [1, 2]}),
     "flow-cnn-exact50-speed3": ("flow-cnn", {**COMMON, "augment": NO_CROP, "exact_flow_prob": 0.5,
                                              "strides": [1, 2, 3]}),
