@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import platform
 import sys
@@ -73,15 +74,22 @@ def baseline_rel(n: int, gap: int = 1) -> np.ndarray:
     """(n, 4, 4): the constant-motion baseline, the mean step of the learning benchmark's training
     trajectories (real KITTI, nuScenes and Argoverse 2 slices; no rendering needed), taken ``gap``
     times for pairs ``gap`` frames apart."""
+    from xvo.eval.pairs import constant_prediction
+
+    step = constant_prediction(_training_steps(), n)
+    return np.stack([np.linalg.matrix_power(T, gap) for T in step])
+
+
+@functools.lru_cache(maxsize=1)
+def _training_steps() -> np.ndarray:
+    """(M, 4, 4): every relative pose of the learning benchmark's training trajectories (read once)."""
     sys.path.insert(0, str(REPO / "benchmarks"))
     from learning import recipe
 
-    from xvo.eval.pairs import constant_prediction
     from xvo.geometry import relative_poses
 
     train, _, _ = recipe()
-    step = constant_prediction(np.concatenate([relative_poses(j.trajectory) for j in train]), n)
-    return np.stack([np.linalg.matrix_power(T, gap) for T in step])
+    return np.concatenate([relative_poses(j.trajectory) for j in train])
 
 
 def classical(frames: list[np.ndarray], K: np.ndarray, gt: np.ndarray) -> dict[str, float]:
@@ -163,11 +171,10 @@ def evaluate(model, mirror: bool | None = None, dashcam: dict | None = None) -> 
     models = model if isinstance(model, list) else [model]
     frames, gt, K = kitti07()
     out: dict = {}
-    sets = [("kitti07", frames, gt), ("kitti07-crop", centre_crop(frames, CROP)[0], gt)]
-    sets += [(f"kitti07-gap{k}", frames[::k], gt[::k]) for k in GAPS]
-    for tag, fr, poses in sets:
+    sets = [("kitti07", frames, gt, 1), ("kitti07-crop", centre_crop(frames, CROP)[0], gt, 1)]
+    sets += [(f"kitti07-gap{k}", frames[::k], gt[::k], k) for k in GAPS]
+    for tag, fr, poses, gap in sets:
         gt_rel = relative_poses(poses)
-        gap = len(frames) // len(fr) if tag.startswith("kitti07-gap") else 1
         rel, entropy = predict_relative(models, lambda fr=fr: fr, mirror)
         out[tag] = {**real_clip_figures(rel, gt_rel, baseline_rel(len(gt_rel), gap)),
                     "mean_entropy": float(np.mean(entropy)),

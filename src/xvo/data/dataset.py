@@ -323,7 +323,7 @@ class SequenceDataset(Dataset):
         if ok:
             if win.still:
                 f, v = np.zeros((*frame_size, 2), np.float32), np.ones(frame_size, bool)
-            else:  # a frame gap of more than one: the consecutive flows composed
+            else:  # the flow files i -> i+1, ..., j-1 -> j, composed when the gap is more than one
                 f, v = read_flow(files[0])
                 for later in files[1:]:
                     f, v = compose_flow(f, v, *read_flow(later))
